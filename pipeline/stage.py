@@ -67,6 +67,8 @@ class Stage:
     over     : the name of a mapping ("visemes"): one entry per item.
     source   : a source (capture): it runs only when it has no entry, or when forced.
     settings : session values ("render.fps") the stage reads with ``ctx.setting``; in the key.
+    unkeyed  : session values it may read that say where, not what ("capture.port"): not in
+               the key, so moving the device to another port does not invalidate a capture.
     uses     : given ``ctx.setting``-like access, the input names this session needs, so that
                a session only needs the files of what it runs (capture from serial needs no
                scan files). Default: every input.
@@ -83,6 +85,7 @@ class Stage:
     over: str | None = None
     source: bool = False
     settings: tuple[str, ...] = ()
+    unkeyed: tuple[str, ...] = ()
     uses: Callable[[Callable[[str], Any]], Collection[str]] | None = None
     publish: Mapping[str, str] = field(default_factory=dict)
     tools: tuple[str, ...] = ()
@@ -117,7 +120,7 @@ class Stage:
             if name not in self.outputs:
                 raise DefinitionError(f"{where}: publishes {name!r}, which is not an output; "
                                       f"outputs are {sorted(self.outputs)}")
-        for key in self.settings:
+        for key in tuple(self.settings) + tuple(self.unkeyed):
             if not re.match(r"^[a-z][a-z0-9_]*\.[a-z][a-z0-9_]*$", key):
                 raise DefinitionError(f"{where}: setting {key!r} must be 'section.key'")
 

@@ -1,0 +1,199 @@
+"""File formats shared by the stages and the studio: PLY meshes and clouds, sorted-key JSON.
+
+PLY is written binary little-endian (DESIGN.md) with float32 coordinates; read accepts binary
+little/big-endian and ASCII, vertex properties x y z [nx ny nz] [red green blue] [u v / s t] and
+faces as a list property. Array aliases used across stages live here.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline import InputError
+
+Points = np.ndarray   # (n, 3) float64, metres
+Normals = np.ndarray  # (n, 3) float32, unit length
+Faces = np.ndarray    # (m, 3) int32, vertex indices
+UV = np.ndarray       # (n, 2) float32 in [0, 1]
+Image = np.ndarray    # (h, w, c) float32, linear light unless a name says otherwise
+
+PLY_TYPES = {
+    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+    "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+}
+
+
+@dataclass(frozen=True)
+class Ply:
+    """What a PLY file holds. Absent parts are None."""
+
+    points: Points
+    normals: Normals | None = None
+    colors: np.ndarray | None = None     # (n, 3) uint8
+    uv: UV | None = None
+    faces: Faces | None = None
+
+
+def write_json(path: Path, data: Any) -> None:
+    """Sorted keys, two-space indent, trailing newline: the same data gives the same bytes."""
+    Path(path).write_text(json.dumps(data, sort_keys=True, indent=2, allow_nan=False) + "\n",
+                          encoding="utf-8")
+
+
+def write_ply(path: Path, points: Points, normals: Normals | None = None,
+              colors: np.ndarray | None = None, uv: UV | None = None,
+              faces: Faces | None = None) -> None:
+    """Write a binary little-endian PLY: float32 x y z, optional nx ny nz, red green blue, u v."""
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must be (n, 3), got {points.shape}")
+    n = len(points)
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    columns = [points[:, 0], points[:, 1], points[:, 2]]
+    for names, values, dtype in ((("nx", "ny", "nz"), normals, "<f4"),
+                                 (("red", "green", "blue"), colors, "u1"),
+                                 (("u", "v"), uv, "<f4")):
+        if values is None:
+            continue
+        values = np.asarray(values)
+        if values.shape != (n, len(names)):
+            raise ValueError(f"{names} must be ({n}, {len(names)}), got {values.shape}")
+        fields += [(name, dtype) for name in names]
+        columns += [values[:, i] for i in range(len(names))]
+    vertex = np.empty(n, dtype=fields)
+    for (name, _), column in zip(fields, columns):
+        vertex[name] = column
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}"]
+    header += [f"property {'float' if d == '<f4' else 'uchar'} {name}" for name, d in fields]
+    body = [vertex.tobytes()]
+    if faces is not None:
+        faces = np.asarray(faces)
+        if faces.ndim != 2 or faces.shape[1] != 3:
+            raise ValueError(f"faces must be (m, 3), got {faces.shape}")
+        header += [f"element face {len(faces)}", "property list uchar int vertex_indices"]
+        face = np.empty(len(faces), dtype=[("count", "u1"), ("index", "<i4", (3,))])
+        face["count"] = 3
+        face["index"] = faces
+        body.append(face.tobytes())
+    header.append("end_header")
+    Path(path).write_bytes(("\n".join(header) + "\n").encode("ascii") + b"".join(body))
+
+
+def read_ply(path: Path) -> Ply:
+    """Read a PLY point cloud or triangle mesh; InputError names the file and the problem."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read ({exc.strerror})") from None
+    end = data.find(b"end_header")
+    if not data.startswith(b"ply") or end < 0:
+        raise InputError(f"{path}: not a PLY file (no 'ply' magic or no end_header)")
+    body_start = data.index(b"\n", end) + 1
+    lines = data[:end].decode("ascii", "replace").splitlines()
+    fmt, elements = None, []
+    for line in lines[1:]:
+        words = line.split()
+        if not words or words[0] in ("comment", "obj_info"):
+            continue
+        if words[0] == "format":
+            fmt = words[1]
+        elif words[0] == "element":
+            elements.append((words[1], int(words[2]), []))
+        elif words[0] == "property" and elements:
+            elements[-1][2].append(words[1:])
+    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
+        raise InputError(f"{path}: unsupported PLY format {fmt!r}")
+    order = "<" if fmt == "binary_little_endian" else ">"
+    arrays: dict[str, np.ndarray] = {}
+    if fmt == "ascii":
+        _read_ascii(path, data[body_start:], elements, arrays)
+    else:
+        _read_binary(path, data[body_start:], elements, arrays, order)
+    vertex = arrays.get("vertex")
+    if vertex is None or not {"x", "y", "z"} <= set(vertex.dtype.names or ()):
+        raise InputError(f"{path}: no vertex element with x, y, z")
+
+    def columns(*names: str) -> np.ndarray | None:
+        if all(n in vertex.dtype.names for n in names):
+            return np.stack([vertex[n] for n in names], axis=1)
+        return None
+
+    points = columns("x", "y", "z").astype(np.float64)
+    uv = columns("u", "v")
+    if uv is None:
+        uv = columns("s", "t")
+    colors = columns("red", "green", "blue")
+    normals = columns("nx", "ny", "nz")
+    return Ply(points=points,
+               normals=None if normals is None else normals.astype(np.float32),
+               colors=None if colors is None else colors.astype(np.uint8),
+               uv=None if uv is None else uv.astype(np.float32),
+               faces=arrays.get("face"))
+
+
+def _read_binary(path: Path, body: bytes, elements: list, arrays: dict, order: str) -> None:
+    offset = 0
+    for name, count, props in elements:
+        if any(p[0] == "list" for p in props):
+            if len(props) != 1:
+                raise InputError(f"{path}: element {name!r} mixes list and scalar properties")
+            _, count_type, index_type, _ = props[0]
+            ct, it = np.dtype(order + PLY_TYPES[count_type]), np.dtype(order + PLY_TYPES[index_type])
+            # Triangles are the common case: read them in one go when every count is 3.
+            tri = np.dtype([("n", ct), ("i", it, (3,))])
+            need = count * tri.itemsize
+            if len(body) - offset >= need:
+                faces = np.frombuffer(body, tri, count, offset)
+                if count == 0 or np.all(faces["n"] == 3):
+                    arrays[name] = faces["i"].astype(np.int32)
+                    offset += need
+                    continue
+            raise InputError(f"{path}: {name} element is truncated or not all triangles; "
+                             f"triangulate the mesh before import")
+        dtype = np.dtype([(p[1], order + PLY_TYPES[p[0]]) for p in props])
+        need = count * dtype.itemsize
+        if len(body) - offset < need:
+            raise InputError(f"{path}: truncated: {name} needs {need} bytes, the file has "
+                             f"{len(body) - offset}; re-export or re-transfer the file")
+        arrays[name] = np.frombuffer(body, dtype, count, offset).copy()
+        offset += need
+
+
+def _read_ascii(path: Path, body: bytes, elements: list, arrays: dict) -> None:
+    rows = body.decode("ascii", "replace").splitlines()
+    line = 0
+    for name, count, props in elements:
+        chunk = rows[line:line + count]
+        if len(chunk) < count:
+            raise InputError(f"{path}: truncated: {name} has {count} rows declared, "
+                             f"{len(chunk)} present")
+        if any(p[0] == "list" for p in props):
+            faces = [r.split() for r in chunk]
+            if any(len(f) != 4 or f[0] != "3" for f in faces):
+                raise InputError(f"{path}: {name} element is not all triangles; "
+                                 f"triangulate the mesh before import")
+            arrays[name] = np.array([f[1:] for f in faces], dtype=np.int32).reshape(-1, 3)
+        else:
+            try:
+                table = np.array([r.split() for r in chunk], dtype=np.float64)
+            except ValueError:
+                raise InputError(f"{path}: {name} rows must have {len(props)} numbers each, "
+                                 f"one per property") from None
+            table = table.reshape(count, -1)
+            if table.shape[1] != len(props):
+                raise InputError(f"{path}: {name} rows have {table.shape[1]} columns, "
+                                 f"the header declares {len(props)}")
+            dtype = np.dtype([(p[1], PLY_TYPES[p[0]]) for p in props])
+            out = np.empty(count, dtype)
+            for i, p in enumerate(props):
+                out[p[1]] = table[:, i]
+            arrays[name] = out
+        line += count
+
+
