@@ -8,8 +8,9 @@ from __future__ import annotations
 from pipeline import Pipeline
 
 from .session_schema import SESSION_SCHEMA
+from .visemes import VISEMES
 
 # One line per stage module, in pipeline order.
 STAGES: tuple = ()
 
-PIPELINE = Pipeline(stages=STAGES, session_schema=SESSION_SCHEMA, mappings=())
+PIPELINE = Pipeline(stages=STAGES, session_schema=SESSION_SCHEMA, mappings=(VISEMES,))
