@@ -106,9 +106,6 @@ class Stage:
         for name in list(self.inputs) + list(self.outputs):
             if not NAME_RE.match(name):
                 raise DefinitionError(f"{where}: input/output name {name!r} is not lower_snake_case")
-        clash = sorted(set(self.inputs) & set(self.outputs))
-        if clash:
-            raise DefinitionError(f"{where}: {clash} is both an input and an output name")
         files = list(self.outputs.values())
         for name, rel in self.outputs.items():
             if not rel or rel.startswith("/") or ".." in Path(rel).parts or rel == "manifest.json":
