@@ -478,7 +478,7 @@ def run_distributed(dsk: Mapping[Any, Any], keys: list, scheduler: str, jobs: in
             client = Client(cluster)
         else:
             try:
-                client = Client(scheduler, timeout=10)
+                client = Client(scheduler, timeout=5)
             except OSError as exc:
                 raise InputError(f"--scheduler {scheduler}: no dask scheduler answers there "
                                  f"({exc}); start one with `dask scheduler` or check the address")

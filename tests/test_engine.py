@@ -251,3 +251,25 @@ def test_same_bytes_on_every_scheduler(tmp_path, toy_session, monkeypatch):
                      "--scheduler", scheduler, "-j", "2"]) == 0
         digests[scheduler] = (tree_digest(workspace / "out" / "toy"), tree_digest(workspace / "cache"))
     assert all(d == digests["sync"] for d in digests.values())
+
+
+@pytest.mark.slow
+def test_tcp_scheduler_address(tmp_path, toy_session):
+    distributed = pytest.importorskip("distributed")
+    from pipeline.cli import main
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False, protocol="tcp",
+                                  dashboard_address=None) as cluster:
+        address = cluster.scheduler_address
+        assert address.startswith("tcp://")
+        code = main(["--workspace", str(tmp_path / "ws"), "--pipeline", TOY, "run",
+                     str(toy_session), "--scheduler", address])
+    assert code == 0
+    reference = tmp_path / "ref"
+    assert main(["--workspace", str(reference), "--pipeline", TOY, "run", str(toy_session),
+                 "--scheduler", "sync"]) == 0
+    assert tree_digest(tmp_path / "ws" / "out" / "toy") == tree_digest(reference / "out" / "toy")
+
+
+def test_unreachable_tcp_scheduler_is_bad_input(visemesh, toy_session):
+    code, out, err = visemesh("run", str(toy_session), "--scheduler", "tcp://127.0.0.1:9")
+    assert code == 2 and "no dask scheduler answers there" in err
