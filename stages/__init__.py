@@ -7,10 +7,12 @@ from __future__ import annotations
 
 from pipeline import Pipeline
 
+from .segment import STAGE as segment
 from .session_schema import SESSION_SCHEMA
+from .timeline import STAGE as timeline
 from .visemes import VISEMES
 
 # One line per stage module, in pipeline order.
-STAGES: tuple = ()
+STAGES: tuple = (segment, timeline)
 
 PIPELINE = Pipeline(stages=STAGES, session_schema=SESSION_SCHEMA, mappings=(VISEMES,))

@@ -6,7 +6,7 @@ with `session_file` is a path relative to the session folder. DESIGN.md document
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from pipeline import session_file, setting
 
@@ -26,6 +26,7 @@ class CaptureSection:
     scanner_position_m: tuple[float, ...] = setting([0.0, 0.0, 0.0],
                                                     doc="where the scanner stood, scans' frame")
     landmarks: str = session_file("", doc="optional 3D landmarks on each scan")
+    units: str = setting("m", doc='unit of imported scan coordinates: "m", "cm" or "mm"')
 
 
 @dataclass(frozen=True)
@@ -34,6 +35,8 @@ class CameraSection:
     encoding: str = setting("srgb_display", doc="OCIO colour space of the photo files")
     calibration: str = session_file("camera.json", doc="intrinsics + pose in the scanner's frame")
     chart: str = setting("ColorChecker24 - After November 2014", doc="colour-science chart name")
+    chart_corners_px: tuple = setting([], doc="optional [[x, y] x 4]: centres of chart patches "
+                                      "1, 6, 24, 19 in the photo; empty: found automatically")
 
 
 @dataclass(frozen=True)
@@ -47,6 +50,9 @@ class SpeechSection:
     audio: str = session_file("speech.wav")
     transcript: str = session_file("", doc="optional; enables forced alignment")
     labels: str = session_file("", doc="optional manual segmentation; otherwise automatic")
+    # [speech.pronunciations] word = "Y UW N OW": words the aligner's dictionary lacks.
+    pronunciations: dict = field(default_factory=dict,
+                                 metadata={"doc": "word -> ARPAbet pronunciation"})
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,16 @@
 
 The engine maps stages ``over="visemes"``; `VISEMES` resolves that mapping from the session's
 ``[session] visemes`` key: a built-in inventory name or a user TOML file. The phoneme -> viseme
-tables and the ``visemesh visemes`` command build on these inventories (speech issue).
+tables live in `stages.phonemes`; `inventory_table` joins an inventory to its table, and
+`check_coverage` says which visemes a session has not captured.
+
+A user TOML inventory::
+
+    visemes = ["rest", "open", "closed", "round"]
+    neutral = "rest"            # default: the first viseme
+    base = "preston-blair"      # optional: a built-in phoneme table to start from
+    [phonemes]                  # viseme -> ARPAbet phones; overrides the base's rows
+    closed = ["M", "B", "P"]
 """
 from __future__ import annotations
 
@@ -47,6 +56,50 @@ def load_inventory(value: str | Path) -> tuple[tuple[str, ...], str]:
     if neutral not in visemes:
         raise InputError(f"{path}: neutral viseme {neutral!r} is not in 'visemes' {visemes}")
     return tuple(visemes), neutral
+
+
+def inventory_table(value: str | Path) -> tuple[tuple[str, ...], str, dict[str, str]]:
+    """The visemes, the neutral viseme and the phone -> viseme table of an inventory.
+
+    value : as for `load_inventory`. A user TOML's ``base`` and ``[phonemes]`` build the table
+            (`stages.phonemes.viseme_table`); without either every phone must be listed.
+    """
+    from .phonemes import TABLES, viseme_table
+    visemes, neutral = load_inventory(value)
+    if isinstance(value, str) and value in INVENTORIES:
+        return visemes, neutral, viseme_table(value, visemes)
+    import tomllib
+    path = Path(value)
+    data = tomllib.loads(path.read_text(encoding="utf-8"))
+    base = data.get("base")
+    if base is not None and base not in TABLES:
+        raise InputError(f"{path}: base {base!r} is not a built-in inventory; use one of "
+                         f"{', '.join(TABLES)}")
+    overrides = data.get("phonemes", {})
+    if not isinstance(overrides, dict) or not all(
+            isinstance(v, list) and all(isinstance(p, str) for p in v) for v in overrides.values()):
+        raise InputError(f"{path}: [phonemes] must map viseme names to lists of ARPAbet phones, "
+                         f"e.g. closed = [\"M\", \"B\", \"P\"]")
+    # Silence is the neutral face unless the file says otherwise.
+    overrides = {neutral: ["sil"], **overrides} if base is None else overrides
+    # A base table may name visemes this inventory lacks: check_coverage reports them.
+    known = tuple(visemes) + tuple(TABLES[base].values() if base else ())
+    return visemes, neutral, viseme_table(str(path), known, base=base, overrides=overrides)
+
+
+def check_coverage(table: dict[str, str], captured: tuple[str, ...] | list[str],
+                   where: str) -> None:
+    """Raise InputError naming the visemes the table produces that were not captured.
+
+    where : the inventory (file or built-in name), for the message.
+    """
+    missing = sorted(set(table.values()) - set(captured))
+    if missing:
+        phones = {v: sorted(p for p, w in table.items() if w == v) for v in missing}
+        detail = "; ".join(f"{v} ({' '.join(phones[v])})" for v in missing)
+        raise InputError(f"{where}: the captured visemes {list(captured)} do not cover the "
+                         f"inventory: missing {detail}; capture them or map those phones to "
+                         f"captured visemes in [phonemes]")
 
 
 def resolve_visemes(setting: Callable[[str], Any]) -> tuple[tuple[str, ...], dict[str, str]]:

@@ -1,0 +1,88 @@
+"""Benchmark automatic segmentation against ../shared/data/speech (issue 6 targets).
+
+For each utterance: forced alignment with its transcript (for the MFA utterances, the words tier
+as it is, out-of-dictionary words and fillers included), then the share of reference phone
+boundaries that have a hypothesis boundary within 10, 20, 25 and 50 ms, and the real-time factor
+(processing time / audio duration, one process). A boundary is a time where one phone ends and
+the next begins, silence included; the two ends of the file are not boundaries.
+
+Run: .venv/bin/python bench/segment.py [DATA_DIR]
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from stages.segment import Params, read_audio, segment_audio, to_pcm16  # noqa: E402
+
+TOLERANCES_MS = (10, 20, 25, 50)
+TARGETS = {"mfa": {25: 0.80, 50: 0.90}, "pocketsphinx-librivox": {10: 0.95}}
+TARGET_RTF = 0.1
+
+
+def boundaries(phones: list[dict]) -> np.ndarray:
+    return np.array([p["start_s"] for p in phones[1:]], dtype=np.float64)
+
+
+def within(reference: np.ndarray, hypothesis: np.ndarray) -> dict[int, float]:
+    """Share of reference boundaries with a hypothesis boundary within each tolerance."""
+    if len(reference) == 0:
+        return {t: 1.0 for t in TOLERANCES_MS}
+    gaps = np.abs(reference[:, None] - hypothesis[None, :]).min(axis=1)
+    return {t: float((gaps <= t / 1000 + 1e-9).mean()) for t in TOLERANCES_MS}
+
+
+def main(data: Path) -> int:
+    rows, totals = [], {}
+    for folder in ("pocketsphinx-librivox", "mfa"):
+        for meta_path in sorted((data / folder).glob("*.phones.json")):
+            meta = json.loads(meta_path.read_text(encoding="utf-8"))
+            samples, rate = read_audio(data / folder / meta["audio"])
+            t0 = time.perf_counter()
+            pcm = to_pcm16(samples, rate)
+            phones, report = segment_audio(pcm, Params(), meta["transcript"])
+            elapsed = time.perf_counter() - t0
+            ref, hyp = boundaries(meta["phones"]), boundaries(phones)
+            gaps = np.abs(ref[:, None] - hyp[None, :]).min(axis=1) if len(hyp) else ref * np.inf
+            shares = within(ref, hyp)
+            agg = totals.setdefault(folder, {"gaps": [], "seconds": 0.0, "audio_s": 0.0})
+            agg["gaps"].append(gaps)
+            agg["seconds"] += elapsed
+            agg["audio_s"] += meta["duration_s"]
+            chunks = ", ".join(c["result"] for c in report["chunks"])
+            rows.append((folder, meta_path.name.split(".")[0][-24:], len(ref), shares,
+                         elapsed / meta["duration_s"], chunks,
+                         sorted(report["out_of_dictionary"])))
+    print(f"{'set':22} {'utterance':24} {'bnd':>4} " +
+          " ".join(f"{t:>4}ms" for t in TOLERANCES_MS) + "    RTF  chunks / OOV")
+    for folder, name, n, shares, rtf, chunks, oov in rows:
+        print(f"{folder:22} {name:24} {n:4d} " + " ".join(f"{shares[t]:6.1%}" for t in TOLERANCES_MS)
+              + f" {rtf:6.3f}  {chunks}; oov={oov}")
+    ok = True
+    for folder, agg in totals.items():
+        gaps = np.concatenate(agg["gaps"])
+        shares = {t: float((gaps <= t / 1000 + 1e-9).mean()) for t in TOLERANCES_MS}
+        rtf = agg["seconds"] / agg["audio_s"]
+        line = " ".join(f"{t}ms {shares[t]:.1%}" for t in TOLERANCES_MS)
+        checks = []
+        for t, target in TARGETS[folder].items():
+            met = shares[t] >= target
+            ok &= met
+            checks.append(f"{t}ms {shares[t]:.1%} vs >= {target:.0%} "
+                          f"({shares[t] / target:.2f}x, {'met' if met else 'NOT met'})")
+        met = rtf <= TARGET_RTF
+        ok &= met
+        checks.append(f"RTF {rtf:.3f} vs <= {TARGET_RTF} ({'met' if met else 'NOT met'})")
+        print(f"overall {folder}: {len(gaps)} boundaries, {line}; " + "; ".join(checks))
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main(Path(sys.argv[1]) if len(sys.argv) > 1 else ROOT.parent / "shared" / "data" / "speech"))

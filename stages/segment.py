@@ -1,0 +1,541 @@
+"""Phone segmentation of the speech: from manual labels, or automatically with pocketsphinx.
+
+Inputs:  audio       session:speech.audio, anything PyAV decodes (WAV read directly), any
+                     sample rate and channel count
+         transcript  session:speech.transcript, optional UTF-8 text: enables forced alignment
+         labels      session:speech.labels, optional manual segmentation (`stages.labels`)
+Outputs: phones      phones.json: contiguous ``[{"start_s", "end_s", "phone", "word"}]``
+                     covering the audio, ARPAbet without stress, ``"sil"`` for silence
+         report      segment.json: the method used, audio duration and format, chunks,
+                     out-of-dictionary words and where their pronunciation came from
+
+Method. The paper segmented by hand and named automatic segmentation as the missing piece;
+this stage does both, picking the first that applies (``method="auto"``):
+
+1. ``labels``: a manual segmentation, checked and mapped to ARPAbet.
+2. ``align``: forced alignment with pocketsphinx 5 (Huggins-Daines et al. 2006, the en-us
+   continuous model and CMUdict that ship in its wheel). The audio is converted to 16 kHz
+   mono (soxr) and split at pauses found by the WebRTC voice activity detector, so that no
+   chunk is longer than ``max_chunk_s``. A first word-level pass over the whole recording, with
+   a beam wide enough to survive disfluencies, says which words fall in which chunk; each chunk
+   is then aligned words-then-phones (pocketsphinx's two-pass ``set_align_text`` /
+   ``set_alignment``), with the beam widened and neighbouring chunks merged when a chunk does
+   not align. Words missing from CMUdict take their pronunciation from the session's
+   ``[speech.pronunciations]`` table or from eSpeak NG's letter-to-sound rules (`stages.espeak`)
+   and are listed in the report. Bracketed tokens (``[noise]``, ``<laugh>``) are dropped; a
+   partial word (``wor-``) is aligned by its letters.
+3. ``recognise``: without a transcript, each chunk is recognised with the en-us language model
+   and the hypothesis is then aligned as in 2.
+If nothing aligns, phones are spread evenly over the speech of the chunk and the report says so:
+the stage never fails on a hard recording.
+"""
+from __future__ import annotations
+
+import re
+import wave
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline import InputError, Stage, StageContext
+
+from .formats import write_json
+from .labels import read_labels
+from .phonemes import ARPABET, SILENCE, normalise_word
+
+VERSION = 1
+RATE = 16000              # the en-us acoustic model's sample rate
+FRAME_S = 0.01            # pocketsphinx's frame period (frate 100)
+# Beams from pocketsphinx's default (1e-48) outwards: a wider beam keeps more hypotheses alive
+# through speech that fits the model badly (colds, fillers), at some cost in time.
+BEAMS = (1e-48, 1e-80, 1e-120, 1e-160)
+
+
+@dataclass(frozen=True)
+class Params:
+    method: str = "auto"              # auto | labels | align | recognise
+    phone_set: str = "auto"           # labels: auto | arpabet | ipa | xsampa
+    max_chunk_s: float = 12.0         # longest stretch aligned in one go
+    min_pause_s: float = 0.2          # a pause at least this long may split the recording
+    vad_aggressiveness: int = 2       # WebRTC VAD mode 0 (lenient) - 3 (strict)
+
+
+METHODS = ("auto", "labels", "align", "recognise")
+
+
+# --- audio -----------------------------------------------------------------------------------
+
+def read_audio(path: Path) -> tuple[np.ndarray, int]:
+    """Decode an audio file: (samples (n, channels) float32 in [-1, 1], sample rate in Hz).
+
+    PCM WAV is read with the standard library (bit-exact, fast); anything else with PyAV.
+    """
+    path = Path(path)
+    try:
+        with wave.open(str(path), "rb") as w:
+            width, channels, rate = w.getsampwidth(), w.getnchannels(), w.getframerate()
+            raw = w.readframes(w.getnframes())
+        if width == 3:
+            b = np.frombuffer(raw, np.uint8).reshape(-1, 3)
+            ints = (b[:, 0].astype(np.int32) | (b[:, 1].astype(np.int32) << 8)
+                    | (b[:, 2].astype(np.int8).astype(np.int32) << 16))
+            data = ints / 2.0 ** 23
+        elif width == 1:
+            data = (np.frombuffer(raw, np.uint8).astype(np.float64) - 128) / 128
+        else:
+            dtype = {2: "<i2", 4: "<i4"}[width]
+            data = np.frombuffer(raw, dtype) / float(2 ** (8 * width - 1))
+        return data.reshape(-1, channels).astype(np.float32), rate
+    except (wave.Error, EOFError, KeyError):
+        pass                                    # not PCM WAV: let FFmpeg decode it
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read the audio ({exc.strerror})") from None
+    return _read_av(path)
+
+
+def _read_av(path: Path) -> tuple[np.ndarray, int]:
+    import av
+    try:
+        with av.open(str(path)) as container:
+            stream = next(s for s in container.streams if s.type == "audio")
+            frames = [f.to_ndarray() for f in container.decode(stream)]
+            rate, channels = stream.rate, stream.channels
+    except (av.error.FFmpegError, StopIteration, ValueError) as exc:
+        raise InputError(f"{path}: not a readable audio file ({exc}); export it as WAV") from None
+    if not frames:
+        raise InputError(f"{path}: the audio stream is empty; record or export it again")
+    # Planar frames are (channels, n), packed ones (1, n * channels).
+    data = np.concatenate([f.reshape(channels, -1) if f.shape[0] == channels
+                           else f.reshape(-1, channels).T for f in frames], axis=1).T
+    if data.dtype.kind == "i":
+        data = data / float(np.iinfo(data.dtype).max)
+    return data.astype(np.float32), rate
+
+
+def to_pcm16(samples: np.ndarray, rate: int) -> np.ndarray:
+    """Mix to mono and resample to 16 kHz (soxr, high quality): (n,) int16.
+
+    samples : (n,) or (n, channels) float in [-1, 1].
+    """
+    import soxr
+    mono = samples.mean(axis=1) if samples.ndim == 2 else samples
+    if rate != RATE:
+        mono = soxr.resample(mono.astype(np.float64), rate, RATE, quality="HQ")
+    return np.clip(np.round(mono * 32767.0), -32768, 32767).astype(np.int16)
+
+
+# --- splitting at pauses ---------------------------------------------------------------------
+
+def speech_frames(pcm: np.ndarray, aggressiveness: int = 2, frame_s: float = 0.03) -> np.ndarray:
+    """WebRTC VAD decision per frame: (n_frames,) bool, frame i covers [i, i+1) * frame_s."""
+    import webrtcvad
+    vad = webrtcvad.Vad(int(aggressiveness))
+    size = int(RATE * frame_s)
+    n = len(pcm) // size
+    raw = pcm[:n * size].astype("<i2").tobytes()
+    return np.array([vad.is_speech(raw[2 * i * size:2 * (i + 1) * size], RATE)
+                     for i in range(n)], dtype=bool)
+
+
+def find_pauses(speech: np.ndarray, frame_s: float, min_pause_s: float) -> list[tuple[float, float]]:
+    """Runs of non-speech at least ``min_pause_s`` long, as (start_s, end_s), in order."""
+    pauses, start = [], None
+    for i, is_speech in enumerate(np.append(speech, True)):
+        if not is_speech and start is None:
+            start = i
+        elif is_speech and start is not None:
+            if (i - start) * frame_s >= min_pause_s:
+                pauses.append((start * frame_s, i * frame_s))
+            start = None
+    return pauses
+
+
+def chunk_bounds(duration_s: float, pauses: list[tuple[float, float]],
+                 max_chunk_s: float) -> list[tuple[float, float]]:
+    """Split [0, duration_s] at pause middles so chunks stay under ``max_chunk_s`` if possible.
+
+    Greedy: a chunk grows until the next pause would make it too long, then it is cut at the
+    last pause seen (a chunk with no pause inside stays long rather than cut mid-word).
+    """
+    cuts = [(a + b) / 2 for a, b in pauses if 0 < (a + b) / 2 < duration_s]
+    bounds, start, last = [], 0.0, None
+    for cut in cuts:
+        if cut - start > max_chunk_s and last is not None:
+            bounds.append((start, last))
+            start = last
+        last = cut
+    if duration_s - start > max_chunk_s and last is not None and last > start:
+        bounds.append((start, last))
+        start = last
+    bounds.append((start, duration_s))
+    return bounds
+
+
+# --- transcript and dictionary ---------------------------------------------------------------
+
+def tokenise(transcript: str) -> list[str]:
+    """Transcript words for alignment: lower case, bracketed noise tokens dropped.
+
+    ``[noise]``, ``<laugh>``, ``{breath}``, ``(cough)`` carry no phones; ``wor-`` (a partial
+    word) keeps its letters; a hyphenated compound becomes its parts.
+    """
+    words = []
+    for token in transcript.split():
+        if re.fullmatch(r"[\[<{(].*[\]>})]", token):
+            continue
+        for part in token.split("-"):
+            word = normalise_word(part)
+            if word and re.search(r"[a-z]", word):
+                words.append(word)
+    return words
+
+
+def pronounce(words: list[str], lookup, table: dict) -> tuple[dict[str, str], dict[str, dict]]:
+    """Pronunciations for the words the dictionary lacks.
+
+    lookup : word -> dictionary pronunciation or None (pocketsphinx's ``lookup_word``).
+    table  : the session's ``[speech.pronunciations]``, word -> "Y UW N OW" or a list.
+    Returns (word -> space-separated ARPAbet to add, word -> report row {"phones", "source"}).
+    """
+    table = {normalise_word(k): v for k, v in (table or {}).items()}
+    added, report = {}, {}
+    for word in sorted(set(words)):
+        if lookup(word) is not None:
+            continue
+        if word in table:
+            given = table[word]
+            phones = (given.split() if isinstance(given, str) else list(given))
+            phones = [p.upper().rstrip("012") for p in phones]
+            bad = [p for p in phones if p not in ARPABET]
+            if bad or not phones:
+                raise InputError(f"[speech.pronunciations] {word} = {given!r}: {bad or 'empty'} "
+                                 f"not ARPAbet; use phones from {' '.join(ARPABET)}")
+            source = "session"
+        else:
+            from .espeak import text_to_phonemes
+            phones = text_to_phonemes(word) or ["AH"]
+            source = "espeak-ng"
+        added[word] = " ".join(phones)
+        report[word] = {"phones": added[word], "source": source}
+    return added, report
+
+
+# --- pocketsphinx ----------------------------------------------------------------------------
+
+def make_decoder(with_lm: bool = False, beam: float = BEAMS[0]):
+    """A pocketsphinx decoder for the bundled en-us model, quiet, set up as ``pocketsphinx
+    align`` does (no bestpath rescoring, which only suits LM search)."""
+    from pocketsphinx import Decoder
+    kwargs = dict(loglevel="FATAL", beam=beam, pbeam=beam, wbeam=min(1.0, beam * 1e20))
+    if not with_lm:
+        kwargs.update(lm=None, bestpath=False)
+    return Decoder(**kwargs)
+
+
+def _decode(decoder, raw: bytes) -> None:
+    decoder.start_utt()
+    decoder.process_raw(raw, full_utt=True)
+    decoder.end_utt()
+
+
+def grammar(words: list[str], optional: set[str]) -> str:
+    """A JSGF grammar accepting the words in order, those in ``optional`` may be skipped.
+
+    pocketsphinx's FSG search inserts optional silences and fillers between words; unlike
+    ``set_align_text`` it lets a badly guessed out-of-dictionary word drop out.
+    """
+    body = " ".join(f"[ {w} ]" if w in optional else w for w in words)
+    return f"#JSGF V1.0;\ngrammar transcript;\npublic <utterance> = {body} ;\n"
+
+
+def _fsg_decode(decoder, raw: bytes, words: list[str], optional: set[str]) -> bool:
+    try:
+        decoder.add_jsgf_string("transcript", grammar(words, optional))
+        decoder.activate_search("transcript")
+        _decode(decoder, raw)
+    except (RuntimeError, ValueError):
+        return False
+    return decoder.hyp() is not None
+
+
+def _segments(decoder) -> list[tuple[str, float, float]]:
+    return [(re.sub(r"\(\d+\)$", "", s.word), s.start_frame * FRAME_S,
+             (s.end_frame + 1) * FRAME_S) for s in decoder.seg()
+            if not s.word.startswith(("<", "[", "+"))]
+
+
+def word_pass(decoder, pcm: np.ndarray, words: list[str],
+              optional: set[str] = frozenset()) -> list[tuple[str, float, float]] | None:
+    """Word-level alignment of a whole recording with a grammar: [(word, start_s, end_s)]
+    without silences (optional words that were skipped are absent), or None."""
+    if not _fsg_decode(decoder, pcm.astype("<i2").tobytes(), words, optional):
+        return None
+    return _segments(decoder)
+
+
+def phone_pass(decoder, pcm: np.ndarray, words: list[str],
+               optional: set[str] = frozenset()) -> list[dict] | None:
+    """Words-then-phones forced alignment of one chunk: phones with times from 0, or None.
+
+    First pass: ``set_align_text`` (what ``pocketsphinx align`` does); if that finds no path,
+    the grammar of `grammar` (optional out-of-dictionary words). Second pass: phones and
+    states within the words found (``set_alignment``).
+    """
+    raw = pcm.astype("<i2").tobytes()
+    try:
+        decoder.set_align_text(" ".join(words))
+        _decode(decoder, raw)
+        found = decoder.hyp() is not None
+    except RuntimeError:
+        found = False
+    if not found and not _fsg_decode(decoder, raw, words, optional):
+        return None
+    try:
+        decoder.set_alignment()
+        _decode(decoder, raw)
+        alignment = decoder.get_alignment()
+    except RuntimeError:
+        return None
+    if alignment is None:
+        return None
+    phones = []
+    for word in alignment.words():
+        name = re.sub(r"\(\d+\)$", "", word.name)
+        filler = name.startswith(("<", "[", "+"))
+        for phone in word:
+            label = SILENCE if filler or phone.name in ("SIL", "+NSN+", "+SPN+") else phone.name
+            phones.append({"start_s": phone.start * FRAME_S,
+                           "end_s": (phone.start + phone.duration) * FRAME_S,
+                           "phone": label if label in ARPABET else SILENCE,
+                           "word": None if label == SILENCE else name})
+    return phones
+
+
+def recognise(decoder, pcm: np.ndarray) -> list[str]:
+    """The words pocketsphinx's language model hears in a chunk, fillers removed."""
+    _decode(decoder, pcm.astype("<i2").tobytes())
+    if decoder.hyp() is None:
+        return []
+    return [re.sub(r"\(\d+\)$", "", s.word) for s in decoder.seg()
+            if not s.word.startswith(("<", "[", "+"))]
+
+
+def spread(words: list[str], lookup, start_s: float, end_s: float) -> list[dict]:
+    """The fallback: the words' phones spread evenly over [start_s, end_s]."""
+    seq = [(p, w) for w in words for p in (lookup(w) or "AH").split()]
+    if not seq:
+        return []
+    step = (end_s - start_s) / len(seq)
+    return [{"start_s": start_s + i * step, "end_s": start_s + (i + 1) * step, "phone": p,
+             "word": w} for i, (p, w) in enumerate(seq)]
+
+
+def assign_words(words: list[str], timed: list[tuple[str, float, float]] | None,
+                 bounds: list[tuple[float, float]], weights: list[float]) -> list[list[str]]:
+    """Which words each chunk holds: by the midpoint of each word's first-pass time, or
+    (no first pass) in proportion to ``weights`` (the chunks' speech durations).
+
+    A word the first pass skipped (an optional out-of-dictionary word) goes with the word
+    before it.
+    """
+    if timed is not None:
+        middles, k, last = [], 0, 0.0
+        for word in words:
+            if k < len(timed) and timed[k][0] == word:
+                last = (timed[k][1] + timed[k][2]) / 2
+                k += 1
+            middles.append(last)
+        if k == len(timed):
+            out = [[] for _ in bounds]
+            for word, middle in zip(words, middles):
+                index = next((i for i, (a, b) in enumerate(bounds) if a <= middle < b),
+                             len(bounds) - 1)
+                out[index].append(word)
+            return out
+    total = sum(weights) or 1.0
+    edges = np.round(np.cumsum([0.0] + list(weights)) / total * len(words)).astype(int)
+    return [words[edges[i]:edges[i + 1]] for i in range(len(bounds))]
+
+
+def align(pcm: np.ndarray, words: list[str], params: Params,
+          speech: np.ndarray | None = None,
+          added: dict[str, str] | None = None, decoder=None) -> tuple[list[dict], dict]:
+    """Forced alignment of a whole recording: (phones, report).
+
+    pcm    : (n,) int16 at 16 kHz.  words : `tokenise`d transcript.
+    speech : VAD frames (30 ms) if already computed.
+    added  : pronunciations for words CMUdict lacks (`pronounce`); guessed ones may be skipped.
+    decoder: a default-beam aligner to reuse (its model takes a while to load).
+    """
+    added = dict(added or {})
+    optional = set(added)
+    decoders: dict[float, object] = {}
+    if decoder is not None:
+        for word, phones in sorted(added.items()):
+            decoder.add_word(word, phones, True)
+        decoders[BEAMS[0]] = decoder
+
+    def decoder_for(beam: float):
+        if beam not in decoders:
+            decoders[beam] = make_decoder(beam=beam)
+            for word, phones in sorted(added.items()):
+                decoders[beam].add_word(word, phones, True)
+        return decoders[beam]
+
+    duration = len(pcm) / RATE
+    if speech is None:
+        speech = speech_frames(pcm, params.vad_aggressiveness)
+    bounds = chunk_bounds(duration, find_pauses(speech, 0.03, params.min_pause_s),
+                          params.max_chunk_s)
+    timed = None
+    if len(bounds) > 1 and words:
+        for beam in BEAMS:
+            timed = word_pass(decoder_for(beam), pcm, words, optional)
+            if timed is not None:
+                break
+    weights = [float(speech[int(a / 0.03):int(b / 0.03)].sum()) for a, b in bounds]
+    groups = assign_words(words, timed, bounds, weights)
+    phones, chunks = [], []
+    i = 0
+    while i < len(bounds):
+        start, end = bounds[i]
+        group = list(groups[i])
+        j = i
+        result, how = None, "silence"
+        while True:
+            if not group:
+                result, how = [], "silence"
+                break
+            piece = pcm[int(round(start * RATE)):int(round(end * RATE))]
+            for beam in BEAMS:
+                result = phone_pass(decoder_for(beam), piece, group, optional)
+                if result is not None:
+                    how = f"aligned (beam {beam:g})"
+                    break
+            if result is not None or j + 1 >= len(bounds):
+                break
+            # Merge the next chunk in: its audio may hold the end of this chunk's words.
+            j += 1
+            end = bounds[j][1]
+            group += groups[j]
+        if result is None:
+            result, how = spread(group, decoder_for(BEAMS[0]).lookup_word, start, end), "spread evenly"
+            result = [dict(p, start_s=p["start_s"] - start, end_s=p["end_s"] - start)
+                      for p in result]
+        phones += [dict(p, start_s=p["start_s"] + start, end_s=p["end_s"] + start) for p in result]
+        chunks.append({"start_s": round(start, 3), "end_s": round(end, 3), "words": len(group),
+                       "result": how})
+        i = j + 1
+    report = {"chunks": chunks, "word_pass": "whole recording" if timed is not None else
+              ("single chunk" if len(bounds) == 1 else "proportional split")}
+    return contiguous(phones, duration), report
+
+
+def contiguous(phones: list[dict], duration_s: float) -> list[dict]:
+    """Sorted, gap-free phones over [0, duration_s], silences merged, times rounded to 1 us."""
+    out: list[dict] = []
+    cursor = 0.0
+    for p in sorted(phones, key=lambda p: p["start_s"]):
+        start, end = max(p["start_s"], cursor), min(p["end_s"], duration_s)
+        if start > cursor + 1e-6:
+            _push(out, cursor, start, SILENCE, None)
+        if end > start + 1e-6:
+            _push(out, start, end, p["phone"], p.get("word"))
+            cursor = end
+    if duration_s > cursor + 1e-6:
+        _push(out, cursor, duration_s, SILENCE, None)
+    return out
+
+
+def _push(out: list[dict], start: float, end: float, phone: str, word: str | None) -> None:
+    if out and phone == SILENCE and out[-1]["phone"] == SILENCE:
+        out[-1]["end_s"] = round(end, 6)
+    else:
+        out.append({"start_s": round(start, 6), "end_s": round(end, 6), "phone": phone,
+                    "word": None if phone == SILENCE else word})
+
+
+def segment_audio(pcm: np.ndarray, params: Params, transcript: str | None = None,
+                  pronunciations: dict | None = None) -> tuple[list[dict], dict]:
+    """Automatic segmentation of 16 kHz mono speech: (phones, report).
+
+    transcript : the words spoken, or None to recognise them first.
+    """
+    speech = speech_frames(pcm, params.vad_aggressiveness)
+    if transcript is not None:
+        decoder = make_decoder()
+        words = tokenise(transcript)
+        method = "align"
+    else:
+        recogniser = make_decoder(with_lm=True)
+        duration = len(pcm) / RATE
+        bounds = chunk_bounds(duration, find_pauses(speech, 0.03, params.min_pause_s),
+                              params.max_chunk_s)
+        words = [w for a, b in bounds
+                 for w in recognise(recogniser, pcm[int(a * RATE):int(b * RATE)])]
+        decoder = make_decoder()
+        method = "recognise+align"
+    added, oov = pronounce(words, decoder.lookup_word, pronunciations or {})
+    phones, report = align(pcm, words, params, speech, added, decoder)
+    report.update(method=method, words=len(words), out_of_dictionary=oov,
+                  recognised=" ".join(words) if transcript is None else None)
+    return phones, report
+
+
+# --- the stage -------------------------------------------------------------------------------
+
+def run(ctx: StageContext, params: Params) -> None:
+    if params.method not in METHODS:
+        raise InputError(f"segment: method {params.method!r} is unknown; use one of "
+                         f"{', '.join(METHODS)}")
+    audio_path = ctx.input("audio")
+    samples, rate = read_audio(audio_path)
+    if len(samples) == 0:
+        raise InputError(f"{audio_path}: the audio is empty; record or export it again")
+    duration = len(samples) / rate
+    labels, transcript_path = ctx.input("labels"), ctx.input("transcript")
+    method = params.method
+    if method == "auto":
+        method = "labels" if labels else "align" if transcript_path else "recognise"
+    report = {"audio": {"duration_s": round(duration, 6), "sample_rate": rate,
+                        "channels": int(samples.shape[1])}}
+    if method == "labels":
+        if not labels:
+            raise InputError("segment: method = labels, but [speech] labels is not set; name "
+                             "a TextGrid, Audacity, HTK or JSON label file")
+        phones = read_labels(labels, duration, params.phone_set)
+        report.update(method="labels", labels=Path(labels).name)
+    else:
+        transcript = None
+        if method == "align":
+            if not transcript_path:
+                raise InputError("segment: method = align, but [speech] transcript is not set; "
+                                 "name a text file with the words spoken")
+            transcript = Path(transcript_path).read_text(encoding="utf-8")
+            if not tokenise(transcript):
+                raise InputError(f"{transcript_path}: the transcript has no words; write the "
+                                 f"words spoken, or remove the transcript key to recognise")
+        pronunciations = dict(ctx.setting("speech.pronunciations") or {})
+        pcm = to_pcm16(samples, rate)
+        phones, auto = segment_audio(pcm, params, transcript, pronunciations)
+        # Times were computed at 16 kHz; rescale the end onto the original duration.
+        phones = contiguous(phones, duration)
+        report.update(auto)
+        for word, row in sorted(auto["out_of_dictionary"].items()):
+            ctx.log.info("%r not in the dictionary: %s from %s", word, row["phones"], row["source"])
+    report["phones"] = len(phones)
+    write_json(ctx.output("phones"), phones)
+    write_json(ctx.output("report"), report)
+    ctx.log.info("%s: %d phones over %.2f s", report["method"], len(phones), duration)
+
+
+STAGE = Stage(
+    name="segment", version=VERSION, params=Params, run=run,
+    inputs={"audio": "session:speech.audio", "transcript": "session:speech.transcript",
+            "labels": "session:speech.labels"},
+    outputs={"phones": "phones.json", "report": "segment.json"},
+    settings=("speech.pronunciations",),
+    publish={"phones": "phones.json"},
+    tools=("pocketsphinx", "soxr", "webrtcvad-wheels", "espeakng-loader", "praatio"),
+)
