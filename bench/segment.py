@@ -3,7 +3,8 @@
 For each utterance: forced alignment with its transcript (for the MFA utterances, the words tier
 as it is, out-of-dictionary words and fillers included), then the share of reference phone
 boundaries that have a hypothesis boundary within 10, 20, 25 and 50 ms, and the real-time factor
-(processing time / audio duration, one process). A boundary is a time where one phone ends and
+(processing time / audio duration, one process: wall clock against the target, and CPU time,
+which other work on a shared machine does not inflate). A boundary is a time where one phone ends and
 the next begins, silence included; the two ends of the file are not boundaries.
 
 Run: .venv/bin/python bench/segment.py [DATA_DIR]
@@ -45,16 +46,19 @@ def main(data: Path) -> int:
         for meta_path in sorted((data / folder).glob("*.phones.json")):
             meta = json.loads(meta_path.read_text(encoding="utf-8"))
             samples, rate = read_audio(data / folder / meta["audio"])
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             pcm = to_pcm16(samples, rate)
             phones, report = segment_audio(pcm, Params(), meta["transcript"])
             elapsed = time.perf_counter() - t0
+            cpu = time.process_time() - c0
             ref, hyp = boundaries(meta["phones"]), boundaries(phones)
             gaps = np.abs(ref[:, None] - hyp[None, :]).min(axis=1) if len(hyp) else ref * np.inf
             shares = within(ref, hyp)
-            agg = totals.setdefault(folder, {"gaps": [], "seconds": 0.0, "audio_s": 0.0})
+            agg = totals.setdefault(folder, {"gaps": [], "seconds": 0.0, "cpu_s": 0.0,
+                                             "audio_s": 0.0})
             agg["gaps"].append(gaps)
             agg["seconds"] += elapsed
+            agg["cpu_s"] += cpu
             agg["audio_s"] += meta["duration_s"]
             chunks = ", ".join(c["result"] for c in report["chunks"])
             rows.append((folder, meta_path.name.split(".")[0][-24:], len(ref), shares,
@@ -79,7 +83,8 @@ def main(data: Path) -> int:
                           f"({shares[t] / target:.2f}x, {'met' if met else 'NOT met'})")
         met = rtf <= TARGET_RTF
         ok &= met
-        checks.append(f"RTF {rtf:.3f} vs <= {TARGET_RTF} ({'met' if met else 'NOT met'})")
+        checks.append(f"RTF {rtf:.3f} vs <= {TARGET_RTF} ({'met' if met else 'NOT met'}; "
+                      f"CPU-time RTF {agg['cpu_s'] / agg['audio_s']:.3f})")
         print(f"overall {folder}: {len(gaps)} boundaries, {line}; " + "; ".join(checks))
     return 0 if ok else 1
 

@@ -101,7 +101,7 @@ def load_session(path: Path, schema: Mapping[str, type]) -> Session:
                                  f"are {', '.join(sorted(fields))}")
         for key, f in fields.items():
             where = f"{toml_path}: [{section}] {key}"
-            value = coerce(given[key], hints[key], where) if key in given else f.default
+            value = coerce(given[key], hints[key], where) if key in given else default_of(f)
             values[f"{section}.{key}"] = value
             if f.metadata.get("file"):
                 files[f"{section}.{key}"] = f.metadata.get("builtins", ())
@@ -109,6 +109,14 @@ def load_session(path: Path, schema: Mapping[str, type]) -> Session:
     name = values.get("session.name") or folder.name
     return Session(folder=folder, name=name, values=values, files=files,
                    params={stage: dict(table) for stage, table in params.items()})
+
+
+def default_of(f: dataclasses.Field) -> Any:
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    raise InputError(f"session key {f.name!r} has no default; the schema must give every key one")
 
 
 def coerce(value: Any, annotation: Any, where: str) -> Any:

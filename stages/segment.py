@@ -15,17 +15,22 @@ this stage does both, picking the first that applies (``method="auto"``):
 1. ``labels``: a manual segmentation, checked and mapped to ARPAbet.
 2. ``align``: forced alignment with pocketsphinx 5 (Huggins-Daines et al. 2006, the en-us
    continuous model and CMUdict that ship in its wheel). The audio is converted to 16 kHz
-   mono (soxr) and split at pauses found by the WebRTC voice activity detector, so that no
-   chunk is longer than ``max_chunk_s``. A first word-level pass over the whole recording, with
-   a beam wide enough to survive disfluencies, says which words fall in which chunk; each chunk
-   is then aligned words-then-phones (pocketsphinx's two-pass ``set_align_text`` /
-   ``set_alignment``), with the beam widened and neighbouring chunks merged when a chunk does
-   not align. Words missing from CMUdict take their pronunciation from the session's
-   ``[speech.pronunciations]`` table or from eSpeak NG's letter-to-sound rules (`stages.espeak`)
-   and are listed in the report. Bracketed tokens (``[noise]``, ``<laugh>``) are dropped; a
-   partial word (``wor-``) is aligned by its letters.
-3. ``recognise``: without a transcript, each chunk is recognised with the en-us language model
-   and the hypothesis is then aligned as in 2.
+   mono (soxr). A recording longer than ``max_chunk_s`` is first aligned word by word as a
+   whole with a wide beam (``set_align_text``; a disfluent or hoarse stretch breaks a narrow
+   one), then cut in the middle of the pauses between the words found, so a cut never falls
+   inside a word and every chunk holds exactly its words; where even that pass fails, the
+   WebRTC voice activity detector's pauses and a proportional share of the words are used.
+   Each chunk is aligned words-then-phones (``set_align_text`` then ``set_alignment``) from
+   pocketsphinx's default beam, widened only for a chunk that finds no path; one decoder
+   serves every beam and chunk. At the widest beam the out-of-dictionary words and fillers
+   (``uh``, ``um``) become optional, so one the speaker barely voiced cannot sink a chunk;
+   a chunk that still fails is merged with the next. Words missing from CMUdict take their
+   pronunciation from the session's ``[speech.pronunciations]`` table or from eSpeak NG's
+   letter-to-sound rules (`stages.espeak`) and are listed in the report. Bracketed tokens
+   (``[noise]``, ``<laugh>``) are dropped; a partial word (``wor-``) is aligned by its letters.
+3. ``recognise``: without a transcript, each stretch between the VAD's pauses (at most
+   ``max_chunk_s``) is recognised with the en-us language model and the hypothesis is then
+   aligned as in 2; the report's ``recognised`` holds the words.
 If nothing aligns, phones are spread evenly over the speech of the chunk and the report says so:
 the stage never fails on a hard recording.
 """
@@ -33,6 +38,7 @@ from __future__ import annotations
 
 import re
 import wave
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -44,12 +50,18 @@ from .formats import write_json
 from .labels import read_labels
 from .phonemes import ARPABET, SILENCE, normalise_word
 
-VERSION = 1
+VERSION = 2
 RATE = 16000              # the en-us acoustic model's sample rate
 FRAME_S = 0.01            # pocketsphinx's frame period (frate 100)
 # Beams from pocketsphinx's default (1e-48) outwards: a wider beam keeps more hypotheses alive
 # through speech that fits the model badly (colds, fillers), at some cost in time.
 BEAMS = (1e-48, 1e-80, 1e-120, 1e-160)
+# The whole-recording word pass only places words for cutting; it starts wide because one
+# stretch that fits the model badly (a cold, a slurred "probably") makes a narrow one fail,
+# and a failed pass over the whole recording costs as much as a successful one.
+WORD_BEAMS = BEAMS[2:]
+# Fillers a transcript may hold that a speaker barely voices (MFA gives some a single frame).
+FILLERS = frozenset({"uh", "um", "er", "ah", "eh", "hmm", "mm", "mhm", "uhm", "erm"})
 
 
 @dataclass(frozen=True)
@@ -233,6 +245,18 @@ def make_decoder(with_lm: bool = False, beam: float = BEAMS[0]):
     return Decoder(**kwargs)
 
 
+def set_beam(decoder, beam: float) -> None:
+    """Change the beams of the searches the decoder builds from now on.
+
+    Alignment and grammar searches read the beams from the config when they are created
+    (``set_align_text``, ``add_jsgf_string``), so one loaded model serves every beam; loading a
+    decoder per beam cost more than a short chunk's alignment.
+    """
+    decoder.config["beam"] = beam
+    decoder.config["pbeam"] = beam
+    decoder.config["wbeam"] = min(1.0, beam * 1e20)
+
+
 def _decode(decoder, raw: bytes) -> None:
     decoder.start_utt()
     decoder.process_raw(raw, full_utt=True)
@@ -243,7 +267,8 @@ def grammar(words: list[str], optional: set[str]) -> str:
     """A JSGF grammar accepting the words in order, those in ``optional`` may be skipped.
 
     pocketsphinx's FSG search inserts optional silences and fillers between words; unlike
-    ``set_align_text`` it lets a badly guessed out-of-dictionary word drop out.
+    ``set_align_text`` it lets a badly guessed out-of-dictionary word, or a filler the
+    transcript holds but the speaker barely voiced, drop out.
     """
     body = " ".join(f"[ {w} ]" if w in optional else w for w in words)
     return f"#JSGF V1.0;\ngrammar transcript;\npublic <utterance> = {body} ;\n"
@@ -260,36 +285,50 @@ def _fsg_decode(decoder, raw: bytes, words: list[str], optional: set[str]) -> bo
 
 
 def _segments(decoder) -> list[tuple[str, float, float]]:
+    # "(NULL)" marks the grammar's empty transitions (a skipped optional word): not a word.
     return [(re.sub(r"\(\d+\)$", "", s.word), s.start_frame * FRAME_S,
              (s.end_frame + 1) * FRAME_S) for s in decoder.seg()
-            if not s.word.startswith(("<", "[", "+"))]
+            if not s.word.startswith(("<", "[", "+", "(NULL)"))]
+
+
+def _align_text_decode(decoder, raw: bytes, words: list[str]) -> bool:
+    try:
+        decoder.set_align_text(" ".join(words))
+        _decode(decoder, raw)
+    except RuntimeError:
+        return False
+    return decoder.hyp() is not None
 
 
 def word_pass(decoder, pcm: np.ndarray, words: list[str],
               optional: set[str] = frozenset()) -> list[tuple[str, float, float]] | None:
-    """Word-level alignment of a whole recording with a grammar: [(word, start_s, end_s)]
-    without silences (optional words that were skipped are absent), or None."""
-    if not _fsg_decode(decoder, pcm.astype("<i2").tobytes(), words, optional):
-        return None
-    return _segments(decoder)
+    """Word-level alignment: [(word, start_s, end_s)] without silences, or None.
+
+    ``set_align_text`` first (what ``pocketsphinx align`` does, and half the cost of a
+    grammar search); if that finds no path, the grammar of `grammar`, in which the words in
+    ``optional`` may be skipped (those skipped are then absent from the result).
+    """
+    raw = pcm.astype("<i2").tobytes()
+    if _align_text_decode(decoder, raw, words) or (
+            optional and _fsg_decode(decoder, raw, words, optional)):
+        return _segments(decoder)
+    return None
 
 
 def phone_pass(decoder, pcm: np.ndarray, words: list[str],
                optional: set[str] = frozenset()) -> list[dict] | None:
     """Words-then-phones forced alignment of one chunk: phones with times from 0, or None.
 
-    First pass: ``set_align_text`` (what ``pocketsphinx align`` does); if that finds no path,
-    the grammar of `grammar` (optional out-of-dictionary words). Second pass: phones and
-    states within the words found (``set_alignment``).
+    First pass: `word_pass`. Second pass: phones and states within the words found
+    (``set_alignment``), which pocketsphinx only sets up after ``set_align_text``; so when the
+    grammar had to skip words, the words it kept are aligned once more that way.
     """
     raw = pcm.astype("<i2").tobytes()
-    try:
-        decoder.set_align_text(" ".join(words))
-        _decode(decoder, raw)
-        found = decoder.hyp() is not None
-    except RuntimeError:
-        found = False
-    if not found and not _fsg_decode(decoder, raw, words, optional):
+    timed = word_pass(decoder, pcm, words, optional)
+    if not timed:
+        return None
+    spoken = [w for w, _, _ in timed]
+    if spoken != list(words) and not _align_text_decode(decoder, raw, spoken):
         return None
     try:
         decoder.set_alignment()
@@ -318,7 +357,7 @@ def recognise(decoder, pcm: np.ndarray) -> list[str]:
     if decoder.hyp() is None:
         return []
     return [re.sub(r"\(\d+\)$", "", s.word) for s in decoder.seg()
-            if not s.word.startswith(("<", "[", "+"))]
+            if not s.word.startswith(("<", "[", "+", "(NULL)"))]
 
 
 def spread(words: list[str], lookup, start_s: float, end_s: float) -> list[dict]:
@@ -331,13 +370,24 @@ def spread(words: list[str], lookup, start_s: float, end_s: float) -> list[dict]
              "word": w} for i, (p, w) in enumerate(seq)]
 
 
+def word_gaps(timed: list[tuple[str, float, float]],
+              min_pause_s: float) -> list[tuple[float, float]]:
+    """Pauses between consecutive aligned words at least ``min_pause_s`` long, (start_s, end_s).
+
+    Cutting there, rather than at the voice activity detector's pauses, never puts a word's
+    audio in one chunk and the word in the next: a low-energy filler (``um``) that the VAD
+    calls silence stays with its audio.
+    """
+    return [(a[2], b[1]) for a, b in zip(timed, timed[1:]) if b[1] - a[2] >= min_pause_s]
+
+
 def assign_words(words: list[str], timed: list[tuple[str, float, float]] | None,
                  bounds: list[tuple[float, float]], weights: list[float]) -> list[list[str]]:
     """Which words each chunk holds: by the midpoint of each word's first-pass time, or
     (no first pass) in proportion to ``weights`` (the chunks' speech durations).
 
-    A word the first pass skipped (an optional out-of-dictionary word) goes with the word
-    before it.
+    A word the first pass skipped (an optional out-of-dictionary word or filler) goes with the
+    word before it.
     """
     if timed is not None:
         middles, k, last = [], 0, 0.0
@@ -366,36 +416,47 @@ def align(pcm: np.ndarray, words: list[str], params: Params,
     pcm    : (n,) int16 at 16 kHz.  words : `tokenise`d transcript.
     speech : VAD frames (30 ms) if already computed.
     added  : pronunciations for words CMUdict lacks (`pronounce`); guessed ones may be skipped.
-    decoder: a default-beam aligner to reuse (its model takes a while to load).
+    decoder: a decoder from `make_decoder` to reuse (its model takes a while to load).
+
+    A recording longer than ``max_chunk_s`` is first aligned word by word as a whole, with a
+    wide beam (that pass only has to place the words, and a disfluent or hoarse stretch
+    otherwise breaks it); it is then cut in the middle of the pauses between the words found,
+    and each chunk is aligned words-then-phones from the narrowest beam that finds a path.
+    The phone pass costs about as much per frame as the word pass and grows with the number
+    of distinct states, so short chunks make it cheap.
     """
     added = dict(added or {})
-    optional = set(added)
-    decoders: dict[float, object] = {}
-    if decoder is not None:
-        for word, phones in sorted(added.items()):
+    # Guessed pronunciations and fillers may be skipped when the strict alignment fails.
+    optional = set(added) | (set(words) & FILLERS)
+    if decoder is None:
+        decoder = make_decoder()
+    for word, phones in sorted(added.items()):
+        if decoder.lookup_word(word) is None:
             decoder.add_word(word, phones, True)
-        decoders[BEAMS[0]] = decoder
-
-    def decoder_for(beam: float):
-        if beam not in decoders:
-            decoders[beam] = make_decoder(beam=beam)
-            for word, phones in sorted(added.items()):
-                decoders[beam].add_word(word, phones, True)
-        return decoders[beam]
 
     duration = len(pcm) / RATE
-    if speech is None:
-        speech = speech_frames(pcm, params.vad_aggressiveness)
-    bounds = chunk_bounds(duration, find_pauses(speech, 0.03, params.min_pause_s),
-                          params.max_chunk_s)
-    timed = None
-    if len(bounds) > 1 and words:
-        for beam in BEAMS:
-            timed = word_pass(decoder_for(beam), pcm, words, optional)
+    bounds, groups, timed, how_split = [(0.0, duration)], [list(words)], None, "single chunk"
+    if duration > params.max_chunk_s and words:
+        for beam in WORD_BEAMS:
+            set_beam(decoder, beam)
+            # The grammar (twice the cost) only once the plain alignment failed at every beam.
+            timed = word_pass(decoder, pcm, words,
+                              optional if beam == WORD_BEAMS[-1] else frozenset())
             if timed is not None:
                 break
-    weights = [float(speech[int(a / 0.03):int(b / 0.03)].sum()) for a, b in bounds]
-    groups = assign_words(words, timed, bounds, weights)
+        if timed is not None:
+            bounds = chunk_bounds(duration, word_gaps(timed, params.min_pause_s),
+                                  params.max_chunk_s)
+            groups = assign_words(words, timed, bounds, [])
+            how_split = "whole recording"
+        else:
+            if speech is None:
+                speech = speech_frames(pcm, params.vad_aggressiveness)
+            bounds = chunk_bounds(duration, find_pauses(speech, 0.03, params.min_pause_s),
+                                  params.max_chunk_s)
+            weights = [float(speech[int(a / 0.03):int(b / 0.03)].sum()) for a, b in bounds]
+            groups = assign_words(words, None, bounds, weights)
+            how_split = "proportional split"
     phones, chunks = [], []
     i = 0
     while i < len(bounds):
@@ -409,7 +470,9 @@ def align(pcm: np.ndarray, words: list[str], params: Params,
                 break
             piece = pcm[int(round(start * RATE)):int(round(end * RATE))]
             for beam in BEAMS:
-                result = phone_pass(decoder_for(beam), piece, group, optional)
+                set_beam(decoder, beam)
+                result = phone_pass(decoder, piece, group,
+                                    optional if beam == BEAMS[-1] else frozenset())
                 if result is not None:
                     how = f"aligned (beam {beam:g})"
                     break
@@ -420,15 +483,22 @@ def align(pcm: np.ndarray, words: list[str], params: Params,
             end = bounds[j][1]
             group += groups[j]
         if result is None:
-            result, how = spread(group, decoder_for(BEAMS[0]).lookup_word, start, end), "spread evenly"
+            result, how = spread(group, decoder.lookup_word, start, end), "spread evenly"
             result = [dict(p, start_s=p["start_s"] - start, end_s=p["end_s"] - start)
                       for p in result]
         phones += [dict(p, start_s=p["start_s"] + start, end_s=p["end_s"] + start) for p in result]
-        chunks.append({"start_s": round(start, 3), "end_s": round(end, 3), "words": len(group),
-                       "result": how})
+        row = {"start_s": round(start, 3), "end_s": round(end, 3), "words": len(group),
+               "result": how}
+        # Optional words the grammar let drop out (a filler not voiced, a wrong guess).
+        found = Counter(p["word"] for k, p in enumerate(result)
+                        if p["word"] and (k == 0 or result[k - 1]["word"] != p["word"]))
+        skipped = list((Counter(group) - found).elements())
+        if skipped and how.startswith("aligned"):
+            row["skipped"] = sorted(skipped)
+        chunks.append(row)
         i = j + 1
-    report = {"chunks": chunks, "word_pass": "whole recording" if timed is not None else
-              ("single chunk" if len(bounds) == 1 else "proportional split")}
+    set_beam(decoder, BEAMS[0])
+    report = {"chunks": chunks, "word_pass": how_split}
     return contiguous(phones, duration), report
 
 
@@ -462,13 +532,14 @@ def segment_audio(pcm: np.ndarray, params: Params, transcript: str | None = None
 
     transcript : the words spoken, or None to recognise them first.
     """
-    speech = speech_frames(pcm, params.vad_aggressiveness)
+    speech = None                       # VAD frames, only where a split needs them
     if transcript is not None:
         decoder = make_decoder()
         words = tokenise(transcript)
         method = "align"
     else:
         recogniser = make_decoder(with_lm=True)
+        speech = speech_frames(pcm, params.vad_aggressiveness)
         duration = len(pcm) / RATE
         bounds = chunk_bounds(duration, find_pauses(speech, 0.03, params.min_pause_s),
                               params.max_chunk_s)

@@ -9,7 +9,8 @@ import pytest
 
 from pipeline import InputError, StageContext
 from stages.segment import (STAGE, Params, assign_words, chunk_bounds, contiguous, find_pauses,
-                            pronounce, read_audio, segment_audio, to_pcm16, tokenise)
+                            grammar, pronounce, read_audio, segment_audio, to_pcm16, tokenise,
+                            word_gaps)
 from tests.conftest import shared_data
 
 LIBRIVOX = "sense_and_sensibility_01_austen_64kb-0880"
@@ -61,6 +62,30 @@ def test_assign_words_by_time_with_skipped_optional_word():
     assert assign_words(words, None, [(0, 1), (1, 2)], [1, 3]) == [["a"], ["b", "c", "d"]]
 
 
+def test_cuts_fall_in_pauses_between_aligned_words():
+    timed = [("a", 0.1, 0.5), ("b", 0.55, 1.0), ("c", 1.4, 2.0), ("d", 2.05, 2.5)]
+    assert word_gaps(timed, 0.2) == [(1.0, 1.4)]
+    bounds = chunk_bounds(3.0, word_gaps(timed, 0.2), 1.5)
+    assert bounds == [(0.0, pytest.approx(1.2)), (pytest.approx(1.2), 3.0)]
+    assert assign_words(list("abcd"), timed, bounds, []) == [["a", "b"], ["c", "d"]]
+
+
+def test_grammar_makes_fillers_and_guesses_optional():
+    assert grammar(["so", "uh", "yknow"], {"uh", "yknow"}).endswith(
+        "public <utterance> = so [ uh ] [ yknow ] ;\n")
+
+
+def speak(*sentences: str, pause_s: float = 0.6) -> np.ndarray:
+    """eSpeak NG speech at 16 kHz, the sentences separated by ``pause_s`` of silence."""
+    from stages.espeak import synthesize
+    parts = []
+    for sentence in sentences:
+        samples, rate = synthesize(sentence, words_per_minute=160)
+        parts += [to_pcm16(samples.astype(np.float32) / 32768, rate),
+                  np.zeros(int(pause_s * 16000), np.int16)]
+    return np.concatenate(parts[:-1])
+
+
 def test_pronounce_session_table_then_espeak():
     lookup = {"hello": "HH AH L OW"}.get
     added, report = pronounce(["hello", "yknow", "zorblat"], lookup, {"Yknow": "Y UW1 N OW"})
@@ -87,6 +112,49 @@ def test_synthetic_speech_aligns_with_an_oov_word():
     assert {p["word"] for p in phones} >= {"hello", "world"}
     assert phones[0]["start_s"] == 0 and phones[-1]["end_s"] == pytest.approx(len(pcm) / 16000)
     assert all(a["end_s"] == b["start_s"] for a, b in zip(phones, phones[1:]))
+
+
+def test_a_pronunciation_that_cannot_fit_is_skipped_not_fatal():
+    pcm = speak("hello world")                    # 0.8 s: no room for 48 more phones
+    phones, report = segment_audio(pcm, Params(), "hello zorblat world",
+                                   {"zorblat": "S T R IY " * 12})
+    assert report["chunks"][0]["result"].startswith("aligned")
+    assert report["chunks"][0]["skipped"] == ["zorblat"]
+    assert [p["word"] for p in phones if p["word"]] == ["hello"] * 4 + ["world"] * 4
+
+
+def test_long_recording_is_cut_between_words_and_each_chunk_aligned():
+    pcm = speak("hello world", "this is a short test")
+    phones, report = segment_audio(pcm, Params(max_chunk_s=1.5), "hello world this is a short test")
+    assert report["word_pass"] == "whole recording" and len(report["chunks"]) == 2
+    assert [c["words"] for c in report["chunks"]] == [2, 5]
+    assert all(c["result"].startswith("aligned") for c in report["chunks"])
+    cut = report["chunks"][0]["end_s"]
+    world = [p for p in phones if p["word"] == "world"]
+    this = [p for p in phones if p["word"] == "this"]
+    assert world[-1]["end_s"] <= cut <= this[0]["start_s"]
+    assert [p["phone"] for p in this] == ["DH", "IH", "S"]
+
+
+def test_without_a_transcript_the_stage_recognises_then_aligns(tmp_path):
+    write_wav(tmp_path / "a.wav", speak("open the window please"), 16000)
+    outputs = []
+    for n in range(2):
+        ctx = StageContext.for_test(STAGE, tmp_path / str(n), inputs={"audio": tmp_path / "a.wav"},
+                                    settings={"speech.pronunciations": {}})
+        STAGE.run(ctx, Params())
+        outputs.append((tmp_path / str(n) / "phones.json").read_bytes())
+    assert outputs[0] == outputs[1]
+    report = json.loads((tmp_path / "0" / "segment.json").read_text(encoding="utf-8"))
+    assert report["method"] == "recognise+align"
+    recognised = report["recognised"].split()
+    assert recognised and report["words"] == len(recognised)
+    phones = json.loads(outputs[0])
+    spoken = [p for p in phones if p["phone"] != "sil"]
+    # Every recognised word was aligned, with phones, in order, inside the clip.
+    assert [w for i, w in enumerate(p["word"] for p in spoken)
+            if i == 0 or w != spoken[i - 1]["word"]] == recognised
+    assert phones[-1]["end_s"] == pytest.approx(report["audio"]["duration_s"])
 
 
 @pytest.mark.shared_data
@@ -123,3 +191,19 @@ def test_stage_with_labels_and_missing_inputs(tmp_path):
                                 settings={"speech.pronunciations": {}})
     with pytest.raises(InputError, match="method = align, but \\[speech\\] transcript is not set"):
         STAGE.run(ctx, Params(method="align"))
+
+
+@pytest.mark.shared_data
+@pytest.mark.parametrize("name", ["acoustic_corpus", "cold_corpus"])
+def test_mfa_spontaneous_speech_aligns_within_25_ms(name):
+    """Fillers, an out-of-dictionary word (``yknow``), a hoarse voice and ~26 s to split."""
+    folder = shared_data("speech", "mfa")
+    meta = json.loads((folder / f"{name}.phones.json").read_text(encoding="utf-8"))
+    samples, rate = read_audio(folder / meta["audio"])
+    phones, report = segment_audio(to_pcm16(samples, rate), Params(), meta["transcript"])
+    assert len(report["chunks"]) > 1
+    assert all(c["result"].startswith("aligned") for c in report["chunks"])
+    ref = np.array([p["start_s"] for p in meta["phones"][1:]])
+    hyp = np.array([p["start_s"] for p in phones[1:]])
+    gaps = np.abs(ref[:, None] - hyp[None, :]).min(axis=1)
+    assert (gaps <= 0.025 + 1e-9).mean() >= 0.80 and (gaps <= 0.050 + 1e-9).mean() >= 0.90

@@ -1,0 +1,120 @@
+"""Fidelity of the whole chain: each viseme rendered at weight 1 vs the studio's ground truth.
+
+Target (issue 7): for every demo viseme, PSNR >= 30 dB and SSIM >= 0.95 over the face, the
+frame rendered from the pipeline's fitted mesh + baked texture (render's blend with that
+viseme's weight at 1) against the ground-truth subject (studio.subject: `mesh(viseme)` with
+vertices/faces/uv/part and `texture(viseme, px)`, linear, row 0 = top) rendered by the same
+rasteriser from the same camera. Both go through render's pure functions, so the comparison
+measures scan -> fit -> colour -> bake -> blend, not two different renderers.
+
+Inputs come from the newest run record of a workspace (workspace/runs/*.json: per node the
+paths of fit[v].fitted, uv_atlas.atlas and bake[v].texture), after e.g. `visemesh demo`.
+"Over the face" = pixels where the ground-truth surface is seen (lips, teeth and tongue
+included), eroded by 2 px so that a silhouette a pixel off does not dominate. SSIM is Wang et al. 2004 (Gaussian window
+sigma 1.5, K1 0.01, K2 0.03) on luma, averaged over the mask.
+
+    .venv/bin/python bench/fidelity.py [--workspace workspace] [--size 512]
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+render = importlib.import_module("stages.render")   # stages.render is the STAGE object
+
+TARGET_PSNR_DB, TARGET_SSIM = 30.0, 0.95
+
+
+def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
+    """PSNR in dB of two (h, w, 3) uint8 sRGB images over mask (h, w) bool."""
+    err = (a.astype(np.float64) - b.astype(np.float64))[mask]
+    mse = float(np.mean(err ** 2)) if err.size else 0.0
+    return float("inf") if mse == 0 else 10 * np.log10(255.0 ** 2 / mse)
+
+
+def ssim(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
+    """Mean SSIM (Wang et al. 2004) of the luma of two (h, w, 3) uint8 images over mask."""
+    luma = np.array([0.2126, 0.7152, 0.0722])
+    x, y = (im.astype(np.float64) @ luma for im in (a, b))
+    c1, c2 = (0.01 * 255) ** 2, (0.03 * 255) ** 2
+    g = lambda z: ndimage.gaussian_filter(z, 1.5, truncate=3.5)
+    mx, my = g(x), g(y)
+    vx, vy, cxy = g(x * x) - mx ** 2, g(y * y) - my ** 2, g(x * y) - mx * my
+    s = ((2 * mx * my + c1) * (2 * cxy + c2)) / ((mx ** 2 + my ** 2 + c1) * (vx + vy + c2))
+    return float(s[mask].mean())
+
+
+def render_one(vertices, uv, faces_uv, vertex_of_uv, texture, camera, size, samples=4):
+    """One frame of one mesh + linear texture through render's rasteriser: (h, w, 3) uint8."""
+    p = render.Params(samples=samples, texture_format="float16")
+    scene = render.make_scene(np.asarray(vertices, np.float32)[None], uv, faces_uv, vertex_of_uv,
+                              render.prepare_textures([texture], p.texture_format), camera, size, p)
+    return render.render_chunk({"scene": scene, "weights": np.ones((1, 1), np.float32)})[0]
+
+
+def latest_outputs(workspace: Path) -> dict[str, dict[str, str]]:
+    """{node label: {output: path}} from the newest run record that has fit and bake nodes."""
+    runs = sorted((workspace / "runs").glob("*.json"), key=lambda p: p.stat().st_mtime, reverse=True)
+    for path in runs:
+        data = json.loads(path.read_text())
+        records = data.get("records") or data.get("nodes") or []
+        if isinstance(records, dict):
+            records = list(records.values())
+        found = {r["label"]: {k: v["path"] for k, v in (r.get("outputs") or {}).items()}
+                 for r in records if isinstance(r, dict) and "label" in r}
+        if any(k.startswith("fit[") for k in found) and any(k.startswith("bake[") for k in found):
+            return found
+    raise SystemExit(f"{workspace}/runs: no run with fit and bake outputs; run `visemesh demo` first")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--workspace", type=Path, default=ROOT / "workspace")
+    ap.add_argument("--size", type=int, default=512)
+    args = ap.parse_args(argv)
+    try:
+        from studio import subject
+    except ImportError as exc:
+        raise SystemExit(f"studio.subject is not importable ({exc}); this bench needs the "
+                         f"virtual studio's ground truth") from None
+    outputs = latest_outputs(args.workspace)
+    atlas = np.load(outputs["uv_atlas"]["atlas"])
+    visemes = sorted(k[4:-1] for k in outputs if k.startswith("fit[") and f"bake[{k[4:-1]}]" in outputs)
+    fitted = {v: np.load(outputs[f"fit[{v}]"]["fitted"]) for v in visemes}
+    size = (args.size, args.size)
+    allv = np.concatenate([fitted[v]["vertices"] for v in visemes]).astype(np.float64)
+    part = np.concatenate([fitted[v]["part"] for v in visemes])
+    camera = render.framing_camera(allv, part, size, render.Params().fov_y_deg, render.Params().margin)
+    rows, ok = [], True
+    for v in visemes:
+        tex = render.read_texture(Path(outputs[f"bake[{v}]"]["texture"]))
+        ours = render_one(fitted[v]["vertices"], atlas["uv"], atlas["faces_uv"], atlas["vertex_of_uv"],
+                          tex, camera, size)
+        gt = subject.mesh(v)
+        gt_tex = subject.texture(v, tex.shape[0])
+        idx = np.arange(len(gt.vertices))
+        truth = render_one(gt.vertices, gt.uv, gt.faces, idx, gt_tex, camera, size)
+        # Face mask: where the ground-truth surface is seen (a white texture, no multisampling).
+        cover = render_one(gt.vertices, gt.uv, gt.faces, idx, np.ones_like(gt_tex), camera, size, 0)
+        mask = ndimage.binary_erosion(cover[..., 0] > 128, iterations=2)
+        p, s = psnr(ours, truth, mask), ssim(ours, truth, mask)
+        ok &= p >= TARGET_PSNR_DB and s >= TARGET_SSIM
+        rows.append((v, p, s))
+    for v, p, s in rows:
+        print(f"{v:6s} PSNR {p:6.2f} dB (target {TARGET_PSNR_DB:.0f}, ratio {p / TARGET_PSNR_DB:4.2f})  "
+              f"SSIM {s:.4f} (target {TARGET_SSIM}, ratio {s / TARGET_SSIM:4.2f})")
+    print("all visemes meet the targets" if ok else "some visemes miss the targets")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

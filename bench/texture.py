@@ -1,0 +1,179 @@
+"""Texture benchmark: colour correction dE2000, bake PSNR against ground truth, bake time.
+
+Run: .venv/bin/python bench/texture.py [--quick]
+
+Targets (issue 5): mean dE2000 <= 1.5 after correction from >= 8 before on every demo photo;
+PSNR >= 30 dB over covered texels against the ground-truth texture; bake <= 0.5 s at 512 and
+<= 3 s at 2048 per viseme on 2 cores; the chart found and corrected on ../shared/data/colour.
+Until the studio's demo subject exists this uses a synthetic subject made here: a curved face-
+like surface with a bump in front (occlusion) and a chart photo with a known colour cast; where
+the studio's demo session is present (studio/camera.py) that is noted in the output.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import importlib  # noqa: E402
+
+# stages.bake / stages.colour as attributes are the STAGE objects (stages/__init__.py).
+B = importlib.import_module("stages.bake")
+C = importlib.import_module("stages.colour")
+
+
+def synthetic_scene(grid: int = 160, photo_px: int = 1536, tex_px: int = 512, seed: int = 0):
+    """A textured surface in front of the scanner, its photo and its ground-truth texture.
+
+    The surface is a height field z = -0.5 + 0.06 * bump over x, y in [-0.1, 0.1] m, with a
+    nose-like bump that hides part of its own side from the camera (the camera is off-axis).
+    Returns dict with vertices, faces, part, uv, faces_uv, camera, photo, truth (texture).
+    """
+    rng = np.random.default_rng(seed)
+    s = np.linspace(-1, 1, grid)
+    gx, gy = np.meshgrid(s, s[::-1])
+    height = 0.04 * (1 - 0.5 * (gx ** 2 + gy ** 2)) + 0.03 * np.exp(-((gx / 0.15) ** 2 + (gy / 0.3) ** 2))
+    vertices = np.c_[0.1 * gx.ravel(), 0.12 * gy.ravel(), -0.5 + height.ravel()]
+    idx = np.arange(grid * grid).reshape(grid, grid)
+    a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
+    faces = np.r_[np.c_[a.ravel(), c.ravel(), b.ravel()], np.c_[b.ravel(), c.ravel(), d.ravel()]]
+    uv = np.c_[(gx.ravel() + 1) / 2 * 0.96 + 0.02, (gy.ravel() + 1) / 2 * 0.96 + 0.02]
+    # Ground truth: smooth colour waves plus fine detail, in linear light.
+    t = (np.arange(tex_px) + 0.5) / tex_px
+    u, v = np.meshgrid(t, t[::-1])
+    phase = rng.uniform(0, 2 * np.pi, 3)
+    truth = np.stack([0.35 + 0.25 * np.sin(2 * np.pi * (3 * u + 2 * v) + phase[k])
+                      * np.cos(2 * np.pi * (1 + k) * v) for k in range(3)], axis=-1)
+    truth = truth.astype(np.float32)
+    angle = np.deg2rad(12)   # camera turned around y and moved sideways
+    rot = np.diag([1.0, -1.0, -1.0]) @ np.array([[np.cos(angle), 0, -np.sin(angle)], [0, 1, 0],
+                                                 [np.sin(angle), 0, np.cos(angle)]])
+    centre = np.array([0.5 * np.sin(angle) - 0.0, 0.0, -0.5 + 0.5 * np.cos(angle)])
+    f = photo_px * 1.9
+    cam = B.parse_camera({"width": photo_px, "height": photo_px, "fx": f, "fy": f,
+                          "cx": photo_px / 2 - 0.5, "cy": photo_px / 2 - 0.5, "k1": -0.08,
+                          "k2": 0.02, "p1": 0.0005, "p2": -0.0003, "k3": 0.0,
+                          "rotation": rot.tolist(), "translation": (-rot @ centre).tolist()})
+    photo = B.render_view(vertices, faces, uv, faces, truth, cam)
+    return {"vertices": vertices, "faces": faces.astype(np.int32),
+            "part": np.zeros(len(vertices), np.uint8), "uv": uv.astype(np.float32),
+            "faces_uv": faces.astype(np.int32), "camera": cam, "photo": photo, "truth": truth}
+
+
+def psnr(a: np.ndarray, b: np.ndarray, peak: float = 1.0) -> float:
+    mse = float(np.mean((np.asarray(a, np.float64) - np.asarray(b, np.float64)) ** 2))
+    return float("inf") if mse == 0 else 10 * np.log10(peak ** 2 / mse)
+
+
+def bench_bake_time(repeats: int = 3) -> None:
+    print("== bake time per viseme (synthetic subject, 1536 px photo; target <= 0.5 s at 512, "
+          "<= 3 s at 2048 on 2 cores)")
+    scene = synthetic_scene()
+    for size, target in ((512, 0.5), (2048, 3.0)):
+        B._RASTER_CACHE.clear()
+        t0 = time.perf_counter()
+        B.bake_texture(scene["photo"], scene["vertices"], scene["faces"], scene["uv"],
+                       scene["faces_uv"], scene["camera"], size)
+        first = time.perf_counter() - t0
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            B.bake_texture(scene["photo"], scene["vertices"], scene["faces"], scene["uv"],
+                           scene["faces_uv"], scene["camera"], size)
+            times.append(time.perf_counter() - t0)
+        best = min(times)
+        print(f"  {size:4d} px: first viseme {first:.2f} s (with the atlas raster), next "
+              f"visemes {best:.2f} s; target {target} s -> ratio {best / target:.2f} "
+              f"(first {first / target:.2f})")
+
+
+def bench_synthetic_psnr() -> None:
+    print("== bake PSNR vs ground truth, synthetic subject (target >= 30 dB over covered texels)")
+    for size in (512, 2048):
+        scene = synthetic_scene(tex_px=size)
+        tex, cov = B.bake_texture(scene["photo"], scene["vertices"], scene["faces"], scene["uv"],
+                                  scene["faces_uv"], scene["camera"], size)
+        seen = cov == B.SEEN
+        print(f"  {size:4d} px: seen {seen.mean():.1%} of texels, PSNR "
+              f"{psnr(tex[seen], scene['truth'][seen]):.1f} dB")
+
+
+def bench_studio(visemes: tuple[str, ...], size: int) -> None:
+    try:
+        from studio import camera as studio_camera
+        from studio import subject
+    except ImportError as exc:
+        print(f"== studio demo: not available ({exc}); skipped")
+        return
+    import tempfile
+
+    print(f"== studio demo photos ({', '.join(visemes)}): colour dE2000 (target <= 1.5 after, "
+          f">= 8 before) and bake PSNR at {size} px vs subject.texture (target >= 30 dB)")
+    cal = studio_camera.calibration()
+    cam = B.parse_camera(studio_camera.calibration().to_json())
+    params = C.Params()
+    neutral = None
+    with tempfile.TemporaryDirectory() as tmp:
+        for viseme in visemes:
+            path = Path(tmp) / f"{viseme}.tif"
+            studio_camera.write_photo(path, studio_camera.photo(viseme, cal))
+            lin = C.read_photo(path, "srgb_display", path.name)
+            t0 = time.perf_counter()
+            corrected, rep = C.correct_photo(lin, studio_camera.CHART_NAME, params.method,
+                                             params.degree, None, path.name, params.linearise)
+            t_colour = time.perf_counter() - t0
+            g = subject.mesh(viseme)
+            t0 = time.perf_counter()
+            tex, cov = B.bake_texture(corrected, g.vertices, g.faces, g.uv, g.faces, cam, size,
+                                      neutral)
+            t_bake = time.perf_counter() - t0
+            if neutral is None:
+                neutral = tex
+            truth = subject.texture(viseme, size)
+            seen = cov == B.SEEN
+            skin = seen.copy()
+            skin[int(size * (1 - subject.SKIN_V0)):] = False
+            print(f"  {viseme:4s} dE2000 mean {rep['de2000_before']['mean']:5.2f} -> "
+                  f"{rep['de2000_after']['mean']:4.2f} (max {rep['de2000_after']['max']:.2f}, "
+                  f"chart by {rep['chart_found_by']}); seen {seen.mean():.1%}; PSNR "
+                  f"{psnr(tex[seen], truth[seen]):.1f} dB (skin {psnr(tex[skin], truth[skin]):.1f})"
+                  f"; colour {t_colour:.2f} s, bake {t_bake:.2f} s")
+
+
+def bench_real_charts() -> None:
+    data = ROOT.parent / "shared" / "data" / "colour"
+    if not data.is_dir():
+        print(f"== real charts: {data} absent; skipped")
+        return
+    print("== real ColorChecker photos (../shared/data/colour): found and corrected")
+    ref = C.reference_rgb("ColorChecker24 - After November 2014")
+    for stem in ("classic", "source1_img"):
+        img = C.read_photo(data / f"{stem}.png", "srgb_display")
+        corners = C.find_chart(img, ref, stem)
+        for method, degree in (("Cheung 2004", 1), ("Finlayson 2015", 3), ("Vandermonde", 2)):
+            for linearise in (False, True):
+                _, rep = C.correct_photo(img, "ColorChecker24 - After November 2014", method,
+                                         degree, corners, stem, linearise)
+                print(f"  {stem:12s} {method:15s} deg {degree} ramp {int(linearise)}: dE2000 "
+                      f"mean {rep['de2000_before']['mean']:5.2f} -> "
+                      f"{rep['de2000_after']['mean']:5.2f} (max {rep['de2000_after']['max']:.2f})")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer visemes and repeats")
+    args = parser.parse_args()
+    bench_bake_time(1 if args.quick else 3)
+    bench_synthetic_psnr()
+    bench_studio(("sil", "aa") if args.quick else ("sil", "aa", "ou", "FF", "PP"), 512)
+    bench_real_charts()
+
+
+if __name__ == "__main__":
+    main()

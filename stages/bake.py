@@ -1,0 +1,582 @@
+"""Bake: each viseme's corrected photo into the shared UV atlas (the normalised texture).
+
+Inputs:  photo        colour[v] photo_linear.exr, lin_rec709_scene
+         fitted       fit[v] fitted.npz: vertices (n, 3) metres, faces (m, 3)
+         atlas        uv_atlas atlas.npz: uv (k, 2), faces_uv (m, 3), vertex_of_uv (k,)
+         calibration  session [camera] calibration: camera.json (OpenCV model, scanner frame)
+         neutral      bake[neutral] texture.exr; None for the neutral viseme itself
+Settings: render.texture_px   texture side in texels (512 default, up to 4096)
+Outputs: texture      texture.exr, half RGB linear, texture_px square, row 0 = top = v = 1
+         texture_png  texture.png, 8-bit sRGB preview
+         coverage     coverage.png, 8-bit grey per texel: 255 seen in this viseme's photo,
+                      128 filled from the neutral texture, 64 inside the atlas but seen in no
+                      photo (inpainted), 0 outside every chart (seam padding)
+         report       bake.json: texel counts and fractions per code, per part, timing-free
+
+Method
+------
+The paper normalises each viseme's texture to the neutral layout triangle by triangle: a texel
+is carried by the two edge ratios (s, t) of its triangle. With one atlas shared by all visemes,
+that is exactly what baking does:
+1. Rasterise the atlas triangles in UV space once (cached per atlas and size): for each texel
+   centre its triangle and barycentric coordinates (1 - s - t, s, t).
+2. The texel's 3D point is the same (s, t) on the same triangle of this viseme's fitted mesh.
+3. Project it through camera.json: x_cam = R X + t, pinhole, radial k1 k2 k3 and tangential
+   p1 p2 distortion (OpenCV / Brown-Conrady), pixel (0, 0) the centre of the top-left pixel.
+4. Visible if it lies in the photo, in front of the camera, within tolerance of the camera's
+   depth buffer (every triangle of the fitted mesh, interior included, rasterised in distorted
+   pixel space with depth interpolated as 1/z), and not seen too obliquely.
+5. Bilinear sample of the photo. Texels not seen are taken from bake[neutral]; what is left
+   (and the empty atlas space around the charts, so that mipmaps and bilinear lookups across
+   seams do not bleed black) is filled by pull-push interpolation (Gortler et al. 1996).
+
+Gortler, S. J., Grzeszczuk, R., Szeliski, R., Cohen, M. F. (1996). The Lumigraph. SIGGRAPH.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import threading
+from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline import InputError, Stage, StageContext
+from stages.colour import read_exr, srgb_encode, write_exr
+from stages.formats import Faces, Image, Points, write_json
+
+VERSION = 1
+
+CALIBRATION_FIELDS = ("width", "height", "fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3",
+                      "rotation", "translation")
+SEEN, FROM_NEUTRAL, INPAINTED, OUTSIDE = 255, 128, 64, 0
+PART_NAMES = {0: "skin", 1: "upper_teeth", 2: "lower_teeth", 3: "tongue", 4: "cavity"}
+MAX_TEXTURE_PX = 4096
+TEXEL_CHUNK = 1 << 17   # texels per bake work item: fits in cache with its temporaries
+CHUNK = 1 << 20          # candidate pixels per rasterisation chunk: bounds memory
+
+
+@dataclass(frozen=True)
+class Params:
+    depth_tolerance_m: float = 0.002     # a texel within this of the depth buffer is visible
+    depth_buffer_px: int = 1024          # longest side of the depth buffer (coarser = faster)
+    min_cos: float = 0.15                # texels seen more obliquely than ~81 deg are not used
+
+
+@dataclass(frozen=True)
+class Camera:
+    """camera.json, OpenCV convention: x_cam = R @ X + t; x right, y down, z forward."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    k1: float
+    k2: float
+    p1: float
+    p2: float
+    k3: float
+    rotation: tuple
+    translation: tuple
+
+    @property
+    def R(self) -> np.ndarray:
+        return np.asarray(self.rotation, np.float64)
+
+    @property
+    def t(self) -> np.ndarray:
+        return np.asarray(self.translation, np.float64)
+
+    @property
+    def centre(self) -> np.ndarray:
+        """Where the camera is, scanner frame, metres."""
+        return -self.R.T @ self.t
+
+
+def parse_camera(data: dict, name: str = "camera.json") -> Camera:
+    """Validate camera.json data; InputError names the missing or bad field."""
+    if not isinstance(data, dict):
+        raise InputError(f"{name}: a JSON object expected, got {type(data).__name__}")
+    missing = [f for f in CALIBRATION_FIELDS if f not in data]
+    if missing:
+        raise InputError(f"{name}: missing calibration fields {missing}; the file needs "
+                         f"{list(CALIBRATION_FIELDS)} (OpenCV intrinsics, distortion and pose)")
+    try:
+        values = {f: float(data[f]) for f in CALIBRATION_FIELDS[2:11]}
+        width, height = int(data["width"]), int(data["height"])
+        rot = np.asarray(data["rotation"], np.float64)
+        trans = np.asarray(data["translation"], np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"{name}: calibration fields must be numbers (rotation 3x3, "
+                         f"translation 3)") from None
+    if rot.shape != (3, 3) or trans.shape != (3,):
+        raise InputError(f"{name}: rotation must be 3x3 and translation 3 numbers, got "
+                         f"{list(rot.shape)} and {list(trans.shape)}")
+    if not np.allclose(rot @ rot.T, np.eye(3), atol=1e-4) or np.linalg.det(rot) < 0:
+        raise InputError(f"{name}: rotation is not a rotation matrix (R R^T != I or det < 0); "
+                         f"re-export the calibration")
+    if width <= 0 or height <= 0 or values["fx"] <= 0 or values["fy"] <= 0:
+        raise InputError(f"{name}: width, height, fx and fy must be positive")
+    return Camera(width=width, height=height, rotation=tuple(map(tuple, rot.tolist())),
+                  translation=tuple(trans.tolist()), **values)
+
+
+# --- Geometry -----------------------------------------------------------------------------------
+
+def project(points: Points, cam: Camera, dtype: type = np.float64
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """Project scanner-frame points into the photo.
+
+    points : (n, 3) float, metres.  dtype : working precision (float32 is enough for texels:
+    2e-4 px at 4096 px, and twice as fast).
+    Returns pixels (n, 2) (x = column, y = row, (0, 0) the centre of the top-left pixel) and
+    depth (n,), metres along the optical axis (<= 0: behind the camera), both ``dtype``.
+    """
+    p = np.asarray(points, dtype)
+    u, v, z = project_xyz(p[:, 0], p[:, 1], p[:, 2], cam)
+    return np.stack([u, v], axis=1), z
+
+
+def project_xyz(x: np.ndarray, y: np.ndarray, z: np.ndarray, cam: Camera
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`project` on coordinate columns (n,) each, in their dtype: returns columns u, v, depth.
+
+    Columns rather than (n, 3) rows because every step is then a contiguous 1-D operation.
+    """
+    dt = x.dtype.type
+    r, t = cam.R, cam.t
+    xc = x * dt(r[0, 0]) + y * dt(r[0, 1]) + z * dt(r[0, 2]) + dt(t[0])
+    yc = x * dt(r[1, 0]) + y * dt(r[1, 1]) + z * dt(r[1, 2]) + dt(t[1])
+    zc = x * dt(r[2, 0]) + y * dt(r[2, 1]) + z * dt(r[2, 2]) + dt(t[2])
+    inv = 1 / np.maximum(zc, dt(1e-9))
+    xc *= inv
+    yc *= inv
+    xx, yy, xy = xc * xc, yc * yc, xc * yc
+    r2 = xx + yy
+    radial = 1 + r2 * (dt(cam.k1) + r2 * (dt(cam.k2) + r2 * dt(cam.k3)))
+    u = (xc * radial + dt(2 * cam.p1) * xy + dt(cam.p2) * (r2 + 2 * xx)) * dt(cam.fx) + dt(cam.cx)
+    v = (yc * radial + dt(cam.p1) * (r2 + 2 * yy) + dt(2 * cam.p2) * xy) * dt(cam.fy) + dt(cam.cy)
+    return u, v, zc
+
+
+def rasterise(xy: np.ndarray, width: int, height: int, depth: np.ndarray | None = None
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """Every pixel centre inside every triangle, vectorised.
+
+    xy    : (m, 3, 2) float triangle corners in pixels, pixel centres at integers.
+    depth : optional (m, 3) positive depths; returned per pixel, interpolated as 1/z.
+    Returns (pix, tri, bary, z): pix (p,) int64 flat index y * width + x, tri (p,) int32,
+    bary (p, 3) float32 (weights of corners 0, 1, 2), z (p,) float32 or None. A pixel on an
+    edge shared by two triangles appears once for each; degenerate triangles are skipped.
+    """
+    xy = np.asarray(xy, np.float64)
+    lo = np.ceil(xy.min(axis=1) - 1e-9)
+    hi = np.floor(xy.max(axis=1) + 1e-9)
+    x0 = np.clip(lo[:, 0], 0, width - 1).astype(np.int64)
+    y0 = np.clip(lo[:, 1], 0, height - 1).astype(np.int64)
+    nx = np.where(hi[:, 0] < 0, 0, np.maximum(np.minimum(hi[:, 0], width - 1) - x0 + 1, 0))
+    ny = np.where(hi[:, 1] < 0, 0, np.maximum(np.minimum(hi[:, 1], height - 1) - y0 + 1, 0))
+    nx, ny = nx.astype(np.int64), ny.astype(np.int64)
+    # Barycentrics as affine functions of the offset (dx, dy) from the box's first pixel:
+    # bary_i = a_i dx + b_i dy + c_i. Offsets are small integers, so float32 is exact enough.
+    (ax, ay), (bx, by), (cx, cy) = xy[:, 0].T, xy[:, 1].T, xy[:, 2].T
+    area = (bx - ax) * (cy - ay) - (cx - ax) * (by - ay)
+    ok = (np.abs(area) > 1e-12) & (nx > 0) & (ny > 0)
+    inv = np.where(ok, 1.0 / np.where(ok, area, 1.0), 0.0)
+    ox, oy = x0 - ax, y0 - ay
+    a1, b1 = (cy - ay) * inv, -(cx - ax) * inv
+    a2, b2 = -(by - ay) * inv, (bx - ax) * inv
+    coef = np.c_[a1, b1, a1 * ox + b1 * oy, a2, b2, a2 * ox + b2 * oy].astype(np.float32)
+    counts = np.where(ok, nx * ny, 0)
+    tris = np.flatnonzero(counts)
+    # Chunks of whole triangles so that no chunk holds much more than CHUNK candidates;
+    # independent, so they run on the cores side by side.
+    ends = np.cumsum(counts[tris])
+    cuts = np.unique(np.r_[np.searchsorted(ends, np.arange(CHUNK, ends[-1], CHUNK)) + 1,
+                           len(tris)]) if len(tris) else np.zeros(0, np.int64)
+    spans = list(zip(np.r_[0, cuts[:-1]].tolist(), cuts.tolist()))
+    dep = None if depth is None else np.asarray(depth, np.float32)
+
+    def one(span: tuple[int, int]) -> tuple:
+        sel = tris[span[0]:span[1]]
+        c = counts[sel]
+        tri = np.repeat(sel, c)
+        k = np.arange(len(tri), dtype=np.int64) - np.repeat(np.cumsum(c) - c, c)
+        dy, dx = np.divmod(k, nx[tri])
+        fx, fy = dx.astype(np.float32), dy.astype(np.float32)
+        cf = coef[tri]
+        w1 = cf[:, 0] * fx + cf[:, 1] * fy + cf[:, 2]
+        w2 = cf[:, 3] * fx + cf[:, 4] * fy + cf[:, 5]
+        w0 = 1 - w1 - w2
+        inside = np.flatnonzero((w0 >= -1e-6) & (w1 >= -1e-6) & (w2 >= -1e-6))
+        tri = tri[inside]
+        bary = np.empty((len(inside), 3), np.float32)
+        bary[:, 0], bary[:, 1], bary[:, 2] = w0[inside], w1[inside], w2[inside]
+        np.clip(bary, 0, 1, out=bary)
+        pix = (y0[tri] + dy[inside]) * width + x0[tri] + dx[inside]
+        z = None if dep is None else 1 / (bary / dep[tri]).sum(axis=1)
+        return pix, tri.astype(np.int32), bary, z
+
+    parts = _thread_map(one, spans)
+    if not parts:
+        empty = np.zeros(0, np.int64)
+        return (empty, empty.astype(np.int32), np.zeros((0, 3), np.float32),
+                None if depth is None else np.zeros(0, np.float32))
+    return (np.concatenate([q[0] for q in parts]), np.concatenate([q[1] for q in parts]),
+            np.concatenate([q[2] for q in parts]),
+            None if depth is None else np.concatenate([q[3] for q in parts]))
+
+
+@dataclass(frozen=True)
+class AtlasRaster:
+    """Which texels of a size x size texture lie in which atlas triangle, and where in it."""
+
+    size: int
+    texel: np.ndarray      # (p,) int64 flat index row * size + col, unique, sorted
+    tri: np.ndarray        # (p,) int32 triangle (face) index
+    bary: np.ndarray       # (p, 3) float32 barycentric weights of the triangle's corners
+
+
+_RASTER_CACHE: OrderedDict = OrderedDict()
+_RASTER_LOCK = threading.Lock()
+
+
+def rasterise_atlas(uv: np.ndarray, faces_uv: Faces, size: int) -> AtlasRaster:
+    """Rasterise the atlas in texture space; cached in memory per (atlas bytes, size), so the
+    visemes of one run share it.
+
+    uv : (k, 2) float32 in [0, 1], v up.  faces_uv : (m, 3) int32.  size : texels per side.
+    Texel (row r, col c) has its centre at u = (c + 0.5) / size, v = 1 - (r + 0.5) / size.
+    """
+    key = (hashlib.sha256(np.ascontiguousarray(uv, np.float32).tobytes()
+                          + np.ascontiguousarray(faces_uv, np.int32).tobytes()).hexdigest(), size)
+    with _RASTER_LOCK:
+        if key in _RASTER_CACHE:
+            _RASTER_CACHE.move_to_end(key)
+            return _RASTER_CACHE[key]
+    uv = np.asarray(uv, np.float64)
+    pix = np.c_[uv[:, 0] * size - 0.5, (1.0 - uv[:, 1]) * size - 0.5]
+    texel, tri, bary, _ = rasterise(pix[np.asarray(faces_uv)], size, size)
+    # A texel on an edge shared by two triangles comes from both; keep one (the same point).
+    # A scatter keeps the last writer per texel, which is all we need, without sorting.
+    owner = np.full(size * size, -1, np.int64)
+    owner[texel] = np.arange(len(texel))
+    keep = owner[owner >= 0]
+    raster = AtlasRaster(size, texel[keep], tri[keep], bary[keep])
+    with _RASTER_LOCK:
+        _RASTER_CACHE[key] = raster
+        while len(_RASTER_CACHE) > 4:
+            _RASTER_CACHE.popitem(last=False)
+    return raster
+
+
+def depth_buffer(vertices: Points, faces: Faces, cam: Camera, max_px: int
+                 ) -> tuple[np.ndarray, float]:
+    """The camera's nearest depth per pixel of a (possibly coarser) depth image.
+
+    Returns (zbuf (hd, wd) float32 metres, inf where empty; scale = depth px per photo px).
+    """
+    scale = min(1.0, max_px / max(cam.width, cam.height))
+    wd, hd = max(1, int(round(cam.width * scale))), max(1, int(round(cam.height * scale)))
+    px, z = project(np.asarray(vertices, np.float64), cam)
+    tri_z = z[faces]
+    front = (tri_z > 1e-6).all(axis=1)
+    # Depth pixel centres sit at photo coordinates (i + 0.5) / scale - 0.5.
+    dpx = (px + 0.5) * scale - 0.5
+    pix, _, _, zz = rasterise(dpx[faces[front]], wd, hd, tri_z[front])
+    zbuf = np.full(wd * hd, np.inf, np.float32)
+    np.minimum.at(zbuf, pix, zz)
+    return zbuf.reshape(hd, wd), scale
+
+
+def bilinear(image: Image, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Sample (h, w, c) at pixel positions x (n,) = column, y (n,) = row, edges clamped.
+
+    Returns (n, c) float32.
+    """
+    h, w, c = image.shape
+    flat = np.ascontiguousarray(image, np.float32).reshape(-1, c)
+    x = np.clip(x, 0, w - 1).astype(np.float32)
+    y = np.clip(y, 0, h - 1).astype(np.float32)
+    x0 = np.minimum(x.astype(np.int64), max(w - 2, 0))
+    y0 = np.minimum(y.astype(np.int64), max(h - 2, 0))
+    fx = (x - x0)[:, None]
+    fy = (y - y0)[:, None]
+    i = y0 * w + x0
+    dx, dy = (1 if w > 1 else 0), (w if h > 1 else 0)
+    # np.take on rows is several times faster than fancy indexing here.
+    top = np.take(flat, i, axis=0)
+    top += (np.take(flat, i + dx, axis=0) - top) * fx
+    i += dy
+    bottom = np.take(flat, i, axis=0)
+    bottom += (np.take(flat, i + dx, axis=0) - bottom) * fx
+    top += (bottom - top) * fy
+    return top
+
+
+def pull_push(image: Image, known: np.ndarray) -> Image:
+    """Fill unknown pixels from known ones by pull-push (Gortler et al. 1996).
+
+    image : (h, w, c) float32; known : (h, w) bool. Known pixels are returned unchanged.
+    """
+    h, w, c = image.shape
+    if known.all() or not known.any():
+        return image.copy()
+    side = 1 << int(np.ceil(np.log2(max(h, w, 2))))
+    # Premultiplied colour (zero where unknown) and weight, capped at 1 per cell.
+    colour = np.zeros((side, side, c), np.float32)
+    weight = np.zeros((side, side), np.float32)
+    colour[:h, :w] = image
+    colour[:h, :w][~known] = 0
+    weight[:h, :w] = known
+    levels = [(colour, weight)]
+    while levels[-1][1].shape[0] > 1:        # pull: 2x2 sums, as four strided adds
+        col, wt = levels[-1]
+        csum = col[0::2, 0::2] + col[1::2, 0::2] + col[0::2, 1::2] + col[1::2, 1::2]
+        wsum = wt[0::2, 0::2] + wt[1::2, 0::2] + wt[0::2, 1::2] + wt[1::2, 1::2]
+        # Normalise to weight min(wsum, 1): a cell with any data counts as fully known.
+        csum *= (np.minimum(wsum, 1) / np.maximum(wsum, 1e-12))[..., None]
+        levels.append((csum, np.minimum(wsum, 1)))
+    filled = levels[-1][0] / np.maximum(levels[-1][1], 1e-12)[..., None]
+    for col, wt in reversed(levels[1:-1]):   # push: fill the holes from the coarser level
+        up = np.repeat(np.repeat(filled, 2, axis=0), 2, axis=1)
+        filled = col + up * (1 - wt[..., None])
+    # Finest level: only the unknown pixels take a value, straight from the parent cell.
+    out = np.array(image, np.float32)
+    ry, rx = np.nonzero(~known)
+    out[ry, rx] = filled[ry // 2, rx // 2]
+    return out
+
+
+# --- The bake -----------------------------------------------------------------------------
+
+def bake_texture(photo: Image, vertices: Points, faces: Faces, uv: np.ndarray, faces_uv: Faces,
+                 cam: Camera, size: int, neutral: Image | None = None,
+                 params: Params = Params()) -> tuple[Image, np.ndarray]:
+    """Bake a photo into the atlas.
+
+    photo    : (h, w, 3) float32 linear, h, w == cam.height, cam.width.
+    vertices : (n, 3) float metres, this viseme's fitted mesh; faces (m, 3) int32.
+    uv       : (k, 2) float32 atlas in [0, 1]; faces_uv (m, 3) int32, same triangle order.
+    neutral  : (size, size, 3) float32 texture to take unseen texels from, or None.
+    Returns texture (size, size, 3) float32 (row 0 = top = v = 1) and coverage (size, size)
+    uint8 with codes SEEN, FROM_NEUTRAL, INPAINTED, OUTSIDE.
+    """
+    faces = np.asarray(faces, np.int64)
+    faces_uv = np.asarray(faces_uv, np.int64)
+    if len(faces) != len(faces_uv):
+        raise InputError(f"atlas has {len(faces_uv)} triangles, the fitted mesh {len(faces)}; "
+                         f"the atlas must be made from the same template (re-run uv_atlas)")
+    raster = rasterise_atlas(uv, faces_uv, size)
+    v = np.asarray(vertices, np.float64)
+    zbuf, scale = depth_buffer(v, faces, cam, params.depth_buffer_px)
+    # Obliquity per triangle (they are small): its normal against the direction to the camera,
+    # either side, since the depth test already rejects the far side of the head.
+    tri_v = v[faces]
+    normal = np.cross(tri_v[:, 1] - tri_v[:, 0], tri_v[:, 2] - tri_v[:, 0])
+    view = cam.centre - tri_v.mean(axis=1)
+    cos = np.abs((normal * view).sum(axis=1)) / np.maximum(
+        np.linalg.norm(normal, axis=1) * np.linalg.norm(view, axis=1), 1e-20)
+    facing = cos >= params.min_cos
+    columns = [np.ascontiguousarray(v[:, d], np.float32) for d in range(3)]
+    photo = np.ascontiguousarray(photo, np.float32)
+    # Texels in independent chunks: small enough to stay in cache, spread over the cores
+    # (numpy releases the GIL); each chunk's result is the same whatever the thread count.
+    n = len(raster.texel)
+    spans = [(i, min(i + TEXEL_CHUNK, n)) for i in range(0, n, TEXEL_CHUNK)]
+
+    def one(span: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+        return _bake_span(raster, span, faces, columns, facing, cam, zbuf, scale, photo,
+                          params.depth_tolerance_m)
+
+    results = _thread_map(one, spans)
+    visible = np.concatenate([r[0] for r in results]) if results else np.zeros(0, bool)
+    texture = np.zeros((size * size, 3), np.float32)
+    coverage = np.full(size * size, OUTSIDE, np.uint8)
+    seen = raster.texel[visible]
+    if results:
+        texture[seen] = np.concatenate([r[1] for r in results])
+    coverage[raster.texel] = INPAINTED
+    coverage[seen] = SEEN
+    if neutral is not None:
+        unseen = raster.texel[~visible]
+        texture[unseen] = np.asarray(neutral, np.float32).reshape(-1, 3)[unseen]
+        coverage[unseen] = FROM_NEUTRAL
+    texture = texture.reshape(size, size, 3)
+    coverage = coverage.reshape(size, size)
+    known = (coverage == SEEN) | (coverage == FROM_NEUTRAL)
+    return pull_push(texture, known), coverage
+
+
+def _bake_span(raster: AtlasRaster, span: tuple[int, int], faces: np.ndarray,
+               columns: list[np.ndarray], facing: np.ndarray, cam: Camera, zbuf: np.ndarray,
+               scale: float, photo: Image, tolerance_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Texels raster[span]: whether each is seen (n,) bool, and the colours (seen, 3)."""
+    lo, hi = span
+    tri = raster.tri[lo:hi]
+    b = raster.bary[lo:hi]
+    corner = np.take(faces, tri, axis=0)                             # (n, 3) vertex indices
+    # The texel's 3D point: the same barycentric (s, t) on this viseme's triangle.
+    xyz = [np.take(c, corner[:, 0]) * b[:, 0] + np.take(c, corner[:, 1]) * b[:, 1]
+           + np.take(c, corner[:, 2]) * b[:, 2] for c in columns]
+    pu, pv, z = project_xyz(*xyz, cam)
+    visible = ((z > 1e-6) & (pu >= -0.5) & (pu <= cam.width - 0.5)
+               & (pv >= -0.5) & (pv <= cam.height - 0.5) & np.take(facing, tri))
+    hd, wd = zbuf.shape
+    dx = np.clip(np.rint((pu + 0.5) * scale - 0.5), 0, wd - 1).astype(np.int64)
+    dy = np.clip(np.rint((pv + 0.5) * scale - 0.5), 0, hd - 1).astype(np.int64)
+    visible &= z <= np.take(zbuf.reshape(-1), dy * wd + dx) + tolerance_m
+    return visible, bilinear(photo, pu[visible], pv[visible])
+
+
+def _thread_map(func, work: list) -> list:
+    """[func(w) for w in work] on up to 2 threads (the cores this is sized for), in order."""
+    workers = min(2, os.cpu_count() or 1, len(work))
+    if workers <= 1:
+        return [func(w) for w in work]
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        return list(pool.map(func, work))
+
+
+def texel_parts(raster: AtlasRaster, faces: Faces, part: np.ndarray) -> np.ndarray:
+    """The part code (skin, teeth, ...) of each rasterised texel, (p,) uint8."""
+    return np.asarray(part)[np.asarray(faces)[raster.tri, 0]]
+
+
+def render_view(vertices: Points, faces: Faces, uv: np.ndarray, faces_uv: Faces,
+                texture: Image, cam: Camera, background: float = 0.0) -> Image:
+    """The forward model of `bake_texture`: what the camera sees of a textured mesh.
+
+    Rasterises the mesh in distorted pixel space with a z-buffer, interpolates UV
+    perspective-correctly and samples ``texture`` (size, size, 3) bilinearly. Used by tests and
+    bench/texture.py to make photos with a known ground-truth texture.
+    Returns (cam.height, cam.width, 3) float32, linear.
+    """
+    faces = np.asarray(faces, np.int64)
+    px, z = project(np.asarray(vertices, np.float64), cam)
+    front = (z[faces] > 1e-6).all(axis=1)
+    sel = np.flatnonzero(front)
+    pix, tri, bary, zz = rasterise(px[faces[sel]], cam.width, cam.height, z[faces[sel]])
+    order = np.lexsort((zz, pix))
+    pix, first = np.unique(pix[order], return_index=True)
+    tri, bary = sel[tri[order][first]], bary[order][first].astype(np.float64)
+    # Perspective-correct weights: screen-space barycentrics divided by depth, renormalised.
+    w = bary / z[faces[tri]]
+    w /= w.sum(axis=1, keepdims=True)
+    tuv = np.einsum("pk,pkd->pd", w, np.asarray(uv, np.float64)[np.asarray(faces_uv)[tri]])
+    size = texture.shape[0]
+    txy = np.c_[tuv[:, 0] * size - 0.5, (1 - tuv[:, 1]) * size - 0.5]
+    out = np.full((cam.height * cam.width, 3), background, np.float32)
+    out[pix] = bilinear(texture, txy[:, 0], txy[:, 1])
+    return out.reshape(cam.height, cam.width, 3)
+
+
+# --- Files ----------------------------------------------------------------------------------
+
+def write_png(path: Path, image: np.ndarray) -> None:
+    """Write (h, w) or (h, w, c) uint8 as PNG with OpenImageIO; no timestamps."""
+    import OpenImageIO as oiio
+
+    image = np.ascontiguousarray(image, np.uint8)
+    channels = 1 if image.ndim == 2 else image.shape[2]
+    spec = oiio.ImageSpec(image.shape[1], image.shape[0], channels, "uint8")
+    spec.attribute("DateTime", "")     # no time stamp: the same pixels give the same bytes
+    out = oiio.ImageOutput.create(str(path))
+    if out is None or not out.open(str(path), spec):
+        raise OSError(f"{path}: cannot write PNG ({oiio.geterror()})")
+    try:
+        out.write_image(image)
+    finally:
+        out.close()
+
+
+def load_npz(path: Path, keys: tuple[str, ...], what: str) -> dict[str, np.ndarray]:
+    """Read named arrays from an .npz; InputError names the file and the missing key."""
+    try:
+        with np.load(path) as data:
+            missing = [k for k in keys if k not in data]
+            if missing:
+                raise InputError(f"{Path(path).name}: {what} lacks arrays {missing}; "
+                                 f"re-run the stage that makes it")
+            return {k: data[k] for k in keys}
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{Path(path).name}: cannot read {what} ({exc})") from None
+
+
+def read_camera(path: Path | None) -> Camera:
+    if path is None:
+        raise InputError("session [camera] calibration is not set; name camera.json, the "
+                         "studio's calibration (intrinsics, distortion, pose in the scanner frame)")
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise InputError(f"{Path(path).name}: cannot read ({exc.strerror})") from None
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{Path(path).name}: not valid JSON (line {exc.lineno}: {exc.msg})"
+                         ) from None
+    return parse_camera(data, Path(path).name)
+
+
+def run(ctx: StageContext, params: Params) -> None:
+    size = int(ctx.setting("render.texture_px"))
+    if not 16 <= size <= MAX_TEXTURE_PX:
+        raise InputError(f"session [render] texture_px = {size}: must be 16..{MAX_TEXTURE_PX}")
+    cam = read_camera(ctx.input("calibration"))
+    photo = read_exr(ctx.input("photo"))
+    if photo.shape[:2] != (cam.height, cam.width):
+        raise InputError(f"photo for {ctx.item}: {photo.shape[1]}x{photo.shape[0]} px, but "
+                         f"camera.json says {cam.width}x{cam.height}; use the calibration of "
+                         f"the camera and resolution that took the photos")
+    fitted = load_npz(ctx.input("fitted"), ("vertices", "faces", "part"), "fitted mesh")
+    atlas = load_npz(ctx.input("atlas"), ("uv", "faces_uv"), "atlas")
+    neutral_path = ctx.input("neutral")
+    neutral = None
+    if neutral_path is not None:
+        neutral = read_exr(neutral_path)
+        if neutral.shape[:2] != (size, size):
+            raise InputError(f"{Path(neutral_path).name}: neutral texture is "
+                             f"{neutral.shape[1]} px, expected {size}; re-run bake")
+    texture, coverage = bake_texture(photo, fitted["vertices"], fitted["faces"], atlas["uv"],
+                                     atlas["faces_uv"], cam, size, neutral, params)
+    write_exr(ctx.output("texture"), texture, half=True)
+    write_png(ctx.output("texture_png"), np.rint(srgb_encode(texture) * 255).astype(np.uint8))
+    write_png(ctx.output("coverage"), coverage)
+    raster = rasterise_atlas(atlas["uv"], atlas["faces_uv"], size)
+    parts = texel_parts(raster, fitted["faces"], fitted["part"])
+    codes = coverage.reshape(-1)[raster.texel]
+    in_atlas = len(raster.texel)
+    report = {
+        "texture_px": size,
+        "texels_in_atlas": int(in_atlas),
+        "seen_fraction": round(float((codes == SEEN).mean()) if in_atlas else 0.0, 6),
+        "from_neutral_fraction": round(float((codes == FROM_NEUTRAL).mean())
+                                       if in_atlas else 0.0, 6),
+        "inpainted_fraction": round(float((codes == INPAINTED).mean()) if in_atlas else 0.0, 6),
+        "seen_fraction_by_part": {
+            PART_NAMES.get(int(p), str(int(p))): round(float((codes[parts == p] == SEEN).mean()),
+                                                       6)
+            for p in np.unique(parts)},
+        "coverage_codes": {"seen": SEEN, "from_neutral": FROM_NEUTRAL, "inpainted": INPAINTED,
+                           "outside_atlas": OUTSIDE},
+    }
+    ctx.log.info("seen %.1f%% of %d texels", 100 * report["seen_fraction"], in_atlas)
+    write_json(ctx.output("report"), report)
+
+
+STAGE = Stage(name="bake", version=VERSION, params=Params, over="visemes",
+              inputs={"photo": "colour.photo_linear", "fitted": "fit.fitted",
+                      "atlas": "uv_atlas.atlas", "calibration": "session:camera.calibration",
+                      "neutral": "bake[neutral].texture"},
+              outputs={"texture": "texture.exr", "texture_png": "texture.png",
+                       "coverage": "coverage.png", "report": "bake.json"},
+              settings=("render.texture_px",),
+              publish={"texture": "textures/{viseme}.exr", "texture_png": "textures/{viseme}.png",
+                       "coverage": "textures/{viseme}.coverage.png"},
+              tools=("OpenImageIO",),
+              run=run)

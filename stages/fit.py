@@ -1,0 +1,620 @@
+"""Fit: the generic template deformed onto one viseme's scan (the paper's personal wireframe).
+
+Inputs:  clean_scan  PLY point cloud with outward normals, metres, scanner frame (cleanup[v])
+         template    template.npz (template)
+         landmarks   landmarks.json, iBUG-68 points on the scan, possibly empty (capture[v])
+         scanner     scanner.json, where the scanner stood (capture[v])
+         neutral     fitted.npz of the neutral viseme (fit[neutral]); None on the neutral itself
+Outputs: fitted      fitted.npz: vertices (n, 3) float32 metres, faces, part, landmarks as the
+                     template; the mouth interior placed for this viseme (stages/interior.py)
+         report      fit.json: scan-to-surface distances (mean, p95, max) over the face and the
+                     lips, landmark sources, alignment, timings of each step
+         error_map   fit_error.png: the scan-to-surface distance mapped on the mesh
+         landmarks_out  landmarks.json: where the template's 68 landmarks ended up
+
+Method
+------
+1. Rigid alignment with scale (Umeyama 1991) from the landmarks that do not move with the mouth
+   (brows, eyes, nose) when at least four are known; otherwise from the scanner's viewing
+   direction and the nose tip, refined by trimmed similarity ICP over the upper face. A viseme
+   other than the neutral starts from the neutral fit, aligned rigidly (no scale: same person)
+   on the upper face.
+2. Non-rigid ICP in the manner of Amberg, Romdhani & Vetter 2007, "Optimal step nonrigid ICP
+   algorithms for surface registration" (CVPR): for a decreasing stiffness schedule, repeat
+   {closest points, reject matches that are far, on the scan's border or with inconsistent
+   normals; solve one sparse linear least-squares problem (data + stiffness + landmarks)}.
+   Stiffness is lower around the lips. Besides template->scan matches, scan points pull their
+   closest template vertex (the symmetric term), which lets an open mouth's lips follow the scan
+   instead of sliding under it; matches whose template end lies on the template's border are
+   dropped, as Amberg drops matches on the target's border.
+   Two deformation models (``method=``):
+   * "Amberg 2007": one affine 3x4 transform per vertex, stiffness on the difference of
+     neighbours' transforms (the paper's formulation; a 4n x 4n sparse solve per iteration).
+   * "membrane" (default): one displacement per vertex, stiffness on the change of each edge
+     vector; the same loop, with an n x n system shared by x, y and z, about 15x faster to
+     factorise, which is what the ~5 s per viseme budget allows on two cores.
+3. The mouth interior is placed from the fitted skin (stages/interior.py).
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from scipy.spatial import cKDTree
+
+from pipeline import InputError, Stage, StageContext
+
+from .formats import Faces, Points, read_ply, write_json
+from .generic_face import SKIN
+
+VERSION = 1
+
+# iBUG-68 groups used by the fit
+STABLE_LANDMARKS = tuple(range(17, 48))          # brows, nose, eyes: do not move with the mouth
+LIP_LANDMARKS = tuple(range(48, 68))
+INNER_LIP = tuple(range(60, 68))
+
+
+@dataclass(frozen=True)
+class Params:
+    method: str = "membrane"
+    # stiffness schedule (dimensionless, per edge, relative to unit data weight per vertex)
+    stiffness: tuple = (50.0, 20.0, 8.0, 3.0, 1.2, 0.5, 0.25, 0.1)
+    iterations_per_step: int = 3
+    lip_stiffness_scale: float = 0.35       # edges within lip_radius_mm of the lips
+    lip_radius_mm: float = 12.0
+    landmark_weight: float = 10.0           # per landmark, relative to one vertex's data term
+    reverse_weight: float = 1.5            # the scan -> template term, per scan point
+    reverse_points: int = 12000             # scan points used for the reverse term
+    max_distance_mm: float = 12.0           # first step; falls to final_distance_mm
+    final_distance_mm: float = 4.0
+    max_normal_angle_deg: float = 60.0
+    border_neighbours: int = 12
+    icp_iterations: int = 25
+    min_scan_points: int = 2000
+
+
+def _check_points(points: np.ndarray, name: str) -> None:
+    if points.ndim != 2 or points.shape[1] != 3 or not np.all(np.isfinite(points)):
+        raise InputError(f"{name}: points must be finite (n, 3), got {points.shape}")
+
+
+# --------------------------------------------------------------------------- small geometry
+
+
+def umeyama(src: Points, dst: Points, with_scale: bool = True,
+            weights: np.ndarray | None = None) -> tuple[float, np.ndarray, np.ndarray]:
+    """Least-squares similarity dst ~ s R src + t (Umeyama 1991).
+
+    src, dst : (k, 3) float64, corresponding points.  Returns (s, R (3, 3), t (3,)).
+    """
+    w = np.ones(len(src)) if weights is None else np.asarray(weights, float)
+    w = w / w.sum()
+    mu_s, mu_d = w @ src, w @ dst
+    a, b = src - mu_s, dst - mu_d
+    cov = (b * w[:, None]).T @ a
+    u, sig, vt = np.linalg.svd(cov)
+    d = np.eye(3)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+        d[2, 2] = -1.0
+    rot = u @ d @ vt
+    var = (w * (a ** 2).sum(1)).sum()
+    s = float(np.trace(np.diag(sig) @ d) / var) if with_scale else 1.0
+    return s, rot, mu_d - s * rot @ mu_s
+
+
+def vertex_normals(vertices: Points, faces: Faces) -> np.ndarray:
+    """Area-weighted unit vertex normals, (n, 3) float64."""
+    fn = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]],
+                  vertices[faces[:, 2]] - vertices[faces[:, 0]])
+    vn = np.zeros_like(vertices)
+    for k in range(3):
+        np.add.at(vn, faces[:, k], fn)
+    return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-20)
+
+
+def edges_of(faces: Faces) -> np.ndarray:
+    """Unique undirected edges (r, 2) int64, sorted."""
+    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    return np.unique(e.astype(np.int64), axis=0)
+
+
+def boundary_vertices(faces: Faces, n: int) -> np.ndarray:
+    """(n,) bool: vertices on an edge used by exactly one face."""
+    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    u, c = np.unique(e, axis=0, return_counts=True)
+    out = np.zeros(n, bool)
+    out[u[c == 1].ravel()] = True
+    return out
+
+
+def closest_points_on_mesh(points: Points, vertices: Points, faces: Faces,
+                           candidates: int = 12) -> tuple[np.ndarray, np.ndarray]:
+    """Closest point of a triangle mesh to each query point.
+
+    points : (q, 3), vertices (n, 3), faces (m, 3). Triangles are searched among the
+    `candidates` whose centroids are nearest (exact for meshes whose triangles are small
+    compared with the query distances, which holds for fitted faces and their scans).
+    Returns (distance (q,) float64, closest (q, 3) float64), metres in, metres out.
+    """
+    tri = vertices[faces]
+    centroids = tri.mean(axis=1)
+    k = min(candidates, len(faces))
+    _, cand = cKDTree(centroids).query(points, k=k)
+    cand = cand.reshape(len(points), k)
+    best_d = np.full(len(points), np.inf)
+    best_p = np.zeros_like(points)
+    for j in range(k):
+        t = tri[cand[:, j]]
+        p = _closest_on_triangles(points, t[:, 0], t[:, 1], t[:, 2])
+        d = np.linalg.norm(points - p, axis=1)
+        better = d < best_d
+        best_d[better], best_p[better] = d[better], p[better]
+    return best_d, best_p
+
+
+def _closest_on_triangles(p, a, b, c):
+    """Vectorised closest point on triangles abc to points p (Ericson, Real-Time Collision
+    Detection, 5.1.5), all (q, 3)."""
+    ab, ac, ap = b - a, c - a, p - a
+    d1, d2 = (ab * ap).sum(1), (ac * ap).sum(1)
+    bp = p - b
+    d3, d4 = (ab * bp).sum(1), (ac * bp).sum(1)
+    cp = p - c
+    d5, d6 = (ab * cp).sum(1), (ac * cp).sum(1)
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+    denom = va + vb + vc
+    denom = np.where(np.abs(denom) < 1e-30, 1e-30, denom)
+    v = vb / denom
+    w = vc / denom
+    out = a + ab * v[:, None] + ac * w[:, None]          # interior
+    # edges and vertices, in reverse priority so the right region wins
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_bc = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        m = (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0)
+        out[m] = (b + (c - b) * t_bc[:, None])[m]
+        t_ac = d2 / (d2 - d6)
+        m = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
+        out[m] = (a + ac * t_ac[:, None])[m]
+        t_ab = d1 / (d1 - d3)
+        m = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
+        out[m] = (a + ab * t_ab[:, None])[m]
+    m = (d6 >= 0) & (d5 <= d6)
+    out[m] = c[m]
+    m = (d3 >= 0) & (d4 <= d3)
+    out[m] = b[m]
+    m = (d1 <= 0) & (d2 <= 0)
+    out[m] = a[m]
+    return out
+
+
+def scan_border(points: Points, neighbours: int = 12) -> np.ndarray:
+    """(n,) bool: points on a border of the scanned surface (a hole, the lip opening, the edge).
+
+    A point whose k nearest neighbours' centroid lies far to one side of it (more than a third
+    of their mean distance) sits on a border: inside a surface the neighbours surround it.
+    """
+    tree = cKDTree(points)
+    d, idx = tree.query(points, k=neighbours + 1)
+    offset = np.linalg.norm(points[idx[:, 1:]].mean(axis=1) - points, axis=1)
+    return offset > 0.33 * d[:, 1:].mean(axis=1)
+
+
+# --------------------------------------------------------------------------- template regions
+
+
+@dataclass(frozen=True)
+class Regions:
+    """Vertex sets of the template's skin, found from its landmarks (any template)."""
+
+    upper: np.ndarray       # (n,) bool: above the nose base: rigid across visemes
+    lips: np.ndarray        # (n,) float in [0, 1]: 1 on the lips, falling to 0 at lip_radius
+    lip_eval: np.ndarray    # (n,) bool: the lip region used for the lip error figures
+
+
+def template_regions(vertices: Points, landmarks: np.ndarray, lip_radius_m: float) -> Regions:
+    lm = vertices[landmarks]
+    up = lm[27] - lm[8]
+    up /= np.linalg.norm(up)
+    height = (vertices - lm[33]) @ up
+    upper = height > 0.004
+    lip_pts = lm[list(LIP_LANDMARKS)]
+    # dense lip contour: landmarks plus midpoints, so the falloff follows the lip line
+    contour = np.concatenate([lip_pts, (lip_pts + np.roll(lip_pts, 1, axis=0)) / 2])
+    d, _ = cKDTree(contour).query(vertices)
+    lips = np.clip(1.0 - d / lip_radius_m, 0.0, 1.0)
+    return Regions(upper=upper, lips=lips, lip_eval=d < 0.006)
+
+
+# --------------------------------------------------------------------------- rigid alignment
+
+
+def _apply(s: float, rot: np.ndarray, t: np.ndarray, x: Points) -> Points:
+    return s * x @ rot.T + t
+
+
+def similarity_icp(src: Points, target: Points, with_scale: bool, iterations: int,
+                   s: float = 1.0, rot: np.ndarray | None = None,
+                   t: np.ndarray | None = None, trim: float = 0.8):
+    """Trimmed ICP for a similarity transform: src (k, 3) onto target points (n, 3).
+
+    Each iteration keeps the `trim` fraction of closest pairs (robust to the parts of the scan
+    the template does not cover and to outliers). Returns (s, R, t).
+    """
+    rot = np.eye(3) if rot is None else rot
+    t = np.zeros(3) if t is None else t
+    tree = cKDTree(target)
+    for _ in range(iterations):
+        moved = _apply(s, rot, t, src)
+        d, idx = tree.query(moved)
+        keep = d <= np.quantile(d, trim)
+        s, rot, t = umeyama(src[keep], target[idx[keep]], with_scale)
+    return s, rot, t
+
+
+def initial_alignment(template_skin: Points, tmpl_landmarks: np.ndarray, scan: Points,
+                      scan_landmarks: dict[int, np.ndarray], scanner_m: np.ndarray,
+                      upper: np.ndarray, icp_iterations: int):
+    """Similarity from the template's frame to the scan's (neutral viseme).
+
+    Returns (s, R, t, how) with how naming the method used.
+    """
+    stable = [i for i in STABLE_LANDMARKS if i in scan_landmarks and tmpl_landmarks[i] >= 0]
+    if len(stable) >= 4:
+        src = template_skin[tmpl_landmarks[stable]]
+        dst = np.array([scan_landmarks[i] for i in stable])
+        s, rot, t = umeyama(src, dst, True)
+        how = f"landmarks ({len(stable)} stable)"
+    else:
+        # Face toward the scanner: the template looks along +z with +y up; turn +z toward the
+        # scanner and keep the scan's up close to +y. The nose tip is the scan point nearest to
+        # the scanner among those near the cloud's axis.
+        centre = np.median(scan, axis=0)
+        view = scanner_m - centre
+        view /= np.linalg.norm(view)
+        y = np.array([0.0, 1.0, 0.0]) - view[1] * view
+        y /= np.linalg.norm(y)
+        x = np.cross(y, view)
+        rot = np.column_stack([x, y, view])
+        lateral = np.linalg.norm(np.cross(scan - centre, view), axis=1)
+        near = lateral < 0.04
+        depth = (scan - centre) @ view
+        tip = scan[near][np.argsort(depth[near])[-max(5, near.sum() // 500):]].mean(axis=0)
+        s = 1.0
+        t = tip - rot @ template_skin[tmpl_landmarks[30]]
+        how = "scanner direction + nose tip"
+    s, rot, t = similarity_icp(template_skin[upper], scan, True, icp_iterations, s, rot, t)
+    return s, rot, t, how + " + ICP"
+
+
+# --------------------------------------------------------------------------- non-rigid ICP
+
+
+class _Membrane:
+    """x = unknown positions (n, 3); stiffness on edge-vector change from the start shape."""
+
+    def __init__(self, start: Points, edges: np.ndarray, edge_w: np.ndarray):
+        n, r = len(start), len(edges)
+        m = sp.csr_matrix((np.tile([1.0, -1.0], r), (np.repeat(np.arange(r), 2), edges.ravel())),
+                          (r, n))
+        self.lap = (m.T @ sp.diags(edge_w) @ m).tocsc()
+        self.lap_x0 = self.lap @ start
+        self.n = n
+
+    def solve(self, alpha: float, diag_w: np.ndarray, rhs_w: np.ndarray) -> Points:
+        a = (alpha ** 2) * self.lap + sp.diags(diag_w)
+        lu = spla.splu(a.tocsc(), permc_spec="COLAMD")
+        return lu.solve((alpha ** 2) * self.lap_x0 + rhs_w)
+
+
+class _Affine:
+    """Amberg 2007: one 3x4 affine per vertex, stiffness ||(M (x) G) X||^2, gamma = 1."""
+
+    def __init__(self, start: Points, edges: np.ndarray, edge_w: np.ndarray):
+        n, r = len(start), len(edges)
+        m = sp.csr_matrix((np.tile([1.0, -1.0], r), (np.repeat(np.arange(r), 2), edges.ravel())),
+                          (r, n))
+        mg = sp.kron(sp.diags(np.sqrt(edge_w)) @ m, sp.eye(4)).tocsr()
+        self.k = (mg.T @ mg).tocsc()
+        self.vh = np.hstack([start, np.ones((n, 1))])
+        self.n = n
+
+    def solve(self, alpha: float, diag_w: np.ndarray, rhs_w: np.ndarray) -> Points:
+        n, vh = self.n, self.vh
+        blocks = diag_w[:, None, None] * vh[:, :, None] * vh[:, None, :]
+        rows = np.repeat(np.arange(4 * n).reshape(n, 4), 4, axis=1).ravel()
+        cols = np.tile(np.arange(4 * n).reshape(n, 4), (1, 4)).ravel()
+        b = sp.csc_matrix((blocks.ravel(), (rows, cols)), (4 * n, 4 * n))
+        a = (alpha ** 2) * self.k + b + sp.eye(4 * n) * 1e-9
+        rhs = (vh[:, :, None] * rhs_w[:, None, :]).reshape(4 * n, 3)
+        x = spla.splu(a.tocsc(), permc_spec="COLAMD").solve(rhs).reshape(n, 4, 3)
+        return np.einsum("ij,ijk->ik", vh, x)
+
+
+FIT_METHODS = {"Amberg 2007": _Affine, "membrane": _Membrane}
+
+
+def nonrigid_icp(start: Points, faces: Faces, scan: Points, scan_normals: np.ndarray,
+                 scan_is_border: np.ndarray, landmark_ids: np.ndarray, landmark_pos: Points,
+                 landmark_w: np.ndarray, lip_weight: np.ndarray, params: Params,
+                 scale_m: float) -> tuple[Points, list[dict]]:
+    """Deform `start` (n, 3) onto the scan; see the module docstring.
+
+    Coordinates are divided by `scale_m` internally (about the face size) so that the stiffness
+    values do not depend on units. landmark_ids (k,) vertex indices with target positions
+    landmark_pos (k, 3) and weights landmark_w (k,). lip_weight (n,) in [0, 1] lowers the
+    stiffness of edges near the lips. Returns the deformed vertices and a per-step log.
+    """
+    if params.method not in FIT_METHODS:
+        raise InputError(f"fit: unknown method {params.method!r}; methods are {sorted(FIT_METHODS)}")
+    c = start.mean(axis=0)
+    x0 = (start - c) / scale_m
+    p = (scan - c) / scale_m
+    lm_pos = (landmark_pos - c) / scale_m
+    n = len(x0)
+    edges = edges_of(faces)
+    lip_e = np.maximum(lip_weight[edges[:, 0]], lip_weight[edges[:, 1]])
+    edge_w = 1.0 - (1.0 - params.lip_stiffness_scale) * lip_e
+    # an edge's stiffness in units of the data term: scale by edges per vertex so a vertex's
+    # neighbours weigh the same whatever the mesh resolution
+    edge_w = edge_w * (n / len(edges))
+    model = FIT_METHODS[params.method](x0, edges, edge_w)
+    tree = cKDTree(p)
+    t_border = boundary_vertices(faces, n)
+    rng = np.random.default_rng(0)
+    usable = np.where(~scan_is_border)[0]
+    rev = np.sort(rng.choice(usable, size=min(params.reverse_points, len(usable)), replace=False))
+    cos_max = np.cos(np.radians(params.max_normal_angle_deg))
+    x = x0.copy()
+    steps = len(params.stiffness)
+    log = []
+    for k, alpha in enumerate(params.stiffness):
+        frac = k / max(steps - 1, 1)
+        thr = (params.max_distance_mm + (params.final_distance_mm - params.max_distance_mm) * frac)
+        thr = thr * 1e-3 / scale_m
+        for _ in range(params.iterations_per_step):
+            vn = vertex_normals(x, faces)
+            d, idx = tree.query(x)
+            ok = (d < thr) & ~scan_is_border[idx] & ((vn * scan_normals[idx]).sum(1) > cos_max)
+            # point-to-plane target: the vertex moves onto the scan's tangent plane
+            q = p[idx]
+            nq = scan_normals[idx]
+            target = x + ((q - x) * nq).sum(1, keepdims=True) * nq
+            target = 0.5 * (target + q)            # half point-to-point keeps it from sliding
+            diag = ok.astype(float)
+            rhs = target * diag[:, None]
+            # reverse term: scan points pull their nearest template vertex
+            vtree = cKDTree(x)
+            dr, vi = vtree.query(p[rev])
+            okr = (dr < thr) & ~t_border[vi] & ((vn[vi] * scan_normals[rev]).sum(1) > cos_max)
+            wr = params.reverse_weight * okr * (n / len(rev))
+            np.add.at(diag, vi, wr)
+            np.add.at(rhs, vi, wr[:, None] * p[rev])
+            # landmarks
+            np.add.at(diag, landmark_ids, params.landmark_weight * landmark_w)
+            np.add.at(rhs, landmark_ids, params.landmark_weight * landmark_w[:, None] * lm_pos)
+            x = model.solve(alpha, diag + 1e-8, rhs)
+        log.append({"stiffness": alpha, "matched": int(ok.sum()),
+                    "mean_distance_mm": float(d[ok].mean() * scale_m * 1e3) if ok.any() else None})
+    return x * scale_m + c, log
+
+
+# --------------------------------------------------------------------------- one viseme
+
+
+def skin_submesh(template: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(skin vertex ids (k,), skin faces (f, 3) renumbered into those ids)."""
+    part = template["part"]
+    ids = np.where(part == SKIN)[0]
+    faces = template["faces"]
+    keep = np.all(part[faces] == SKIN, axis=1)
+    remap = -np.ones(len(part), np.int64)
+    remap[ids] = np.arange(len(ids))
+    return ids, remap[faces[keep]]
+
+
+def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
+             scan_landmarks: dict[int, np.ndarray], scanner_m: np.ndarray,
+             neutral: Points | None, params: Params) -> tuple[Points, dict]:
+    """Fit the template's skin to one scan.
+
+    template       : template.npz arrays (vertices metres, faces, part, landmarks).
+    scan           : (N, 3) metres; scan_normals (N, 3) unit, pointing out of the face.
+    scan_landmarks : {ibug index: (3,) metres} on the scan, any subset (may be empty).
+    neutral        : (n, 3) the neutral viseme's fitted vertices, or None for the neutral.
+    Returns (skin vertices (k, 3) float64 in the scan's frame, report dict).
+    """
+    _check_points(scan, "clean_scan")
+    if len(scan) < params.min_scan_points:
+        raise InputError(f"clean_scan: {len(scan)} points, at least {params.min_scan_points} "
+                         f"needed for a fit; rescan or lower fit.min_scan_points")
+    t0 = time.perf_counter()
+    ids, faces = skin_submesh(template)
+    lm_all = np.asarray(template["landmarks"])
+    remap = -np.ones(len(template["part"]), np.int64)
+    remap[ids] = np.arange(len(ids))
+    lm_skin = np.where(lm_all >= 0, remap[np.maximum(lm_all, 0)], -1)
+    tmpl = np.asarray(template["vertices"], np.float64)[ids]
+    regions = template_regions(tmpl, np.maximum(lm_skin, 0), params.lip_radius_mm * 1e-3)
+    report: dict = {}
+    if neutral is None:
+        s, rot, t, how = initial_alignment(tmpl, lm_skin, scan, scan_landmarks, scanner_m,
+                                           regions.upper, params.icp_iterations)
+        start = _apply(s, rot, t, tmpl)
+    else:
+        base = np.asarray(neutral, np.float64)[ids]
+        stable = [i for i in STABLE_LANDMARKS if i in scan_landmarks and lm_skin[i] >= 0]
+        s, rot, t = 1.0, np.eye(3), np.zeros(3)
+        how = "from the neutral fit"
+        if len(stable) >= 4:
+            s, rot, t = umeyama(base[lm_skin[stable]],
+                                np.array([scan_landmarks[i] for i in stable]), False)
+            how += f", landmarks ({len(stable)} stable)"
+        s, rot, t = similarity_icp(base[regions.upper], scan, False, params.icp_iterations,
+                                   s, rot, t)
+        how += " + rigid ICP on the upper face"
+        start = _apply(s, rot, t, base)
+    report["alignment"] = {"method": how, "scale": s, "rotation": rot.tolist(),
+                           "translation_m": t.tolist()}
+    t1 = time.perf_counter()
+    known = sorted(i for i in scan_landmarks if 0 <= i < 68 and lm_skin[i] >= 0)
+    lm_ids = np.array([lm_skin[i] for i in known], np.int64)
+    lm_pos = np.array([scan_landmarks[i] for i in known]).reshape(-1, 3)
+    lm_w = np.ones(len(known))
+    border = scan_border(scan, params.border_neighbours)
+    fitted, steps = nonrigid_icp(start, faces, scan, scan_normals, border, lm_ids, lm_pos, lm_w,
+                                 regions.lips, params, scale_m=0.1)
+    t2 = time.perf_counter()
+    report["steps"] = steps
+    report["timing_s"] = {"align": round(t1 - t0, 3), "nonrigid": round(t2 - t1, 3)}
+    report["scan_border_points"] = int(border.sum())
+    return fitted, report
+
+
+def read_landmarks(path: Path | None) -> dict[int, np.ndarray]:
+    """{ibug index: (3,) metres} from a landmarks.json (empty when the file or points are)."""
+    if path is None:
+        return {}
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+        pts = data.get("points", {}) or {}
+        if data.get("scheme", "ibug68") != "ibug68":
+            raise ValueError(f"scheme {data.get('scheme')!r}")
+        out = {int(k): np.asarray(v, np.float64).reshape(3) for k, v in pts.items()}
+    except (OSError, ValueError, TypeError, AttributeError) as exc:
+        raise InputError(f"{path}: cannot read landmarks ({exc}); expected "
+                         f'{{"scheme": "ibug68", "points": {{"48": [x, y, z], ...}}}}') from None
+    return {k: v for k, v in out.items() if 0 <= k < 68 and np.all(np.isfinite(v))}
+
+
+def fit_errors(scan: Points, vertices: Points, faces: Faces,
+               lip_vertices: np.ndarray) -> tuple[dict, np.ndarray]:
+    """Scan-to-surface distances in mm over the face and over the lips (scan points whose
+    closest mesh point is nearest to a lip-region vertex). Points beyond 10 mm are taken to be
+    parts the template does not cover (hair, neck, the mouth's inside) and left out."""
+    d, closest = closest_points_on_mesh(scan, vertices, faces)
+    covered = d < 0.010
+    _, near_v = cKDTree(vertices).query(closest)
+    lips = covered & lip_vertices[near_v]
+
+    def stats(x):
+        x = x * 1e3
+        return ({"mean_mm": round(float(x.mean()), 4), "p95_mm": round(float(np.percentile(x, 95)), 4),
+                 "max_mm": round(float(x.max()), 4), "points": int(len(x))} if len(x) else None)
+    return {"face": stats(d[covered]), "lips": stats(d[lips]),
+            "uncovered_points": int((~covered).sum())}, d
+
+
+def collapsed_fraction(start: Points, fitted: Points, faces: Faces) -> float:
+    def area(v):
+        return np.linalg.norm(np.cross(v[faces[:, 1]] - v[faces[:, 0]],
+                                       v[faces[:, 2]] - v[faces[:, 0]]), axis=1)
+    return float(np.mean(area(fitted) < 0.1 * area(start)))
+
+
+def error_png(path: Path, vertices: Points, faces: Faces, vertex_error_mm: np.ndarray,
+              title: str) -> None:
+    """Front view of the mesh coloured by error (mm), deterministic bytes (no metadata)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(4, 4.6), dpi=100)
+    tpc = ax.tripcolor(vertices[:, 0] * 1e3, vertices[:, 1] * 1e3, faces,
+                       np.clip(vertex_error_mm, 0, 3), shading="gouraud", cmap="magma",
+                       vmin=0, vmax=3)
+    ax.set_aspect("equal")
+    ax.set_title(title, fontsize=9)
+    ax.set_xlabel("x mm")
+    fig.colorbar(tpc, ax=ax, label="scan distance, mm (clipped at 3)")
+    fig.savefig(path, metadata={"Software": None})
+    plt.close(fig)
+
+
+def fit_viseme(template: dict, scan: Points, scan_normals: np.ndarray,
+               scan_landmarks: dict[int, np.ndarray], scanner_m: np.ndarray,
+               neutral: Points | None, params: Params, label: str = "fit"):
+    """Fit one viseme: skin, then interior. Returns (vertices (n, 3) float64, report,
+    per-vertex error mm (n,) for the error map)."""
+    from .interior import place_interior
+    skin, report = fit_skin(template, scan, scan_normals, scan_landmarks, scanner_m, neutral,
+                            params)
+    ids, faces = skin_submesh(template)
+    start = np.asarray(template["vertices"], np.float64)[ids] if neutral is None \
+        else np.asarray(neutral, np.float64)[ids]
+    full = np.asarray(template["vertices"], np.float64).copy()
+    full[ids] = skin
+    full, interior = place_interior(template, full, template.get("mouth_loop"))
+    tmpl_skin = np.asarray(template["vertices"], np.float64)[ids]
+    lm = np.asarray(template["landmarks"])
+    remap = -np.ones(len(template["part"]), np.int64)
+    remap[ids] = np.arange(len(ids))
+    regions = template_regions(tmpl_skin, np.maximum(remap[np.maximum(lm, 0)], 0),
+                               params.lip_radius_mm * 1e-3)
+    errors, d = fit_errors(scan, skin, faces, regions.lip_eval)
+    uncovered = errors["uncovered_points"] / len(scan)
+    if errors["face"] is None or errors["face"]["mean_mm"] > 2.0 or uncovered > 0.6:
+        raise InputError(f"{label}: the fit diverged (mean scan distance "
+                         f"{errors['face']['mean_mm'] if errors['face'] else 'n/a'} mm over the "
+                         f"face, {uncovered:.0%} of the scan farther than 10 mm); check that the "
+                         f"scan is a frontal face in metres, or give landmarks")
+    collapsed = collapsed_fraction(start, skin, faces)
+    _, vi = cKDTree(skin).query(scan[d < 0.010])
+    verr = np.zeros(len(skin))
+    np.maximum.at(verr, vi, d[d < 0.010] * 1e3)
+    report.update({"errors": errors, "collapsed_triangles": collapsed, "interior": interior,
+                   "landmarks_used": sorted(int(k) for k in scan_landmarks)})
+    return full, report, verr, faces, skin
+
+
+def run(ctx: StageContext, params: Params) -> None:
+    scan = read_ply(ctx.input("clean_scan"))
+    if scan.normals is None:
+        raise InputError(f"{ctx.input('clean_scan')}: no normals; run cleanup first")
+    with np.load(ctx.input("template"), allow_pickle=False) as z:
+        template = {k: z[k] for k in z.files}
+    lms = read_landmarks(ctx.input("landmarks"))
+    from .cleanup import scanner_position
+    scanner_m = scanner_position(ctx.input("scanner"))
+    neutral_path = ctx.input("neutral")
+    neutral = None
+    if neutral_path is not None:
+        with np.load(neutral_path, allow_pickle=False) as z:
+            neutral = z["vertices"].astype(np.float64)
+    label = f"fit[{ctx.item}]" if ctx.item else "fit"
+    full, report, verr, faces, skin = fit_viseme(template, scan.points, scan.normals.astype(float),
+                                                 lms, scanner_m, neutral, params, label)
+    report["landmark_source"] = ("capture landmarks.json (session, scanner or photos)"
+                                 if lms else "none: geometry only")
+    report["viseme"] = ctx.item
+    report["reference"] = "template" if neutral is None else "fit[neutral]"
+    from .template import write_npz
+    write_npz(ctx.output("fitted"), {"vertices": full.astype(np.float32),
+                                     "faces": template["faces"], "part": template["part"],
+                                     "landmarks": template["landmarks"]})
+    lm = template["landmarks"]
+    write_json(ctx.output("landmarks_out"), {"scheme": "ibug68", "points": {
+        str(i): [round(float(c), 7) for c in full[lm[i]]] for i in range(68) if lm[i] >= 0}})
+    write_json(ctx.output("report"), report)
+    error_png(ctx.output("error_map"), skin, faces, verr,
+              f"{label}: mean {report['errors']['face']['mean_mm']:.2f} mm, lips p95 "
+              f"{(report['errors']['lips'] or {}).get('p95_mm', float('nan')):.2f} mm")
+    ctx.log.info("mean %.3f mm over the face", report["errors"]["face"]["mean_mm"])
+
+
+STAGE = Stage(name="fit", version=VERSION, params=Params, over="visemes", run=run,
+              inputs={"clean_scan": "cleanup.clean_scan", "template": "template.template",
+                      "landmarks": "capture.landmarks", "scanner": "capture.scanner",
+                      "neutral": "fit[neutral].fitted"},
+              outputs={"fitted": "fitted.npz", "report": "fit.json", "error_map": "fit_error.png",
+                       "landmarks_out": "landmarks.json"},
+              publish={"landmarks_out": "meshes/{viseme}.landmarks.json",
+                       "error_map": "reports/fit_error_{viseme}.png",
+                       "report": "reports/fit_{viseme}.json"},
+              tools=("scipy",))

@@ -1,0 +1,165 @@
+"""Scan import: read existing scans (PLY ASCII/binary, OBJ vertices, XYZ text) and validate them.
+
+Used by the capture stage when ``[capture] source = "files"``. Every problem is one line naming
+the file, what is wrong and the fix: an empty file, NaN or infinite coordinates, a wrong column
+count, a truncated binary, or a cloud 1000 times too large for a face (millimetres written as
+metres: set ``[capture] units``). Normals, where the file has them, are turned to face the
+scanner position the session gives (``[capture] scanner_position_m``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline import InputError
+
+from .formats import Normals, Points, read_ply
+
+UNITS_M = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+# A face scan spans ~0.1-0.4 m; a bounding-box diagonal above this is not metres.
+MAX_FACE_DIAGONAL_M = 3.0
+MIN_POINTS = 100
+
+
+@dataclass(frozen=True)
+class ImportedScan:
+    """points (n, 3) float64 metres; normals (n, 3) float32 unit, facing the scanner, or None."""
+
+    points: Points
+    normals: Normals | None
+    format: str
+
+
+def read_xyz(path: Path) -> tuple[Points, Normals | None]:
+    """XYZ text: one point a line, ``x y z`` or ``x y z nx ny nz`` (spaces, tabs or commas);
+    blank lines and lines starting with # are ignored."""
+    rows, width = [], None
+    try:
+        text = Path(path).read_text(encoding="utf-8", errors="replace")
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read ({exc.strerror})") from None
+    for lineno, line in enumerate(text.splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        fields = line.replace(",", " ").split()
+        if len(fields) not in (3, 6):
+            raise InputError(f"{path}:{lineno}: {len(fields)} columns, expected 3 (x y z) or 6 "
+                             f"(x y z nx ny nz); fix that line or re-export the scan")
+        if width is None:
+            width = len(fields)
+        elif len(fields) != width:
+            raise InputError(f"{path}:{lineno}: {len(fields)} columns where earlier lines have "
+                             f"{width}; every line needs the same columns")
+        try:
+            rows.append([float(f) for f in fields])
+        except ValueError:
+            raise InputError(f"{path}:{lineno}: not a number in {line[:60]!r}; XYZ lines hold "
+                             f"numbers only") from None
+    if not rows:
+        raise InputError(f"{path}: no points (empty file); re-export the scan")
+    table = np.array(rows, dtype=np.float64)
+    normals = table[:, 3:6].astype(np.float32) if width == 6 else None
+    return table[:, :3], normals
+
+
+def read_obj(path: Path) -> tuple[Points, Normals | None]:
+    """Wavefront OBJ: the ``v`` lines (x y z, optional colour ignored); ``vn`` are used when there
+    is one per vertex. Faces are ignored: a scan is a cloud."""
+    verts, norms = [], []
+    try:
+        text = Path(path).read_text(encoding="utf-8", errors="replace")
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read ({exc.strerror})") from None
+    for lineno, line in enumerate(text.splitlines(), 1):
+        fields = line.split()
+        if not fields or fields[0] not in ("v", "vn"):
+            continue
+        if len(fields) < 4:
+            raise InputError(f"{path}:{lineno}: '{fields[0]}' line has {len(fields) - 1} numbers, "
+                             f"at least 3 expected")
+        try:
+            values = [float(f) for f in fields[1:4]]
+        except ValueError:
+            raise InputError(f"{path}:{lineno}: not a number in {line.strip()[:60]!r}") from None
+        (verts if fields[0] == "v" else norms).append(values)
+    if not verts:
+        raise InputError(f"{path}: no vertices ('v' lines) in this OBJ; re-export the scan")
+    normals = np.array(norms, np.float32) if len(norms) == len(verts) else None
+    return np.array(verts, np.float64), normals
+
+
+READERS = {".ply": "ply", ".obj": "obj", ".xyz": "xyz", ".txt": "xyz", ".asc": "xyz",
+           ".pts": "xyz"}
+
+
+def read_scan(path: Path, units: str = "m") -> ImportedScan:
+    """Read and validate one scan file; returns points in metres.
+
+    units : the unit of the file's coordinates, one of `UNITS_M`.
+    """
+    path = Path(path)
+    if units not in UNITS_M:
+        raise InputError(f"[capture] units = {units!r} is not a unit; use one of "
+                         f"{', '.join(UNITS_M)}")
+    kind = READERS.get(path.suffix.lower())
+    if kind is None:
+        raise InputError(f"{path}: unknown scan format {path.suffix!r}; use PLY, OBJ or XYZ "
+                         f"({', '.join(sorted(READERS))})")
+    if not path.is_file():
+        raise InputError(f"{path}: no such scan file; check [capture] scans in session.toml")
+    if path.stat().st_size == 0:
+        raise InputError(f"{path}: the file is empty; re-export or re-transfer the scan")
+    if kind == "ply":
+        ply = read_ply(path)
+        points, normals = ply.points, ply.normals
+    elif kind == "obj":
+        points, normals = read_obj(path)
+    else:
+        points, normals = read_xyz(path)
+    return ImportedScan(*validate(points, normals, path, units), format=kind)
+
+
+def validate(points: np.ndarray, normals: np.ndarray | None, path: Path | str,
+             units: str = "m") -> tuple[Points, Normals | None]:
+    """Check a cloud and scale it to metres: (points (n, 3) float64, normals or None)."""
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise InputError(f"{path}: points must be (n, 3), got {points.shape}")
+    if len(points) == 0:
+        raise InputError(f"{path}: no points (empty scan); re-export the scan")
+    bad = ~np.isfinite(points).all(axis=1)
+    if bad.any():
+        first = int(np.flatnonzero(bad)[0])
+        raise InputError(f"{path}: {int(bad.sum())} points have NaN or infinite coordinates "
+                         f"(first: point {first}); remove them or re-export the scan")
+    if len(points) < MIN_POINTS:
+        raise InputError(f"{path}: only {len(points)} points, at least {MIN_POINTS} expected "
+                         f"for a face scan")
+    points = points * UNITS_M[units]
+    diagonal = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
+    if diagonal > MAX_FACE_DIAGONAL_M:
+        hint = ("the coordinates look like millimetres: set [capture] units = \"mm\""
+                if 100 < diagonal < 3000 else
+                "check the scan's unit and set [capture] units (m, cm or mm)")
+        raise InputError(f"{path}: the scan spans {diagonal:.4g} m, far too large for a face "
+                         f"(~0.3 m); {hint}")
+    if normals is not None:
+        normals = np.asarray(normals, np.float32)
+        length = np.linalg.norm(normals, axis=1)
+        if normals.shape != points.shape or not np.isfinite(normals).all() or (length == 0).any():
+            normals = None          # unusable normals: cleanup estimates its own
+        else:
+            normals = normals / length[:, None]
+    return points, normals
+
+
+def orient_normals(points: Points, normals: Normals, scanner_m: np.ndarray) -> Normals:
+    """Flip normals that face away from the scanner position (3,) metres."""
+    toward = np.asarray(scanner_m, np.float64)[None, :] - points
+    flip = np.einsum("ij,ij->i", normals.astype(np.float64), toward) < 0
+    out = normals.copy()
+    out[flip] *= -1
+    return out

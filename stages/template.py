@@ -1,0 +1,187 @@
+"""Template: the generic face mesh every viseme is fitted with (the paper's generic wireframe).
+
+Inputs:  mesh       session [template] mesh: "builtin:generic-face" (stages/generic_face.py) or
+                    an OBJ/PLY triangle mesh in metres, face looking toward +z, +y up
+         landmarks  session [template] landmarks: for a user mesh, a JSON
+                    {"scheme": "ibug68", "points": {"48": vertex_index, ...}} (vertex indices)
+Outputs: template   template.npz: vertices (n, 3) float64 metres, faces (m, 3) int32, part (n,)
+                    uint8 (skin 0, upper_teeth 1, lower_teeth 2, tongue 3, cavity 4), landmarks
+                    (68,) int32 vertex per iBUG-68 point (-1 where none), mouth_loop (k,) int32
+                    (the inner-lip loop; empty for a template without one)
+         report     template.json: counts per part, which landmarks exist, where it came from
+
+A user template is validated: every landmark the fit needs (eyes, brows, nose, lips, chin), no
+edge shared by more than two triangles, and a lip opening (a boundary loop through the inner-lip
+landmarks 62 and 66), each a one-line InputError naming the file and the fix.
+"""
+from __future__ import annotations
+
+import io
+import json
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline import InputError, Stage, StageContext
+
+from .formats import read_ply, write_json
+from .generic_face import PART_NAMES, SKIN, generic_face
+
+VERSION = 1
+BUILTIN = "builtin:generic-face"
+REQUIRED_LANDMARKS = (8, 27, 30, 33, 36, 39, 42, 45, 48, 51, 54, 57, 62, 66)
+
+
+@dataclass(frozen=True)
+class Params:
+    h_fine_mm: float = 1.25         # grid step of the built-in face around the mouth
+    h_coarse_mm: float = 4.0        # and far from it
+
+
+def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """An .npz that np.load reads, with the same bytes for the same arrays: np.savez stamps the
+    current time into its zip entries, which would break the cache's early cutoff.
+    (Belongs in stages/formats.py; kept here until that module's owner takes it.)"""
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_STORED) as zf:
+        for name in sorted(arrays):
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, np.ascontiguousarray(arrays[name]), allow_pickle=False)
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.external_attr = 0o644 << 16
+            zf.writestr(info, buf.getvalue())
+
+
+def read_obj(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices (n, 3) and triangles (m, 3) of an OBJ (polygons are fanned into triangles)."""
+    verts, faces = [], []
+    try:
+        lines = Path(path).read_text(encoding="utf-8", errors="replace").splitlines()
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read ({exc.strerror})") from None
+    for no, line in enumerate(lines, 1):
+        w = line.split()
+        if not w:
+            continue
+        if w[0] == "v":
+            verts.append([float(t) for t in w[1:4]])
+        elif w[0] == "f":
+            idx = [int(t.split("/")[0]) for t in w[1:]]
+            idx = [i - 1 if i > 0 else len(verts) + i for i in idx]
+            if len(idx) < 3:
+                raise InputError(f"{path}:{no}: a face needs at least 3 vertices")
+            faces += [(idx[0], idx[k], idx[k + 1]) for k in range(1, len(idx) - 1)]
+    return np.array(verts, np.float64).reshape(-1, 3), np.array(faces, np.int32).reshape(-1, 3)
+
+
+def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
+    """The boundary loops of a triangle mesh, as ordered vertex arrays."""
+    half = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    key = {tuple(e) for e in half.tolist()}
+    nxt = {}
+    for a, b in half.tolist():
+        if (b, a) not in key:
+            nxt[a] = b
+    loops, seen = [], set()
+    for start in sorted(nxt):
+        if start in seen:
+            continue
+        loop, v = [], start
+        while v not in seen and v in nxt:
+            seen.add(v)
+            loop.append(v)
+            v = nxt[v]
+        loops.append(np.array(loop, np.int32))
+    return loops
+
+
+def validate_template(vertices: np.ndarray, faces: np.ndarray, landmarks: np.ndarray,
+                      name: str) -> np.ndarray:
+    """Check a user template; return its mouth loop. Raises InputError naming `name`."""
+    if len(vertices) < 100 or len(faces) < 100:
+        raise InputError(f"{name}: {len(vertices)} vertices, {len(faces)} triangles; a face "
+                         f"template needs at least 100 of each")
+    if faces.min() < 0 or faces.max() >= len(vertices):
+        raise InputError(f"{name}: a face indexes vertex {int(faces.max())}, the mesh has "
+                         f"{len(vertices)}; re-export the mesh")
+    missing = [i for i in REQUIRED_LANDMARKS if landmarks[i] < 0]
+    if missing:
+        raise InputError(f"{name}: landmarks {missing} (iBUG-68) are missing; the fit needs "
+                         f"{list(REQUIRED_LANDMARKS)}; add them to the landmarks JSON")
+    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    u, c = np.unique(e, axis=0, return_counts=True)
+    if np.any(c > 2):
+        a, b = u[np.argmax(c > 2)]
+        raise InputError(f"{name}: {int((c > 2).sum())} non-manifold edges (e.g. {a}-{b} is "
+                         f"shared by more than two triangles); repair the mesh (MeshLab: "
+                         f"Repair non-manifold edges)")
+    for loop in boundary_loops(faces):
+        if landmarks[62] in loop and landmarks[66] in loop:
+            return loop
+    raise InputError(f"{name}: no lip opening: landmarks 62 and 66 (inner lips) must lie on one "
+                     f"boundary loop between the lips; cut the mesh between the lips")
+
+
+def load_user_template(mesh_path: Path, landmarks_path: Path | None) -> dict[str, np.ndarray]:
+    """Read and validate a user template (OBJ/PLY + landmarks JSON of vertex indices)."""
+    mesh_path = Path(mesh_path)
+    if mesh_path.suffix.lower() == ".obj":
+        v, f = read_obj(mesh_path)
+    elif mesh_path.suffix.lower() == ".ply":
+        ply = read_ply(mesh_path)
+        v, f = ply.points, ply.faces
+        if f is None:
+            raise InputError(f"{mesh_path}: a point cloud, not a mesh; the template needs faces")
+    else:
+        raise InputError(f"{mesh_path}: unknown mesh format {mesh_path.suffix!r}; use .obj or .ply")
+    if landmarks_path is None:
+        raise InputError(f"{mesh_path}: a user template needs [template] landmarks = a JSON of "
+                         f"iBUG-68 vertex indices")
+    try:
+        data = json.loads(Path(landmarks_path).read_text(encoding="utf-8"))
+        points = data["points"]
+        lm = -np.ones(68, np.int32)
+        for k, idx in points.items():
+            if int(k) < 0 or int(k) > 67:
+                raise ValueError(f"landmark {k} is not an iBUG-68 index")
+            lm[int(k)] = int(idx)
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise InputError(f"{landmarks_path}: cannot read template landmarks ({exc}); expected "
+                         f'{{"scheme": "ibug68", "points": {{"48": vertex_index, ...}}}}') from None
+    if np.any(lm >= len(v)):
+        raise InputError(f"{landmarks_path}: a landmark names vertex {int(lm.max())}, the mesh "
+                         f"has {len(v)}")
+    extent = float(np.ptp(v, axis=0).max()) if len(v) else 0.0
+    if extent > 2.0:
+        raise InputError(f"{mesh_path}: the mesh spans {extent:.1f} units; a face in metres spans "
+                         f"about 0.2; scale it (millimetres: multiply by 0.001)")
+    loop = validate_template(v, f, lm, str(mesh_path))
+    return {"vertices": v, "faces": f.astype(np.int32), "part": np.full(len(v), SKIN, np.uint8),
+            "landmarks": lm, "mouth_loop": loop.astype(np.int32)}
+
+
+def run(ctx: StageContext, params: Params) -> None:
+    spec = ctx.input("mesh")
+    if spec is None or str(spec) == BUILTIN:
+        tmpl = generic_face(params.h_fine_mm, params.h_coarse_mm)
+        source = BUILTIN
+    else:
+        tmpl = load_user_template(Path(spec), ctx.input("landmarks"))
+        source = Path(spec).name
+    write_npz(ctx.output("template"), tmpl)
+    counts = np.bincount(tmpl["part"], minlength=5)
+    write_json(ctx.output("report"), {
+        "source": source, "vertices": int(len(tmpl["vertices"])),
+        "triangles": int(len(tmpl["faces"])),
+        "parts": {PART_NAMES[i]: int(counts[i]) for i in range(5)},
+        "landmarks": [int(i) for i in np.where(tmpl["landmarks"] >= 0)[0]],
+        "mouth_loop_vertices": int(len(tmpl["mouth_loop"]))})
+    ctx.log.info("%s: %d vertices, %d triangles", source, len(tmpl["vertices"]), len(tmpl["faces"]))
+
+
+STAGE = Stage(name="template", version=VERSION, params=Params, run=run,
+              inputs={"mesh": "session:template.mesh", "landmarks": "session:template.landmarks"},
+              outputs={"template": "template.npz", "report": "template.json"},
+              uses=lambda setting: (("mesh",) if str(setting("template.mesh")).startswith("builtin:")
+                                    else ("mesh", "landmarks")))

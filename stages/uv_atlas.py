@@ -1,0 +1,80 @@
+"""UV atlas: one texture layout for every viseme, cut and packed once on the neutral fit.
+
+Inputs:  fitted   fitted.npz of the neutral viseme (fit[neutral])
+Outputs: atlas    atlas.npz: uv (k, 2) float32 in [0, 1] (v up, OpenGL), faces_uv (m, 3) int32
+                  indices into uv (same triangle order as the template), vertex_of_uv (k,) int32
+                  (the mesh vertex of each uv vertex: xatlas's vmapping)
+         report   uv_atlas.json: charts, atlas size, utilisation, padding
+
+Method: xatlas (Young's port of thekla_atlas: segment into charts, LSCM/ABF parameterisation,
+pack). Pack resolution = texture_px so the padding (in texels) is honoured at the size the
+textures are baked; padding grows with texture_px (2 texels at 512) so that bilinear lookups
+and mipmaps do not bleed across charts. Every triangle, the mouth interior included, gets UVs.
+Because the neutral layout is reused for every viseme, a texel means the same point of the
+face in every texture (the paper's normalisation to the neutral face).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline import Stage, StageContext
+
+from .formats import write_json
+from .template import write_npz
+
+VERSION = 1
+
+
+@dataclass(frozen=True)
+class Params:
+    padding_px_per_512: float = 2.0     # padding = max(1, round(this * texture_px / 512))
+    max_chart_area: float = 0.0         # xatlas ChartOptions.max_chart_area (0 = no limit)
+    max_iterations: int = 1
+
+
+def build_atlas(vertices: np.ndarray, faces: np.ndarray, texture_px: int,
+                padding_px: int, max_iterations: int = 1, max_chart_area: float = 0.0):
+    """xatlas on one mesh. vertices (n, 3) metres, faces (m, 3).
+
+    Returns (uv (k, 2) float32 in [0, 1] v up, faces_uv (m, 3) int32, vertex_of_uv (k,) int32,
+    info dict).
+    """
+    import xatlas
+    atlas = xatlas.Atlas()
+    # xatlas's chart-growing costs and epsilons are absolute: in metres a face is so small that
+    # it splits into ~400 charts; in decimetres it makes ~20 sensible ones.
+    atlas.add_mesh(np.ascontiguousarray(np.asarray(vertices) * 10.0, np.float32),
+                   np.ascontiguousarray(faces, np.uint32))
+    chart = xatlas.ChartOptions()
+    chart.max_iterations = max_iterations
+    chart.max_chart_area = max_chart_area
+    pack = xatlas.PackOptions()
+    pack.resolution = int(texture_px)
+    pack.padding = int(padding_px)
+    pack.bilinear = True
+    pack.blockAlign = False
+    atlas.generate(chart, pack)
+    vmapping, indices, uvs = atlas[0]
+    info = {"charts": int(atlas.chart_count), "atlas_px": [int(atlas.width), int(atlas.height)],
+            "utilization": round(float(np.mean(atlas.utilization)), 4), "padding_px": int(padding_px)}
+    return (np.asarray(uvs, np.float32), np.asarray(indices, np.int32),
+            np.asarray(vmapping, np.int32), info)
+
+
+def run(ctx: StageContext, params: Params) -> None:
+    with np.load(ctx.input("fitted"), allow_pickle=False) as z:
+        vertices, faces = z["vertices"], z["faces"]
+    px = int(ctx.setting("render.texture_px"))
+    padding = max(1, int(round(params.padding_px_per_512 * px / 512)))
+    uv, faces_uv, vmap, info = build_atlas(vertices, faces, px, padding, params.max_iterations,
+                                           params.max_chart_area)
+    write_npz(ctx.output("atlas"), {"uv": uv, "faces_uv": faces_uv, "vertex_of_uv": vmap})
+    write_json(ctx.output("report"), info)
+    ctx.log.info("%d charts, utilisation %.2f", info["charts"], info["utilization"])
+
+
+STAGE = Stage(name="uv_atlas", version=VERSION, params=Params, run=run,
+              inputs={"fitted": "fit[neutral].fitted"}, settings=("render.texture_px",),
+              outputs={"atlas": "atlas.npz", "report": "uv_atlas.json"}, tools=("xatlas",))

@@ -1,0 +1,167 @@
+"""The demo session and the ``visemesh demo [DIR]`` command.
+
+`build_session(dir)` writes a complete capture session of the synthetic subject:
+session.toml, photos/{viseme}.tif (16-bit, srgb_display, from the simulated camera),
+camera.json, landmarks/{viseme}.json (iBUG-68 as if picked by hand: ground truth plus 0.5 mm
+noise), speech.wav + speech.txt (eSpeak NG via stages.espeak). The scans are not files: the demo
+attaches the emulated range finder on a pty and the capture stage reads them over the serial
+protocol. The same DIR content every time, except the [capture] port line, which names the pty
+of the current run.
+
+``visemesh demo [DIR]`` (default <workspace>/demo): builds the session if it is absent, starts
+the emulator, writes its pty as [capture] port, runs the pipeline through every stage that
+exists (pipeline.cli.main), stops the emulator and says where the outputs are.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import re
+import wave
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from stages.formats import write_json
+from stages.visemes import INVENTORIES
+
+log = logging.getLogger(__name__)
+
+SPEECH_TEXT = "Hello there. Watch my lips move as I speak."
+VISEMES = INVENTORIES["mpeg4"]
+LANDMARK_NOISE_M = 0.0005
+PLACEHOLDER_PORT = "/dev/ttyUSB0"
+
+
+def session_toml(port: str = PLACEHOLDER_PORT, chart_corners=None, speech: bool = True) -> str:
+    """The demo's session.toml text."""
+    corners = ""
+    if chart_corners is not None:
+        corners = "chart_corners_px = [" + ", ".join(
+            f"[{x:.2f}, {y:.2f}]" for x, y in chart_corners) + "]\n"
+    text = (
+        "# The visemesh demo: a synthetic subject in the virtual studio (studio/).\n"
+        "[session]\n"
+        "name = \"demo\"\n"
+        "visemes = \"mpeg4\"\n\n"
+        "[capture]\n"
+        "source = \"serial\"\n"
+        f"port = \"{port}\"\n"
+        "landmarks = \"landmarks/{viseme}.json\"\n\n"
+        "[camera]\n"
+        "photos = \"photos/{viseme}.tif\"\n"
+        "encoding = \"srgb_display\"\n"
+        "calibration = \"camera.json\"\n"
+        "chart = \"ColorChecker24 - After November 2014\"\n"
+        f"{corners}\n")
+    if speech:
+        text += ("[speech]\n"
+                 "audio = \"speech.wav\"\n"
+                 "transcript = \"speech.txt\"\n\n")
+    text += ("[render]\n"
+             "fps = 30\n"
+             "size = [512, 512]\n"
+             "texture_px = 512\n"
+             "interpolation = \"sine\"\n")
+    return text
+
+
+def _write_photo(job: tuple[str, str]) -> str:
+    from . import camera
+    viseme, path = job
+    camera.write_photo(path, camera.photo(viseme))
+    return path
+
+
+def _speech() -> tuple[np.ndarray, int] | None:
+    try:
+        from stages.espeak import synthesize
+    except ImportError:
+        return None
+    return synthesize(SPEECH_TEXT)
+
+
+def write_wav(path: Path, samples: np.ndarray, rate: int) -> None:
+    """16-bit mono PCM WAV (the wave module writes no timestamps)."""
+    with wave.open(str(path), "wb") as out:
+        out.setnchannels(1)
+        out.setsampwidth(2)
+        out.setframerate(int(rate))
+        out.writeframes(np.asarray(samples, "<i2").tobytes())
+
+
+def build_session(folder: Path, workers: int = 2) -> Path:
+    """Write the demo session into ``folder``; returns the session.toml path."""
+    from . import camera, subject
+    folder = Path(folder)
+    (folder / "photos").mkdir(parents=True, exist_ok=True)
+    (folder / "landmarks").mkdir(exist_ok=True)
+    cal = camera.calibration()
+    write_json(folder / "camera.json", cal.to_json())
+    for v in VISEMES:
+        write_json(folder / "landmarks" / f"{v}.json",
+                   subject.landmarks_json(v, noise_m=LANDMARK_NOISE_M, seed=7))
+    jobs = [(v, str(folder / "photos" / f"{v}.tif")) for v in VISEMES]
+    # Speech is synthesised in a worker process too: eSpeak NG's output depends on what the
+    # engine said before in the same process, and a fresh process gives the same bytes.
+    with ProcessPoolExecutor(max_workers=max(1, workers)) as pool:
+        voice = pool.submit(_speech)
+        list(pool.map(_write_photo, jobs))
+        spoken = voice.result()
+    speech = spoken is not None
+    if speech:
+        samples, rate = spoken
+        write_wav(folder / "speech.wav", samples, rate)
+        (folder / "speech.txt").write_text(SPEECH_TEXT + "\n", encoding="utf-8")
+    else:
+        log.warning("stages.espeak is not available: the demo session has no speech")
+    pix = camera.chart_patch_pixels(cal)
+    corners = [pix[0], pix[5], pix[23], pix[18]]        # patches 1, 6, 24, 19
+    toml = folder / "session.toml"
+    toml.write_text(session_toml(chart_corners=corners, speech=speech), encoding="utf-8")
+    return toml
+
+
+def set_port(toml: Path, port: str) -> None:
+    """Rewrite the [capture] port line of a session.toml."""
+    text = toml.read_text(encoding="utf-8")
+    new, n = re.subn(r'(?m)^port = ".*"$', f'port = "{port}"', text, count=1)
+    if n != 1:
+        raise ValueError(f"{toml}: no [capture] port line to set")
+    toml.write_text(new, encoding="utf-8")
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    from pipeline.cli import main
+    from .emulator import Emulator
+    workspace = Path(getattr(args, "workspace", None) or "workspace")
+    folder = Path(args.dir) if args.dir else workspace / "demo"
+    toml = folder / "session.toml"
+    if not toml.exists():
+        print(f"building the demo session in {folder} ...")
+        build_session(folder)
+    with Emulator(baudrate=921600) as emu:
+        port = emu.start_pty()
+        set_port(toml, port)
+        print(f"emulated range finder on {port}")
+        argv = ["run", str(folder), "--workspace", str(workspace)]
+        if getattr(args, "verbose", 0):
+            argv.insert(0, "-" + "v" * int(args.verbose))
+        try:
+            code = main(argv)
+        finally:
+            # The pty dies with the emulator; leave the session as it was built.
+            set_port(toml, PLACEHOLDER_PORT)
+    print(f"session: {folder}")
+    print(f"outputs: {workspace / 'out' / 'demo'}")
+    return code
+
+
+def register_demo(subparsers) -> None:
+    """The ``visemesh demo [DIR]`` command (entry point group visemesh.commands)."""
+    p = subparsers.add_parser("demo", help="build the virtual studio session and run it end "
+                                           "to end")
+    p.add_argument("dir", nargs="?", default=None,
+                   help="session folder (default: <workspace>/demo)")
+    p.set_defaults(handler=run_demo)

@@ -1,0 +1,244 @@
+"""bake stage: projection, rasterisation, visibility, fill, errors, determinism."""
+from __future__ import annotations
+
+import importlib
+import json
+
+import numpy as np
+import pytest
+
+from pipeline import InputError, StageContext
+
+B = importlib.import_module("stages.bake")     # stages.bake the attribute is the STAGE
+C = importlib.import_module("stages.colour")
+
+
+def look_camera(size=320, centre=(0.03, 0.0, 0.0), target=(0.0, 0.0, -0.5), f=None,
+                k1=-0.08, k2=0.02, p1=0.0005, p2=-0.0003):
+    """A camera at ``centre`` looking at ``target`` (scanner frame), OpenCV axes."""
+    c, tgt = np.asarray(centre, float), np.asarray(target, float)
+    z = (tgt - c) / np.linalg.norm(tgt - c)
+    x = np.cross(z, [0.0, -1.0, 0.0])          # camera y is down, so world up is -y_cam
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    rot = np.stack([x, y, z])
+    f = f or size * 2.0
+    return B.parse_camera({"width": size, "height": size, "fx": f, "fy": f,
+                           "cx": size / 2 - 0.5, "cy": size / 2 - 0.5, "k1": k1, "k2": k2,
+                           "p1": p1, "p2": p2, "k3": 0.0, "rotation": rot.tolist(),
+                           "translation": (-rot @ c).tolist()})
+
+
+def surface(grid=48, occluder=True):
+    """A curved sheet at z ~ -0.5 (uv = its own parameters) and, optionally, a small plate in
+    front of its left half that hides part of it from the camera (uv in a separate chart)."""
+    s = np.linspace(-1, 1, grid)
+    gx, gy = np.meshgrid(s, s[::-1])
+    v = np.c_[0.08 * gx.ravel(), 0.08 * gy.ravel(), -0.5 + 0.02 * (1 - gx.ravel() ** 2)]
+    uv = np.c_[(gx.ravel() + 1) / 2 * 0.6 + 0.02, (gy.ravel() + 1) / 2 * 0.96 + 0.02]
+    idx = np.arange(grid * grid).reshape(grid, grid)
+    a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
+    faces = np.r_[np.c_[a.ravel(), c.ravel(), b.ravel()], np.c_[b.ravel(), c.ravel(), d.ravel()]]
+    part = np.zeros(len(v), np.uint8)
+    if occluder:
+        n = len(v)
+        plate = np.array([[-0.07, -0.02, -0.44], [-0.03, -0.02, -0.44], [-0.07, 0.02, -0.44],
+                          [-0.03, 0.02, -0.44]])
+        v = np.r_[v, plate]
+        uv = np.r_[uv, [[0.7, 0.3], [0.95, 0.3], [0.7, 0.55], [0.95, 0.55]]]
+        faces = np.r_[faces, [[n, n + 2, n + 1], [n + 1, n + 2, n + 3]]]
+        part = np.r_[part, np.full(4, 4, np.uint8)]
+    return v, faces.astype(np.int32), uv.astype(np.float32), part
+
+
+def pattern(size):
+    t = (np.arange(size) + 0.5) / size
+    u, v = np.meshgrid(t, t[::-1])
+    return np.stack([0.4 + 0.3 * np.sin(2 * np.pi * (2 * u + v)),
+                     0.4 + 0.3 * np.cos(2 * np.pi * 3 * v),
+                     0.3 + 0.2 * np.sin(2 * np.pi * 4 * u)], axis=-1).astype(np.float32)
+
+
+def psnr(a, b):
+    return 10 * np.log10(1 / np.mean((np.asarray(a, float) - np.asarray(b, float)) ** 2))
+
+
+def test_project_matches_opencv():
+    cv2 = pytest.importorskip("cv2")
+    cam = look_camera()
+    pts = np.random.default_rng(0).uniform([-0.1, -0.1, -0.6], [0.1, 0.1, -0.4], (50, 3))
+    ours, z = B.project(pts, cam)
+    rvec, _ = cv2.Rodrigues(cam.R)
+    dist = np.array([cam.k1, cam.k2, cam.p1, cam.p2, cam.k3])
+    k = np.array([[cam.fx, 0, cam.cx], [0, cam.fy, cam.cy], [0, 0, 1]])
+    theirs, _ = cv2.projectPoints(pts, rvec, cam.t, k, dist)
+    assert np.allclose(ours, theirs.reshape(-1, 2), atol=1e-6)
+    assert (z > 0).all()
+    ours32, _ = B.project(pts, cam, np.float32)
+    assert ours32.dtype == np.float32 and np.allclose(ours32, ours, atol=2e-3)
+
+
+def test_rasterise_covers_the_triangle_area_with_exact_barycentrics():
+    tri = np.array([[[2.3, 1.7], [40.2, 5.1], [10.4, 30.9]]])
+    pix, t, bary, _ = B.rasterise(tri, 50, 40)
+    (ax, ay), (bx, by), (cx, cy) = tri[0] - tri[0, 0]
+    area = 0.5 * abs(bx * cy - cx * by)
+    assert abs(len(pix) - area) < 0.05 * area
+    assert (t == 0).all() and bary.dtype == np.float32
+    xy = np.c_[pix % 50, pix // 50]
+    assert np.allclose(bary @ tri[0], xy, atol=1e-3)
+    assert np.allclose(bary.sum(axis=1), 1, atol=1e-5)
+
+
+def test_rasterise_interpolates_depth_and_clips_to_the_image():
+    tri = np.array([[[-10.0, -10.0], [30.0, -10.0], [-10.0, 30.0]]])
+    pix, _, _, z = B.rasterise(tri, 16, 16, depth=np.array([[1.0, 1.0, 1.0]]))
+    assert pix.min() >= 0 and pix.max() < 256 and np.allclose(z, 1.0)
+
+
+def test_pull_push_keeps_known_and_fills_smoothly():
+    rng = np.random.default_rng(0)
+    img = rng.random((40, 56, 3)).astype(np.float32)
+    known = rng.random((40, 56)) < 0.2
+    out = B.pull_push(img, known)
+    assert np.array_equal(out[known], img[known])
+    assert np.isfinite(out).all() and out.min() >= 0 and out.max() <= 1
+    flat = np.full((40, 56, 3), 0.3, np.float32)
+    assert np.allclose(B.pull_push(flat, known), 0.3)
+
+
+def bake_scene(size=128, occluder=True, neutral=None, cam=None):
+    v, f, uv, part = surface(occluder=occluder)
+    cam = cam or look_camera()
+    truth = pattern(size)
+    photo = B.render_view(v, f, uv, f, truth, cam)
+    tex, cov = B.bake_texture(photo, v, f, uv, f, cam, size, neutral)
+    return tex, cov, truth, (v, f, uv, part, cam)
+
+
+def test_bake_recovers_the_ground_truth_texture():
+    tex, cov, truth, _ = bake_scene(occluder=False)
+    seen = cov == B.SEEN
+    assert tex.shape == (128, 128, 3) and tex.dtype == np.float32 and cov.dtype == np.uint8
+    assert seen.mean() > 0.5
+    assert psnr(tex[seen], truth[seen]) > 30
+    # Outside the charts everything is padded (no black that would bleed into mipmaps).
+    assert (cov == B.OUTSIDE).any() and tex[cov == B.OUTSIDE].min() > 0.01
+
+
+def test_occluded_texels_are_not_seen_and_come_from_neutral():
+    _, cov_free, _, _ = bake_scene(occluder=False)
+    neutral = np.full((128, 128, 3), 0.5, np.float32)
+    tex, cov, truth, _ = bake_scene(neutral=neutral)
+    # The plate hides part of the sheet: those texels are filled from the neutral texture.
+    sheet = np.zeros((128, 128), bool)
+    sheet[:, : int(0.62 * 128)] = True
+    hidden = sheet & (cov_free == B.SEEN) & (cov == B.FROM_NEUTRAL)
+    assert hidden.sum() > 100
+    assert np.allclose(tex[cov == B.FROM_NEUTRAL], 0.5)
+    seen = cov == B.SEEN
+    assert psnr(tex[seen], truth[seen]) > 30         # no plate colour leaked onto the sheet
+
+
+def test_texture_is_normalised_per_triangle_across_shapes():
+    """A deformed viseme bakes into the same layout: a texel keeps its (s, t)."""
+    v, f, uv, part = surface(occluder=False)
+    cam = look_camera()
+    truth = pattern(128)
+    moved = v.copy()
+    moved[:, 1] *= 1 + 0.5 * np.exp(-(v[:, 0] / 0.03) ** 2)     # stretch the middle vertically
+    photo = B.render_view(moved, f, uv, f, truth, cam)
+    tex, cov = B.bake_texture(photo, moved, f, uv, f, cam, 128)
+    seen = cov == B.SEEN
+    assert psnr(tex[seen], truth[seen]) > 30
+
+
+def test_oblique_triangles_are_not_used():
+    v, f, uv, _ = surface(occluder=False)
+    cam = look_camera()
+    photo = np.ones((cam.height, cam.width, 3), np.float32)
+    _, cov = B.bake_texture(photo, v, f, uv, f, cam, 64)
+    _, strict = B.bake_texture(photo, v, f, uv, f, cam, 64, params=B.Params(min_cos=0.995))
+    # The sheet curves away at its sides: only the part facing the camera survives.
+    assert 0 < (strict == B.SEEN).sum() < 0.8 * (cov == B.SEEN).sum()
+
+
+def test_mismatched_atlas_is_an_input_error():
+    v, f, uv, _ = surface(occluder=False)
+    with pytest.raises(InputError, match="re-run uv_atlas"):
+        B.bake_texture(np.zeros((320, 320, 3), np.float32), v, f, uv, f[:-1], look_camera(), 64)
+
+
+def good_calibration():
+    cam = look_camera()
+    return {"width": cam.width, "height": cam.height, "fx": cam.fx, "fy": cam.fy, "cx": cam.cx,
+            "cy": cam.cy, "k1": cam.k1, "k2": cam.k2, "p1": cam.p1, "p2": cam.p2, "k3": cam.k3,
+            "rotation": [list(r) for r in cam.rotation], "translation": list(cam.translation)}
+
+
+def test_missing_calibration_fields_are_named():
+    data = good_calibration()
+    del data["k1"], data["translation"]
+    with pytest.raises(InputError, match=r"camera.json: missing calibration fields \['k1', "
+                                         r"'translation'\]"):
+        B.parse_camera(data)
+
+
+def test_bad_rotation_is_rejected():
+    data = good_calibration()
+    data["rotation"] = [[2, 0, 0], [0, 1, 0], [0, 0, 1]]
+    with pytest.raises(InputError, match="not a rotation matrix"):
+        B.parse_camera(data)
+
+
+def stage_inputs(tmp_path, photo_size=320):
+    v, f, uv, part = surface()
+    cam = look_camera()
+    photo = B.render_view(v, f, uv, f, pattern(128), cam)
+    if photo_size != 320:
+        photo = np.zeros((photo_size, photo_size, 3), np.float32)
+    C.write_exr(tmp_path / "photo_linear.exr", photo)
+    np.savez(tmp_path / "fitted.npz", vertices=v.astype(np.float32), faces=f, part=part,
+             landmarks=np.full(68, -1, np.int32))
+    np.savez(tmp_path / "atlas.npz", uv=uv, faces_uv=f, vertex_of_uv=np.arange(len(uv),
+                                                                               dtype=np.int32))
+    (tmp_path / "camera.json").write_text(json.dumps(good_calibration()))
+    return {"photo": tmp_path / "photo_linear.exr", "fitted": tmp_path / "fitted.npz",
+            "atlas": tmp_path / "atlas.npz", "calibration": tmp_path / "camera.json",
+            "neutral": None}
+
+
+def run_stage(out, inputs, item="sil", size=128):
+    ctx = StageContext.for_test(B.STAGE, out, inputs=inputs, item=item,
+                                settings={"render.texture_px": size})
+    B.STAGE.run(ctx, B.Params())
+    return out
+
+
+def test_run_writes_outputs_deterministically(tmp_path):
+    inputs = stage_inputs(tmp_path)
+    a = run_stage(tmp_path / "a", inputs)
+    b = run_stage(tmp_path / "b", inputs)
+    for name in ("texture.exr", "texture.png", "coverage.png", "bake.json"):
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+    report = json.loads((a / "bake.json").read_text())
+    assert 0.3 < report["seen_fraction"] < 1
+    assert report["inpainted_fraction"] > 0         # the hidden part, for the neutral viseme
+    assert set(report["seen_fraction_by_part"]) == {"skin", "cavity"}
+    tex = C.read_exr(a / "texture.exr")
+    assert tex.shape == (128, 128, 3)
+    # A second viseme fills what it does not see from the neutral texture.
+    c = run_stage(tmp_path / "c", dict(inputs, neutral=a / "texture.exr"), item="aa")
+    assert json.loads((c / "bake.json").read_text())["from_neutral_fraction"] > 0
+
+
+def test_photo_size_must_match_calibration(tmp_path):
+    inputs = stage_inputs(tmp_path, photo_size=200)
+    with pytest.raises(InputError, match="200x200 px, but camera.json says 320x320"):
+        run_stage(tmp_path / "out", inputs)
+
+
+def test_missing_calibration_file_is_an_input_error(tmp_path):
+    inputs = stage_inputs(tmp_path)
+    with pytest.raises(InputError, match="calibration is not set"):
+        run_stage(tmp_path / "out", dict(inputs, calibration=None))

@@ -1,0 +1,115 @@
+"""The capture stage's run() through StageContext.for_test: serial, files, and failures."""
+from __future__ import annotations
+
+import importlib
+import json
+
+import numpy as np
+import pytest
+
+from pipeline import DeviceError, InputError, StageContext
+from stages.formats import read_ply, write_json, write_ply
+from studio import subject
+from studio.emulator import Emulator, Fault
+
+# stages/__init__ binds the name "capture" to the STAGE; the module is in sys.modules.
+capture = importlib.import_module("stages.capture")
+
+PARAMS = capture.Params(width=96, height=114, timeout_s=0.25, retries=2)
+
+
+def ctx_for(tmp_path, item="aa", **settings):
+    base = {"capture.source": "serial", "capture.scanner_position_m": (0.0, 0.0, 0.0),
+            "capture.units": "m", "capture.port": "loop://"}
+    base.update(settings)
+    inputs = base.pop("inputs", {})
+    return StageContext.for_test(capture.STAGE, tmp_path / "out", inputs=inputs,
+                                 settings=base, item=item)
+
+
+def test_serial_capture_writes_a_verified_scan(tmp_path):
+    lm = tmp_path / "aa.landmarks.json"
+    write_json(lm, subject.landmarks_json("aa"))
+    with Emulator() as emu:
+        port = emu.start_socket()
+        capture.run(ctx_for(tmp_path, **{"capture.port": port, "inputs": {"landmarks": lm}}),
+                    PARAMS)
+        counts = emu.counts("aa")
+    out = tmp_path / "out"
+    ply = read_ply(out / "raw_scan.ply")
+    assert len(ply.points) == np.count_nonzero(counts) > 2000
+    assert ply.normals is not None and np.all(ply.normals[:, 2] > -0.2)   # toward +z, mostly
+    # The cloud lies on the subject: most points within 1 mm of the GT surface.
+    from scipy.spatial import cKDTree
+    d, _ = cKDTree(subject.mesh("aa").vertices).query(ply.points)
+    assert np.median(d) < 0.001
+    scanner = json.loads((out / "scanner.json").read_text())
+    assert scanner["position_m"] == [0.0, 0.0, 0.0]
+    assert scanner["device"]["model"].startswith("VM-RF")
+    assert scanner["settings"]["width"] == 96
+    landmarks = json.loads((out / "landmarks.json").read_text())
+    assert landmarks["scheme"] == "ibug68" and len(landmarks["points"]) == 68
+
+
+def test_serial_capture_is_deterministic(tmp_path):
+    digests = []
+    for k in range(2):
+        with Emulator() as emu:
+            capture.run(ctx_for(tmp_path / str(k), **{"capture.port": emu.start_socket()}),
+                        PARAMS)
+        digests.append((tmp_path / str(k) / "out" / "raw_scan.ply").read_bytes())
+    assert digests[0] == digests[1]
+
+
+def test_failed_transfer_writes_nothing(tmp_path):
+    with Emulator(faults=[Fault("flip", chunk=1, times=-1)], chunk_bytes=512) as emu:
+        with pytest.raises(DeviceError, match="still corrupt"):
+            capture.run(ctx_for(tmp_path, **{"capture.port": emu.start_socket()}), PARAMS)
+    out = tmp_path / "out"
+    assert not out.exists() or not any(out.iterdir())
+
+
+def test_no_device_is_a_device_error(tmp_path):
+    with pytest.raises(DeviceError, match="nothing answers"):
+        capture.run(ctx_for(tmp_path, **{"capture.port": str(tmp_path / "ttyUSB7")}), PARAMS)
+
+
+def test_files_source_keeps_the_frame_and_orients_normals(tmp_path):
+    rng = np.random.default_rng(1)
+    pts = rng.normal([0, 0, 0.5], 0.05, (300, 3)) * 1000          # millimetres, +z frame
+    normals = np.tile([0, 0, 1.0], (300, 1))
+    write_ply(tmp_path / "aa.ply", pts, normals=normals)
+    lm = tmp_path / "aa.json"
+    lm.write_text(json.dumps({"scheme": "ibug68", "points": {"48": [1.0, 2.0, 500.0]}}))
+    ctx = ctx_for(tmp_path, **{"capture.source": "files", "capture.units": "mm",
+                               "capture.scanner_position_m": (0.0, 0.0, 0.0),
+                               "inputs": {"scans": tmp_path / "aa.ply", "landmarks": lm}})
+    capture.run(ctx, PARAMS)
+    out = tmp_path / "out"
+    ply = read_ply(out / "raw_scan.ply")
+    np.testing.assert_allclose(ply.points, pts / 1000, atol=1e-6)
+    assert np.all(ply.normals[:, 2] < 0)          # flipped to face the scanner at the origin
+    assert json.loads((out / "landmarks.json").read_text())["points"] == {
+        "48": [0.001, 0.002, 0.5]}
+    assert json.loads((out / "scanner.json").read_text())["source"] == "files"
+
+
+def test_files_source_without_scans_and_bad_source(tmp_path):
+    with pytest.raises(InputError, match="needs \\[capture\\] scans"):
+        capture.run(ctx_for(tmp_path, **{"capture.source": "files"}), PARAMS)
+    with pytest.raises(InputError, match="use one of serial, files"):
+        capture.run(ctx_for(tmp_path, **{"capture.source": "usb"}), PARAMS)
+
+
+def test_bad_landmarks_file(tmp_path):
+    bad = tmp_path / "lm.json"
+    bad.write_text(json.dumps({"scheme": "ibug68", "points": {"70": [0, 0, 0]}}))
+    with pytest.raises(InputError, match="not an iBUG-68 index"):
+        capture.read_landmarks(bad)
+
+
+def test_uses_needs_scan_files_only_for_files():
+    assert "scans" in capture.uses({"capture.source": "files"}.get)
+    assert "scans" not in capture.uses({"capture.source": "serial"}.get)
+    assert capture.STAGE.source and capture.STAGE.over == "visemes"
+    assert "capture.port" in capture.STAGE.unkeyed and "capture.port" not in capture.STAGE.settings

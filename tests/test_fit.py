@@ -1,0 +1,161 @@
+"""fit: rigid + non-rigid fitting, interior placement, reports, bad input."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline import InputError, StageContext
+from stages.fit import (STAGE, Params, closest_points_on_mesh, fit_viseme, skin_submesh,
+                        umeyama)
+from stages.formats import write_ply
+from stages.generic_face import generic_face
+from stages.template import write_npz
+
+sys.path.insert(0, str(Path(__file__).parent))
+import geometry_data as gd  # noqa: E402
+
+FAST = Params(stiffness=(20.0, 3.0, 0.5), iterations_per_step=2, icp_iterations=10)
+
+
+@pytest.fixture(scope="module")
+def template():
+    return generic_face()
+
+
+def _synthetic_scan(template, seed=0, jaw_mm=0.0):
+    """The template's own skin, widened 4 %, lower face dropped by jaw_mm, sampled + noise."""
+    rng = np.random.default_rng(seed)
+    ids, faces = skin_submesh(template)
+    v = template["vertices"][ids].copy()
+    v[:, 0] *= 1.04
+    lm = template["landmarks"]
+    below = v[:, 1] < template["vertices"][lm[62], 1] - 0.0005
+    v[below, 1] -= jaw_mm * 1e-3 * np.clip((0.0 - v[below, 1]) / 0.03, 0, 1)
+    v = v + [0.0, 0.0, -0.52]
+    tri = v[faces]
+    area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    pick = rng.choice(len(faces), 20000, p=area / area.sum())
+    b = rng.dirichlet([1, 1, 1], 20000)
+    pts = (tri[pick] * b[:, :, None]).sum(1)
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    fn /= np.linalg.norm(fn, axis=1, keepdims=True)
+    pts += rng.normal(0, 0.0002, pts.shape)
+    full = template["vertices"].copy()
+    full[ids] = v
+    return pts, fn[pick], full
+
+
+def test_umeyama_recovers_similarity():
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(30, 3))
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    q *= np.sign(np.linalg.det(q))
+    s, r, t = umeyama(a, 1.3 * a @ q.T + [1, 2, 3])
+    assert s == pytest.approx(1.3) and np.allclose(r, q) and np.allclose(t, [1, 2, 3])
+
+
+def test_closest_points_on_mesh_reference():
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float)
+    f = np.array([[0, 1, 2]])
+    d, p = closest_points_on_mesh(np.array([[0.2, 0.2, 0.5], [2, 0, 0], [-1, -1, 0]]), v, f)
+    assert np.allclose(d, [0.5, 1.0, np.sqrt(2)]) and np.allclose(p[0], [0.2, 0.2, 0])
+
+
+@pytest.mark.parametrize("with_landmarks", [True, False])
+def test_fit_synthetic_neutral(template, with_landmarks):
+    pts, nrm, truth = _synthetic_scan(template)
+    lms = {i: truth[template["landmarks"][i]] for i in range(68)} if with_landmarks else {}
+    full, report, _, faces, skin = fit_viseme(template, pts, nrm, lms, np.zeros(3), None, FAST)
+    assert full.shape == template["vertices"].shape
+    assert report["errors"]["face"]["mean_mm"] < 0.4
+    assert report["collapsed_triangles"] < 0.01
+    assert report["interior"]["poking_vertices"] == 0
+    if with_landmarks:
+        lm = template["landmarks"]
+        err = np.linalg.norm(full[lm[48:68]] - truth[lm[48:68]], axis=1)
+        assert err.max() < 0.002
+
+
+def test_open_mouth_from_neutral_moves_jaw_and_teeth(template):
+    pts0, n0, truth0 = _synthetic_scan(template)
+    lm = template["landmarks"]
+    lms0 = {i: truth0[lm[i]] for i in range(68)}
+    neutral, *_ = fit_viseme(template, pts0, n0, lms0, np.zeros(3), None, FAST)
+    pts, nrm, truth = _synthetic_scan(template, seed=1, jaw_mm=8.0)
+    lms = {i: truth[lm[i]] for i in range(68)}
+    full, report, *_ = fit_viseme(template, pts, nrm, lms, np.zeros(3), neutral, FAST)
+    opening = np.linalg.norm(full[lm[62]] - full[lm[66]])
+    true_open = np.linalg.norm(truth[lm[62]] - truth[lm[66]])
+    assert abs(opening - true_open) < 0.002
+    part = template["part"]
+    drop = (neutral[part == 2] - full[part == 2])[:, 1].mean()     # lower teeth went down
+    assert drop > 0.002
+    assert np.allclose(full[part == 1], neutral[part == 1], atol=0.0015)   # upper teeth stay
+    assert report["interior"]["poking_vertices"] == 0
+
+
+def test_stage_outputs_and_errors(tmp_path, template):
+    pts, nrm, truth = _synthetic_scan(template)
+    write_ply(tmp_path / "scan.ply", pts, normals=nrm)
+    write_npz(tmp_path / "template.npz", template)
+    (tmp_path / "lm.json").write_text(json.dumps({"scheme": "ibug68", "points": {}}))
+    (tmp_path / "scanner.json").write_text(json.dumps({"position_m": [0, 0, 0]}))
+    inputs = {"clean_scan": tmp_path / "scan.ply", "template": tmp_path / "template.npz",
+              "landmarks": tmp_path / "lm.json", "scanner": tmp_path / "scanner.json",
+              "neutral": None}
+    ctx = StageContext.for_test(STAGE, tmp_path / "out", inputs=inputs, item="sil")
+    STAGE.run(ctx, FAST)
+    with np.load(tmp_path / "out" / "fitted.npz") as z:
+        assert z["vertices"].dtype == np.float32
+        assert np.array_equal(z["faces"], template["faces"])
+    rep = json.loads((tmp_path / "out" / "fit.json").read_text())
+    assert rep["landmark_source"].startswith("none")
+    assert {"mean_mm", "p95_mm", "max_mm"} <= set(rep["errors"]["lips"])
+    lmj = json.loads((tmp_path / "out" / "landmarks.json").read_text())
+    assert lmj["scheme"] == "ibug68" and len(lmj["points"]) == 68
+    assert (tmp_path / "out" / "fit_error.png").stat().st_size > 1000
+    write_ply(tmp_path / "few.ply", pts[:100], normals=nrm[:100])
+    ctx = StageContext.for_test(STAGE, tmp_path / "bad",
+                                inputs={**inputs, "clean_scan": tmp_path / "few.ply"}, item="aa")
+    with pytest.raises(InputError, match="100 points"):
+        STAGE.run(ctx, FAST)
+
+
+def test_fit_diverges_clearly(template):
+    rng = np.random.default_rng(5)
+    pts = rng.normal(0, 0.05, (5000, 3)) + [0, 0, -0.5]        # not a face
+    nrm = np.tile([0.0, 0.0, 1.0], (5000, 1))
+    with pytest.raises(InputError, match="fit\\[aa\\]: the fit diverged"):
+        fit_viseme(template, pts, nrm, {}, np.zeros(3), None, FAST, "fit[aa]")
+
+
+@pytest.mark.shared_data
+@pytest.mark.skipif(not gd.have_ict() and not gd.IN_CI,
+                    reason="../shared/data/ict-facekit is absent")
+def test_ict_open_mouth_with_landmarks(template):
+    params = Params()
+    lm = template["landmarks"]
+    neutral = None
+    for vis in ("sil", "aa"):
+        case = gd.ict_case(vis)
+        sc = case["scan"]
+        good = ~np.isnan(sc["clean"][:, 0])
+        nrm = np.where(good[:, None], sc["normals"], [0.0, 0.0, 1.0])
+        lms = {i: case["landmarks"][i] for i in range(68)}
+        full, report, _, faces, skin = fit_viseme(template, sc["points"], nrm, lms, np.zeros(3),
+                                                  neutral, params)
+        if neutral is None:
+            neutral = full
+        true = case["true_landmarks"]
+        assert np.linalg.norm(full[lm[48:68]] - true[48:68], axis=1).max() < 0.0025
+        mouth = true[48:68].mean(0)
+        near = good & case["face_tri"][np.maximum(sc["tri"], 0)] & (
+            np.linalg.norm(sc["clean"] - mouth, axis=1) < 0.025)
+        d, _ = closest_points_on_mesh(sc["clean"][near], skin, faces)
+        assert d.mean() < 0.0006 and np.percentile(d, 95) < 0.002
+        gap = np.linalg.norm(full[lm[62]] - full[lm[66]]) - np.linalg.norm(true[62] - true[66])
+        assert abs(gap) < 0.002

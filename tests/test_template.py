@@ -1,0 +1,95 @@
+"""Template: the built-in generic face and user-template validation."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from pipeline import InputError, StageContext
+from stages.formats import write_ply
+from stages.generic_face import generic_face
+from stages.template import STAGE, Params, boundary_loops, load_user_template
+
+
+@pytest.fixture(scope="module")
+def face():
+    return generic_face()
+
+
+def test_builtin_sizes_parts_and_landmarks(face):
+    n = len(face["vertices"])
+    assert 5000 <= n <= 15000
+    assert face["vertices"].dtype == np.float64 and face["faces"].dtype == np.int32
+    assert set(np.unique(face["part"])) == {0, 1, 2, 3, 4}
+    lm = face["landmarks"]
+    assert lm.shape == (68,) and np.all(lm >= 0) and np.all(face["part"][lm] == 0)
+    v = face["vertices"][lm]
+    assert v[0, 0] < 0 < v[16, 0]                      # subject's right jaw at -x
+    assert v[30, 2] == pytest.approx(v[:, 2].max())   # the nose tip is the most forward point
+    assert 0.045 < np.linalg.norm(v[54] - v[48]) < 0.055
+    # lips open slightly: 62 on the upper edge above 66 on the lower edge, distinct vertices
+    assert lm[62] != lm[66] and v[62, 1] > v[66, 1]
+
+
+def test_builtin_is_manifold_with_a_lip_opening(face):
+    f = face["faces"]
+    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    _, c = np.unique(e, axis=0, return_counts=True)
+    assert c.max() <= 2
+    skin = f[np.all(face["part"][f] == 0, axis=1)]
+    loops = boundary_loops(skin)
+    assert any(face["landmarks"][62] in lp and face["landmarks"][66] in lp for lp in loops)
+
+
+def test_stage_bytes_are_deterministic(tmp_path):
+    out = []
+    for d in ("a", "b"):
+        ctx = StageContext.for_test(STAGE, tmp_path / d, inputs={"mesh": "builtin:generic-face"})
+        STAGE.run(ctx, Params())
+        out.append((tmp_path / d / "template.npz").read_bytes())
+        with np.load(tmp_path / d / "template.npz") as z:
+            assert {"vertices", "faces", "part", "landmarks"} <= set(z.files)
+    assert out[0] == out[1]
+
+
+def _user(tmp_path, face, drop=None, cut=True, scale=1.0):
+    """The built-in face's skin written as a user PLY + landmarks JSON."""
+    skin = face["part"] == 0
+    f = face["faces"][np.all(skin[face["faces"]], axis=1)]
+    write_ply(tmp_path / "t.ply", face["vertices"][skin] * scale, faces=f)
+    pts = {str(i): int(v) for i, v in enumerate(face["landmarks"]) if i != drop}
+    if not cut:        # inner-lip points that lie on no boundary: a mesh with closed lips
+        pts["62"], pts["66"] = pts["51"], pts["57"]
+    (tmp_path / "t.json").write_text(json.dumps({"scheme": "ibug68", "points": pts}))
+    return tmp_path / "t.ply", tmp_path / "t.json"
+
+
+def test_user_template_loads(tmp_path, face):
+    t = load_user_template(*_user(tmp_path, face))
+    assert len(t["mouth_loop"]) > 20 and np.all(t["part"] == 0)
+
+
+def test_user_template_missing_landmark(tmp_path, face):
+    with pytest.raises(InputError, match=r"landmarks \[57\] .* missing"):
+        load_user_template(*_user(tmp_path, face, drop=57))
+
+
+def test_user_template_in_millimetres(tmp_path, face):
+    with pytest.raises(InputError, match="millimetres"):
+        load_user_template(*_user(tmp_path, face, scale=1000.0))
+
+
+def test_user_template_non_manifold(tmp_path, face):
+    mesh, lm = _user(tmp_path, face)
+    from stages.formats import read_ply
+    p = read_ply(mesh)
+    extra = np.array([[p.faces[0, 0], p.faces[0, 1], p.faces[5, 2]]], np.int32)
+    write_ply(mesh, p.points, faces=np.vstack([p.faces, extra, extra[:, [1, 0, 2]]]))
+    with pytest.raises(InputError, match="non-manifold"):
+        load_user_template(mesh, lm)
+
+
+def test_user_template_without_lip_opening(tmp_path, face):
+    with pytest.raises(InputError, match="no lip opening"):
+        load_user_template(*_user(tmp_path, face, cut=False))
