@@ -415,7 +415,8 @@ def run(session_path: Path, workspace: Workspace, ref: str | None = None,
             "run_id": run_id, "command": command, "session": str(plan.session.folder),
             "session_name": plan.session.name, "scheduler": scheduler, "jobs": jobs,
             "started_unix": round(started_wall, 3), "seconds": round(seconds, 3),
-            "nodes": [{k: r[k] for k in ("label", "status", "key", "reason", "seconds", "error")}
+            "nodes": [{k: r[k] for k in ("label", "status", "key", "reason", "seconds", "error",
+                                         "outputs")}
                       for r in ordered],
             "counts": {s: sum(r["status"] == s for r in ordered)
                        for s in ("ran", "cached", "failed", "skipped")}})
