@@ -32,7 +32,7 @@ from scipy import ndimage
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-render = importlib.import_module("stages.render")   # stages.render is the STAGE object
+render = importlib.import_module("stages.render")
 
 TARGET_PSNR_DB, TARGET_SSIM = 30.0, 0.95
 

@@ -1,9 +1,18 @@
-"""Geometry bench: cleanup + fit on ICT-FaceKit scans, figures vs issue 4's targets.
+"""Geometry bench: cleanup + fit (+ uv_atlas) figures vs issue 4's targets.
 
-Run: .venv/bin/python bench/geometry.py [--no-landmarks] [--visemes sil,aa,...]
-Prints per viseme: time, lip-region mean/p95 (noise-free scan points on the lips and skin within
-25 mm of the mouth centre, to the fitted surface), fitted-skin-to-true-surface mean, lip
-landmark error, mouth-opening error, collapsed triangles, and the ratios to the targets.
+Run: .venv/bin/python bench/geometry.py [--data demo|ict|all] [--no-landmarks]
+                                        [--visemes sil,aa,...] [--atlas]
+
+demo (default): the studio's synthetic subject (studio/subject.py), scanned as the emulated
+    range finder scans it (same grid, 0.2 mm noise, 1 % outliers, holes, seed 0) with the
+    demo's landmarks (truth + 0.5 mm noise, studio/demo.py), measured against the studio's
+    ground truth: scan-to-surface mean/p95/max over the face and the lips (as fit.json),
+    fitted skin to the true surface, lip landmarks 48-67 against the true ones, mouth opening
+    (62-66) against the true one, collapsed triangles, cleanup and fit time per viseme.
+ict: scans sampled from ICT-FaceKit shapes (../shared/data/ict-facekit), figures measured from
+    the noise-free scan points on the lips and skin within 25 mm of the mouth centre.
+--atlas: also times uv_atlas on the neutral fit and prints its chart count.
+Ratios are figure / target (<= 1 meets the target).
 """
 from __future__ import annotations
 
@@ -17,28 +26,92 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 
-import geometry_data as gd  # noqa: E402
 from stages.cleanup import Params as CleanParams, clean  # noqa: E402
 from stages.fit import Params, closest_points_on_mesh, fit_viseme  # noqa: E402
 from stages.generic_face import generic_face  # noqa: E402
+from stages.visemes import INVENTORIES  # noqa: E402
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--no-landmarks", action="store_true")
-    ap.add_argument("--visemes", default=",".join(gd.VISEME_SHAPES))
-    args = ap.parse_args()
+def demo_scan(viseme: str) -> np.ndarray:
+    """The points the capture stage gets from the emulated range finder (default grid)."""
+    from studio.subject import ScannerGrid, range_image
+    g = ScannerGrid()
+    depth = range_image(viseme, g, seed=0)
+    rows, cols = np.nonzero(depth)
+    d = depth[rows, cols]
+    return np.stack([(cols - g.cx) / g.fx * d, -(rows - g.cy) / g.fy * d, -d], axis=1)
+
+
+def bench_demo(visemes: list[str], lm_given: bool, atlas: bool) -> bool:
+    from stages.fit import skin_submesh
+    from studio import subject
+    t_mean, t_p95, t_lm = (0.4, 1.5, 2.0) if lm_given else (1.0, 3.0, 3.0)
+    print(f"demo (studio subject), landmarks given: {lm_given}; targets: face mean <= {t_mean} mm"
+          f", lips p95 <= {t_p95} mm, lip landmarks and opening <= {t_lm} mm, collapsed < 1 %, "
+          f"cleanup <= 1 s, fit <= 5 s")
+    tmpl = generic_face()
+    lm = tmpl["landmarks"]
+    ids, _ = skin_submesh(tmpl)
+    neutral = None
+    ok = True
+    rng_seed = 0
+    for vis in visemes:
+        raw = demo_scan(vis)
+        t0 = time.perf_counter()
+        pts, nrm, _ = clean(raw, np.zeros(3), CleanParams())
+        t1 = time.perf_counter()
+        lms = {}
+        if lm_given:
+            js = subject.landmarks_json(vis, noise_m=0.0005, seed=rng_seed)
+            lms = {int(k): np.asarray(p) for k, p in js["points"].items()}
+        full, rep, _, faces, skin = fit_viseme(tmpl, pts, nrm.astype(float), lms, np.zeros(3),
+                                               neutral, Params(), f"fit[{vis}]")
+        t2 = time.perf_counter()
+        if neutral is None:
+            neutral = full
+        gt = subject.mesh(vis)
+        true = subject.landmarks(vis)
+        skin_faces = gt.faces[np.all(gt.part[gt.faces] == 0, axis=1)]
+        dv, _ = closest_points_on_mesh(skin, gt.vertices, skin_faces)
+        lip_lm = np.linalg.norm(full[lm[48:68]] - true[48:68], axis=1)
+        gap = abs(np.linalg.norm(full[lm[62]] - full[lm[66]])
+                  - np.linalg.norm(true[62] - true[66])) * 1e3
+        e = rep["errors"]
+        col = rep["collapsed_triangles"]
+        good = (e["face"]["mean_mm"] <= t_mean and e["lips"]["p95_mm"] <= t_p95
+                and lip_lm.max() * 1e3 <= t_lm and gap <= t_lm and col < 0.01)
+        ok &= good
+        print(f"{vis:4s} clean {t1 - t0:4.2f}s fit {t2 - t1:4.2f}s | face mean "
+              f"{e['face']['mean_mm']:.2f} ({e['face']['mean_mm'] / t_mean:.2f}x) p95 "
+              f"{e['face']['p95_mm']:.2f} max {e['face']['max_mm']:.1f} | lips mean "
+              f"{e['lips']['mean_mm']:.2f} p95 {e['lips']['p95_mm']:.2f} "
+              f"({e['lips']['p95_mm'] / t_p95:.2f}x) | mesh->true mean {dv.mean() * 1e3:.2f} "
+              f"p95 {np.percentile(dv, 95) * 1e3:.2f} | lip lm mean {lip_lm.mean() * 1e3:.2f} "
+              f"max {lip_lm.max() * 1e3:.2f} ({lip_lm.max() * 1e3 / t_lm:.2f}x) | opening "
+              f"{gap:.2f} | collapsed {100 * col:.2f} % | poking "
+              f"{rep['interior']['poking_vertices']} {'ok' if good else 'MISS'}")
+    if atlas and neutral is not None:
+        from stages.uv_atlas import Params as UVParams, build_atlas
+        p = UVParams()
+        t0 = time.perf_counter()
+        _, _, _, info = build_atlas(neutral, tmpl["faces"], 512, 2, p)
+        print(f"uv_atlas: {time.perf_counter() - t0:.2f} s, {info}")
+    return ok
+
+
+def bench_ict(visemes: list[str] | None, lm_given: bool) -> bool:
+    import geometry_data as gd
     if not gd.have_ict():
         print("ict-facekit data absent (../shared/data/ict-facekit)")
-        return 1
-    lm_given = not args.no_landmarks
+        return False
     t_mean, t_p95, t_lm = (0.6, 2.0, 2.0) if lm_given else (1.0, 3.0, 3.0)
     tmpl = generic_face()
     lm = tmpl["landmarks"]
     neutral = None
-    print(f"landmarks given: {lm_given}; targets lips mean <= {t_mean} mm, p95 <= {t_p95} mm, "
-          f"lip landmarks and opening <= {t_lm} mm, whole mesh <= 1 mm, cleanup <= 1 s, fit <= 5 s")
-    for vis in args.visemes.split(","):
+    print(f"ICT-FaceKit, landmarks given: {lm_given}; targets lips mean <= {t_mean} mm, p95 <= "
+          f"{t_p95} mm, lip landmarks and opening <= {t_lm} mm, whole mesh <= 1 mm, cleanup <= "
+          f"1 s, fit <= 5 s")
+    for vis in visemes or list(gd.VISEME_SHAPES):
         case = gd.ict_case(vis)
         sc = case["scan"]
         t0 = time.perf_counter()
@@ -64,6 +137,23 @@ def main() -> int:
               f"{dv.mean() * 1e3:.2f} | lip lm max {lip_lm:.2f} ({lip_lm / t_lm:.2f}x) | "
               f"opening err {gap:.2f} | collapsed {rep['collapsed_triangles']:.4f} | "
               f"poking {rep['interior']['poking_vertices']}")
+    return True
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--data", choices=("demo", "ict", "all"), default="demo")
+    ap.add_argument("--no-landmarks", action="store_true")
+    ap.add_argument("--visemes", default="")
+    ap.add_argument("--atlas", action="store_true")
+    args = ap.parse_args()
+    chosen = [v for v in args.visemes.split(",") if v]
+    lm_given = not args.no_landmarks
+    if args.data in ("demo", "all"):
+        demo_visemes = chosen or list(INVENTORIES["mpeg4"])
+        bench_demo(demo_visemes, lm_given, args.atlas)
+    if args.data in ("ict", "all"):
+        bench_ict(chosen or None, lm_given)
     return 0
 
 

@@ -23,7 +23,6 @@ sys.path.insert(0, str(ROOT))
 
 import importlib  # noqa: E402
 
-# stages.bake / stages.colour as attributes are the STAGE objects (stages/__init__.py).
 B = importlib.import_module("stages.bake")
 C = importlib.import_module("stages.colour")
 

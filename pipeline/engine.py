@@ -27,7 +27,7 @@ from .cache import CACHE_SCHEMA, Cache, Corrupt, Entry, digest_file, key_of
 from .errors import DefinitionError, InputError, PipelineError, StageFailed
 from .params import make_params, params_json
 from .session import Session, load_session
-from .stage import Pipeline, Stage, StageContext
+from .stage import Pipeline, StageContext
 from .workspace import Workspace
 
 log = logging.getLogger(__name__)
@@ -304,15 +304,22 @@ def run_stage(spec: Mapping[str, Any], upstream: Mapping[str, Mapping[str, Any]]
 
 
 def mapper_for(scheduler: str, jobs: int) -> Callable[[Callable, list], list] | None:
-    """How ctx.map fans work out: in order, on threads here, or on the cluster's workers."""
+    """How ctx.map fans work out: in order here, on local worker processes, or on the
+    cluster's workers. Processes rather than threads: the work that needs fanning out (GL
+    rendering, for one) holds the GIL, and the contract (module-level func, plain-data work)
+    already lets it travel."""
     if scheduler == "sync" or jobs <= 1:
         return None
     if scheduler in ("threads", "processes"):
-        def thread_map(func: Callable, work: list) -> list:
-            from concurrent.futures import ThreadPoolExecutor
-            with ThreadPoolExecutor(max_workers=jobs) as pool:
+        def process_map(func: Callable, work: list) -> list:
+            if len(work) <= 1:
+                return [func(w) for w in work]
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor
+            context = multiprocessing.get_context("spawn")   # no fork of a threaded process
+            with ProcessPoolExecutor(max_workers=min(jobs, len(work)), mp_context=context) as pool:
                 return list(pool.map(func, work))
-        return thread_map
+        return process_map
 
     def cluster_map(func: Callable, work: list) -> list:
         from distributed import get_client, worker_client

@@ -243,8 +243,8 @@ class StageContext:
     def map(self, func: Callable[[Any], Any], work: list) -> list:
         """``[func(w) for w in work]``, fanned out on the run's scheduler; results in order.
 
-        ``func`` must be a module-level function and ``work`` plain data (arrays, not paths),
-        so that it can travel to a cluster's workers.
+        ``func`` must be a module-level function and ``work`` plain data (arrays, not paths):
+        it runs in worker processes (local ones, or a cluster's workers).
         """
         if self._mapper is None:
             return [func(w) for w in work]

@@ -46,10 +46,10 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import InputError, Stage, StageContext
-from stages.colour import read_exr, srgb_encode, write_exr
+from stages.images import read_exr, srgb_encode, write_exr, write_png
 from stages.formats import Faces, Image, Points, write_json
 
-VERSION = 1
+VERSION = 2  # 2: texture.png encoded in float64 (stages.images)
 
 CALIBRATION_FIELDS = ("width", "height", "fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3",
                       "rotation", "translation")
@@ -478,23 +478,6 @@ def render_view(vertices: Points, faces: Faces, uv: np.ndarray, faces_uv: Faces,
 
 
 # --- Files ----------------------------------------------------------------------------------
-
-def write_png(path: Path, image: np.ndarray) -> None:
-    """Write (h, w) or (h, w, c) uint8 as PNG with OpenImageIO; no timestamps."""
-    import OpenImageIO as oiio
-
-    image = np.ascontiguousarray(image, np.uint8)
-    channels = 1 if image.ndim == 2 else image.shape[2]
-    spec = oiio.ImageSpec(image.shape[1], image.shape[0], channels, "uint8")
-    spec.attribute("DateTime", "")     # no time stamp: the same pixels give the same bytes
-    out = oiio.ImageOutput.create(str(path))
-    if out is None or not out.open(str(path), spec):
-        raise OSError(f"{path}: cannot write PNG ({oiio.geterror()})")
-    try:
-        out.write_image(image)
-    finally:
-        out.close()
-
 
 def load_npz(path: Path, keys: tuple[str, ...], what: str) -> dict[str, np.ndarray]:
     """Read named arrays from an .npz; InputError names the file and the missing key."""

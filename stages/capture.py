@@ -20,14 +20,19 @@ capture is a source stage (DESIGN.md): it runs when it has no entry or on --reca
 """
 from __future__ import annotations
 
+import fcntl
+import hashlib
 import json
-import threading
+import os
+import tempfile
+import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from pipeline import InputError, Stage, StageContext
+from pipeline import DeviceError, InputError, Stage, StageContext
 
 from .formats import write_json, write_ply
 from .rangefinder import RangeFinder, Scan, grid_normals, range_to_points
@@ -47,20 +52,53 @@ class Params:
     retries: int = 5                 # attempts per step without progress
 
 
-# One device per port: the mapped capture items may run in parallel threads, but a serial
-# line carries one conversation at a time.
-_PORT_LOCKS: dict[str, threading.Lock] = {}
-_PORT_LOCKS_GUARD = threading.Lock()
+# One device per port: the mapped capture items may run in parallel, in threads of this process
+# or in other processes (--scheduler processes, local-cluster), but a serial line carries one
+# conversation at a time. An flock(2) on a lock file named after the port serialises both:
+# flock treats each open() as its own lock holder, threads included, and the kernel drops the
+# lock if the holder dies. The lock waits at most PORT_WAIT_S, then says who to blame.
+PORT_WAIT_S = 600.0
+_POLL_S = 0.05
 
 
-def _port_lock(port: str) -> threading.Lock:
-    with _PORT_LOCKS_GUARD:
-        return _PORT_LOCKS.setdefault(port, threading.Lock())
+def port_lock_path(port: str) -> Path:
+    """The lock file of a port: in the temp folder, named by a hash of the resolved port."""
+    name = port
+    if "://" not in port:
+        name = os.path.realpath(port)       # /dev/serial/by-id/... and /dev/ttyUSB0 are one
+    digest = hashlib.sha1(name.encode("utf-8")).hexdigest()[:16]
+    return Path(tempfile.gettempdir()) / f"visemesh-port-{digest}.lock"
+
+
+@contextmanager
+def port_lock(port: str, wait_s: float = PORT_WAIT_S):
+    """Hold the port exclusively across threads and processes of this machine.
+
+    Raises DeviceError if another holder keeps it longer than ``wait_s`` seconds.
+    """
+    path = port_lock_path(port)
+    with open(path, "a+b") as handle:
+        deadline = time.monotonic() + wait_s
+        while True:
+            try:
+                fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() >= deadline:
+                    raise DeviceError(
+                        f"{port}: still in use by another capture after {wait_s:.0f} s (lock "
+                        f"{path}); wait for it to finish or stop the process that holds "
+                        f"the port") from None
+                time.sleep(_POLL_S)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle.fileno(), fcntl.LOCK_UN)
 
 
 def scan_from_device(port: str, pose: str, params: Params) -> tuple[Scan, dict]:
     """Identify the range finder at ``port`` and scan ``pose``: (verified scan, identity dict)."""
-    with _port_lock(port):
+    with port_lock(port):
         with RangeFinder(port, baudrate=params.baudrate, timeout_s=params.timeout_s,
                          retries=params.retries) as device:
             identity = device.identify()

@@ -20,9 +20,14 @@ library's heuristics.
 """
 from __future__ import annotations
 
+import functools
 import json
+import threading
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, TypeVar
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -30,6 +35,8 @@ from scipy.spatial import cKDTree
 from pipeline import InputError, Stage, StageContext
 
 from .formats import Points, read_ply, write_json, write_ply
+
+T = TypeVar("T")
 
 VERSION = 1
 
@@ -72,6 +79,22 @@ def statistical_outliers(points: Points, neighbours: int, std_ratio: float) -> n
     return mean > mean.mean() + std_ratio * mean.std()
 
 
+# MeshLab is not safe to drive from several threads: calls from a thread pool abort the process
+# now and then (glibc "malloc_consolidate(): unaligned fastbin chunk"), even one call at a time
+# under a lock. Every pymeshlab call therefore runs on this one thread, whichever thread asks.
+_MESHLAB_THREAD = ThreadPoolExecutor(max_workers=1, thread_name_prefix="meshlab")
+
+
+def on_meshlab_thread(func: Callable[..., T]) -> Callable[..., T]:
+    @functools.wraps(func)
+    def call(*args: Any, **kwargs: Any) -> T:
+        if threading.current_thread().name.startswith("meshlab"):
+            return func(*args, **kwargs)
+        return _MESHLAB_THREAD.submit(func, *args, **kwargs).result()
+    return call
+
+
+@on_meshlab_thread
 def loop_outliers(points: Points, probability: float, neighbours: int) -> np.ndarray:
     """(n,) bool: MeshLab's local outlier probability above `probability`."""
     import pymeshlab
@@ -81,6 +104,7 @@ def loop_outliers(points: Points, probability: float, neighbours: int) -> np.nda
     return np.asarray(ms.current_mesh().vertex_selection_array(), bool)
 
 
+@on_meshlab_thread
 def thin(points: Points, spacing_m: float) -> np.ndarray:
     """Indices (sorted) of a Poisson-disk subset with at least `spacing_m` between points."""
     if spacing_m <= 0:
@@ -95,6 +119,7 @@ def thin(points: Points, spacing_m: float) -> np.ndarray:
     return np.unique(idx)
 
 
+@on_meshlab_thread
 def oriented_normals(points: Points, viewpoint_m: np.ndarray, neighbours: int) -> np.ndarray:
     """(n, 3) float32 unit normals, each with a positive component toward the viewpoint."""
     import pymeshlab

@@ -47,8 +47,9 @@ import numpy as np
 
 from pipeline import InputError, Stage, StageContext
 from stages.formats import Image, write_json
+from stages.images import srgb_encode, write_exr
 
-VERSION = 1
+VERSION = 2  # 2: previews through stages.images (float64 sRGB encoding)
 
 WORKING_SPACE = "lin_rec709_scene"
 # Patch grid on the upright chart: 6 columns x 4 rows, patch k (1-based) at column (k-1) % 6,
@@ -250,48 +251,6 @@ def read_photo(path: Path, encoding: str, name: str | None = None) -> Image:
         raise InputError(f"{label}: cannot convert from {encoding!r} to {WORKING_SPACE} "
                          f"({out.geterror().strip()}); check session [camera] encoding")
     return np.ascontiguousarray(out.get_pixels("float").reshape(spec.height, spec.width, 3))
-
-
-def write_exr(path: Path, image: Image, half: bool = False, colour_space: str = WORKING_SPACE
-              ) -> None:
-    """Write (h, w, 3) float linear RGB as OpenEXR (zip); no timestamps, so same bytes twice."""
-    import OpenImageIO as oiio
-
-    image = np.ascontiguousarray(image, np.float32)
-    spec = oiio.ImageSpec(image.shape[1], image.shape[0], image.shape[2],
-                          "half" if half else "float")
-    spec.attribute("oiio:ColorSpace", colour_space)
-    spec.attribute("compression", "zip")
-    spec.attribute("DateTime", "")     # else OpenEXR output stamps the time: not reproducible
-    out = oiio.ImageOutput.create(str(path))
-    if out is None or not out.open(str(path), spec):
-        raise OSError(f"{path}: cannot write EXR ({oiio.geterror()})")
-    try:
-        if not out.write_image(image):
-            raise OSError(f"{path}: cannot write EXR ({out.geterror()})")
-    finally:
-        out.close()
-
-
-def read_exr(path: Path) -> Image:
-    """Read an image written by `write_exr` (any OpenImageIO file): (h, w, 3) float32."""
-    import OpenImageIO as oiio
-
-    inp = oiio.ImageInput.open(str(path))
-    if inp is None:
-        raise InputError(f"{path}: cannot read ({oiio.geterror().strip()})")
-    try:
-        spec = inp.spec()
-        pixels = inp.read_image(0, 0, 0, 3, "float")
-    finally:
-        inp.close()
-    return np.asarray(pixels, np.float32).reshape(spec.height, spec.width, 3)
-
-
-def srgb_encode(linear: np.ndarray) -> np.ndarray:
-    """Linear Rec.709 -> sRGB display code values in [0, 1] (IEC 61966-2-1), clipped."""
-    x = np.clip(np.asarray(linear, np.float32), 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
 
 
 # --- Chart geometry ------------------------------------------------------------------------

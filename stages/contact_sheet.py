@@ -80,7 +80,7 @@ def _read_png(path: Path) -> np.ndarray:
 
 
 def run(ctx: StageContext, params: Params) -> None:
-    from stages.bake import write_png
+    from stages.images import write_png
 
     textures, reports = ctx.input("textures"), ctx.input("colour")
     bakes = ctx.input("bake_reports")

@@ -23,7 +23,10 @@ Method
    algorithms for surface registration" (CVPR): for a decreasing stiffness schedule, repeat
    {closest points, reject matches that are far, on the scan's border or with inconsistent
    normals; solve one sparse linear least-squares problem (data + stiffness + landmarks)}.
-   Stiffness is lower around the lips. Besides template->scan matches, scan points pull their
+   Stiffness is lower around the lips. The data target is point-to-plane on the mean of the
+   4 nearest scan points (no tangential pull: point-to-point pulls crumpled the mesh, 3-8 % of
+   triangles collapsed), and data weights fade in over 6 mm from the scan's border (not at the
+   lips) so that the template's rim where it overhangs the scan stays smooth. Besides template->scan matches, scan points pull their
    closest template vertex (the symmetric term), which lets an open mouth's lips follow the scan
    instead of sliding under it; matches whose template end lies on the template's border are
    dropped, as Amberg drops matches on the target's border.
@@ -52,7 +55,7 @@ from pipeline import InputError, Stage, StageContext
 from .formats import Faces, Points, read_ply, write_json
 from .generic_face import SKIN
 
-VERSION = 1
+VERSION = 2
 
 # iBUG-68 groups used by the fit
 STABLE_LANDMARKS = tuple(range(17, 48))          # brows, nose, eyes: do not move with the mouth
@@ -71,10 +74,14 @@ class Params:
     landmark_weight: float = 10.0           # per landmark, relative to one vertex's data term
     reverse_weight: float = 1.5            # the scan -> template term, per scan point
     reverse_points: int = 12000             # scan points used for the reverse term
+    reverse_lips_only: bool = True          # reverse term only for vertices near the lips
+    point_to_point: float = 0.0             # share of point-to-point in the data target
+    data_neighbours: int = 4                # scan points averaged into each data target
     max_distance_mm: float = 12.0           # first step; falls to final_distance_mm
     final_distance_mm: float = 4.0
     max_normal_angle_deg: float = 60.0
     border_neighbours: int = 12
+    border_fade_mm: float = 6.0             # data weight ramps from 0 at the scan border to 1
     icp_iterations: int = 25
     min_scan_points: int = 2000
 
@@ -372,6 +379,15 @@ def nonrigid_icp(start: Points, faces: Faces, scan: Points, scan_normals: np.nda
     usable = np.where(~scan_is_border)[0]
     rev = np.sort(rng.choice(usable, size=min(params.reverse_points, len(usable)), replace=False))
     cos_max = np.cos(np.radians(params.max_normal_angle_deg))
+    # Data weight by distance to the scan's border: matches fade in over border_fade_mm instead
+    # of switching on and off between neighbouring vertices (which left the template's rim
+    # jagged where it overhangs the scan).
+    if params.border_fade_mm > 0 and scan_is_border.any():
+        db, _ = cKDTree(p[scan_is_border]).query(p)
+        fade = np.clip(db * scale_m * 1e3 / params.border_fade_mm, 0.0, 1.0)
+        fade = fade * fade * (3 - 2 * fade)
+    else:
+        fade = (~scan_is_border).astype(float)
     x = x0.copy()
     steps = len(params.stiffness)
     log = []
@@ -381,19 +397,33 @@ def nonrigid_icp(start: Points, faces: Faces, scan: Points, scan_normals: np.nda
         thr = thr * 1e-3 / scale_m
         for _ in range(params.iterations_per_step):
             vn = vertex_normals(x, faces)
-            d, idx = tree.query(x)
-            ok = (d < thr) & ~scan_is_border[idx] & ((vn * scan_normals[idx]).sum(1) > cos_max)
+            kq = params.data_neighbours
+            d, idx = tree.query(x, k=kq)
+            if kq > 1:
+                # the local scan surface: mean position and normal of the k nearest points
+                # (averages the range noise, and no single sample drags the vertex sideways)
+                q = p[idx].mean(axis=1)
+                nq = scan_normals[idx].sum(axis=1)
+                nq /= np.maximum(np.linalg.norm(nq, axis=1, keepdims=True), 1e-12)
+                brd = scan_is_border[idx].any(axis=1)
+                idx_k = idx
+                d, idx = d[:, 0], idx[:, 0]
+            else:
+                q, nq, brd = p[idx], scan_normals[idx], scan_is_border[idx]
+            ok = (d < thr) & ~brd & ((vn * nq).sum(1) > cos_max)
             # point-to-plane target: the vertex moves onto the scan's tangent plane
-            q = p[idx]
-            nq = scan_normals[idx]
             target = x + ((q - x) * nq).sum(1, keepdims=True) * nq
-            target = 0.5 * (target + q)            # half point-to-point keeps it from sliding
-            diag = ok.astype(float)
+            target = (1 - params.point_to_point) * target + params.point_to_point * q
+            # (not at the lips: the lip opening is a scan border the lips must reach)
+            near_border = fade[idx] if kq == 1 else fade[idx_k].min(axis=1)
+            diag = ok * np.maximum(near_border, lip_weight > 0)
             rhs = target * diag[:, None]
             # reverse term: scan points pull their nearest template vertex
             vtree = cKDTree(x)
             dr, vi = vtree.query(p[rev])
             okr = (dr < thr) & ~t_border[vi] & ((vn[vi] * scan_normals[rev]).sum(1) > cos_max)
+            if params.reverse_lips_only:
+                okr = okr & (lip_weight[vi] > 0)
             wr = params.reverse_weight * okr * (n / len(rev))
             np.add.at(diag, vi, wr)
             np.add.at(rhs, vi, wr[:, None] * p[rev])
@@ -497,11 +527,21 @@ def read_landmarks(path: Path | None) -> dict[int, np.ndarray]:
 def fit_errors(scan: Points, vertices: Points, faces: Faces,
                lip_vertices: np.ndarray) -> tuple[dict, np.ndarray]:
     """Scan-to-surface distances in mm over the face and over the lips (scan points whose
-    closest mesh point is nearest to a lip-region vertex). Points beyond 10 mm are taken to be
-    parts the template does not cover (hair, neck, the mouth's inside) and left out."""
+    closest mesh point is nearest to a lip-region vertex).
+
+    Left out, and counted: points beyond 10 mm (hair, neck, the mouth's inside), and points
+    beyond the template's rim: their closest mesh point lies on the mesh border (the outline or
+    the lip opening) and they are off to the side of it rather than in front of or behind the
+    surface (offset more than 45 degrees from the normal). Those measure where the template
+    ends, not how well it fits. Returns (errors dict, distance (N,) metres)."""
     d, closest = closest_points_on_mesh(scan, vertices, faces)
-    covered = d < 0.010
     _, near_v = cKDTree(vertices).query(closest)
+    rim = boundary_vertices(faces, len(vertices))
+    vn = vertex_normals(vertices, faces)
+    off = scan - closest
+    along = np.abs((off * vn[near_v]).sum(1))
+    beyond = rim[near_v] & (along < np.cos(np.radians(45.0)) * d) & (d > 2e-4)
+    covered = (d < 0.010) & ~beyond
     lips = covered & lip_vertices[near_v]
 
     def stats(x):
@@ -509,7 +549,8 @@ def fit_errors(scan: Points, vertices: Points, faces: Faces,
         return ({"mean_mm": round(float(x.mean()), 4), "p95_mm": round(float(np.percentile(x, 95)), 4),
                  "max_mm": round(float(x.max()), 4), "points": int(len(x))} if len(x) else None)
     return {"face": stats(d[covered]), "lips": stats(d[lips]),
-            "uncovered_points": int((~covered).sum())}, d
+            "uncovered_points": int((d >= 0.010).sum()),
+            "beyond_rim_points": int((beyond & (d < 0.010)).sum())}, d
 
 
 def collapsed_fraction(start: Points, fitted: Points, faces: Faces) -> float:
@@ -594,7 +635,7 @@ def run(ctx: StageContext, params: Params) -> None:
                                  if lms else "none: geometry only")
     report["viseme"] = ctx.item
     report["reference"] = "template" if neutral is None else "fit[neutral]"
-    from .template import write_npz
+    from .formats import write_npz
     write_npz(ctx.output("fitted"), {"vertices": full.astype(np.float32),
                                      "faces": template["faces"], "part": template["part"],
                                      "landmarks": template["landmarks"]})

@@ -6,7 +6,9 @@ faces as a list property. Array aliases used across stages live here.
 """
 from __future__ import annotations
 
+import io
 import json
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -197,3 +199,15 @@ def _read_ascii(path: Path, body: bytes, elements: list, arrays: dict) -> None:
         line += count
 
 
+
+
+def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """An .npz that np.load reads, with the same bytes for the same arrays: np.savez stamps the
+    current time into its zip entries, which would defeat the cache's early cutoff."""
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_STORED) as zf:
+        for name in sorted(arrays):
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, np.ascontiguousarray(arrays[name]), allow_pickle=False)
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.external_attr = 0o644 << 16
+            zf.writestr(info, buf.getvalue())

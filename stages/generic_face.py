@@ -111,6 +111,40 @@ def _face_outline(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return ((x / a) ** 2 + ((y - yc) / b) ** 2) <= 1.0
 
 
+def _smooth_outline(verts: np.ndarray, tri: np.ndarray, keep: set, iterations: int = 15,
+                    step: float = 0.5) -> None:
+    """In place: Laplacian smoothing of the mesh's outer rim along itself (verts (n, 3) mm).
+
+    A pass is undone where it would flip a triangle seen from +z, so the rim stays a simple
+    curve. Vertices in `keep` (the lip slit) do not move."""
+    e = np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]), axis=1)
+    u, c = np.unique(e, axis=0, return_counts=True)
+    rim = u[c == 1]
+    rim = rim[[a not in keep and b not in keep for a, b in rim]]
+    nbr: dict[int, list[int]] = {}
+    for a, b in rim:
+        nbr.setdefault(int(a), []).append(int(b))
+        nbr.setdefault(int(b), []).append(int(a))
+    ids = np.array(sorted(k for k, v in nbr.items() if len(v) == 2), np.int64)
+    if len(ids) == 0:
+        return
+    pairs = np.array([nbr[int(i)] for i in ids], np.int64)
+
+    def signed_area(v):
+        a, b, cc = v[tri[:, 0], :2], v[tri[:, 1], :2], v[tri[:, 2], :2]
+        return (b[:, 0] - a[:, 0]) * (cc[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (cc[:, 0] - a[:, 0])
+    sign = np.sign(signed_area(verts))
+    for _ in range(iterations):
+        new = verts.copy()
+        new[ids, :2] += step * (verts[pairs, :2].mean(axis=1) - verts[ids, :2])
+        bad = np.sign(signed_area(new)) != sign
+        if bad.any():
+            back = np.isin(ids, tri[bad].ravel())
+            new[ids[back], :2] = verts[ids[back], :2]
+        verts[:] = new
+    verts[ids, 2] = skin_height_mm(verts[ids, 0], verts[ids, 1])
+
+
 def _skin(h_fine_mm: float, h_coarse_mm: float):
     xs = _graded(-76, 76, -36, 36, h_fine_mm, h_coarse_mm)
     xs = np.unique(np.round(np.concatenate([xs, [0.0]]), 6))
@@ -158,6 +192,10 @@ def _skin(h_fine_mm: float, h_coarse_mm: float):
     verts[lower_ids, 1] -= 1.0 * f
     verts[upper_ids, 2] -= 2.5 * f
     verts[lower_ids, 2] -= 2.5 * f
+    # Smooth the outline: the oval cut from the grid is a staircase, and a staircase rim renders
+    # as a ragged border wherever the face's edge is seen. Rim vertices move toward the mean of
+    # their two rim neighbours (in x, y; z from the height field), the interior stays.
+    _smooth_outline(verts, tri, set(upper_ids.tolist()) | set((n_base + np.arange(len(slit_i))).tolist()))
     # Drop vertices no triangle uses (outline corners) and renumber.
     used = np.zeros(len(verts), bool)
     used[tri.ravel()] = True

@@ -20,6 +20,12 @@ through a perspective camera framing the neutral face, with multisampling into a
 framebuffer whose resolve averages in linear light. Frames are independent: they are rendered
 in chunks through ``ctx.map``; each worker thread keeps its own EGL context and its uploaded
 scene (stages/gl.py), and a frame's bytes do not depend on the chunking or the scheduler.
+
+Speed (bench/render.py): GL state is set once per chunk, readback is pipelined (frame i - 1 is
+read while frame i renders), and PNGs are compressed on a pool of threads (OpenImageIO releases
+the GIL) with zlib level 1 and the "up" filter while the next frames render. On Mesa's llvmpipe
+one process rasterises on about one core and moderngl holds the GIL, so GL work scales with
+worker processes (a process scheduler), not threads.
 """
 from __future__ import annotations
 
@@ -28,6 +34,8 @@ import math
 import os
 import tempfile
 import threading
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -38,14 +46,17 @@ from pipeline import InputError, Stage, StageContext
 
 from . import gl
 from .formats import Faces, Image, Points, UV, write_json
+from .images import srgb_decode, srgb_encode
 
-VERSION = 1
+VERSION = 2                # 2: PNG frames written with the "up" filter (other bytes)
 
 MAX_ACTIVE = 16            # textures one frame may blend (sampler units in the shader)
 WEIGHT_EPS = 1e-6          # weights below this are treated as 0 (timeline rounding)
 CHUNK_FRAMES = 32          # frames per ctx.map task: large enough to amortise the scene upload
 GL_SRGB8_ALPHA8 = 0x8C43
 GL_FRAMEBUFFER_SRGB = 0x8DB9
+PNG_FILTER_UP = 0x20          # libpng's PNG_FILTER_UP, OIIO's "png:filter"
+ENCODE_THREADS = 0            # frame-encoding threads per process; 0 = one per CPU
 BLEND_SPACES = ("linear", "encoded")
 TEXTURE_FORMATS = ("srgb8", "float16")
 FRAME_FORMATS = ("png", "exr")
@@ -60,20 +71,6 @@ class Params:
     texture_format: str = "srgb8"    # srgb8 (fast, 8-bit sRGB) | float16 (HDR, exact)
     frame_format: str = "png"        # png (sRGB 8-bit) | exr (linear half float)
     background_srgb: float = 0.0     # grey level of the background, sRGB in [0, 1]
-
-
-# -- colour -----------------------------------------------------------------------------------
-
-def srgb_encode(linear: np.ndarray) -> np.ndarray:
-    """IEC 61966-2-1 sRGB transfer function, linear [0, 1] -> encoded [0, 1] (clipped)."""
-    x = np.clip(np.asarray(linear, dtype=np.float64), 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
-
-
-def srgb_decode(encoded: np.ndarray) -> np.ndarray:
-    """Inverse of `srgb_encode`: encoded [0, 1] -> linear [0, 1]."""
-    x = np.clip(np.asarray(encoded, dtype=np.float64), 0.0, 1.0)
-    return np.where(x <= 0.04045, x / 12.92, np.power((x + 0.055) / 1.055, 2.4))
 
 
 # -- blending ---------------------------------------------------------------------------------
@@ -231,7 +228,13 @@ void main() {
 
 
 class Scene:
-    """One scene's GPU resources in one context: textures, buffers, programs, framebuffers."""
+    """One scene's GPU resources in one context: textures, buffers, programs, framebuffers.
+
+    Frames are pipelined: `draw` queues frame i and resolves it into one of two targets, and
+    the caller reads frame i - 1 (`read`) while the renderer works on frame i, so readback
+    does not stall the queue. GL state that does not change between frames (depth test,
+    sRGB writes, the camera) is set once, textures are bound only when a unit changes.
+    """
 
     def __init__(self, ctx: Any, scene: dict[str, Any]) -> None:
         self.ctx = ctx
@@ -239,6 +242,7 @@ class Scene:
         self.exr = scene["frame_format"] == "exr"
         self.encoded = scene["blend_space"] == "encoded"
         self.vertex_of_uv = scene["vertex_of_uv"]
+        self.mvp = np.ascontiguousarray(np.asarray(scene["mvp"]).T, dtype="f4")  # column-major
         self.textures = []
         # Mipmaps double the texel fetches; they only pay where a texture is minified enough
         # to alias (a texture well above the frame's height).
@@ -263,10 +267,13 @@ class Scene:
         self.programs: dict[int, tuple[Any, Any]] = {}
         samples = scene["samples"] if scene["samples"] > 1 else 0
         self._owned = [self.pos, self.uv, self.ibo, *self.textures]
-        if self.exr:
-            colour = ctx.texture(self.size, 4, dtype="f4")
-        else:
-            colour = ctx.texture(self.size, 4, internal_format=GL_SRGB8_ALPHA8)
+
+        def colour_target() -> Any:
+            if self.exr:
+                return ctx.texture(self.size, 4, dtype="f4")
+            return ctx.texture(self.size, 4, internal_format=GL_SRGB8_ALPHA8)
+
+        colours = [colour_target(), colour_target()]     # two resolve targets: the pipeline
         if samples:
             # sRGB multisample buffer: the resolve averages samples in linear light.
             if self.exr:
@@ -276,13 +283,16 @@ class Scene:
                                         internal_format=GL_SRGB8_ALPHA8)
             depth = ctx.depth_renderbuffer(self.size, samples=samples)
             self.fbo_ms = ctx.framebuffer([colour_ms], depth)
-            self.fbo = ctx.framebuffer([colour])
+            self.targets = [ctx.framebuffer([c]) for c in colours]
             self._owned += [colour_ms, depth, self.fbo_ms]
         else:
             depth = ctx.depth_renderbuffer(self.size)
-            self.fbo = self.fbo_ms = ctx.framebuffer([colour], depth)
+            self.fbo_ms = None
+            self.targets = [ctx.framebuffer([c], depth) for c in colours]
             self._owned += [depth]
-        self._owned += [colour, self.fbo]
+        self._owned += [*colours, *self.targets]
+        self.bound: list[int] = []        # texture index bound to each unit
+        self.drawn = 0                    # frames drawn; frame j sits in targets[j % 2]
         bg = float(srgb_decode(scene["background_srgb"]))
         self.clear = (bg, bg, bg, 1.0)
 
@@ -290,41 +300,59 @@ class Scene:
         if k not in self.programs:
             prog = self.ctx.program(vertex_shader=VERTEX_SHADER,
                                     fragment_shader=FRAGMENT_SHADER % {"k": k, "encoded": int(self.encoded)})
-            if k > 1:
-                prog["tex"].value = list(range(k))
-            else:
-                prog["tex"].value = 0
+            prog["tex"].value = list(range(k)) if k > 1 else 0
+            prog["mvp"].write(self.mvp)
             vao = self.ctx.vertex_array(prog, [(self.pos, "3f", "in_pos"), (self.uv, "2f", "in_uv")],
                                         index_buffer=self.ibo, index_element_size=4)
             self.programs[k] = (prog, vao)
             self._owned += [prog, vao]
         return self.programs[k]
 
-    def render(self, positions: Points, mvp: np.ndarray, indices: np.ndarray,
-               weights: np.ndarray) -> np.ndarray:
-        """One frame: (h, w, 3) uint8 sRGB, or float32 linear for EXR; row 0 = top."""
+    def begin(self) -> None:
+        """Set the state every frame shares (once per chunk: another scene may have run)."""
         ctx = self.ctx
-        self.pos.write(np.ascontiguousarray(positions[self.vertex_of_uv], dtype="f4"))
-        prog, vao = self.program(len(indices))
-        prog["mvp"].write(np.ascontiguousarray(mvp.T, dtype="f4"))  # GL wants column-major
-        w = prog["w"]
-        w.value = tuple(weights.tolist()) if len(weights) > 1 else float(weights[0])
-        for unit, i in enumerate(indices.tolist()):
-            self.textures[i].use(location=unit)
-        self.fbo_ms.use()
         if not self.exr:
             ctx.enable_direct(GL_FRAMEBUFFER_SRGB)
         ctx.enable(ctx.DEPTH_TEST)
         ctx.disable(ctx.CULL_FACE)
-        self.fbo_ms.clear(*self.clear, depth=1.0)
+        self.bound = []
+        self.drawn = 0
+
+    def draw(self, positions: Points, indices: np.ndarray, weights: np.ndarray) -> None:
+        """Queue one frame (blended positions (n, 3), the active visemes and their weights)."""
+        ctx = self.ctx
+        self.pos.write(np.ascontiguousarray(positions[self.vertex_of_uv], dtype="f4"))
+        prog, vao = self.program(len(indices))
+        prog["w"].value = tuple(weights.tolist()) if len(weights) > 1 else float(weights[0])
+        for unit, i in enumerate(indices.tolist()):
+            if unit >= len(self.bound) or self.bound[unit] != i:
+                self.textures[i].use(location=unit)
+                self.bound[unit:unit + 1] = [i]
+        target = self.targets[self.drawn % 2]
+        fbo = self.fbo_ms or target
+        fbo.use()
+        fbo.clear(*self.clear, depth=1.0)
         vao.render(ctx.TRIANGLES)
-        if self.fbo is not self.fbo_ms:
-            ctx.copy_framebuffer(self.fbo, self.fbo_ms)
+        if self.fbo_ms is not None:
+            ctx.copy_framebuffer(target, self.fbo_ms)
+        self.drawn += 1
+
+    def read(self, frame: int) -> np.ndarray:
+        """Frame ``frame`` (one of the last two drawn): (h, w, 3) uint8 sRGB, or float32
+        linear for EXR; row 0 = top; a new array."""
+        target = self.targets[frame % 2]
         if self.exr:
-            data = np.frombuffer(self.fbo.read(components=3, dtype="f4"), dtype=np.float32)
+            data = np.frombuffer(target.read(components=3, dtype="f4"), dtype=np.float32)
         else:
-            data = np.frombuffer(self.fbo.read(components=3, alignment=1), dtype=np.uint8)
-        return data.reshape(self.size[1], self.size[0], 3)[::-1]
+            data = np.frombuffer(target.read(components=3, alignment=1), dtype=np.uint8)
+        return data.reshape(self.size[1], self.size[0], 3)[::-1].copy()
+
+    def render(self, positions: Points, mvp: np.ndarray, indices: np.ndarray,
+               weights: np.ndarray) -> np.ndarray:
+        """One frame, unpipelined (tests, notebooks); ``mvp`` must be the scene's."""
+        self.begin()
+        self.draw(positions, indices, weights)
+        return self.read(0)
 
     def release(self) -> None:
         for obj in self._owned:
@@ -390,23 +418,35 @@ def make_scene(vertices: np.ndarray, uv: UV, faces_uv: Faces, vertex_of_uv: np.n
     return scene
 
 
+def iter_frames(scene: dict[str, Any], weights: np.ndarray) -> Iterator[np.ndarray]:
+    """The frames of ``weights`` (f, n_visemes), in order, each (h, w, 3) uint8 sRGB (png) or
+    float32 linear (exr), row 0 = top.
+
+    Pipelined: frame i is queued before frame i - 1 is read back, so the CPU blends the next
+    frame's vertices and copies the last one out while the rasteriser works. The pixels do
+    not depend on the pipelining: every frame clears and redraws all of its target.
+    """
+    gpu = gl.cached(scene["key"], lambda ctx: Scene(ctx, scene))
+    gpu.begin()
+    for i, row in enumerate(np.asarray(weights)):
+        idx, w = active_visemes(row)
+        gpu.draw(blend_vertices(scene["vertices"], idx, w), idx, w)
+        if i > 0:
+            yield gpu.read(i - 1)
+    if gpu.drawn:
+        yield gpu.read(gpu.drawn - 1)
+
+
 def render_chunk(work: dict[str, Any]) -> list[np.ndarray]:
     """Render ``work["weights"]`` (f, n_visemes) frames of ``work["scene"]``; a ctx.map task.
 
     Returns f images, (h, w, 3) uint8 sRGB (png) or float32 linear (exr), row 0 = top.
     """
-    scene = work["scene"]
-    gpu = gl.cached(scene["key"], lambda ctx: Scene(ctx, scene))
-    frames = []
-    for row in np.asarray(work["weights"]):
-        idx, w = active_visemes(row)
-        positions = blend_vertices(scene["vertices"], idx, w)
-        frames.append(gpu.render(positions, scene["mvp"], idx, w).copy())
-    return frames
+    return list(iter_frames(work["scene"], work["weights"]))
 
 
 def encode_frame(image: np.ndarray, frame_format: str) -> bytes:
-    """A frame as PNG (8-bit sRGB) or EXR (half, linear) bytes, written by OpenImageIO."""
+    """A frame as PNG (8-bit sRGB, lossless) or EXR (half, linear) bytes, by OpenImageIO."""
     import OpenImageIO as oiio
     h, w, c = image.shape
     # OIIO writes files, not memory; a per-thread scratch file keeps workers independent.
@@ -414,7 +454,11 @@ def encode_frame(image: np.ndarray, frame_format: str) -> bytes:
     if frame_format == "png":
         spec = oiio.ImageSpec(w, h, c, oiio.UINT8)
         spec.attribute("oiio:ColorSpace", "sRGB")
-        spec.attribute("png:compressionLevel", 1)   # speed over size: frames are intermediates
+        # Speed over size (frames are intermediates): zlib level 1 with libpng's "up" filter
+        # alone is ~3x faster than level 1 with adaptive filtering, and the files are smaller
+        # (smooth skin predicts well from the row above).
+        spec.attribute("png:compressionLevel", 1)
+        spec.attribute("png:filter", PNG_FILTER_UP)
     else:
         spec = oiio.ImageSpec(w, h, c, oiio.HALF)
         spec.attribute("compression", "zip")
@@ -429,13 +473,30 @@ def encode_frame(image: np.ndarray, frame_format: str) -> bytes:
         path.unlink(missing_ok=True)
 
 
+_encoders: ThreadPoolExecutor | None = None
+_encoders_lock = threading.Lock()
+
+
+def encoder_pool() -> ThreadPoolExecutor:
+    """The process's frame-encoding threads (OpenImageIO releases the GIL while it compresses)."""
+    global _encoders
+    with _encoders_lock:
+        if _encoders is None:
+            _encoders = ThreadPoolExecutor(max_workers=ENCODE_THREADS or os.cpu_count() or 2,
+                                           thread_name_prefix="visemesh-encode")
+        return _encoders
+
+
 def render_encode_chunk(work: dict[str, Any]) -> dict[str, Any]:
-    """`render_chunk`, then each frame encoded (`encode_frame`), so workers also compress.
+    """`iter_frames`, each frame encoded (`encode_frame`) on the encoder threads while the
+    next ones render; bytes in frame order, so the result does not depend on the threads.
 
     Returns {"frames": [bytes, ...], "renderer": the GL renderer's name}.
     """
-    frames = [encode_frame(f, work["scene"]["frame_format"]) for f in render_chunk(work)]
-    return {"frames": frames, "renderer": gl.renderer_name()}
+    fmt = work["scene"]["frame_format"]
+    pool = encoder_pool()
+    pending = [pool.submit(encode_frame, f, fmt) for f in iter_frames(work["scene"], work["weights"])]
+    return {"frames": [p.result() for p in pending], "renderer": gl.renderer_name()}
 
 
 # -- reading inputs -----------------------------------------------------------------------------

@@ -16,9 +16,7 @@ landmarks 62 and 66), each a one-line InputError naming the file and the fix.
 """
 from __future__ import annotations
 
-import io
 import json
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,10 +24,10 @@ import numpy as np
 
 from pipeline import InputError, Stage, StageContext
 
-from .formats import read_ply, write_json
+from .formats import read_ply, write_json, write_npz
 from .generic_face import PART_NAMES, SKIN, generic_face
 
-VERSION = 1
+VERSION = 2
 BUILTIN = "builtin:generic-face"
 REQUIRED_LANDMARKS = (8, 27, 30, 33, 36, 39, 42, 45, 48, 51, 54, 57, 62, 66)
 
@@ -38,19 +36,6 @@ REQUIRED_LANDMARKS = (8, 27, 30, 33, 36, 39, 42, 45, 48, 51, 54, 57, 62, 66)
 class Params:
     h_fine_mm: float = 1.25         # grid step of the built-in face around the mouth
     h_coarse_mm: float = 4.0        # and far from it
-
-
-def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    """An .npz that np.load reads, with the same bytes for the same arrays: np.savez stamps the
-    current time into its zip entries, which would break the cache's early cutoff.
-    (Belongs in stages/formats.py; kept here until that module's owner takes it.)"""
-    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_STORED) as zf:
-        for name in sorted(arrays):
-            buf = io.BytesIO()
-            np.lib.format.write_array(buf, np.ascontiguousarray(arrays[name]), allow_pickle=False)
-            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-            info.external_attr = 0o644 << 16
-            zf.writestr(info, buf.getvalue())
 
 
 def read_obj(path: Path) -> tuple[np.ndarray, np.ndarray]:

@@ -3,14 +3,17 @@
 `build_session(dir)` writes a complete capture session of the synthetic subject:
 session.toml, photos/{viseme}.tif (16-bit, srgb_display, from the simulated camera),
 camera.json, landmarks/{viseme}.json (iBUG-68 as if picked by hand: ground truth plus 0.5 mm
-noise), speech.wav + speech.txt (eSpeak NG via stages.espeak). The scans are not files: the demo
-attaches the emulated range finder on a pty and the capture stage reads them over the serial
-protocol. The same DIR content every time, except the [capture] port line, which names the pty
-of the current run.
+noise), speech.wav + speech.txt + speech.TextGrid: a few English sentences (8.5 s) spoken by
+eSpeak NG (`stages.espeak.speak`) with its own phoneme events as exact labels (tiers "phones",
+ARPAbet with "" for silence, and "words"), so segment reads the labels rather than aligning.
+The scans are not files: the demo attaches the emulated range finder on a pty and the capture
+stage reads them over the serial protocol. The same DIR content every time: the [capture] port
+line names the pty only while a run lasts.
 
 ``visemesh demo [DIR]`` (default <workspace>/demo): builds the session if it is absent, starts
 the emulator, writes its pty as [capture] port, runs the pipeline through every stage that
-exists (pipeline.cli.main), stops the emulator and says where the outputs are.
+exists (pipeline.cli.main), stops the emulator and prints where the outputs are
+(<workspace>/out/demo/video.mp4, animation.glb, frames/, meshes/, textures/).
 """
 from __future__ import annotations
 
@@ -28,10 +31,16 @@ from stages.visemes import INVENTORIES
 
 log = logging.getLogger(__name__)
 
-SPEECH_TEXT = "Hello there. Watch my lips move as I speak."
+# About 8.5 s at 150 words a minute, every one of the 15 visemes at least once; longer speech
+# means more frames to render.
+SPEECH_TEXT = ("Hello there! Watch my lips move as I speak. Every sound has a shape, from a "
+               "soft pop to a wide yawn. Thank you.")
 VISEMES = INVENTORIES["mpeg4"]
 LANDMARK_NOISE_M = 0.0005
 PLACEHOLDER_PORT = "/dev/ttyUSB0"
+# What `visemesh demo` points at when it is done, under <workspace>/out/demo/.
+OUTPUTS = (("video.mp4", "video"), ("animation.glb", "glTF animation"),
+           ("frames/", "frames"), ("meshes/", "fitted meshes"), ("textures/", "textures"))
 
 
 def session_toml(port: str = PLACEHOLDER_PORT, chart_corners=None, speech: bool = True) -> str:
@@ -58,7 +67,8 @@ def session_toml(port: str = PLACEHOLDER_PORT, chart_corners=None, speech: bool 
     if speech:
         text += ("[speech]\n"
                  "audio = \"speech.wav\"\n"
-                 "transcript = \"speech.txt\"\n\n")
+                 "transcript = \"speech.txt\"\n"
+                 "labels = \"speech.TextGrid\"\n\n")
     text += ("[render]\n"
              "fps = 30\n"
              "size = [512, 512]\n"
@@ -74,12 +84,28 @@ def _write_photo(job: tuple[str, str]) -> str:
     return path
 
 
-def _speech() -> tuple[np.ndarray, int] | None:
+def _speech():
+    """The demo speech (`stages.espeak.Speech`), or None where eSpeak NG is not installed."""
     try:
-        from stages.espeak import synthesize
+        from stages.espeak import speak
     except ImportError:
         return None
-    return synthesize(SPEECH_TEXT)
+    return speak(SPEECH_TEXT)
+
+
+def write_textgrid(path: Path, phones: list[dict], words: list[dict], duration_s: float) -> None:
+    """A Praat TextGrid (long text format) with interval tiers "words" and "phones".
+
+    phones : contiguous ``{"start_s", "end_s", "phone"}``, "sil" for silence (written as an
+             empty interval, as Praat and MFA do). words : ``{"start_s", "end_s", "word"}``.
+    """
+    from praatio import textgrid
+    grid = textgrid.Textgrid()
+    for name, rows, key in (("words", words, "word"), ("phones", phones, "phone")):
+        entries = [(r["start_s"], r["end_s"], r[key]) for r in rows
+                   if r[key] and r[key] != "sil"]
+        grid.addTier(textgrid.IntervalTier(name, entries, 0.0, duration_s))
+    grid.save(str(path), format="long_textgrid", includeBlankSpaces=True)
 
 
 def write_wav(path: Path, samples: np.ndarray, rate: int) -> None:
@@ -111,9 +137,10 @@ def build_session(folder: Path, workers: int = 2) -> Path:
         spoken = voice.result()
     speech = spoken is not None
     if speech:
-        samples, rate = spoken
-        write_wav(folder / "speech.wav", samples, rate)
+        write_wav(folder / "speech.wav", spoken.samples, spoken.rate)
         (folder / "speech.txt").write_text(SPEECH_TEXT + "\n", encoding="utf-8")
+        write_textgrid(folder / "speech.TextGrid", spoken.phones, spoken.words,
+                       spoken.duration_s)
     else:
         log.warning("stages.espeak is not available: the demo session has no speech")
     pix = camera.chart_patch_pixels(cal)
@@ -154,7 +181,12 @@ def run_demo(args: argparse.Namespace) -> int:
             # The pty dies with the emulator; leave the session as it was built.
             set_port(toml, PLACEHOLDER_PORT)
     print(f"session: {folder}")
-    print(f"outputs: {workspace / 'out' / 'demo'}")
+    out = workspace / "out" / "demo"
+    print(f"outputs: {out}")
+    for name, what in OUTPUTS:
+        path = out / name
+        state = "" if path.exists() else "  (not made: see the errors above)"
+        print(f"  {what:18s} {path}{state}")
     return code
 
 

@@ -23,7 +23,12 @@ the mouth-corner creases deepen with spreading and jaw opening, fine lip lines a
 lips round, so that blending textures (PAPER.md step 5) visibly matters.
 
 This is a different person from the generic template (stages/generic_face.py): its own head
-shape parameters, proportions and topology; fitting has to find this shape.
+shape parameters (`HeadShape`: a superellipse head rather than the template's height field),
+proportions and topology; fitting has to find this shape. Measured against the template after
+a least-squares similarity alignment on iBUG points 17-67: 4.7 mm rms landmark residual and a
+3.9 mm median skin-to-skin gap over the face; relative to the interocular width its eyes are
+16 % narrower, its nose 9 % narrower, 9 % longer and 20 % less prominent, its lower face
+(nose to chin) 8 % longer (tests/test_subject.py checks this).
 """
 from __future__ import annotations
 

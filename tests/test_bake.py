@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from pipeline import InputError, StageContext
+from stages import images
 
-B = importlib.import_module("stages.bake")     # stages.bake the attribute is the STAGE
+B = importlib.import_module("stages.bake")
 C = importlib.import_module("stages.colour")
 
 
@@ -197,7 +198,7 @@ def stage_inputs(tmp_path, photo_size=320):
     photo = B.render_view(v, f, uv, f, pattern(128), cam)
     if photo_size != 320:
         photo = np.zeros((photo_size, photo_size, 3), np.float32)
-    C.write_exr(tmp_path / "photo_linear.exr", photo)
+    images.write_exr(tmp_path / "photo_linear.exr", photo)
     np.savez(tmp_path / "fitted.npz", vertices=v.astype(np.float32), faces=f, part=part,
              landmarks=np.full(68, -1, np.int32))
     np.savez(tmp_path / "atlas.npz", uv=uv, faces_uv=f, vertex_of_uv=np.arange(len(uv),
@@ -225,7 +226,7 @@ def test_run_writes_outputs_deterministically(tmp_path):
     assert 0.3 < report["seen_fraction"] < 1
     assert report["inpainted_fraction"] > 0         # the hidden part, for the neutral viseme
     assert set(report["seen_fraction_by_part"]) == {"skin", "cavity"}
-    tex = C.read_exr(a / "texture.exr")
+    tex = images.read_exr(a / "texture.exr")
     assert tex.shape == (128, 128, 3)
     # A second viseme fills what it does not see from the neutral texture.
     c = run_stage(tmp_path / "c", dict(inputs, neutral=a / "texture.exr"), item="aa")

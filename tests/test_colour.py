@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from pipeline import InputError, StageContext
+from stages import images
 
-C = importlib.import_module("stages.colour")   # stages.colour the attribute is the STAGE
+C = importlib.import_module("stages.colour")
 
 CHART = "ColorChecker24 - After November 2014"
 DATA = Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "colour"
@@ -44,7 +45,7 @@ def chart_photo(width=480, height=360, cast=CAST, gamma=1.0, seed=0):
 def write_image(path: Path, image: np.ndarray, fmt: str = "uint16", encode=True) -> None:
     import OpenImageIO as oiio
 
-    data = C.srgb_encode(image) if encode else image
+    data = images.srgb_encode(image) if encode else image
     if fmt == "uint8":
         data = np.rint(data * 255).astype(np.uint8)
     elif fmt == "uint16":
@@ -66,7 +67,7 @@ def test_reference_is_linear_rec709_of_the_chart():
     assert np.abs(grey - grey.mean(axis=1, keepdims=True)).max() < 0.04   # white is a bit warm
     assert 0.8 < grey[0].mean() < 0.95
     # sRGB-encoded dark skin is near the published (115, 82, 68).
-    assert np.allclose(C.srgb_encode(ref[0]) * 255, [115, 82, 68], atol=4)
+    assert np.allclose(images.srgb_encode(ref[0]) * 255, [115, 82, 68], atol=4)
 
 
 def test_unknown_chart_is_an_input_error():
@@ -139,7 +140,7 @@ def test_read_photo_decodes_srgb_to_linear(tmp_path, fmt):
 
 def test_read_photo_png_with_alpha(tmp_path):
     img, _ = chart_photo()
-    rgba = np.concatenate([C.srgb_encode(img), np.ones(img.shape[:2] + (1,))], axis=2)
+    rgba = np.concatenate([images.srgb_encode(img), np.ones(img.shape[:2] + (1,))], axis=2)
     write_image(tmp_path / "p.png", rgba, "uint8", encode=False)
     assert C.read_photo(tmp_path / "p.png", "srgb_display").shape == img.shape
 
@@ -192,7 +193,7 @@ def test_run_writes_exr_and_report_deterministically(tmp_path):
     rep = json.loads((a / "colour.json").read_text())
     assert rep["method"] == "Finlayson 2015" and rep["chart_found_by"] == "session chart_corners_px"
     assert rep["de2000_after"]["mean"] < 1.5 < 8 < rep["de2000_before"]["mean"]
-    lin = C.read_exr(a / "photo_linear.exr")
+    lin = images.read_exr(a / "photo_linear.exr")
     ref = C.reference_rgb(CHART)
     assert np.abs(C.sample_patches(lin, corners) - ref).max() < 0.03
 

@@ -7,6 +7,7 @@ import json
 import numpy as np
 
 from pipeline import StageContext
+from stages import images
 
 S = importlib.import_module("stages.contact_sheet")
 B = importlib.import_module("stages.bake")
@@ -25,7 +26,7 @@ def test_run_lays_out_every_viseme(tmp_path):
     textures, colour, bakes = {}, {}, {}
     for i, v in enumerate(visemes):
         textures[v] = tmp_path / f"{v}.png"
-        B.write_png(textures[v], np.full((64, 64, 3), 60 * i, np.uint8))
+        images.write_png(textures[v], np.full((64, 64, 3), 60 * i, np.uint8))
         colour[v] = tmp_path / f"{v}.colour.json"
         colour[v].write_text(json.dumps({"de2000_before": {"mean": 12.0},
                                          "de2000_after": {"mean": 0.8}}))
@@ -39,5 +40,5 @@ def test_run_lays_out_every_viseme(tmp_path):
         S.STAGE.run(ctx, S.Params(tile_px=32, columns=2))
         outs.append((tmp_path / name / "contact_sheet.png").read_bytes())
     assert outs[0] == outs[1]
-    sheet = importlib.import_module("stages.colour").read_exr(tmp_path / "a" / "contact_sheet.png")
+    sheet = images.read_exr(tmp_path / "a" / "contact_sheet.png")
     assert sheet.shape[:2] == (2 * (32 + 36), 2 * 32)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from pipeline import InputError, StageContext
-encode = importlib.import_module("stages.encode")  # stages.encode is the STAGE object
+encode = importlib.import_module("stages.encode")
 
 
 def write_wav(path: Path, seconds: float, rate: int = 16000) -> Path:

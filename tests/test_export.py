@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from pipeline import InputError, StageContext
-export = importlib.import_module("stages.export")  # stages.export is the STAGE object
+export = importlib.import_module("stages.export")
 from tests import synthetic_face as sf
 
 VISEMES = ("sil", "PP", "aa")

@@ -13,7 +13,7 @@ from stages.fit import (STAGE, Params, closest_points_on_mesh, fit_viseme, skin_
                         umeyama)
 from stages.formats import write_ply
 from stages.generic_face import generic_face
-from stages.template import write_npz
+from stages.formats import write_npz
 
 sys.path.insert(0, str(Path(__file__).parent))
 import geometry_data as gd  # noqa: E402

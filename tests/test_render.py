@@ -11,7 +11,7 @@ import pytest
 
 from pipeline import DeviceError, InputError, StageContext
 from stages import gl
-render = importlib.import_module("stages.render")  # stages.render is the STAGE object
+render = importlib.import_module("stages.render")
 from tests import synthetic_face as sf
 
 VISEMES = ("sil", "PP", "aa")
@@ -214,3 +214,45 @@ def test_stage_exr_frames_are_linear(tmp_path):
     px = buf.get_pixels(oiio.FLOAT)
     assert px.shape == (40, 48, 3)
     assert px[20, 24, 0] == pytest.approx(0.2, abs=2e-3)
+
+
+# -- speed paths keep the bytes -------------------------------------------------------------------
+
+@pytest.mark.parametrize("samples", [0, 4])
+def test_pipelined_frames_equal_one_at_a_time_rendering(face3, samples):
+    """iter_frames reads frame i - 1 while frame i renders; the pixels must not change."""
+    w = np.array([[1, 0, 0], [0.3, 0.7, 0], [0, 0.2, 0.8], [0, 0, 1], [0.5, 0.25, 0.25]], np.float32)
+    scene = scene_for(face3, samples=samples)
+    piped = render.render_chunk({"scene": scene, "weights": w})
+    gpu = gl.cached(scene["key"], None)          # the Scene iter_frames built
+    for row, frame in zip(w, piped):
+        idx, ww = render.active_visemes(row)
+        alone = gpu.render(render.blend_vertices(scene["vertices"], idx, ww), scene["mvp"], idx, ww)
+        assert np.array_equal(alone, frame)
+    assert not np.array_equal(piped[0], piped[1])     # the frames really differ
+
+
+def test_png_frames_are_lossless_srgb8_and_thread_independent(face3, tmp_path, monkeypatch):
+    w = sf.sine_weights(6, 3)
+    scene = scene_for(face3, samples=4)
+    frames = render.render_chunk({"scene": scene, "weights": w})
+    chunk = render.render_encode_chunk({"scene": scene, "weights": w})
+    assert len(chunk["frames"]) == 6
+    for data, frame in zip(chunk["frames"], frames):
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and b"sRGB" in data[:200]
+        assert np.array_equal(decode_png(data, tmp_path), frame)      # lossless, 8-bit RGB
+    serial = [render.encode_frame(f, "png") for f in frames]           # no encoder threads
+    assert serial == chunk["frames"]
+
+
+def test_stage_bytes_repeat_and_do_not_depend_on_chunks_with_msaa(tmp_path, monkeypatch):
+    data = sf.face(n_visemes=3, grid=10, texture_px=16)
+    inputs = sf.write_inputs(data, tmp_path / "in", VISEMES, sf.sine_weights(9, 3))
+    a = run_stage(tmp_path, inputs, "a", samples=4)
+    again = run_stage(tmp_path, inputs, "again", samples=4)
+    monkeypatch.setattr(render, "CHUNK_FRAMES", 2)
+    b = run_stage(tmp_path, inputs, "b", samples=4)
+    for i in range(9):
+        name = f"frame_{i:05d}.png"
+        ref = (a / "frames" / name).read_bytes()
+        assert ref == (again / "frames" / name).read_bytes() == (b / "frames" / name).read_bytes()

@@ -137,3 +137,129 @@ def test_session_toml_parses_and_port_can_be_set(tmp_path):
     lm = subject.landmarks_json("aa", noise_m=0.0005, seed=7)
     assert lm["scheme"] == "ibug68" and len(lm["points"]) == 68
     json.dumps(lm)
+
+
+def _similarity(src: np.ndarray, dst: np.ndarray):
+    """The least-squares similarity transform (Umeyama 1991) taking src onto dst, as a function."""
+    ms, md = src.mean(axis=0), dst.mean(axis=0)
+    u, s, vt = np.linalg.svd((src - ms).T @ (dst - md))
+    rot = (u @ vt).T
+    scale = s.sum() / ((src - ms) ** 2).sum()
+    return lambda x: scale * (x - ms) @ rot.T + md
+
+
+def test_subject_is_a_different_person_from_the_template():
+    # Fitting the template to the studio's scans proves nothing if they are the same face.
+    from scipy.spatial import cKDTree
+    from stages.generic_face import SKIN, generic_face
+    template = generic_face()
+    t_lm = template["vertices"][template["landmarks"]]
+    s_lm = subject.landmarks("sil")
+    inner = np.arange(17, 68)                 # brows, eyes, nose, mouth: same placement rules
+    to_template = _similarity(s_lm[inner], t_lm[inner])
+    residual = np.linalg.norm(to_template(s_lm[inner]) - t_lm[inner], axis=1)
+    assert np.sqrt((residual ** 2).mean()) > 0.003            # not a scaled, moved copy
+
+    def proportions(lm):                                      # ratios to the interocular width
+        d = lambda a, b: np.linalg.norm(lm[a] - lm[b])        # noqa: E731
+        return np.array([d(36, 39), d(31, 35), d(27, 33), d(48, 54), d(33, 8)]) / d(36, 45)
+    ratio = proportions(s_lm) / proportions(t_lm)            # eye, nose width, nose, mouth, chin
+    assert (np.abs(ratio - 1) > 0.04).sum() >= 3
+    # The surfaces differ by millimetres over the face once the landmarks are aligned.
+    m = subject.mesh("sil")
+    skin = to_template(m.vertices[m.part == subject.SKIN])
+    t_skin = template["vertices"][template["part"] == SKIN]
+    lo, hi = t_skin.min(axis=0) + 0.01, t_skin.max(axis=0) - 0.01
+    face = (np.all((skin[:, :2] > lo[:2]) & (skin[:, :2] < hi[:2]), axis=1)
+            & (skin[:, 2] > hi[2] - 0.05))
+    gap, _ = cKDTree(t_skin).query(skin[face])
+    assert np.median(gap) > 0.002
+
+
+def _demo_speech_files(folder: str) -> dict[str, bytes]:
+    """In a fresh process: the demo's speech files, as build_session writes them."""
+    from pathlib import Path
+    from studio import demo
+    spoken = demo._speech()
+    out = Path(folder)
+    out.mkdir(parents=True, exist_ok=True)
+    demo.write_wav(out / "speech.wav", spoken.samples, spoken.rate)
+    demo.write_textgrid(out / "speech.TextGrid", spoken.phones, spoken.words, spoken.duration_s)
+    return {name: (out / name).read_bytes() for name in ("speech.wav", "speech.TextGrid")}
+
+
+def test_demo_speech_labels_read_back_through_labels_and_segment(tmp_path):
+    import importlib
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from pipeline import StageContext
+    from stages.labels import read_labels
+    from stages.phonemes import TABLES
+    from studio import demo
+    segment = importlib.import_module("stages.segment")
+    # Fresh processes, as build_session synthesises (eSpeak's output depends on what the same
+    # process synthesised before): the same bytes both times.
+    with ProcessPoolExecutor(max_workers=2, mp_context=mp.get_context("spawn")) as pool:
+        a, b = pool.map(_demo_speech_files, [str(tmp_path / "a"), str(tmp_path / "b")])
+    with ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn")) as pool:
+        spoken = pool.submit(demo._speech).result()
+    assert a == b
+    assert 8.0 <= spoken.duration_s <= 12.0
+    # Every eSpeak phoneme that is not a pause became a phone; every viseme is spoken.
+    assert all(p["phone"] != "sil" for p in spoken.phones if p["espeak"])
+    assert {TABLES["mpeg4"][p["phone"]] for p in spoken.phones} == set(INVENTORIES["mpeg4"])
+    words = [w["word"] for w in spoken.words]
+    assert " ".join(words) == " ".join(demo.SPEECH_TEXT.replace(",", "").replace(".", "")
+                                       .replace("!", "").split())
+    want = [(p["phone"], p["word"]) for p in spoken.phones]
+    grid = tmp_path / "a" / "speech.TextGrid"
+    read = read_labels(grid, spoken.duration_s)
+    assert [(p["phone"], p["word"]) for p in read] == want
+    starts = np.array([p["start_s"] for p in spoken.phones])
+    np.testing.assert_allclose([p["start_s"] for p in read], starts, atol=1e-6)
+    assert read[-1]["end_s"] == pytest.approx(spoken.duration_s, abs=1e-6)
+    # The segment stage takes the labels as they are (method "labels", no alignment).
+    ctx = StageContext.for_test(segment.STAGE, tmp_path / "seg", inputs={
+        "audio": tmp_path / "a" / "speech.wav", "labels": grid, "transcript": None})
+    segment.run(ctx, segment.Params())
+    phones = json.loads((tmp_path / "seg" / "phones.json").read_text())
+    report = json.loads((tmp_path / "seg" / "segment.json").read_text())
+    assert report["method"] == "labels"
+    assert [(p["phone"], p["word"]) for p in phones] == want
+    np.testing.assert_allclose([p["start_s"] for p in phones], starts, atol=1e-6)
+
+
+def test_demo_command_says_where_the_outputs_are(tmp_path, monkeypatch, capsys):
+    import argparse
+
+    import pipeline.cli
+    from studio import demo
+    seen = {}
+
+    def fake_build(folder):
+        folder.mkdir(parents=True)
+        (folder / "session.toml").write_text(session_toml())
+
+    def fake_main(argv):                       # the pipeline itself is tested elsewhere
+        toml = (tmp_path / "ws" / "demo" / "session.toml").read_text()
+        seen["port"] = tomllib.loads(toml)["capture"]["port"]
+        seen["argv"] = argv
+        (tmp_path / "ws" / "out" / "demo" / "frames").mkdir(parents=True)
+        (tmp_path / "ws" / "out" / "demo" / "video.mp4").write_bytes(b"")
+        return 0
+
+    monkeypatch.setattr(demo, "build_session", fake_build)
+    monkeypatch.setattr(pipeline.cli, "main", fake_main)
+    args = argparse.Namespace(workspace=tmp_path / "ws", dir=None, verbose=0)
+    assert demo.run_demo(args) == 0
+    out = capsys.readouterr().out
+    assert seen["port"].startswith("/dev/") and seen["port"] != demo.PLACEHOLDER_PORT  # the pty
+    assert seen["argv"] == ["run", str(tmp_path / "ws" / "demo"), "--workspace",
+                            str(tmp_path / "ws")]
+    base = tmp_path / "ws" / "out" / "demo"
+    assert f"{base / 'video.mp4'}\n" in out and f"{base / 'frames'}\n" in out
+    assert f"{base / 'animation.glb'}  (not made" in out
+    # The session is left as built: the pty of this run is gone.
+    toml = (tmp_path / "ws" / "demo" / "session.toml").read_text()
+    assert tomllib.loads(toml)["capture"]["port"] == demo.PLACEHOLDER_PORT

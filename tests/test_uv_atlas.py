@@ -53,3 +53,16 @@ def test_deterministic(atlas):
     g, (uv, faces_uv, vmap, _) = atlas
     uv2, f2, v2, _ = build_atlas(g["vertices"], g["faces"], 512, 2)
     assert np.array_equal(uv, uv2) and np.array_equal(faces_uv, f2) and np.array_equal(vmap, v2)
+
+
+def test_taubin_smoothing_keeps_a_plane_and_removes_a_spike():
+    from stages.uv_atlas import taubin_smooth
+    xs, ys = np.meshgrid(np.arange(8.0), np.arange(8.0))
+    v = np.column_stack([xs.ravel(), ys.ravel(), np.zeros(64)])
+    idx = np.arange(64).reshape(8, 8)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, 1:].ravel(), idx[1:, :-1].ravel()
+    f = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    assert np.allclose(taubin_smooth(v, f, 10)[:, 2], 0.0)
+    spiky = v.copy()
+    spiky[27, 2] = 1.0
+    assert taubin_smooth(spiky, f, 10)[27, 2] < 0.3
