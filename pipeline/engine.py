@@ -292,7 +292,7 @@ def run_stage(spec: Mapping[str, Any], upstream: Mapping[str, Mapping[str, Any]]
         ctx = StageContext(stage, spec["item"], {n: resolve(v) for n, v in spec["inputs"].items()},
                            tmp, {**spec["settings"], **spec["unkeyed"]},
                            {k: tuple(v) for k, v in spec["items"].items()},
-                           mapper_for(spec["scheduler"], spec["jobs"]))
+                           mapper_for(spec["scheduler"], spec["jobs"]), spec["jobs"])
         stage.run(ctx, params)
         for name, rel in stage.outputs.items():
             if not (tmp / rel.rstrip("/")).exists():

@@ -191,7 +191,7 @@ class StageContext:
 
     def __init__(self, stage: Stage, item: str | None, inputs: Mapping[str, Any],
                  out_dir: Path, settings: Mapping[str, Any], items: Mapping[str, tuple[str, ...]],
-                 mapper: Callable[[Callable, list], list] | None = None) -> None:
+                 mapper: Callable[[Callable, list], list] | None = None, workers: int = 1) -> None:
         self.stage = stage
         self.item = item
         self._inputs = dict(inputs)
@@ -199,6 +199,7 @@ class StageContext:
         self._settings = dict(settings)
         self._items = dict(items)
         self._mapper = mapper
+        self.workers = workers if mapper is not None else 1   # how many tasks ctx.map runs at once
         self.log = logging.LoggerAdapter(logging.getLogger(f"stages.{stage.name}"),
                                          {"stage": stage.label(item)})
 

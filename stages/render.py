@@ -52,7 +52,7 @@ VERSION = 2                # 2: PNG frames written with the "up" filter (other b
 
 MAX_ACTIVE = 16            # textures one frame may blend (sampler units in the shader)
 WEIGHT_EPS = 1e-6          # weights below this are treated as 0 (timeline rounding)
-CHUNK_FRAMES = 32          # frames per ctx.map task: large enough to amortise the scene upload
+CHUNK_FRAMES = 32          # fewest frames per ctx.map task: enough to amortise the scene upload
 GL_SRGB8_ALPHA8 = 0x8C43
 GL_FRAMEBUFFER_SRGB = 0x8DB9
 PNG_FILTER_UP = 0x20          # libpng's PNG_FILTER_UP, OIIO's "png:filter"
@@ -593,8 +593,11 @@ def run(ctx: StageContext, params: Params) -> None:
     scene = make_scene(np.stack([f["vertices"] for f in fitted]), uv, faces_uv, vertex_of_uv,
                        prepare_textures(textures, params.texture_format), camera,
                        (width, height), params)
-    work = [{"scene": scene, "weights": weights[i:i + CHUNK_FRAMES]}
-            for i in range(0, len(weights), CHUNK_FRAMES)]
+    # One chunk per worker when there are many frames: every chunk carries the whole scene
+    # (all textures) to its worker, which costs as much as rendering at 2048 px textures.
+    per_chunk = max(CHUNK_FRAMES, -(-len(weights) // max(ctx.workers, 1)))
+    work = [{"scene": scene, "weights": weights[i:i + per_chunk]}
+            for i in range(0, len(weights), per_chunk)]
     out = ctx.output("frames")
     ext = params.frame_format
     i, renderer = 0, "none (no frames)"
