@@ -2,12 +2,19 @@
 
 Run: .venv/bin/python bench/texture.py [--quick]
 
+Run: .venv/bin/python bench/texture.py --workspace /tmp/ws --pipeline-only   (real outputs)
+
 Targets (issue 5): mean dE2000 <= 1.5 after correction from >= 8 before on every demo photo;
 PSNR >= 30 dB over covered texels against the ground-truth texture; bake <= 0.5 s at 512 and
 <= 3 s at 2048 per viseme on 2 cores; the chart found and corrected on ../shared/data/colour.
-Until the studio's demo subject exists this uses a synthetic subject made here: a curved face-
-like surface with a bump in front (occlusion) and a chart photo with a known colour cast; where
-the studio's demo session is present (studio/camera.py) that is noted in the output.
+Sections: a synthetic subject made here (a curved face-like surface with a bump in front, for
+occlusion, and a photo with distortion); the studio's demo subject baked here on its own
+ground-truth mesh; and, with --workspace, the pipeline's real baked textures from that
+workspace's newest run record (runs/*.json): for every covered texel (coverage 255, seen in
+the photo) its 3D point on that viseme's fitted mesh (the atlas triangle and barycentrics), the
+studio's `albedo_at(point, viseme)` as truth, PSNR over covered texels per viseme (and split
+into skin and mouth interior). That last figure measures the whole chain up to the texture
+(scan, fit, atlas, colour, bake), including the fit's geometric error, not the bake alone.
 """
 from __future__ import annotations
 
@@ -145,6 +152,70 @@ def bench_studio(visemes: tuple[str, ...], size: int) -> None:
                   f"; colour {t_colour:.2f} s, bake {t_bake:.2f} s")
 
 
+def newest_outputs(workspace: Path) -> dict[str, dict[str, str]]:
+    """{node label: {output: path}} from the newest run record holding fit and bake nodes."""
+    import json
+    runs = sorted((workspace / "runs").glob("*.json"), key=lambda p: p.stat().st_mtime,
+                  reverse=True)
+    for path in runs:
+        nodes = json.loads(path.read_text()).get("nodes") or []
+        found = {n["label"]: {k: o["path"] for k, o in (n.get("outputs") or {}).items()}
+                 for n in nodes if isinstance(n, dict) and "label" in n}
+        if any(k.startswith("bake[") for k in found) and "uv_atlas" in found:
+            return found
+    raise SystemExit(f"{workspace}/runs: no run record with bake outputs; run `visemesh demo`")
+
+
+def pipeline_texture_psnr(workspace: Path) -> dict[str, dict[str, float]]:
+    """PSNR (dB) of each baked texture's covered texels vs studio.subject.albedo_at.
+
+    Returns {viseme: {"all", "skin", "interior": dB, "covered": fraction of atlas texels}}.
+    """
+    from studio import subject
+    from stages.images import read_exr
+    import OpenImageIO as oiio
+
+    outputs = newest_outputs(workspace)
+    atlas = np.load(outputs["uv_atlas"]["atlas"])
+    visemes = sorted(k[5:-1] for k in outputs if k.startswith("bake[") and f"fit[{k[5:-1]}]" in outputs)
+    result = {}
+    for v in visemes:
+        tex = read_exr(Path(outputs[f"bake[{v}]"]["texture"]))
+        size = tex.shape[0]
+        buf = oiio.ImageBuf(outputs[f"bake[{v}]"]["coverage"])
+        coverage = buf.get_pixels(oiio.UINT8).reshape(size, size, -1)[..., 0].reshape(-1)
+        fitted = np.load(outputs[f"fit[{v}]"]["fitted"])
+        raster = B.rasterise_atlas(atlas["uv"], atlas["faces_uv"], size)
+        seen = coverage[raster.texel] == B.SEEN
+        tri, bary = raster.tri[seen], raster.bary[seen].astype(np.float64)
+        corners = np.asarray(fitted["vertices"], np.float64)[np.asarray(fitted["faces"])[tri]]
+        points = np.einsum("pk,pkd->pd", bary, corners)
+        truth = subject.albedo_at(points, v)
+        ours = tex.reshape(-1, 3)[raster.texel[seen]]
+        parts = B.texel_parts(raster, fitted["faces"], fitted["part"])[seen]
+        skin = parts == 0
+        result[v] = {"all": psnr(ours, truth), "skin": psnr(ours[skin], truth[skin]),
+                     "interior": psnr(ours[~skin], truth[~skin]) if (~skin).any() else float("nan"),
+                     "covered": float(seen.mean())}
+    return result
+
+
+def bench_pipeline(workspace: Path) -> None:
+    try:
+        import studio.subject  # noqa: F401
+    except ImportError as exc:
+        print(f"== pipeline textures: studio.subject not importable ({exc}); skipped")
+        return
+    print(f"== pipeline's baked textures in {workspace} (newest run) vs studio albedo_at on the "
+          f"fitted mesh, covered texels (target >= 30 dB)")
+    rows = pipeline_texture_psnr(workspace)
+    for v, r in rows.items():
+        print(f"  {v:4s} PSNR {r['all']:5.1f} dB (ratio {r['all'] / 30:4.2f}; skin "
+              f"{r['skin']:5.1f}, interior {r['interior']:5.1f}) over {r['covered']:.1%} of texels")
+    worst = min(r["all"] for r in rows.values()) if rows else float("nan")
+    print(f"  worst {worst:.1f} dB: {'meets' if worst >= 30 else 'misses'} the 30 dB target")
+
+
 def bench_real_charts() -> None:
     data = ROOT.parent / "shared" / "data" / "colour"
     if not data.is_dir():
@@ -167,7 +238,15 @@ def bench_real_charts() -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer visemes and repeats")
+    parser.add_argument("--workspace", type=Path, default=None,
+                        help="also measure the pipeline's real textures from this workspace")
+    parser.add_argument("--pipeline-only", action="store_true",
+                        help="only the --workspace measurement")
     args = parser.parse_args()
+    if args.workspace is not None:
+        bench_pipeline(args.workspace)
+        if args.pipeline_only:
+            return
     bench_bake_time(1 if args.quick else 3)
     bench_synthetic_psnr()
     bench_studio(("sil", "aa") if args.quick else ("sil", "aa", "ou", "FF", "PP"), 512)

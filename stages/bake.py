@@ -5,6 +5,7 @@ Inputs:  photo        colour[v] photo_linear.exr, lin_rec709_scene
          atlas        uv_atlas atlas.npz: uv (k, 2), faces_uv (m, 3), vertex_of_uv (k,)
          calibration  session [camera] calibration: camera.json (OpenCV model, scanner frame)
          neutral      bake[neutral] texture.exr; None for the neutral viseme itself
+         neutral_coverage  bake[neutral] coverage.png (which neutral texels its photo saw)
 Settings: render.texture_px   texture side in texels (512 default, up to 4096)
 Outputs: texture      texture.exr, half RGB linear, texture_px square, row 0 = top = v = 1
          texture_png  texture.png, 8-bit sRGB preview
@@ -26,9 +27,11 @@ that is exactly what baking does:
 4. Visible if it lies in the photo, in front of the camera, within tolerance of the camera's
    depth buffer (every triangle of the fitted mesh, interior included, rasterised in distorted
    pixel space with depth interpolated as 1/z), and not seen too obliquely.
-5. Bilinear sample of the photo. Texels not seen are taken from bake[neutral]; what is left
-   (and the empty atlas space around the charts, so that mipmaps and bilinear lookups across
-   seams do not bleed black) is filled by pull-push interpolation (Gortler et al. 1996).
+5. Bilinear sample of the photo. Texels not seen are taken from bake[neutral] where the
+   neutral photo saw them; what is left is filled by pull-push interpolation (Gortler et al.
+   1996) from known texels of the same part (teeth from teeth, skin from skin), then the empty
+   atlas space around the charts (so that mipmaps and bilinear lookups across seams do not
+   bleed black) from everything.
 
 Gortler, S. J., Grzeszczuk, R., Szeliski, R., Cohen, M. F. (1996). The Lumigraph. SIGGRAPH.
 """
@@ -49,7 +52,9 @@ from pipeline import InputError, Stage, StageContext
 from stages.images import read_exr, srgb_encode, write_exr, write_png
 from stages.formats import Faces, Image, Points, write_json
 
-VERSION = 2  # 2: texture.png encoded in float64 (stages.images)
+VERSION = 3  # 2: texture.png encoded in float64 (stages.images); 3: coverage.png written as
+#              (h, w, 1): OpenImageIO 3.2 mis-reads a 2-D array (scrambled rows, heap damage);
+#              unseen texels: neutral only where its photo saw them, inpainting per part
 
 CALIBRATION_FIELDS = ("width", "height", "fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3",
                       "rotation", "translation")
@@ -358,13 +363,19 @@ def pull_push(image: Image, known: np.ndarray) -> Image:
 
 def bake_texture(photo: Image, vertices: Points, faces: Faces, uv: np.ndarray, faces_uv: Faces,
                  cam: Camera, size: int, neutral: Image | None = None,
-                 params: Params = Params()) -> tuple[Image, np.ndarray]:
+                 params: Params = Params(), neutral_seen: np.ndarray | None = None,
+                 part: np.ndarray | None = None) -> tuple[Image, np.ndarray]:
     """Bake a photo into the atlas.
 
     photo    : (h, w, 3) float32 linear, h, w == cam.height, cam.width.
     vertices : (n, 3) float metres, this viseme's fitted mesh; faces (m, 3) int32.
     uv       : (k, 2) float32 atlas in [0, 1]; faces_uv (m, 3) int32, same triangle order.
     neutral  : (size, size, 3) float32 texture to take unseen texels from, or None.
+    neutral_seen : (size, size) bool, which neutral texels its own photo saw (coverage SEEN);
+               None: every neutral texel is taken. Texels that neither photo saw are inpainted.
+    part     : (n,) uint8 part codes of the mesh vertices, or None. Given, texels inpainted are
+               filled from known texels of the same part only (teeth from teeth, not from the
+               skin chart packed next to them in the atlas).
     Returns texture (size, size, 3) float32 (row 0 = top = v = 1) and coverage (size, size)
     uint8 with codes SEEN, FROM_NEUTRAL, INPAINTED, OUTSIDE.
     """
@@ -406,12 +417,45 @@ def bake_texture(photo: Image, vertices: Points, faces: Faces, uv: np.ndarray, f
     coverage[seen] = SEEN
     if neutral is not None:
         unseen = raster.texel[~visible]
+        if neutral_seen is not None:
+            # Only what the neutral photo saw: its own inpainted texels (the closed mouth's
+            # teeth, say) are guesses from neighbouring charts, worse than this viseme's.
+            unseen = unseen[np.asarray(neutral_seen, bool).reshape(-1)[unseen]]
         texture[unseen] = np.asarray(neutral, np.float32).reshape(-1, 3)[unseen]
         coverage[unseen] = FROM_NEUTRAL
     texture = texture.reshape(size, size, 3)
     coverage = coverage.reshape(size, size)
     known = (coverage == SEEN) | (coverage == FROM_NEUTRAL)
+    if part is not None:
+        texture, known = _inpaint_by_part(texture, known, raster, faces, np.asarray(part))
     return pull_push(texture, known), coverage
+
+
+def _inpaint_by_part(texture: Image, known: np.ndarray, raster: AtlasRaster, faces: np.ndarray,
+                     part: np.ndarray) -> tuple[Image, np.ndarray]:
+    """Fill each part's unknown texels by pull-push from that part's known texels alone.
+
+    The atlas packs charts of different parts side by side, so one pull-push over the whole
+    texture paints unseen teeth with skin or eye colours. Parts with no known texel are left
+    to the final, global pass. Returns the texture and the updated known mask (size, size).
+    """
+    size = texture.shape[0]
+    codes = texel_parts(raster, faces, part)
+    out = texture.copy()
+    flat_known = known.reshape(-1)
+    done = flat_known.copy()
+    for code in np.unique(codes):
+        texels = raster.texel[codes == code]
+        have = flat_known[texels]
+        if have.all() or not have.any():
+            continue
+        mine = np.zeros(size * size, bool)
+        mine[texels[have]] = True
+        filled = pull_push(texture, mine.reshape(size, size)).reshape(-1, 3)
+        todo = texels[~have]
+        out.reshape(-1, 3)[todo] = filled[todo]
+        done[todo] = True
+    return out, done.reshape(size, size)
 
 
 def _bake_span(raster: AtlasRaster, span: tuple[int, int], faces: np.ndarray,
@@ -506,6 +550,18 @@ def read_camera(path: Path | None) -> Camera:
     return parse_camera(data, Path(path).name)
 
 
+def read_coverage(path: Path | None, size: int) -> np.ndarray:
+    """coverage.png as (size, size) uint8 codes; InputError names the file."""
+    import OpenImageIO as oiio
+    if path is None:
+        raise InputError("bake[neutral] coverage.png is missing; re-run bake for the neutral")
+    buf = oiio.ImageBuf(str(path))
+    if buf.has_error or buf.spec().width != size or buf.spec().height != size:
+        raise InputError(f"{Path(path).name}: neutral coverage unreadable or not {size} px; "
+                         f"re-run bake")
+    return buf.get_pixels(oiio.UINT8)[..., 0]
+
+
 def run(ctx: StageContext, params: Params) -> None:
     size = int(ctx.setting("render.texture_px"))
     if not 16 <= size <= MAX_TEXTURE_PX:
@@ -519,17 +575,20 @@ def run(ctx: StageContext, params: Params) -> None:
     fitted = load_npz(ctx.input("fitted"), ("vertices", "faces", "part"), "fitted mesh")
     atlas = load_npz(ctx.input("atlas"), ("uv", "faces_uv"), "atlas")
     neutral_path = ctx.input("neutral")
-    neutral = None
+    neutral = neutral_seen = None
     if neutral_path is not None:
         neutral = read_exr(neutral_path)
         if neutral.shape[:2] != (size, size):
             raise InputError(f"{Path(neutral_path).name}: neutral texture is "
                              f"{neutral.shape[1]} px, expected {size}; re-run bake")
+        neutral_seen = read_coverage(ctx.input("neutral_coverage"), size) == SEEN
     texture, coverage = bake_texture(photo, fitted["vertices"], fitted["faces"], atlas["uv"],
-                                     atlas["faces_uv"], cam, size, neutral, params)
+                                     atlas["faces_uv"], cam, size, neutral, params,
+                                     neutral_seen, fitted["part"])
     write_exr(ctx.output("texture"), texture, half=True)
     write_png(ctx.output("texture_png"), np.rint(srgb_encode(texture) * 255).astype(np.uint8))
-    write_png(ctx.output("coverage"), coverage)
+    # (h, w, 1), not (h, w): OpenImageIO's write_image reads a 2-D array as garbage.
+    write_png(ctx.output("coverage"), coverage[..., None])
     raster = rasterise_atlas(atlas["uv"], atlas["faces_uv"], size)
     parts = texel_parts(raster, fitted["faces"], fitted["part"])
     codes = coverage.reshape(-1)[raster.texel]
@@ -555,7 +614,8 @@ def run(ctx: StageContext, params: Params) -> None:
 STAGE = Stage(name="bake", version=VERSION, params=Params, over="visemes",
               inputs={"photo": "colour.photo_linear", "fitted": "fit.fitted",
                       "atlas": "uv_atlas.atlas", "calibration": "session:camera.calibration",
-                      "neutral": "bake[neutral].texture"},
+                      "neutral": "bake[neutral].texture",
+                      "neutral_coverage": "bake[neutral].coverage"},
               outputs={"texture": "texture.exr", "texture_png": "texture.png",
                        "coverage": "coverage.png", "report": "bake.json"},
               settings=("render.texture_px",),

@@ -47,8 +47,11 @@ def write_png(path: Path, image: np.ndarray) -> None:
     """Write (h, w) or (h, w, c) uint8 as PNG, no time stamp."""
     import OpenImageIO as oiio
 
-    image = np.ascontiguousarray(image, np.uint8)
-    channels = 1 if image.ndim == 2 else image.shape[2]
+    image = np.asarray(image, np.uint8)
+    if image.ndim == 2:
+        image = image[..., None]    # OpenImageIO misreads a 2-D buffer (scrambled rows)
+    image = np.ascontiguousarray(image)
+    channels = image.shape[2]
     spec = oiio.ImageSpec(image.shape[1], image.shape[0], channels, "uint8")
     spec.attribute("DateTime", "")
     write_image(path, image, spec)

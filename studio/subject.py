@@ -223,8 +223,9 @@ def _topology() -> dict:
     remap_row[slit_cols] = lower
     quads = []
     for j in range(nv - 1):
-        bottom = remap_row if j == jm else index[j]
-        top = index[j + 1]
+        # Row jm is the mouth line: the faces below it (j = jm - 1) take the lower lip's copies.
+        bottom = index[j]
+        top = remap_row if j + 1 == jm else index[j + 1]
         a, b, c, d = bottom[:-1], bottom[1:], top[1:], top[:-1]
         quads.append(np.stack([a, b, c, a, c, d], axis=1).reshape(-1, 3))
     faces = np.concatenate(quads)

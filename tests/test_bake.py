@@ -206,7 +206,7 @@ def stage_inputs(tmp_path, photo_size=320):
     (tmp_path / "camera.json").write_text(json.dumps(good_calibration()))
     return {"photo": tmp_path / "photo_linear.exr", "fitted": tmp_path / "fitted.npz",
             "atlas": tmp_path / "atlas.npz", "calibration": tmp_path / "camera.json",
-            "neutral": None}
+            "neutral": None, "neutral_coverage": None}
 
 
 def run_stage(out, inputs, item="sil", size=128):
@@ -228,9 +228,73 @@ def test_run_writes_outputs_deterministically(tmp_path):
     assert set(report["seen_fraction_by_part"]) == {"skin", "cavity"}
     tex = images.read_exr(a / "texture.exr")
     assert tex.shape == (128, 128, 3)
-    # A second viseme fills what it does not see from the neutral texture.
-    c = run_stage(tmp_path / "c", dict(inputs, neutral=a / "texture.exr"), item="aa")
-    assert json.loads((c / "bake.json").read_text())["from_neutral_fraction"] > 0
+    # A second viseme with the same photo: what neither photo saw is inpainted again, not
+    # copied from the neutral's own guesses.
+    c = run_stage(tmp_path / "c", dict(inputs, neutral=a / "texture.exr",
+                                        neutral_coverage=a / "coverage.png"), item="aa")
+    rep_c = json.loads((c / "bake.json").read_text())
+    assert rep_c["from_neutral_fraction"] == 0
+    assert rep_c["inpainted_fraction"] == report["inpainted_fraction"]
+
+
+def test_unseen_texels_from_neutral_only_where_it_was_seen():
+    v, f, uv, part = surface()
+    cam = look_camera()
+    photo = B.render_view(v, f, uv, f, pattern(128), cam)
+    blind = np.zeros_like(photo)          # a viseme whose photo sees nothing useful ...
+    neutral, ncov = B.bake_texture(photo, v, f, uv, f, cam, 64)
+    far = v + np.array([5.0, 0.0, 0.0])   # ... because its mesh is out of the frame
+    tex, cov = B.bake_texture(blind, far, f, uv, f, cam, 64, neutral,
+                              neutral_seen=ncov == B.SEEN)
+    assert np.array_equal(cov == B.FROM_NEUTRAL, ncov == B.SEEN)
+    assert np.array_equal(cov == B.INPAINTED, ncov == B.INPAINTED)
+    assert np.allclose(tex[ncov == B.SEEN], neutral[ncov == B.SEEN])
+
+
+def test_inpainting_stays_within_a_part():
+    """Unseen texels of a part take colour from that part's seen texels, not from the chart of
+    another part packed next to it (teeth beside skin in the atlas)."""
+    # Two parts, two charts side by side: part 1 on u in [0, 0.5], part 0 on [0.5, 1].
+    uv = np.array([[0, 0], [0.45, 0], [0.45, 1], [0, 1], [0.45, 0], [1, 0], [1, 1], [0.45, 1]],
+                  np.float32)
+    faces = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]], np.int32)
+    part = np.array([1, 1, 1, 1, 0, 0, 0, 0], np.uint8)
+    size = 64
+    raster = B.rasterise_atlas(uv, faces, size)
+    texture = np.zeros((size, size, 3), np.float32)
+    known = np.zeros((size, size), bool)
+    col = np.arange(size)[None, :].repeat(size, 0)
+    code = np.full(size * size, 255, np.uint8)
+    code[raster.texel] = B.texel_parts(raster, faces, part)
+    code = code.reshape(size, size)
+    known[(code == 1) & (col < 12)] = True     # part 1 seen on its left side only: white
+    texture[known] = 0.9
+    skin = code == 0                           # part 0 (skin) seen everywhere: dark red
+    known[skin] = True
+    texture[skin] = (0.3, 0.05, 0.05)
+    filled, done = B._inpaint_by_part(texture, known, raster, faces, part)
+    hole = (code == 1) & (col >= 12)
+    assert done[hole].all()
+    assert np.allclose(filled[hole], 0.9, atol=1e-5)       # white, not pink
+    assert np.array_equal(filled[known], texture[known])
+    glob = B.pull_push(texture, known)
+    assert np.abs(glob[hole] - 0.9).max() > 0.1            # the global fill would mix them
+
+
+def test_coverage_png_matches_the_bake(tmp_path):
+    """coverage.png holds the same codes, texel for texel, as bake_texture returns (row 0 =
+    top, like the texture); a 2-D array handed to OpenImageIO used to come out scrambled."""
+    import OpenImageIO as oiio
+
+    inputs = stage_inputs(tmp_path)
+    out = run_stage(tmp_path / "a", inputs)
+    v, f, uv, part = surface()
+    photo = images.read_exr(inputs["photo"])
+    _, coverage = B.bake_texture(photo, v, f, uv, f, look_camera(), 128)
+    read = oiio.ImageBuf(str(out / "coverage.png")).get_pixels(oiio.UINT8)
+    assert read.shape == (128, 128, 1)
+    assert np.array_equal(read[..., 0], coverage)
+    assert not np.array_equal(coverage, coverage.T)     # the check can tell a transpose
 
 
 def test_photo_size_must_match_calibration(tmp_path):

@@ -263,3 +263,35 @@ def test_demo_command_says_where_the_outputs_are(tmp_path, monkeypatch, capsys):
     # The session is left as built: the pty of this run is gone.
     toml = (tmp_path / "ws" / "demo" / "session.toml").read_text()
     assert tomllib.loads(toml)["capture"]["port"] == demo.PLACEHOLDER_PORT
+
+
+def _skin_hits(mesh, origin, target):
+    """How many skin triangles the segment origin -> target crosses (Moller-Trumbore)."""
+    f = mesh.faces[(mesh.part[mesh.faces] == 0).all(axis=1)]
+    a, b, c = (mesh.vertices[f[:, i]] for i in range(3))
+    d = target - origin
+    e1, e2 = b - a, c - a
+    p = np.cross(d, e2)
+    det = (e1 * p).sum(1)
+    ok = np.abs(det) > 1e-15
+    inv = np.where(ok, 1 / np.where(ok, det, 1), 0)
+    s = origin - a
+    u = (s * p).sum(1) * inv
+    q = np.cross(s, e1)
+    v = (d * q).sum(1) * inv
+    t = (e2 * q).sum(1) * inv
+    return int(np.sum(ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0) & (t < 1)))
+
+
+@pytest.mark.parametrize("viseme", ["aa", "oh", "E"])
+def test_open_mouths_are_open_to_the_scanner(viseme):
+    # The scanner looks into an open mouth: the line of sight to the middle of the opening
+    # crosses no skin (a lip stretched over the gap once hid every opening from scans and photos).
+    from studio import subject
+    mesh, marks = subject.mesh(viseme), subject.landmarks(viseme)
+    assert np.linalg.norm(marks[62] - marks[66]) > 0.005
+    centre = (marks[62] + marks[66]) / 2 - np.array([0.0, 0.0, 0.005])   # just behind the lips
+    assert _skin_hits(mesh, np.zeros(3), centre) == 0
+    closed = subject.mesh("sil")
+    lips = subject.landmarks("sil")
+    assert _skin_hits(closed, np.zeros(3), (lips[62] + lips[66]) / 2 - np.array([0, 0, 0.005])) >= 1
