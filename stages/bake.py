@@ -52,9 +52,10 @@ from pipeline import InputError, Stage, StageContext
 from stages.images import read_exr, srgb_encode, write_exr, write_png
 from stages.formats import Faces, Image, Points, write_json
 
-VERSION = 3  # 2: texture.png encoded in float64 (stages.images); 3: coverage.png written as
+VERSION = 4  # 2: texture.png encoded in float64 (stages.images); 3: coverage.png written as
 #              (h, w, 1): OpenImageIO 3.2 mis-reads a 2-D array (scrambled rows, heap damage);
-#              unseen texels: neutral only where its photo saw them, inpainting per part
+#              unseen texels: neutral only where its photo saw them, inpainting per part;
+#              4: a face's part is its highest corner code (the cavity's rim ring is cavity)
 
 CALIBRATION_FIELDS = ("width", "height", "fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3",
                       "rotation", "translation")
@@ -489,8 +490,12 @@ def _thread_map(func, work: list) -> list:
 
 
 def texel_parts(raster: AtlasRaster, faces: Faces, part: np.ndarray) -> np.ndarray:
-    """The part code (skin, teeth, ...) of each rasterised texel, (p,) uint8."""
-    return np.asarray(part)[np.asarray(faces)[raster.tri, 0]]
+    """The part code (skin, teeth, ...) of each rasterised texel, (p,) uint8.
+
+    A face takes the highest code of its corners: the cavity's first ring of faces shares its
+    rim vertices with the inner lips (skin), and is cavity, not skin to be filled like lips.
+    """
+    return np.asarray(part)[np.asarray(faces)[raster.tri]].max(axis=1)
 
 
 def render_view(vertices: Points, faces: Faces, uv: np.ndarray, faces_uv: Faces,

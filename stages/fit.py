@@ -29,7 +29,10 @@ Method
    lips) so that the template's rim where it overhangs the scan stays smooth. Besides template->scan matches, scan points pull their
    closest template vertex (the symmetric term), which lets an open mouth's lips follow the scan
    instead of sliding under it; matches whose template end lies on the template's border are
-   dropped, as Amberg drops matches on the target's border.
+   dropped, as Amberg drops matches on the target's border. Scan points seen through the
+   current mouth opening (the person's teeth, tongue and cavity: `mouth_interior_points`) are
+   left out of the skin's data terms, and fit.json measures them apart, against the placed
+   interior, instead of counting them as lip error.
    Two deformation models (``method=``):
    * "Amberg 2007": one affine 3x4 transform per vertex, stiffness on the difference of
      neighbours' transforms (the paper's formulation; a 4n x 4n sparse solve per iteration).
@@ -55,7 +58,7 @@ from pipeline import InputError, Stage, StageContext
 from .formats import Faces, Points, read_ply, write_json
 from .generic_face import SKIN
 
-VERSION = 2
+VERSION = 3
 
 # iBUG-68 groups used by the fit
 STABLE_LANDMARKS = tuple(range(17, 48))          # brows, nose, eyes: do not move with the mouth
@@ -75,6 +78,8 @@ class Params:
     reverse_weight: float = 1.5            # the scan -> template term, per scan point
     reverse_points: int = 12000             # scan points used for the reverse term
     reverse_lips_only: bool = True          # reverse term only for vertices near the lips
+    uncovered_stiffness: float = 0.0        # stiffness kept on skin the scan misses (0: off)
+    uncovered_rings: int = 3                # coverage spread over this many edge rings
     point_to_point: float = 0.0             # share of point-to-point in the data target
     data_neighbours: int = 4                # scan points averaged into each data target
     max_distance_mm: float = 12.0           # first step; falls to final_distance_mm
@@ -214,6 +219,45 @@ def scan_border(points: Points, neighbours: int = 12) -> np.ndarray:
     return offset > 0.33 * d[:, 1:].mean(axis=1)
 
 
+def mouth_interior_points(scan: Points, loop_xyz: Points, forward: np.ndarray,
+                          up: np.ndarray, margin_m: float = 0.0015) -> np.ndarray:
+    """(N,) bool: scan points the scanner saw through the mouth opening.
+
+    scan (N, 3) and loop_xyz (k, 3) the fitted inner-lip loop in order, metres; forward, up (3,)
+    the head's axes. These are the person's teeth, tongue and mouth cavity, which the skin does
+    not model. A point is in the mouth when, seen along the head's axis, it lies inside the loop
+    and either more than `margin_m` from it (the fitted loop is known to about a millimetre, and
+    no skin lies in the opening) or also behind the lips (`interior.mouth_points`, the test
+    that places the interior on these points, so skin and interior split the scan one way).
+    The depth test alone misses teeth that stand level with the lips' inner edge.
+    """
+    from matplotlib.path import Path as PolyPath
+    from .interior import mouth_points
+    scan = np.asarray(scan, np.float64)
+    loop_xyz = np.asarray(loop_xyz, np.float64)
+    forward, up = np.asarray(forward, np.float64), np.asarray(up, np.float64)
+    to2 = np.stack([np.cross(up, forward), up], axis=1)
+    poly, q = loop_xyz @ to2, scan @ to2
+    inside = PolyPath(poly).contains_points(q)
+    out = mouth_points(scan, loop_xyz, forward, up)
+    if inside.any():
+        a, ab = poly, np.roll(poly, -1, axis=0) - poly
+        qi = q[inside]
+        t = np.clip(((qi[:, None] - a[None]) * ab[None]).sum(2)
+                    / np.maximum((ab ** 2).sum(1), 1e-18), 0, 1)
+        dist = np.linalg.norm(qi[:, None] - (a[None] + t[..., None] * ab[None]), axis=2).min(1)
+        out[np.flatnonzero(inside)[dist > margin_m]] = True
+    return out
+
+
+def head_axes(template_skin: Points, fitted_skin: Points, upper: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """(forward, up) unit (3,): the template's +z and +y carried by the rotation that takes its
+    upper face (`upper` (n,) bool) onto the fitted one."""
+    _, rot, _ = umeyama(template_skin[upper], fitted_skin[upper], True)
+    return rot @ np.array([0.0, 0.0, 1.0]), rot @ np.array([0.0, 1.0, 0.0])
+
+
 # --------------------------------------------------------------------------- template regions
 
 
@@ -311,14 +355,20 @@ class _Membrane:
         n, r = len(start), len(edges)
         m = sp.csr_matrix((np.tile([1.0, -1.0], r), (np.repeat(np.arange(r), 2), edges.ravel())),
                           (r, n))
+        self.m, self.edge_w, self.start = m, edge_w, start
         self.lap = (m.T @ sp.diags(edge_w) @ m).tocsc()
         self.lap_x0 = self.lap @ start
         self.n = n
 
-    def solve(self, alpha: float, diag_w: np.ndarray, rhs_w: np.ndarray) -> Points:
-        a = (alpha ** 2) * self.lap + sp.diags(diag_w)
+    def solve(self, alpha: float, diag_w: np.ndarray, rhs_w: np.ndarray,
+              extra_edge: np.ndarray | None = None) -> Points:
+        """extra_edge (r,): squared stiffness added per edge on top of alpha^2 (uncovered skin)."""
+        lap = (alpha ** 2) * self.lap
+        if extra_edge is not None:
+            lap = lap + self.m.T @ sp.diags(self.edge_w * extra_edge) @ self.m
+        a = lap + sp.diags(diag_w)
         lu = spla.splu(a.tocsc(), permc_spec="COLAMD")
-        return lu.solve((alpha ** 2) * self.lap_x0 + rhs_w)
+        return lu.solve(lap @ self.start + rhs_w)
 
 
 class _Affine:
@@ -330,16 +380,22 @@ class _Affine:
                           (r, n))
         mg = sp.kron(sp.diags(np.sqrt(edge_w)) @ m, sp.eye(4)).tocsr()
         self.k = (mg.T @ mg).tocsc()
+        self.m, self.edge_w = m, edge_w
         self.vh = np.hstack([start, np.ones((n, 1))])
         self.n = n
 
-    def solve(self, alpha: float, diag_w: np.ndarray, rhs_w: np.ndarray) -> Points:
+    def solve(self, alpha: float, diag_w: np.ndarray, rhs_w: np.ndarray,
+              extra_edge: np.ndarray | None = None) -> Points:
         n, vh = self.n, self.vh
+        k = (alpha ** 2) * self.k
+        if extra_edge is not None:
+            mg = sp.kron(sp.diags(np.sqrt(self.edge_w * extra_edge)) @ self.m, sp.eye(4))
+            k = k + (mg.T @ mg).tocsc()
         blocks = diag_w[:, None, None] * vh[:, :, None] * vh[:, None, :]
         rows = np.repeat(np.arange(4 * n).reshape(n, 4), 4, axis=1).ravel()
         cols = np.tile(np.arange(4 * n).reshape(n, 4), (1, 4)).ravel()
         b = sp.csc_matrix((blocks.ravel(), (rows, cols)), (4 * n, 4 * n))
-        a = (alpha ** 2) * self.k + b + sp.eye(4 * n) * 1e-9
+        a = k + b + sp.eye(4 * n) * 1e-9
         rhs = (vh[:, :, None] * rhs_w[:, None, :]).reshape(4 * n, 3)
         x = spla.splu(a.tocsc(), permc_spec="COLAMD").solve(rhs).reshape(n, 4, 3)
         return np.einsum("ij,ijk->ik", vh, x)
@@ -351,13 +407,20 @@ FIT_METHODS = {"Amberg 2007": _Affine, "membrane": _Membrane}
 def nonrigid_icp(start: Points, faces: Faces, scan: Points, scan_normals: np.ndarray,
                  scan_is_border: np.ndarray, landmark_ids: np.ndarray, landmark_pos: Points,
                  landmark_w: np.ndarray, lip_weight: np.ndarray, params: Params,
-                 scale_m: float) -> tuple[Points, list[dict]]:
+                 scale_m: float, mouth_loop: np.ndarray | None = None,
+                 head_axes: tuple[np.ndarray, np.ndarray] | None = None
+                 ) -> tuple[Points, list[dict]]:
     """Deform `start` (n, 3) onto the scan; see the module docstring.
 
     Coordinates are divided by `scale_m` internally (about the face size) so that the stiffness
     values do not depend on units. landmark_ids (k,) vertex indices with target positions
     landmark_pos (k, 3) and weights landmark_w (k,). lip_weight (n,) in [0, 1] lowers the
-    stiffness of edges near the lips. Returns the deformed vertices and a per-step log.
+    stiffness of edges near the lips. mouth_loop (k,) the inner-lip vertex loop and head_axes
+    (forward, up) unit (3,): given both, scan points seen through the current mouth opening (the
+    teeth, tongue and cavity: `mouth_interior_points`) are left out of the skin's data terms,
+    and the scan's border points on the lips' inner edge pull the template's lip-opening rim
+    (the inner-lip contour) through the reverse term. Returns the deformed vertices and a
+    per-step log.
     """
     if params.method not in FIT_METHODS:
         raise InputError(f"fit: unknown method {params.method!r}; methods are {sorted(FIT_METHODS)}")
@@ -375,9 +438,16 @@ def nonrigid_icp(start: Points, faces: Faces, scan: Points, scan_normals: np.nda
     model = FIT_METHODS[params.method](x0, edges, edge_w)
     tree = cKDTree(p)
     t_border = boundary_vertices(faces, n)
+    deg = np.maximum(np.bincount(edges.ravel(), minlength=n), 1).astype(float)
     rng = np.random.default_rng(0)
     usable = np.where(~scan_is_border)[0]
     rev = np.sort(rng.choice(usable, size=min(params.reverse_points, len(usable)), replace=False))
+    track_mouth = mouth_loop is not None and head_axes is not None and len(mouth_loop) > 2
+    inmouth = np.zeros(len(p), bool)
+    if track_mouth:
+        # scan points near the mouth: the only candidates for the interior
+        mc = x0[mouth_loop].mean(axis=0)
+        near_mouth = np.linalg.norm(p - mc, axis=1) < 0.045 / scale_m
     cos_max = np.cos(np.radians(params.max_normal_angle_deg))
     # Data weight by distance to the scan's border: matches fade in over border_fade_mm instead
     # of switching on and off between neighbouring vertices (which left the template's rim
@@ -397,6 +467,11 @@ def nonrigid_icp(start: Points, faces: Faces, scan: Points, scan_normals: np.nda
         thr = thr * 1e-3 / scale_m
         for _ in range(params.iterations_per_step):
             vn = vertex_normals(x, faces)
+            if track_mouth:
+                cand = np.where(near_mouth)[0]
+                inmouth[:] = False
+                inmouth[cand[mouth_interior_points(p[cand] * scale_m, x[mouth_loop] * scale_m,
+                                                   *head_axes)]] = True
             kq = params.data_neighbours
             d, idx = tree.query(x, k=kq)
             if kq > 1:
@@ -411,6 +486,8 @@ def nonrigid_icp(start: Points, faces: Faces, scan: Points, scan_normals: np.nda
             else:
                 q, nq, brd = p[idx], scan_normals[idx], scan_is_border[idx]
             ok = (d < thr) & ~brd & ((vn * nq).sum(1) > cos_max)
+            if track_mouth:
+                ok &= ~(inmouth[idx_k].any(axis=1) if kq > 1 else inmouth[idx])
             # point-to-plane target: the vertex moves onto the scan's tangent plane
             target = x + ((q - x) * nq).sum(1, keepdims=True) * nq
             target = (1 - params.point_to_point) * target + params.point_to_point * q
@@ -424,13 +501,33 @@ def nonrigid_icp(start: Points, faces: Faces, scan: Points, scan_normals: np.nda
             okr = (dr < thr) & ~t_border[vi] & ((vn[vi] * scan_normals[rev]).sum(1) > cos_max)
             if params.reverse_lips_only:
                 okr = okr & (lip_weight[vi] > 0)
+            if track_mouth:
+                okr &= ~inmouth[rev]
             wr = params.reverse_weight * okr * (n / len(rev))
             np.add.at(diag, vi, wr)
             np.add.at(rhs, vi, wr[:, None] * p[rev])
             # landmarks
             np.add.at(diag, landmark_ids, params.landmark_weight * landmark_w)
             np.add.at(rhs, landmark_ids, params.landmark_weight * landmark_w[:, None] * lm_pos)
-            x = model.solve(alpha, diag + 1e-8, rhs)
+            extra = None
+            if params.uncovered_stiffness > 0:
+                # skin the scan does not reach keeps the start's shape (the aligned template,
+                # or the neutral fit) at the first step's stiffness instead of the falling
+                # schedule: left soft, the template's rim folded into spikes under the jaw.
+                # Coverage is whether the nearest scan points lie clear of the scan's border
+                # (the template reaches beyond the scan's edge, or over a hole), not whether
+                # this iteration matched: spread over a few rings so it fades smoothly.
+                cov = np.asarray(near_border, float).copy()
+                for _ in range(params.uncovered_rings):
+                    cov = np.maximum(cov, 0.0)
+                    acc = np.zeros(n)
+                    np.add.at(acc, edges[:, 0], cov[edges[:, 1]])
+                    np.add.at(acc, edges[:, 1], cov[edges[:, 0]])
+                    cov = 0.5 * cov + 0.5 * acc / deg
+                u = (1.0 - np.clip(cov, 0.0, 1.0)) * (lip_weight <= 0)   # lips: own schedule
+                u_e = np.minimum(u[edges[:, 0]], u[edges[:, 1]])
+                extra = max(params.uncovered_stiffness ** 2 - alpha ** 2, 0.0) * u_e
+            x = model.solve(alpha, diag + 1e-8, rhs, extra)
         log.append({"stiffness": alpha, "matched": int(ok.sum()),
                     "mean_distance_mm": float(d[ok].mean() * scale_m * 1e3) if ok.any() else None})
     return x * scale_m + c, log
@@ -448,6 +545,17 @@ def skin_submesh(template: dict) -> tuple[np.ndarray, np.ndarray]:
     remap = -np.ones(len(part), np.int64)
     remap[ids] = np.arange(len(ids))
     return ids, remap[faces[keep]]
+
+
+def skin_mouth_loop(template: dict, ids: np.ndarray) -> np.ndarray | None:
+    """The template's inner-lip loop as indices into the skin vertices `ids`, or None."""
+    loop = template.get("mouth_loop")
+    if loop is None or len(loop) < 3:
+        return None
+    remap = -np.ones(len(template["part"]), np.int64)
+    remap[ids] = np.arange(len(ids))
+    out = remap[np.asarray(loop, np.int64)]
+    return out if np.all(out >= 0) else None
 
 
 def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
@@ -499,8 +607,11 @@ def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
     lm_pos = np.array([scan_landmarks[i] for i in known]).reshape(-1, 3)
     lm_w = np.ones(len(known))
     border = scan_border(scan, params.border_neighbours)
+    loop = skin_mouth_loop(template, ids)
+    axes = head_axes(tmpl, start, regions.upper)
     fitted, steps = nonrigid_icp(start, faces, scan, scan_normals, border, lm_ids, lm_pos, lm_w,
-                                 regions.lips, params, scale_m=0.1)
+                                 regions.lips, params, scale_m=0.1, mouth_loop=loop,
+                                 head_axes=axes)
     t2 = time.perf_counter()
     report["steps"] = steps
     report["timing_s"] = {"align": round(t1 - t0, 3), "nonrigid": round(t2 - t1, 3)}
@@ -524,10 +635,15 @@ def read_landmarks(path: Path | None) -> dict[int, np.ndarray]:
     return {k: v for k, v in out.items() if 0 <= k < 68 and np.all(np.isfinite(v))}
 
 
-def fit_errors(scan: Points, vertices: Points, faces: Faces,
-               lip_vertices: np.ndarray) -> tuple[dict, np.ndarray]:
+def fit_errors(scan: Points, vertices: Points, faces: Faces, lip_vertices: np.ndarray,
+               interior: np.ndarray | None = None,
+               interior_surface: tuple[Points, Faces] | None = None) -> tuple[dict, np.ndarray]:
     """Scan-to-surface distances in mm over the face and over the lips (scan points whose
     closest mesh point is nearest to a lip-region vertex).
+
+    interior (N,) bool marks the scan points seen through the mouth opening (teeth, tongue,
+    cavity: `mouth_interior_points`): the skin does not model them, so they are measured apart,
+    against `interior_surface` (vertices, faces) of the placed interior parts when given.
 
     Left out, and counted: points beyond 10 mm (hair, neck, the mouth's inside), and points
     beyond the template's rim: their closest mesh point lies on the mesh border (the outline or
@@ -541,16 +657,22 @@ def fit_errors(scan: Points, vertices: Points, faces: Faces,
     off = scan - closest
     along = np.abs((off * vn[near_v]).sum(1))
     beyond = rim[near_v] & (along < np.cos(np.radians(45.0)) * d) & (d > 2e-4)
-    covered = (d < 0.010) & ~beyond
+    inside = np.zeros(len(scan), bool) if interior is None else np.asarray(interior, bool)
+    covered = (d < 0.010) & ~beyond & ~inside
     lips = covered & lip_vertices[near_v]
 
     def stats(x):
         x = x * 1e3
         return ({"mean_mm": round(float(x.mean()), 4), "p95_mm": round(float(np.percentile(x, 95)), 4),
                  "max_mm": round(float(x.max()), 4), "points": int(len(x))} if len(x) else None)
-    return {"face": stats(d[covered]), "lips": stats(d[lips]),
-            "uncovered_points": int((d >= 0.010).sum()),
-            "beyond_rim_points": int((beyond & (d < 0.010)).sum())}, d
+    out = {"face": stats(d[covered]), "lips": stats(d[lips]),
+           "uncovered_points": int((d >= 0.010).sum()),
+           "beyond_rim_points": int((beyond & (d < 0.010) & ~inside).sum()),
+           "mouth_interior_points": int(inside.sum())}
+    if interior_surface is not None and inside.any() and len(interior_surface[1]):
+        di, _ = closest_points_on_mesh(scan[inside], *interior_surface)
+        out["mouth_interior"] = stats(di)
+    return out, d
 
 
 def collapsed_fraction(start: Points, fitted: Points, faces: Faces) -> float:
@@ -591,14 +713,24 @@ def fit_viseme(template: dict, scan: Points, scan_normals: np.ndarray,
         else np.asarray(neutral, np.float64)[ids]
     full = np.asarray(template["vertices"], np.float64).copy()
     full[ids] = skin
-    full, interior = place_interior(template, full, template.get("mouth_loop"))
+    full, interior = place_interior(template, full, template.get("mouth_loop"), scan=scan,
+                                    scanner_m=scanner_m)
     tmpl_skin = np.asarray(template["vertices"], np.float64)[ids]
     lm = np.asarray(template["landmarks"])
     remap = -np.ones(len(template["part"]), np.int64)
     remap[ids] = np.arange(len(ids))
     regions = template_regions(tmpl_skin, np.maximum(remap[np.maximum(lm, 0)], 0),
                                params.lip_radius_mm * 1e-3)
-    errors, d = fit_errors(scan, skin, faces, regions.lip_eval)
+    loop = skin_mouth_loop(template, ids)
+    inside = None
+    inner = None
+    if loop is not None:
+        upper_t = regions.upper
+        inside = mouth_interior_points(scan, skin[loop], *head_axes(tmpl_skin, skin, upper_t))
+        part = np.asarray(template["part"])
+        f_all = np.asarray(template["faces"])
+        inner = (full, f_all[part[f_all].max(axis=1) > SKIN])
+    errors, d = fit_errors(scan, skin, faces, regions.lip_eval, inside, inner)
     uncovered = errors["uncovered_points"] / len(scan)
     if errors["face"] is None or errors["face"]["mean_mm"] > 2.0 or uncovered > 0.6:
         raise InputError(f"{label}: the fit diverged (mean scan distance "
@@ -606,9 +738,10 @@ def fit_viseme(template: dict, scan: Points, scan_normals: np.ndarray,
                          f"face, {uncovered:.0%} of the scan farther than 10 mm); check that the "
                          f"scan is a frontal face in metres, or give landmarks")
     collapsed = collapsed_fraction(start, skin, faces)
-    _, vi = cKDTree(skin).query(scan[d < 0.010])
+    on_skin = (d < 0.010) if inside is None else (d < 0.010) & ~inside
+    _, vi = cKDTree(skin).query(scan[on_skin])
     verr = np.zeros(len(skin))
-    np.maximum.at(verr, vi, d[d < 0.010] * 1e3)
+    np.maximum.at(verr, vi, d[on_skin] * 1e3)
     report.update({"errors": errors, "collapsed_triangles": collapsed, "interior": interior,
                    "landmarks_used": sorted(int(k) for k in scan_landmarks)})
     return full, report, verr, faces, skin

@@ -10,6 +10,15 @@ model". Here:
 * the cavity is bound to the inner-lip vertices: each cavity vertex takes the displacement of
   the lip loop interpolated by inverse distance, faded with depth into a blend of the head and
   jaw motions, so the pouch follows the lips and stays attached to them;
+* given the viseme's scan, the parts are then moved to where the scanner saw them through the
+  opening (`fit_to_scan`): scan points inside the fitted inner-lip loop and behind the lips are
+  the teeth, tongue and cavity of the person. Seen along the head's forward axis, each such point
+  is compared with the front-most teeth/tongue surface over it; each teeth row and the tongue
+  moves rigidly along the axis by the median depth difference of the points it covers (a few
+  rounds, capped), and the cavity's vertices behind the opening take the depth of the points
+  that no tooth or tongue explains (the back of the mouth), so what the photo shows through the
+  opening lands on a surface at the right depth when bake projects it. Cavity vertices are kept
+  behind the teeth and tongue, so that the pouch's roof does not hide the upper teeth;
 * finally teeth that would stand in front of the fitted lips are pushed back along the head's
   -z axis until they clear the skin by `clearance_m` (the "no teeth through the lips" rule).
 
@@ -22,6 +31,16 @@ from scipy.spatial import cKDTree
 
 from .formats import Points
 from .generic_face import CAVITY, LOWER_TEETH, SKIN, TONGUE, UPPER_TEETH
+
+# Scan fitting of the interior (`fit_to_scan`), metres.
+LIP_MARGIN_M = 0.0008     # scan points this close to the inner-lip loop (in 2D) are lip, not mouth
+BEHIND_LIPS_M = 0.0015    # mouth points lie at least this far behind the nearby lip loop
+MATCH_START_M, MATCH_END_M = 0.008, 0.003   # ICP match radius, first and last round
+MAX_SHIFT_M = 0.012       # total rigid shift of one part
+MIN_POINTS = 6            # a part moves only when at least this many points cover it
+CAVITY_BEHIND_M = 0.0015  # the cavity stays this far behind the teeth and tongue
+# The jaw's hinge: the condyles sit just in front of the ears, about 8 cm behind the lips.
+JAW_PIVOT_BEHIND_M = 0.045
 
 
 def _umeyama(src: Points, dst: Points) -> tuple[float, np.ndarray, np.ndarray]:
@@ -56,16 +75,42 @@ def regions(template_vertices: Points, part: np.ndarray, landmarks: np.ndarray):
     return upper, jaw
 
 
-def skin_front_depth(skin_v: Points, skin_f: np.ndarray, query: Points, axis: np.ndarray,
-                     up: np.ndarray) -> np.ndarray:
-    """Height along `axis` of the front-most skin triangle covering each query point when
-    seen along `axis` (-inf where no triangle covers it: the mouth opening)."""
+def view_coords(points: Points, axis: np.ndarray, up: np.ndarray,
+                centre: np.ndarray | None = None, scale_m: float = 1.0) -> np.ndarray:
+    """Image-plane coordinates (n, 2) of points seen along -`axis`.
+
+    centre None: orthographic (metres across the axis). Given (3,), a pinhole there: the
+    direction from `centre`, scaled so that one unit is one metre at distance `scale_m`, which
+    is how the scanner saw a point through the mouth opening (its rays are not parallel to the
+    head's axis: the back of the mouth is seen several millimetres lower than the lips).
+    """
     side = np.cross(up, axis)
-    to2 = np.stack([side, up], axis=1)             # (3, 2) projection onto the image plane
-    tri = skin_v[skin_f]
-    t2 = tri @ to2
-    qd = query @ to2
+    to2 = np.stack([side, up], axis=1)
+    if centre is None:
+        return points @ to2
+    rel = points - centre
+    dist = np.maximum(-(rel @ axis), 1e-6)
+    return (rel @ to2) * (scale_m / dist)[:, None]
+
+
+def front_hit(vertices: Points, faces: np.ndarray, query: Points, axis: np.ndarray,
+              up: np.ndarray, centre: np.ndarray | None = None, scale_m: float = 1.0
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """The front-most triangle of `faces` over each query point, seen along `axis`.
+
+    vertices : (n, 3) metres; faces : (m, 3) int; query : (q, 3) metres (only their position
+    across the view matters); axis, up : (3,) unit vectors (view direction toward the viewer,
+    image up); centre, scale_m : a pinhole viewer (see `view_coords`), None orthographic.
+    Returns (depth (q,) height along `axis` of the hit, -inf where no triangle covers the
+    point; face (q,) int64 index into `faces`, -1 where none).
+    """
     depth = np.full(len(query), -np.inf)
+    hit = np.full(len(query), -1, np.int64)
+    if len(faces) == 0 or len(query) == 0:
+        return depth, hit
+    tri = vertices[faces]
+    t2 = view_coords(tri.reshape(-1, 3), axis, up, centre, scale_m).reshape(-1, 3, 2)
+    qd = view_coords(query, axis, up, centre, scale_m)
     cent = t2.mean(1)
     radius = np.linalg.norm(t2 - cent[:, None], axis=2).max()
     tree = cKDTree(cent)
@@ -83,13 +128,182 @@ def skin_front_depth(skin_v: Points, skin_f: np.ndarray, query: Points, axis: np
         inside = ok & (l1 >= 0) & (l2 >= 0) & (l1 + l2 <= 1)
         if inside.any():
             z = (tri[c] @ axis)
-            zq = z[:, 0] + l1 * (z[:, 1] - z[:, 0]) + l2 * (z[:, 2] - z[:, 0])
-            depth[qi] = zq[inside].max()
-    return depth
+            zq = np.where(inside, z[:, 0] + l1 * (z[:, 1] - z[:, 0]) + l2 * (z[:, 2] - z[:, 0]),
+                          -np.inf)
+            k = int(np.argmax(zq))
+            depth[qi], hit[qi] = zq[k], c[k]
+    return depth, hit
+
+
+def skin_front_depth(skin_v: Points, skin_f: np.ndarray, query: Points, axis: np.ndarray,
+                     up: np.ndarray) -> np.ndarray:
+    """Height along `axis` of the front-most skin triangle covering each query point when
+    seen along `axis` (-inf where no triangle covers it: the mouth opening)."""
+    return front_hit(skin_v, skin_f, query, axis, up)[0]
+
+
+def opening_polygon(loop2: np.ndarray) -> np.ndarray:
+    """The mouth opening as a polygon (h, 2): the convex hull of the inner-lip loop in the
+    image plane. The opening of a viseme is close to convex, and the hull does not lose the
+    opening where a fit leaves a few lower-lip vertices stuck to the upper lip."""
+    from scipy.spatial import ConvexHull
+    try:
+        return loop2[ConvexHull(loop2).vertices]
+    except Exception:           # degenerate (a closed mouth: the loop is a line)
+        return loop2
+
+
+def mouth_points(scan: Points, loop_xyz: Points, axis: np.ndarray, up: np.ndarray,
+                 centre: np.ndarray | None = None, scale_m: float = 1.0) -> np.ndarray:
+    """Which scan points the scanner saw through the mouth opening, (N,) bool.
+
+    scan : (N, 3) metres; loop_xyz : (k, 3) the fitted inner-lip loop, in order; centre,
+    scale_m : the scanner as a pinhole (`view_coords`). A point is in the mouth when, seen from
+    the scanner, it lies inside the loop more than LIP_MARGIN_M from it, and it is more than
+    BEHIND_LIPS_M behind the nearest loop vertices (not the lips' own inner surface).
+    """
+    from matplotlib.path import Path as PolyPath
+    poly = opening_polygon(view_coords(loop_xyz, axis, up, centre, scale_m))
+    q = view_coords(scan, axis, up, centre, scale_m)
+    inside = PolyPath(poly).contains_points(q)
+    if not inside.any():
+        return inside
+    # Distance from each candidate to the loop's edges, in the image plane.
+    a, b = poly, np.roll(poly, -1, axis=0)
+    ab = b - a
+    qi = q[inside]
+    t = np.clip(((qi[:, None] - a[None]) * ab[None]).sum(2) / np.maximum((ab ** 2).sum(1), 1e-18),
+                0, 1)
+    dist = np.linalg.norm(qi[:, None] - (a[None] + t[..., None] * ab[None]), axis=2).min(1)
+    loop2 = view_coords(loop_xyz, axis, up, centre, scale_m)
+    _, near = cKDTree(loop2).query(qi, k=min(4, len(loop2)))
+    lip_depth = (loop_xyz @ axis)[np.atleast_2d(near)].min(1)
+    ok = (dist > LIP_MARGIN_M) & (scan[inside] @ axis < lip_depth - BEHIND_LIPS_M)
+    out = np.zeros(len(scan), bool)
+    out[np.flatnonzero(inside)[ok]] = True
+    return out
+
+
+def fit_to_scan(vertices: Points, faces: np.ndarray, part: np.ndarray, loop: np.ndarray,
+                scan: Points, head_axis: np.ndarray, head_up: np.ndarray,
+                scanner_m: np.ndarray, rounds: int = 6) -> tuple[Points, dict]:
+    """Move teeth, tongue and cavity to the depths the scan saw through the mouth opening.
+
+    vertices : (n, 3) metres, interior already placed rigidly; faces (m, 3); part (n,) codes;
+    loop : (k,) inner-lip loop vertex ids; scan : (N, 3) metres; head_axis, head_up : (3,) the
+    head's forward and up directions; scanner_m : (3,) where the scanner stood. Everything is
+    compared along the scanner's rays through the mouth (depth = distance toward the scanner),
+    and the parts move along the ray through the mouth's centre. Returns (vertices, report).
+    """
+    out = np.array(vertices, np.float64, copy=True)
+    centre = np.asarray(scanner_m, np.float64)
+    mouth = out[loop].mean(axis=0)
+    axis = centre - mouth
+    scale = float(np.linalg.norm(axis))
+    axis /= scale
+    up = head_up - (head_up @ axis) * axis
+    up /= np.linalg.norm(up)
+    view = dict(centre=centre, scale_m=scale)
+    inmouth = mouth_points(scan, out[loop], axis, up, **view)
+    pts = scan[inmouth]
+    d_scan = pts @ axis
+    report = {"mouth_points": int(len(pts)), "shift_m": {}, "cavity_vertices_moved": 0}
+    if len(pts) < MIN_POINTS:
+        return out, report
+    face_part = part[faces].max(axis=1)        # a cavity face on the lip loop is cavity
+    rigid_f = faces[np.isin(face_part, (UPPER_TEETH, LOWER_TEETH, TONGUE))
+                    & (part[faces].min(axis=1) > SKIN)]
+    codes = (UPPER_TEETH, LOWER_TEETH, TONGUE)
+    total = {code: np.zeros(3) for code in codes}
+    # Samples on the rigid parts' triangles (corners, centre and three inner points): their
+    # vertices alone are centimetres apart along the dental arch.
+    bary = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1 / 3, 1 / 3, 1 / 3],
+                     [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1 / 6, 2 / 3]])
+    sample_part = np.repeat(part[rigid_f[:, 0]], len(bary))
+    dist = np.full(len(pts), np.inf)
+    for radius in np.linspace(MATCH_START_M, MATCH_END_M, rounds):
+        # Trimmed point-to-surface ICP, one translation per part: each mouth point pulls the
+        # part whose surface is nearest, if within `radius` (shrinking over the rounds, so that
+        # the back of the mouth stops pulling the teeth once they are in place).
+        samples = np.einsum("sj,mjk->msk", bary, out[rigid_f]).reshape(-1, 3)
+        dist, near = cKDTree(samples).query(pts)
+        owner = sample_part[near]
+        for code in codes:
+            sel = (owner == code) & (dist < radius)
+            if sel.sum() < MIN_POINTS:
+                continue
+            keep = sel & (dist <= np.percentile(dist[sel], 80))
+            step = (pts[keep] - samples[near[keep]]).mean(axis=0)
+            shift = total[code] + step
+            norm = float(np.linalg.norm(shift))
+            if norm > MAX_SHIFT_M:
+                shift *= MAX_SHIFT_M / norm
+            out[part == code] += shift - total[code]
+            total[code] = shift
+    report["shift_m"] = {str(k): [round(float(c), 6) for c in v] for k, v in total.items()}
+    # The cavity: the points that no tooth or tongue explains are the back of the mouth.
+    samples = np.einsum("sj,mjk->msk", bary, out[rigid_f]).reshape(-1, 3)
+    dist, _ = cKDTree(samples).query(pts)
+    depth, _ = front_hit(out, rigid_f, pts, axis, up, **view)
+    back = (dist > MATCH_END_M) & ~(d_scan > depth)
+    cav = np.flatnonzero(part == CAVITY)
+    if len(cav) == 0:
+        return out, report
+    c2 = view_coords(out[cav], axis, up, **view)
+    cd = out[cav] @ axis
+    new = cd.copy()
+    if back.sum() >= MIN_POINTS:
+        b2, bd = view_coords(pts[back], axis, up, **view), d_scan[back]
+        k = min(6, len(b2))
+        dist, nn = cKDTree(b2).query(c2, k=k)
+        dist, nn = np.atleast_2d(dist.T).T, np.atleast_2d(nn.T).T
+        w = 1.0 / np.maximum(dist, 2e-4) ** 2
+        target = (w * bd[nn]).sum(1) / w.sum(1)
+        # Full weight over the seen back of the mouth, fading out 4 mm beyond it (the pouch's
+        # hidden walls keep their shape).
+        from matplotlib.path import Path as PolyPath
+        in_open = PolyPath(opening_polygon(view_coords(out[loop], axis, up, **view))
+                           ).contains_points(c2)
+        fade = np.clip(1.0 - (dist[:, 0] - 0.001) / 0.004, 0.0, 1.0) * in_open
+        new = cd + fade * (target - cd)
+    # Keep the cavity behind the teeth and tongue over it: its roof must not hide them.
+    over, _ = front_hit(out, rigid_f, out[cav], axis, up, **view)
+    new = np.where(np.isfinite(over), np.minimum(new, over - CAVITY_BEHIND_M), new)
+    changed = np.abs(new - cd) > 1e-6
+    out[cav] += (new - cd)[:, None] * axis
+    report["cavity_vertices_moved"] = int(changed.sum())
+    return out, report
+
+
+def jaw_motion(template_vertices: Points, landmarks: np.ndarray, jaw_rest: Points,
+               jaw_now: Points, head):
+    """The jaw's motion as a function (m, 3) -> (m, 3): a hinge about the temporomandibular
+    axis, then the head's motion.
+
+    jaw_rest, jaw_now : (k, 3) the template's jaw (chin) skin vertices at rest and fitted, the
+    latter brought back into the template frame by the inverse head similarity. The hinge
+    axis is the template's side (x) axis through an approximate condyle position: level with
+    the jaw-line tops (iBUG 0 and 16, in front of the ears) and JAW_PIVOT_BEHIND_M behind them.
+    One angle (and a small residual translation) is fitted rather than a free similarity: the
+    chin patch is a few centimetres wide and deforms with the lips, and a similarity of it
+    tilted the tongue by tens of degrees.
+    """
+    v = template_vertices
+    fwd = np.array([0.0, 0.0, 1.0])
+    pivot = 0.5 * (v[landmarks[0]] + v[landmarks[16]]) - JAW_PIVOT_BEHIND_M * fwd
+    a, b = jaw_rest - pivot, jaw_now - pivot
+    # Rotation about x by theta: (y, z) -> (y cos - z sin, y sin + z cos).
+    theta = float(np.arctan2((a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]).sum(),
+                             (a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]).sum()))
+    c, s = np.cos(theta), np.sin(theta)
+    rot = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+    shift = (b - a @ rot.T).mean(axis=0)
+    return lambda x: head(pivot + (x - pivot) @ rot.T + shift)
 
 
 def place_interior(template: dict, fitted_skin_full: Points, mouth_loop: np.ndarray | None,
-                   clearance_m: float = 0.0008) -> tuple[Points, dict]:
+                   clearance_m: float = 0.0008, scan: Points | None = None,
+                   scanner_m: np.ndarray | None = None) -> tuple[Points, dict]:
     """Move the interior parts of `template` to follow the fitted skin.
 
     template         : template.npz arrays (vertices, faces, part, landmarks).
@@ -97,6 +311,10 @@ def place_interior(template: dict, fitted_skin_full: Points, mouth_loop: np.ndar
                        rows are ignored).
     mouth_loop       : the inner-lip vertex loop the cavity is bound to (None: nearest skin
                        boundary vertices).
+    scan             : (N, 3) this viseme's scan points, metres, or None: given, the parts are
+                       moved to the depths it saw through the opening (`fit_to_scan`).
+    scanner_m        : (3,) where the scanner stood (scanner.json), None: the scanner frame's
+                       origin.
     Returns (vertices (n, 3) float64, report {"pushed_back_m": {...}, "poking_vertices": int}).
     """
     tv = np.asarray(template["vertices"], np.float64)
@@ -108,9 +326,8 @@ def place_interior(template: dict, fitted_skin_full: Points, mouth_loop: np.ndar
         return out, report
     upper, jaw = regions(tv, part, lm)
     s_h, r_h, t_h = _umeyama(tv[upper], out[upper])
-    s_j, r_j, t_j = _umeyama(tv[jaw], out[jaw])
     head = lambda x: s_h * x @ r_h.T + t_h           # noqa: E731
-    jawf = lambda x: s_j * x @ r_j.T + t_j           # noqa: E731
+    jawf = jaw_motion(tv, lm, tv[jaw], (out[jaw] - t_h) @ r_h / s_h, head)
     for code, move in ((UPPER_TEETH, head), (LOWER_TEETH, jawf), (TONGUE, jawf)):
         m = part == code
         out[m] = move(tv[m])
@@ -131,10 +348,15 @@ def place_interior(template: dict, fitted_skin_full: Points, mouth_loop: np.ndar
         below = ((tv[cav] - lm_v[62]) @ up_t < 0).astype(float)[:, None]
         rigid = (1 - below) * head(tv[cav]) + below * jawf(tv[cav])
         out[cav] = (1 - fade) * (tv[cav] + lip_shift) + fade * rigid
-    # No teeth in front of the lips: push each teeth group back along the head's -z.
     skin_f = template["faces"][np.all(part[template["faces"]] == SKIN, axis=1)]
     axis = r_h @ np.array([0.0, 0.0, 1.0])
     up = r_h @ np.array([0.0, 1.0, 0.0])
+    if scan is not None and mouth_loop is not None and len(mouth_loop) > 2:
+        out, report["scan"] = fit_to_scan(out, np.asarray(template["faces"]), part,
+                                          np.asarray(mouth_loop), np.asarray(scan, np.float64),
+                                          axis, up, np.zeros(3) if scanner_m is None
+                                          else np.asarray(scanner_m, np.float64))
+    # No teeth in front of the lips: push each teeth group back along the head's -z.
     for code in (UPPER_TEETH, LOWER_TEETH):
         m = np.where(part == code)[0]
         if len(m) == 0:

@@ -386,7 +386,7 @@ class RangeFinder:
         last = "no reply"
         for _ in range(self.retries + 1):
             try:
-                seq = self._send(IDENT)
+                self._send(IDENT)
                 kind, rseq, body = self._read_frame()
             except FrameError as exc:
                 last = str(exc)

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from pipeline import InputError, StageContext
-from stages.fit import (STAGE, Params, closest_points_on_mesh, fit_viseme, skin_submesh,
-                        umeyama)
+from stages.fit import (STAGE, Params, closest_points_on_mesh, fit_errors, fit_viseme,
+                        mouth_interior_points, skin_submesh, umeyama)
 from stages.formats import write_ply
 from stages.generic_face import generic_face
 from stages.formats import write_npz
@@ -159,3 +159,62 @@ def test_ict_open_mouth_with_landmarks(template):
         assert d.mean() < 0.0006 and np.percentile(d, 95) < 0.002
         gap = np.linalg.norm(full[lm[62]] - full[lm[66]]) - np.linalg.norm(true[62] - true[66])
         assert abs(gap) < 0.002
+
+
+def test_mouth_interior_points_are_those_seen_through_the_opening():
+    # an elliptic inner-lip loop 30 x 10 mm at z = 0, looking along +z
+    a = np.linspace(0, 2 * np.pi, 40, endpoint=False)
+    loop = np.stack([0.015 * np.cos(a), 0.005 * np.sin(a), np.zeros_like(a)], axis=1)
+    pts = np.array([[0.0, 0.0, -0.006],        # teeth behind the opening
+                    [0.0, 0.001, 0.0005],       # level with the lips, well inside the loop
+                    [0.0, 0.0049, 0.0],         # on the lip's edge: lip, not mouth
+                    [0.0, 0.009, -0.006]])      # outside the loop (behind the upper lip)
+    got = mouth_interior_points(pts, loop, np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0]))
+    assert got.tolist() == [True, True, False, False]
+
+
+def test_fit_errors_measure_mouth_points_apart():
+    # a flat skin with a square hole; points seen through it lie 5 mm behind
+    g = np.linspace(-0.02, 0.02, 21)
+    xx, yy = np.meshgrid(g, g)
+    v = np.stack([xx.ravel(), yy.ravel(), np.zeros(xx.size)], axis=1)
+    f = []
+    for i in range(20):
+        for j in range(20):
+            k = i * 21 + j
+            if abs(g[j] + 0.001) < 0.006 and abs(g[i] + 0.001) < 0.006:
+                continue                                   # the opening
+            f += [(k, k + 1, k + 22), (k, k + 22, k + 21)]
+    f = np.array(f)
+    rng = np.random.default_rng(0)
+    skin_pts = np.column_stack([rng.uniform(-0.018, 0.018, (400, 2)), np.zeros(400)])
+    skin_pts = skin_pts[np.max(np.abs(skin_pts[:, :2]), axis=1) > 0.008]
+    mouth = np.column_stack([rng.uniform(-0.004, 0.004, (50, 2)), np.full(50, -0.005)])
+    scan = np.vstack([skin_pts, mouth])
+    inside = np.r_[np.zeros(len(skin_pts), bool), np.ones(50, bool)]
+    lips = np.ones(len(v), bool)
+    with_mouth, _ = fit_errors(scan, v, f, lips)
+    apart, _ = fit_errors(scan, v, f, lips, inside)
+    assert with_mouth["lips"]["p95_mm"] > 3.0            # the teeth counted against the skin
+    assert apart["lips"]["p95_mm"] < 1e-6 and apart["mouth_interior_points"] == 50
+
+
+def test_skin_beyond_the_scan_stays_smooth(template):
+    # the scan stops 25 mm above the chin: the template below it keeps its shape
+    pts, nrm, truth = _synthetic_scan(template)
+    lm = template["landmarks"]
+    keep = pts[:, 1] > truth[lm[8], 1] + 0.025
+    lms = {i: truth[lm[i]] for i in range(17, 68)}
+    full, report, _, faces, skin = fit_viseme(template, pts[keep], nrm[keep], lms, np.zeros(3),
+                                              None, FAST)
+    ids, _ = skin_submesh(template)
+    below = truth[ids, 1] < truth[lm[8], 1] + 0.012
+    edges = np.unique(np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]],
+                                              faces[:, [2, 0]]]), axis=1), axis=0)
+    e = edges[below[edges[:, 0]] & below[edges[:, 1]]]
+    t = template["vertices"][ids]
+    change = np.linalg.norm((skin[e[:, 0]] - skin[e[:, 1]]) - (t[e[:, 0]] - t[e[:, 1]]) * 1.0,
+                            axis=1)
+    # edge vectors beyond the scan keep the template's (up to the 4 % width and alignment)
+    assert np.percentile(change, 95) < 0.0006
+    assert report["collapsed_triangles"] < 0.01
