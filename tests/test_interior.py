@@ -1,0 +1,63 @@
+"""interior: the scan-fitting path of place_interior (parts moved to what the scan saw)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from stages.generic_face import CAVITY, LOWER_TEETH, SKIN, TONGUE, UPPER_TEETH, generic_face
+from stages.interior import place_interior
+
+
+@pytest.fixture(scope="module")
+def open_face():
+    """The template 0.52 m in front of the scanner with its lower face dropped 10 mm."""
+    t = generic_face()
+    v = t["vertices"].astype(np.float64).copy()
+    lm = t["landmarks"]
+    skin = t["part"] == SKIN
+    below = skin & (v[:, 1] < v[lm[62], 1] - 0.0005)
+    v[below, 1] -= 0.010 * np.clip((0.0 - v[below, 1]) / 0.03, 0, 1)
+    v[:, 2] -= 0.52
+    return t, v
+
+
+def _samples(vertices, faces, n, seed):
+    rng = np.random.default_rng(seed)
+    tri = vertices[faces]
+    area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    pick = rng.choice(len(faces), n, p=area / area.sum())
+    b = rng.dirichlet([1, 1, 1], n)
+    return (tri[pick] * b[:, :, None]).sum(1)
+
+
+def test_scan_moves_the_tongue_to_its_scanned_depth(open_face):
+    t, skin_full = open_face
+    part, faces = t["part"], t["faces"]
+    base, rep0 = place_interior(t, skin_full, t.get("mouth_loop"))
+    assert "scan" not in rep0
+    # The person's tongue sits 3 mm deeper than the template's; the rest is as placed.
+    truth = base.copy()
+    truth[part == TONGUE, 2] -= 0.003
+    scan = _samples(truth, faces, 60000, seed=3)
+    out, rep = place_interior(t, skin_full, t.get("mouth_loop"), scan=scan,
+                              scanner_m=np.zeros(3))
+    assert rep["scan"]["mouth_points"] > 100
+    dz = (out[part == TONGUE] - base[part == TONGUE])[:, 2].mean()
+    assert -0.0045 < dz < -0.0015                       # moved most of the way back
+    assert np.allclose(out[part == SKIN], skin_full[part == SKIN])   # skin untouched
+    assert rep["poking_vertices"] == 0
+    # Same input, same bytes.
+    again, _ = place_interior(t, skin_full, t.get("mouth_loop"), scan=scan, scanner_m=np.zeros(3))
+    assert np.array_equal(out, again)
+
+
+def test_no_scan_points_in_a_closed_mouth_leaves_the_placement(open_face):
+    t, _ = open_face
+    v = t["vertices"].astype(np.float64).copy()
+    v[:, 2] -= 0.52
+    base, _ = place_interior(t, v, t.get("mouth_loop"))
+    scan = _samples(v, t["faces"][np.all(t["part"][t["faces"]] == SKIN, axis=1)], 5000, seed=4)
+    out, rep = place_interior(t, v, t.get("mouth_loop"), scan=scan, scanner_m=np.zeros(3))
+    assert rep["scan"]["mouth_points"] < 6
+    assert np.allclose(out, base)
+    assert {UPPER_TEETH, LOWER_TEETH, CAVITY} <= set(np.unique(t["part"]).tolist())
