@@ -38,6 +38,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("visemesh: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # The reader went away (`visemesh status S | head`): stop quietly, as `cat` would.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
 
 
 def configure_logging(verbose: int) -> None:

@@ -48,3 +48,18 @@ def test_failed_stage_exits_1_and_verbose_shows_the_traceback(visemesh, toy_sess
 def test_bad_pipeline_name(visemesh, toy_session):
     code, out, err = visemesh("run", str(toy_session), pipeline="tests.nosuch:PIPELINE")
     assert code == 2 and "pipeline 'tests.nosuch:PIPELINE' cannot be loaded" in err
+
+
+def test_a_closed_pipe_ends_quietly(tmp_path, toy_session):
+    letters = ", ".join(f'"l{i}"' for i in range(700))      # > 64 kB of status lines
+    (toy_session / "session.toml").write_text(f"[session]\nletters = [{letters}]\n")
+    code = ("import sys; from pipeline.cli import main; "
+            f"sys.exit(main(['--workspace', {str(tmp_path / 'ws')!r}, '--pipeline', "
+            f"'tests.toy_pipeline:PIPELINE', 'status', {str(toy_session)!r}]))")
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE)
+    proc.stdout.read(10)
+    proc.stdout.close()          # like `| head -c 10`
+    err = proc.stderr.read().decode()
+    assert proc.wait() == 141
+    assert "Traceback" not in err
