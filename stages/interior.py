@@ -19,6 +19,9 @@ model". Here:
   that no tooth or tongue explains (the back of the mouth), so what the photo shows through the
   opening lands on a surface at the right depth when bake projects it. Cavity vertices are kept
   behind the teeth and tongue, so that the pouch's roof does not hide the upper teeth;
+* the upper row's depth comes from what the scanner saw first just under the upper inner lip
+  (`align_upper_row`): the incisors' fronts, compared along the scanner's rays; matching the
+  nearest surface does not move a row that starts a centimetre in front of them;
 * finally teeth that would stand in front of the fitted lips are pushed back along the head's
   -z axis until they clear the skin by `clearance_m` (the "no teeth through the lips" rule).
 
@@ -39,6 +42,11 @@ MATCH_START_M, MATCH_END_M = 0.008, 0.003   # ICP match radius, first and last r
 MAX_SHIFT_M = 0.012       # total rigid shift of one part
 MIN_POINTS = 6            # a part moves only when at least this many points cover it
 CAVITY_BEHIND_M = 0.0015  # the cavity stays this far behind the teeth and tongue
+# The upper row's depth from the scan (`align_upper_row`), metres.
+BAND_M = 0.005             # its front is read in a band this tall under the upper inner lip ...
+BAND_HALF_WIDTH_M = 0.008  # ... and this far either side of the midline
+ROW_BEHIND_LIP_M = 0.025   # a band front further behind the lip is the back of the mouth seen
+                           # past a hidden row (rounded lips), not the row
 # The jaw's hinge: the condyles sit just in front of the ears, about 8 cm behind the lips.
 JAW_PIVOT_BEHIND_M = 0.045
 
@@ -186,12 +194,15 @@ def mouth_points(scan: Points, loop_xyz: Points, axis: np.ndarray, up: np.ndarra
 
 def fit_to_scan(vertices: Points, faces: np.ndarray, part: np.ndarray, loop: np.ndarray,
                 scan: Points, head_axis: np.ndarray, head_up: np.ndarray,
-                scanner_m: np.ndarray, rounds: int = 6) -> tuple[Points, dict]:
+                scanner_m: np.ndarray, rounds: int = 6,
+                upper_lip: int | None = None) -> tuple[Points, dict]:
     """Move teeth, tongue and cavity to the depths the scan saw through the mouth opening.
 
     vertices : (n, 3) metres, interior already placed rigidly; faces (m, 3); part (n,) codes;
     loop : (k,) inner-lip loop vertex ids; scan : (N, 3) metres; head_axis, head_up : (3,) the
-    head's forward and up directions; scanner_m : (3,) where the scanner stood. Everything is
+    head's forward and up directions; scanner_m : (3,) where the scanner stood; upper_lip : the
+    vertex id of the upper inner-lip midpoint (iBUG 62), given: the upper row is then set to
+    the depth seen just under it (`align_upper_row`). Everything is
     compared along the scanner's rays through the mouth (depth = distance toward the scanner),
     and the parts move along the ray through the mouth's centre. Returns (vertices, report).
     """
@@ -241,6 +252,9 @@ def fit_to_scan(vertices: Points, faces: np.ndarray, part: np.ndarray, loop: np.
             out[part == code] += shift - total[code]
             total[code] = shift
     report["shift_m"] = {str(k): [round(float(c), 6) for c in v] for k, v in total.items()}
+    if upper_lip is not None:
+        out, report["upper_depth_m"] = align_upper_row(out, part, pts, upper_lip, head_up, axis,
+                                                       up, **view)
     # The cavity: the points that no tooth or tongue explains are the back of the mouth.
     samples = np.einsum("sj,mjk->msk", bary, out[rigid_f]).reshape(-1, 3)
     dist, _ = cKDTree(samples).query(pts)
@@ -273,6 +287,43 @@ def fit_to_scan(vertices: Points, faces: np.ndarray, part: np.ndarray, loop: np.
     out[cav] += (new - cd)[:, None] * axis
     report["cavity_vertices_moved"] = int(changed.sum())
     return out, report
+
+
+def align_upper_row(vertices: Points, part: np.ndarray, pts: Points, upper_lip: int,
+                    head_up: np.ndarray, axis: np.ndarray, up: np.ndarray, centre: np.ndarray,
+                    scale_m: float) -> tuple[Points, float | None]:
+    """Move the upper teeth along the scanner's ray to the depth of the crowns it saw.
+
+    vertices (n, 3) metres; part (n,) codes; pts (p, 3) the scan points seen through the
+    opening (`mouth_points`); upper_lip the vertex id of the upper inner-lip midpoint; head_up
+    (3,) the head's up; axis, up, centre, scale_m the scanner's view (`view_coords`).
+
+    Just under the upper inner lip the scanner sees the incisors first: the front-most points
+    (the mean of the three front-most, against outliers) in a band BAND_M tall and
+    2 BAND_HALF_WIDTH_M wide there are the row's front, and the row moves so that its own
+    front-most vertex over the same columns has that depth. The move goes along the ray made
+    square to the head's up, so that it does not change the row's height. Nothing moves with
+    fewer than MIN_POINTS in the band or when their front lies more than ROW_BEHIND_LIP_M
+    behind the lip (the row is hidden behind a rounded lip; the scanner saw past it).
+    Returns (vertices, the depth change in metres or None).
+    """
+    out = np.array(vertices, np.float64, copy=True)
+    q = view_coords(pts, axis, up, centre, scale_m)
+    lip2 = view_coords(out[[upper_lip]], axis, up, centre, scale_m)[0]
+    sel = (np.abs(q[:, 0] - lip2[0]) < BAND_HALF_WIDTH_M) & (q[:, 1] < lip2[1]) \
+        & (q[:, 1] > lip2[1] - BAND_M)
+    m = np.flatnonzero(part == UPPER_TEETH)
+    cols = np.abs(view_coords(out[m], axis, up, centre, scale_m)[:, 0] - lip2[0]) \
+        < BAND_HALF_WIDTH_M
+    if sel.sum() < MIN_POINTS or not cols.any():
+        return out, None
+    front = float(np.sort(pts[sel] @ axis)[-3:].mean())
+    if front < float(out[upper_lip] @ axis) - ROW_BEHIND_LIP_M:
+        return out, None
+    change = front - float((out[m[cols]] @ axis).max())
+    flat = axis - (axis @ head_up) * head_up
+    out[m] += change * flat / (flat @ axis)
+    return out, round(change, 6)
 
 
 def jaw_motion(template_vertices: Points, landmarks: np.ndarray, jaw_rest: Points,
@@ -355,7 +406,8 @@ def place_interior(template: dict, fitted_skin_full: Points, mouth_loop: np.ndar
         out, report["scan"] = fit_to_scan(out, np.asarray(template["faces"]), part,
                                           np.asarray(mouth_loop), np.asarray(scan, np.float64),
                                           axis, up, np.zeros(3) if scanner_m is None
-                                          else np.asarray(scanner_m, np.float64))
+                                          else np.asarray(scanner_m, np.float64),
+                                          upper_lip=int(lm[62]) if lm[62] >= 0 else None)
     # No teeth in front of the lips: push each teeth group back along the head's -z.
     for code in (UPPER_TEETH, LOWER_TEETH):
         m = np.where(part == code)[0]

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from stages.generic_face import CAVITY, LOWER_TEETH, SKIN, TONGUE, UPPER_TEETH, generic_face
-from stages.interior import place_interior
+from stages.interior import align_upper_row, place_interior
 
 
 @pytest.fixture(scope="module")
@@ -61,3 +61,30 @@ def test_no_scan_points_in_a_closed_mouth_leaves_the_placement(open_face):
     assert rep["scan"]["mouth_points"] < 6
     assert np.allclose(out, base)
     assert {UPPER_TEETH, LOWER_TEETH, CAVITY} <= set(np.unique(t["part"]).tolist())
+
+
+def test_upper_row_takes_the_depth_scanned_under_the_upper_lip(open_face):
+    """A row placed 8 mm in front of the person's (too far for nearest-surface matching to
+    notice) moves back to the crowns the scanner saw under the upper lip, along its rays.
+    (The person's row also sits 3 mm lower, so that the scanner sees its crowns; the row's
+    height is not what this step sets.)"""
+    t, skin_full = open_face
+    part, faces = t["part"], t["faces"]
+    base, _ = place_interior(t, skin_full, t.get("mouth_loop"))
+    truth = base.copy()
+    truth[part == UPPER_TEETH] += [0.0, -0.003, -0.008]
+    scan = _samples(truth, faces, 60000, seed=5)
+    out, rep = place_interior(t, skin_full, t.get("mouth_loop"), scan=scan,
+                              scanner_m=np.zeros(3))
+    assert rep["scan"]["upper_depth_m"] is not None
+    front = lambda v: v[part == UPPER_TEETH, 2].max()            # noqa: E731
+    assert abs(front(out) - front(truth)) < 0.0015              # within 1.5 mm (was 8 mm)
+    assert rep["poking_vertices"] == 0
+    # The step itself moves the row in depth only, not in height.
+    pts = scan[scan[:, 2] < base[t["landmarks"][62], 2] - 0.002]
+    moved, change = align_upper_row(base, part, pts, int(t["landmarks"][62]),
+                                    np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, 1.0]),
+                                    np.array([0.0, 1.0, 0.0]), np.zeros(3), 0.52)
+    assert change is not None and change < -0.005
+    d = moved[part == UPPER_TEETH] - base[part == UPPER_TEETH]
+    assert np.allclose(d[:, 1], 0.0) and np.allclose(d[:, 2], change, atol=1e-5)
