@@ -2,7 +2,7 @@
 
 Run: .venv/bin/python bench/texture.py [--quick]
 
-Run: .venv/bin/python bench/texture.py --workspace /tmp/ws --pipeline-only   (real outputs)
+Run: .venv/bin/python bench/texture.py --workspace workspace --pipeline-only   (real outputs)
 
 Targets (issue 5): mean dE2000 <= 1.5 after correction from >= 8 before on every demo photo;
 PSNR >= 30 dB over covered texels against the ground-truth texture; bake <= 0.5 s at 512 and
