@@ -78,8 +78,6 @@ class Params:
     reverse_weight: float = 1.5            # the scan -> template term, per scan point
     reverse_points: int = 12000             # scan points used for the reverse term
     reverse_lips_only: bool = True          # reverse term only for vertices near the lips
-    uncovered_stiffness: float = 0.0        # stiffness kept on skin the scan misses (0: off)
-    uncovered_rings: int = 3                # coverage spread over this many edge rings
     point_to_point: float = 0.0             # share of point-to-point in the data target
     data_neighbours: int = 4                # scan points averaged into each data target
     max_distance_mm: float = 12.0           # first step; falls to final_distance_mm
@@ -355,17 +353,13 @@ class _Membrane:
         n, r = len(start), len(edges)
         m = sp.csr_matrix((np.tile([1.0, -1.0], r), (np.repeat(np.arange(r), 2), edges.ravel())),
                           (r, n))
-        self.m, self.edge_w, self.start = m, edge_w, start
+        self.start = start
         self.lap = (m.T @ sp.diags(edge_w) @ m).tocsc()
         self.lap_x0 = self.lap @ start
         self.n = n
 
-    def solve(self, alpha: float, diag_w: np.ndarray, rhs_w: np.ndarray,
-              extra_edge: np.ndarray | None = None) -> Points:
-        """extra_edge (r,): squared stiffness added per edge on top of alpha^2 (uncovered skin)."""
+    def solve(self, alpha: float, diag_w: np.ndarray, rhs_w: np.ndarray) -> Points:
         lap = (alpha ** 2) * self.lap
-        if extra_edge is not None:
-            lap = lap + self.m.T @ sp.diags(self.edge_w * extra_edge) @ self.m
         a = lap + sp.diags(diag_w)
         lu = spla.splu(a.tocsc(), permc_spec="COLAMD")
         return lu.solve(lap @ self.start + rhs_w)
@@ -380,17 +374,12 @@ class _Affine:
                           (r, n))
         mg = sp.kron(sp.diags(np.sqrt(edge_w)) @ m, sp.eye(4)).tocsr()
         self.k = (mg.T @ mg).tocsc()
-        self.m, self.edge_w = m, edge_w
         self.vh = np.hstack([start, np.ones((n, 1))])
         self.n = n
 
-    def solve(self, alpha: float, diag_w: np.ndarray, rhs_w: np.ndarray,
-              extra_edge: np.ndarray | None = None) -> Points:
+    def solve(self, alpha: float, diag_w: np.ndarray, rhs_w: np.ndarray) -> Points:
         n, vh = self.n, self.vh
         k = (alpha ** 2) * self.k
-        if extra_edge is not None:
-            mg = sp.kron(sp.diags(np.sqrt(self.edge_w * extra_edge)) @ self.m, sp.eye(4))
-            k = k + (mg.T @ mg).tocsc()
         blocks = diag_w[:, None, None] * vh[:, :, None] * vh[:, None, :]
         rows = np.repeat(np.arange(4 * n).reshape(n, 4), 4, axis=1).ravel()
         cols = np.tile(np.arange(4 * n).reshape(n, 4), (1, 4)).ravel()
@@ -438,7 +427,6 @@ def nonrigid_icp(start: Points, faces: Faces, scan: Points, scan_normals: np.nda
     model = FIT_METHODS[params.method](x0, edges, edge_w)
     tree = cKDTree(p)
     t_border = boundary_vertices(faces, n)
-    deg = np.maximum(np.bincount(edges.ravel(), minlength=n), 1).astype(float)
     rng = np.random.default_rng(0)
     usable = np.where(~scan_is_border)[0]
     rev = np.sort(rng.choice(usable, size=min(params.reverse_points, len(usable)), replace=False))
@@ -509,25 +497,7 @@ def nonrigid_icp(start: Points, faces: Faces, scan: Points, scan_normals: np.nda
             # landmarks
             np.add.at(diag, landmark_ids, params.landmark_weight * landmark_w)
             np.add.at(rhs, landmark_ids, params.landmark_weight * landmark_w[:, None] * lm_pos)
-            extra = None
-            if params.uncovered_stiffness > 0:
-                # skin the scan does not reach keeps the start's shape (the aligned template,
-                # or the neutral fit) at the first step's stiffness instead of the falling
-                # schedule: left soft, the template's rim folded into spikes under the jaw.
-                # Coverage is whether the nearest scan points lie clear of the scan's border
-                # (the template reaches beyond the scan's edge, or over a hole), not whether
-                # this iteration matched: spread over a few rings so it fades smoothly.
-                cov = np.asarray(near_border, float).copy()
-                for _ in range(params.uncovered_rings):
-                    cov = np.maximum(cov, 0.0)
-                    acc = np.zeros(n)
-                    np.add.at(acc, edges[:, 0], cov[edges[:, 1]])
-                    np.add.at(acc, edges[:, 1], cov[edges[:, 0]])
-                    cov = 0.5 * cov + 0.5 * acc / deg
-                u = (1.0 - np.clip(cov, 0.0, 1.0)) * (lip_weight <= 0)   # lips: own schedule
-                u_e = np.minimum(u[edges[:, 0]], u[edges[:, 1]])
-                extra = max(params.uncovered_stiffness ** 2 - alpha ** 2, 0.0) * u_e
-            x = model.solve(alpha, diag + 1e-8, rhs, extra)
+            x = model.solve(alpha, diag + 1e-8, rhs)
         log.append({"stiffness": alpha, "matched": int(ok.sum()),
                     "mean_distance_mm": float(d[ok].mean() * scale_m * 1e3) if ok.any() else None})
     return x * scale_m + c, log
