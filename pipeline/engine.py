@@ -83,12 +83,6 @@ class Plan:
     tools: dict[str, str]
     file_digests: dict[str, str] = field(default_factory=dict)
 
-    def node(self, label: str) -> graph.Node:
-        for node in self.nodes:
-            if node.label == label:
-                return node
-        raise KeyError(label)
-
 
 def make_plan(ref: str, session_path: Path, only: Iterable[str] = (),
               overrides: Mapping[str, Mapping[str, Any]] | None = None) -> Plan:

@@ -211,3 +211,42 @@ def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
             info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
             info.external_attr = 0o644 << 16
             zf.writestr(info, buf.getvalue())
+
+
+def read_obj(path: Path) -> Ply:
+    """Wavefront OBJ: ``v`` lines (x y z; a trailing colour is ignored), ``vn`` lines (used when
+    there is one per vertex) and ``f`` lines (polygons fanned into triangles; negative indices
+    count from the end). InputError names the file and line."""
+    path = Path(path)
+    verts, norms, faces = [], [], []
+    try:
+        text = path.read_text(encoding="utf-8", errors="replace")
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read ({exc.strerror})") from None
+    for lineno, line in enumerate(text.splitlines(), 1):
+        fields = line.split()
+        if not fields or fields[0] not in ("v", "vn", "f"):
+            continue
+        if fields[0] == "f":
+            try:
+                idx = [int(t.split("/")[0]) for t in fields[1:]]
+            except ValueError:
+                raise InputError(f"{path}:{lineno}: a face index is not an integer") from None
+            if len(idx) < 3:
+                raise InputError(f"{path}:{lineno}: a face needs at least 3 vertices")
+            idx = [i - 1 if i > 0 else len(verts) + i for i in idx]
+            faces += [(idx[0], idx[k], idx[k + 1]) for k in range(1, len(idx) - 1)]
+            continue
+        if len(fields) < 4:
+            raise InputError(f"{path}:{lineno}: '{fields[0]}' line has {len(fields) - 1} numbers, "
+                             f"at least 3 expected")
+        try:
+            values = [float(f) for f in fields[1:4]]
+        except ValueError:
+            raise InputError(f"{path}:{lineno}: not a number in {line.strip()[:60]!r}") from None
+        (verts if fields[0] == "v" else norms).append(values)
+    if not verts:
+        raise InputError(f"{path}: no vertices ('v' lines) in this OBJ; re-export it")
+    normals = np.array(norms, np.float32) if len(norms) == len(verts) else None
+    return Ply(points=np.array(verts, np.float64), normals=normals,
+               faces=np.array(faces, np.int32).reshape(-1, 3) if faces else None)

@@ -564,8 +564,9 @@ def _per_viseme(ctx: StageContext, name: str, visemes: tuple[str, ...], what: st
 def run(ctx: StageContext, params: Params) -> None:
     visemes = tuple(ctx.items("visemes"))
     fitted = [read_fitted(p) for p in _per_viseme(ctx, "fitted", visemes, "fitted mesh")]
-    textures = [read_texture(p) for p in _per_viseme(ctx, "textures", visemes, "texture")]
-    for v, p, tex in zip(visemes, _per_viseme(ctx, "textures", visemes, "texture"), textures):
+    texture_paths = _per_viseme(ctx, "textures", visemes, "texture")
+    textures = [read_texture(p) for p in texture_paths]
+    for p, tex in zip(texture_paths, textures):
         if tex.shape != textures[0].shape:
             raise InputError(f"{p}: texture {tex.shape[1]}x{tex.shape[0]} differs from "
                              f"{visemes[0]}'s {textures[0].shape[1]}x{textures[0].shape[0]}; "

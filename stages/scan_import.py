@@ -15,7 +15,7 @@ import numpy as np
 
 from pipeline import InputError
 
-from .formats import Normals, Points, read_ply
+from .formats import Normals, Points, read_obj, read_ply
 
 UNITS_M = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 # A face scan spans ~0.1-0.4 m; a bounding-box diagonal above this is not metres.
@@ -65,32 +65,6 @@ def read_xyz(path: Path) -> tuple[Points, Normals | None]:
     return table[:, :3], normals
 
 
-def read_obj(path: Path) -> tuple[Points, Normals | None]:
-    """Wavefront OBJ: the ``v`` lines (x y z, optional colour ignored); ``vn`` are used when there
-    is one per vertex. Faces are ignored: a scan is a cloud."""
-    verts, norms = [], []
-    try:
-        text = Path(path).read_text(encoding="utf-8", errors="replace")
-    except OSError as exc:
-        raise InputError(f"{path}: cannot read ({exc.strerror})") from None
-    for lineno, line in enumerate(text.splitlines(), 1):
-        fields = line.split()
-        if not fields or fields[0] not in ("v", "vn"):
-            continue
-        if len(fields) < 4:
-            raise InputError(f"{path}:{lineno}: '{fields[0]}' line has {len(fields) - 1} numbers, "
-                             f"at least 3 expected")
-        try:
-            values = [float(f) for f in fields[1:4]]
-        except ValueError:
-            raise InputError(f"{path}:{lineno}: not a number in {line.strip()[:60]!r}") from None
-        (verts if fields[0] == "v" else norms).append(values)
-    if not verts:
-        raise InputError(f"{path}: no vertices ('v' lines) in this OBJ; re-export the scan")
-    normals = np.array(norms, np.float32) if len(norms) == len(verts) else None
-    return np.array(verts, np.float64), normals
-
-
 READERS = {".ply": "ply", ".obj": "obj", ".xyz": "xyz", ".txt": "xyz", ".asc": "xyz",
            ".pts": "xyz"}
 
@@ -116,7 +90,8 @@ def read_scan(path: Path, units: str = "m") -> ImportedScan:
         ply = read_ply(path)
         points, normals = ply.points, ply.normals
     elif kind == "obj":
-        points, normals = read_obj(path)
+        obj = read_obj(path)
+        points, normals = obj.points, obj.normals
     else:
         points, normals = read_xyz(path)
     return ImportedScan(*validate(points, normals, path, units), format=kind)

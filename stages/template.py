@@ -24,7 +24,7 @@ import numpy as np
 
 from pipeline import InputError, Stage, StageContext
 
-from .formats import read_ply, write_json, write_npz
+from .formats import read_obj, read_ply, write_json, write_npz
 from .generic_face import PART_NAMES, SKIN, generic_face
 
 VERSION = 2
@@ -36,28 +36,6 @@ REQUIRED_LANDMARKS = (8, 27, 30, 33, 36, 39, 42, 45, 48, 51, 54, 57, 62, 66)
 class Params:
     h_fine_mm: float = 1.25         # grid step of the built-in face around the mouth
     h_coarse_mm: float = 4.0        # and far from it
-
-
-def read_obj(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices (n, 3) and triangles (m, 3) of an OBJ (polygons are fanned into triangles)."""
-    verts, faces = [], []
-    try:
-        lines = Path(path).read_text(encoding="utf-8", errors="replace").splitlines()
-    except OSError as exc:
-        raise InputError(f"{path}: cannot read ({exc.strerror})") from None
-    for no, line in enumerate(lines, 1):
-        w = line.split()
-        if not w:
-            continue
-        if w[0] == "v":
-            verts.append([float(t) for t in w[1:4]])
-        elif w[0] == "f":
-            idx = [int(t.split("/")[0]) for t in w[1:]]
-            idx = [i - 1 if i > 0 else len(verts) + i for i in idx]
-            if len(idx) < 3:
-                raise InputError(f"{path}:{no}: a face needs at least 3 vertices")
-            faces += [(idx[0], idx[k], idx[k + 1]) for k in range(1, len(idx) - 1)]
-    return np.array(verts, np.float64).reshape(-1, 3), np.array(faces, np.int32).reshape(-1, 3)
 
 
 def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
@@ -112,7 +90,10 @@ def load_user_template(mesh_path: Path, landmarks_path: Path | None) -> dict[str
     """Read and validate a user template (OBJ/PLY + landmarks JSON of vertex indices)."""
     mesh_path = Path(mesh_path)
     if mesh_path.suffix.lower() == ".obj":
-        v, f = read_obj(mesh_path)
+        obj = read_obj(mesh_path)
+        v, f = obj.points, obj.faces
+        if f is None:
+            raise InputError(f"{mesh_path}: no faces ('f' lines); the template needs a mesh")
     elif mesh_path.suffix.lower() == ".ply":
         ply = read_ply(mesh_path)
         v, f = ply.points, ply.faces
