@@ -51,11 +51,15 @@ import numpy as np
 from pipeline import InputError, Stage, StageContext
 from stages.images import read_exr, srgb_encode, write_exr, write_png
 from stages.formats import Faces, Image, Points, write_json
+from stages.generic_face import SKIN
 
-VERSION = 4  # 2: texture.png encoded in float64 (stages.images); 3: coverage.png written as
+VERSION = 7  # 2: texture.png encoded in float64 (stages.images); 3: coverage.png written as
 #              (h, w, 1): OpenImageIO 3.2 mis-reads a 2-D array (scrambled rows, heap damage);
 #              unseen texels: neutral only where its photo saw them, inpainting per part;
-#              4: a face's part is its highest corner code (the cavity's rim ring is cavity)
+#              4: a face's part is its highest corner code (the cavity's rim ring is cavity);
+#              5: unseen teeth, tongue and cavity texels take their part's median colour;
+#              6, 7: skin texels near the photo's occlusion edges come from the neutral
+#              (depth_edges); the mouth's parts never do
 
 CALIBRATION_FIELDS = ("width", "height", "fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3",
                       "rotation", "translation")
@@ -71,6 +75,8 @@ class Params:
     depth_tolerance_m: float = 0.002     # a texel within this of the depth buffer is visible
     depth_buffer_px: int = 1024          # longest side of the depth buffer (coarser = faster)
     min_cos: float = 0.15                # texels seen more obliquely than ~81 deg are not used
+    edge_margin_m: float = 0.002         # texels this near (on the surface) to where the photo's
+    edge_jump_m: float = 0.004           # depth jumps by this much come from the neutral's texture
 
 
 @dataclass(frozen=True)
@@ -301,6 +307,29 @@ def depth_buffer(vertices: Points, faces: Faces, cam: Camera, max_px: int
     return zbuf.reshape(hd, wd), scale
 
 
+def depth_edges(zbuf: np.ndarray, jump_m: float, margin_px: float) -> np.ndarray:
+    """Pixels of a depth buffer (h, w) within `margin_px` of an occlusion edge, (h, w) bool.
+
+    An edge is where the depth of 4-neighbouring pixels differs by more than `jump_m` (both
+    finite: the lips over the mouth, the nose over the cheek). A fitted mesh is off by a
+    millimetre or two at such edges, so texels close to them take the colour of the other side
+    (the teeth on the lip's rim, the lip on the cavity); they are taken from the neutral's
+    texture where its photo saw them, and from this photo only where it did not. The outline against the background is not an edge here: the
+    texels there are seen obliquely and are already rejected by `min_cos` where they matter.
+    """
+    from scipy import ndimage
+    edge = np.zeros(zbuf.shape, bool)
+    for axis in (0, 1):
+        a = np.moveaxis(zbuf, axis, 0)
+        with np.errstate(invalid="ignore"):            # inf - inf where both are empty
+            jump = np.isfinite(a[1:]) & np.isfinite(a[:-1]) & (np.abs(a[1:] - a[:-1]) > jump_m)
+        e = np.moveaxis(edge, axis, 0)
+        e[1:] |= jump
+        e[:-1] |= jump
+    size = 2 * int(np.ceil(margin_px)) + 1
+    return ndimage.maximum_filter(edge, size=size) if size > 1 else edge
+
+
 def bilinear(image: Image, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Sample (h, w, c) at pixel positions x (n,) = column, y (n,) = row, edges clamped.
 
@@ -388,6 +417,10 @@ def bake_texture(photo: Image, vertices: Points, faces: Faces, uv: np.ndarray, f
     raster = rasterise_atlas(uv, faces_uv, size)
     v = np.asarray(vertices, np.float64)
     zbuf, scale = depth_buffer(v, faces, cam, params.depth_buffer_px)
+    # The margin in depth-buffer pixels at the mesh's median depth (faces vary little in depth).
+    depth = float(np.median(zbuf[np.isfinite(zbuf)])) if np.isfinite(zbuf).any() else 1.0
+    edges = depth_edges(zbuf, params.edge_jump_m,
+                        params.edge_margin_m * cam.fx * scale / max(depth, 1e-6))
     # Obliquity per triangle (they are small): its normal against the direction to the camera,
     # either side, since the depth test already rejects the far side of the head.
     tri_v = v[faces]
@@ -404,26 +437,34 @@ def bake_texture(photo: Image, vertices: Points, faces: Faces, uv: np.ndarray, f
     spans = [(i, min(i + TEXEL_CHUNK, n)) for i in range(0, n, TEXEL_CHUNK)]
 
     def one(span: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-        return _bake_span(raster, span, faces, columns, facing, cam, zbuf, scale, photo,
+        return _bake_span(raster, span, faces, columns, facing, cam, zbuf, edges, scale, photo,
                           params.depth_tolerance_m)
 
     results = _thread_map(one, spans)
     visible = np.concatenate([r[0] for r in results]) if results else np.zeros(0, bool)
+    near_edge = np.concatenate([r[1] for r in results]) if results else np.zeros(0, bool)
     texture = np.zeros((size * size, 3), np.float32)
     coverage = np.full(size * size, OUTSIDE, np.uint8)
     seen = raster.texel[visible]
     if results:
-        texture[seen] = np.concatenate([r[1] for r in results])
+        texture[seen] = np.concatenate([r[2] for r in results])
     coverage[raster.texel] = INPAINTED
     coverage[seen] = SEEN
+    skin = np.ones(n, bool) if part is None else \
+        texel_parts(raster, faces, np.asarray(part)) == SKIN
+    # The mouth's parts seen near an edge are left to their part's fill: the neutral's mouth is
+    # closed, so what its photo showed over them is lip.
+    drop = raster.texel[near_edge & ~skin]
+    coverage[drop] = INPAINTED
     if neutral is not None:
-        unseen = raster.texel[~visible]
+        # Unseen skin texels, and skin seen only near an occlusion edge of this photo, come from
+        # the neutral where its photo saw them: its own inpainted texels are guesses from
+        # neighbouring charts, worse than this viseme's.
+        take = raster.texel[(~visible | near_edge) & skin]
         if neutral_seen is not None:
-            # Only what the neutral photo saw: its own inpainted texels (the closed mouth's
-            # teeth, say) are guesses from neighbouring charts, worse than this viseme's.
-            unseen = unseen[np.asarray(neutral_seen, bool).reshape(-1)[unseen]]
-        texture[unseen] = np.asarray(neutral, np.float32).reshape(-1, 3)[unseen]
-        coverage[unseen] = FROM_NEUTRAL
+            take = take[np.asarray(neutral_seen, bool).reshape(-1)[take]]
+        texture[take] = np.asarray(neutral, np.float32).reshape(-1, 3)[take]
+        coverage[take] = FROM_NEUTRAL
     texture = texture.reshape(size, size, 3)
     coverage = coverage.reshape(size, size)
     known = (coverage == SEEN) | (coverage == FROM_NEUTRAL)
@@ -434,11 +475,14 @@ def bake_texture(photo: Image, vertices: Points, faces: Faces, uv: np.ndarray, f
 
 def _inpaint_by_part(texture: Image, known: np.ndarray, raster: AtlasRaster, faces: np.ndarray,
                      part: np.ndarray) -> tuple[Image, np.ndarray]:
-    """Fill each part's unknown texels by pull-push from that part's known texels alone.
+    """Fill each part's unknown texels from that part's known texels alone.
 
     The atlas packs charts of different parts side by side, so one pull-push over the whole
-    texture paints unseen teeth with skin or eye colours. Parts with no known texel are left
-    to the final, global pass. Returns the texture and the updated known mask (size, size).
+    texture paints unseen teeth with skin or eye colours. Skin is filled by pull-push (it
+    continues smoothly); the mouth's parts take the median colour of their known texels: their
+    known texels border the lips, and pull-push spread the lips' colour over the unseen back of
+    the cavity, which is dark. Parts with no known texel are left to the final, global pass.
+    Returns the texture and the updated known mask (size, size).
     """
     size = texture.shape[0]
     codes = texel_parts(raster, faces, part)
@@ -450,19 +494,23 @@ def _inpaint_by_part(texture: Image, known: np.ndarray, raster: AtlasRaster, fac
         have = flat_known[texels]
         if have.all() or not have.any():
             continue
-        mine = np.zeros(size * size, bool)
-        mine[texels[have]] = True
-        filled = pull_push(texture, mine.reshape(size, size)).reshape(-1, 3)
         todo = texels[~have]
-        out.reshape(-1, 3)[todo] = filled[todo]
+        if code == SKIN:
+            mine = np.zeros(size * size, bool)
+            mine[texels[have]] = True
+            filled = pull_push(texture, mine.reshape(size, size)).reshape(-1, 3)
+            out.reshape(-1, 3)[todo] = filled[todo]
+        else:
+            out.reshape(-1, 3)[todo] = np.median(texture.reshape(-1, 3)[texels[have]], axis=0)
         done[todo] = True
     return out, done.reshape(size, size)
 
 
 def _bake_span(raster: AtlasRaster, span: tuple[int, int], faces: np.ndarray,
                columns: list[np.ndarray], facing: np.ndarray, cam: Camera, zbuf: np.ndarray,
-               scale: float, photo: Image, tolerance_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Texels raster[span]: whether each is seen (n,) bool, and the colours (seen, 3)."""
+               edges: np.ndarray, scale: float, photo: Image, tolerance_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Texels raster[span]: whether each is seen (n,) bool, whether it is seen near an
+    occlusion edge (n,) bool, and the colours of the seen ones (seen, 3)."""
     lo, hi = span
     tri = raster.tri[lo:hi]
     b = raster.bary[lo:hi]
@@ -476,8 +524,10 @@ def _bake_span(raster: AtlasRaster, span: tuple[int, int], faces: np.ndarray,
     hd, wd = zbuf.shape
     dx = np.clip(np.rint((pu + 0.5) * scale - 0.5), 0, wd - 1).astype(np.int64)
     dy = np.clip(np.rint((pv + 0.5) * scale - 0.5), 0, hd - 1).astype(np.int64)
-    visible &= z <= np.take(zbuf.reshape(-1), dy * wd + dx) + tolerance_m
-    return visible, bilinear(photo, pu[visible], pv[visible])
+    at = dy * wd + dx
+    visible &= z <= np.take(zbuf.reshape(-1), at) + tolerance_m
+    near_edge = np.take(edges.reshape(-1), at) & visible
+    return visible, near_edge, bilinear(photo, pu[visible], pv[visible])
 
 
 def _thread_map(func, work: list) -> list:

@@ -58,7 +58,7 @@ from pipeline import InputError, Stage, StageContext
 from .formats import Faces, Points, read_ply, write_json
 from .generic_face import SKIN
 
-VERSION = 5
+VERSION = 8
 
 # iBUG-68 groups used by the fit
 STABLE_LANDMARKS = tuple(range(17, 48))          # brows, nose, eyes: do not move with the mouth
@@ -684,7 +684,7 @@ def fit_viseme(template: dict, scan: Points, scan_normals: np.ndarray,
     full = np.asarray(template["vertices"], np.float64).copy()
     full[ids] = skin
     full, interior = place_interior(template, full, template.get("mouth_loop"), scan=scan,
-                                    scanner_m=scanner_m)
+                                    scanner_m=scanner_m, reference=neutral)
     tmpl_skin = np.asarray(template["vertices"], np.float64)[ids]
     lm = np.asarray(template["landmarks"])
     remap = -np.ones(len(template["part"]), np.int64)

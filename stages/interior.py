@@ -47,8 +47,10 @@ BAND_M = 0.005             # its front is read in a band this tall under the upp
 BAND_HALF_WIDTH_M = 0.008  # ... and this far either side of the midline
 ROW_BEHIND_LIP_M = 0.025   # a band front further behind the lip is the back of the mouth seen
                            # past a hidden row (rounded lips), not the row
-# The jaw's hinge: the condyles sit just in front of the ears, about 8 cm behind the lips.
-JAW_PIVOT_BEHIND_M = 0.045
+# The jaw's hinge: the condyles sit level with the top of the jaw line (iBUG 0 and 16), just in
+# front of the ears, about 8 cm behind the lips.
+JAW_PIVOT_BEHIND_LIPS_M = 0.080
+JAW_MIN_DEG, JAW_MAX_DEG = -3.0, 35.0    # the hinge angles searched: at rest the teeth meet
 
 
 def _umeyama(src: Points, dst: Points) -> tuple[float, np.ndarray, np.ndarray]:
@@ -79,7 +81,12 @@ def regions(template_vertices: Points, part: np.ndarray, landmarks: np.ndarray):
     h_chin = (lm[8] - lm[33]) @ up
     lateral = np.abs((v - lm[57]) @ side)
     half_mouth = 0.5 * abs((lm[54] - lm[48]) @ side)
-    jaw = skin & (h < h_lip - 0.004) & (h > h_chin + 0.003) & (lateral < 1.2 * half_mouth)
+    # The jaw's patch is the soft tissue over the bony chin, the lowest quarter between the
+    # lower lip and the chin point: nearer the lip the skin moves with the lips as much as with
+    # the jaw (on the demo subject, fitting the whole lip-to-chin patch found half the true
+    # opening angle).
+    jaw = skin & (h < h_chin + 0.25 * (h_lip - h_chin)) & (h > h_chin - 0.004) \
+        & (lateral < 1.2 * half_mouth)
     return upper, jaw
 
 
@@ -326,35 +333,39 @@ def align_upper_row(vertices: Points, part: np.ndarray, pts: Points, upper_lip: 
     return out, round(change, 6)
 
 
-def jaw_motion(template_vertices: Points, landmarks: np.ndarray, jaw_rest: Points,
-               jaw_now: Points, head):
-    """The jaw's motion as a function (m, 3) -> (m, 3): a hinge about the temporomandibular
-    axis, then the head's motion.
+def _hinge(theta: float, pivot: np.ndarray, side: np.ndarray):
+    k = np.array([[0.0, -side[2], side[1]], [side[2], 0.0, -side[0]], [-side[1], side[0], 0.0]])
+    rot = np.eye(3) + np.sin(theta) * k + (1.0 - np.cos(theta)) * (k @ k)   # Rodrigues
+    return lambda x: pivot + (x - pivot) @ rot.T
 
-    jaw_rest, jaw_now : (k, 3) the template's jaw (chin) skin vertices at rest and fitted, the
-    latter brought back into the template frame by the inverse head similarity. The hinge
-    axis is the template's side (x) axis through an approximate condyle position: level with
-    the jaw-line tops (iBUG 0 and 16, in front of the ears) and JAW_PIVOT_BEHIND_M behind them.
-    One angle (and a small residual translation) is fitted rather than a free similarity: the
-    chin patch is a few centimetres wide and deforms with the lips, and a similarity of it
-    tilted the tongue by tens of degrees.
+
+def jaw_angle(chin: Points, surface_v: Points, surface_f: np.ndarray, pivot: np.ndarray,
+              side: np.ndarray) -> float:
+    """The hinge angle (radians) about the axis `side` (unit, (3,)) through `pivot` that lays
+    the neutral's chin vertices `chin` (k, 3) best onto the viseme's fitted skin surface
+    (`surface_v`, `surface_f`, brought into the neutral's head frame).
+
+    Shape, not correspondence: the fit's vertices slide along the smooth chin (on the demo's
+    wide-open viseme most chin vertices had moved through half the angle the chin point had),
+    but the surface itself is where the scan put it. A grid of whole degrees, then tenths around
+    the best, minimising the trimmed mean squared distance.
     """
-    v = template_vertices
-    fwd = np.array([0.0, 0.0, 1.0])
-    pivot = 0.5 * (v[landmarks[0]] + v[landmarks[16]]) - JAW_PIVOT_BEHIND_M * fwd
-    a, b = jaw_rest - pivot, jaw_now - pivot
-    # Rotation about x by theta: (y, z) -> (y cos - z sin, y sin + z cos).
-    theta = float(np.arctan2((a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]).sum(),
-                             (a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]).sum()))
-    c, s = np.cos(theta), np.sin(theta)
-    rot = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-    shift = (b - a @ rot.T).mean(axis=0)
-    return lambda x: head(pivot + (x - pivot) @ rot.T + shift)
+    from .fit import closest_points_on_mesh
+
+    def cost(theta):
+        d, _ = closest_points_on_mesh(_hinge(theta, pivot, side)(chin), surface_v, surface_f)
+        return float(np.mean(np.sort(d)[: max(1, int(0.8 * len(d)))] ** 2))
+
+    coarse = np.radians(np.arange(JAW_MIN_DEG, JAW_MAX_DEG + 1.0, 1.0))
+    best = coarse[int(np.argmin([cost(t) for t in coarse]))]
+    fine = best + np.radians(np.arange(-1.0, 1.01, 0.1))
+    return float(fine[int(np.argmin([cost(t) for t in fine]))])
 
 
 def place_interior(template: dict, fitted_skin_full: Points, mouth_loop: np.ndarray | None,
                    clearance_m: float = 0.0008, scan: Points | None = None,
-                   scanner_m: np.ndarray | None = None) -> tuple[Points, dict]:
+                   scanner_m: np.ndarray | None = None,
+                   reference: Points | None = None) -> tuple[Points, dict]:
     """Move the interior parts of `template` to follow the fitted skin.
 
     template         : template.npz arrays (vertices, faces, part, landmarks).
@@ -366,7 +377,18 @@ def place_interior(template: dict, fitted_skin_full: Points, mouth_loop: np.ndar
                        moved to the depths it saw through the opening (`fit_to_scan`).
     scanner_m        : (3,) where the scanner stood (scanner.json), None: the scanner frame's
                        origin.
-    Returns (vertices (n, 3) float64, report {"pushed_back_m": {...}, "poking_vertices": int}).
+    reference        : (n, 3) the neutral viseme's fitted vertices, interior included, or None
+                       when this is the neutral.
+
+    The neutral is the rest pose: its teeth and tongue follow the head (a similarity of the
+    upper face from the template), moved along the head's up so that each row keeps the
+    template's height under its lip. Every other viseme moves the neutral's
+    interior: the upper row with the head's motion since the neutral, the lower row and tongue
+    with a hinge fitted to the chin's motion since the neutral. Comparing two fits of the same
+    face measures motion only; comparing the template's chin with a fitted one also measured the
+    difference in shape as a jaw rotation, and put the lower teeth 10-20 mm too high.
+    Returns (vertices (n, 3) float64, report {"pushed_back_m": {...}, "poking_vertices": int,
+    "jaw_deg": float}).
     """
     tv = np.asarray(template["vertices"], np.float64)
     part = np.asarray(template["part"])
@@ -376,12 +398,41 @@ def place_interior(template: dict, fitted_skin_full: Points, mouth_loop: np.ndar
     if not np.any(part != SKIN):
         return out, report
     upper, jaw = regions(tv, part, lm)
-    s_h, r_h, t_h = _umeyama(tv[upper], out[upper])
-    head = lambda x: s_h * x @ r_h.T + t_h           # noqa: E731
-    jawf = jaw_motion(tv, lm, tv[jaw], (out[jaw] - t_h) @ r_h / s_h, head)
-    for code, move in ((UPPER_TEETH, head), (LOWER_TEETH, jawf), (TONGUE, jawf)):
+    s_h, r_h, t_h = _umeyama(tv[upper], out[upper])          # template -> this fit
+    up = r_h @ np.array([0.0, 1.0, 0.0])
+    if reference is None:
+        rest = tv
+        head = lambda x: s_h * x @ r_h.T + t_h           # noqa: E731
+        # Each row keeps the template's height under its lip: the upper row under the upper
+        # inner lip (iBUG 62), the lower row and tongue under the lower one (66).
+        upper_drop = float((out[lm[62]] - head(tv[lm[62]])) @ up) * up
+        lower_drop = float((out[lm[66]] - head(tv[lm[66]])) @ up) * up
+        headf = lambda x: head(x) + upper_drop            # noqa: E731
+        jawf = lambda x: head(x) + lower_drop             # noqa: E731
+        report["jaw_deg"] = 0.0
+    else:
+        rest = np.asarray(reference, np.float64)
+        s_r, r_r, t_r = _umeyama(tv[upper], rest[upper])      # template -> neutral fit
+        s_m, r_m, t_m = _umeyama(rest[upper], out[upper])     # neutral fit -> this fit
+        headf = lambda x: s_m * x @ r_m.T + t_m           # noqa: E731
+        side = r_r @ np.array([1.0, 0.0, 0.0])
+        fwd = r_r @ np.array([0.0, 0.0, 1.0])
+        ears = 0.5 * (rest[lm[0]] + rest[lm[16]])
+        lips = 0.5 * (rest[lm[62]] + rest[lm[66]])
+        pivot = ears + ((lips - ears) @ fwd - JAW_PIVOT_BEHIND_LIPS_M * s_r) * fwd
+        skin_ids = np.flatnonzero(part == SKIN)
+        back = (out[skin_ids] - t_m) @ r_m / s_m        # this skin, in the neutral's frame
+        remap = np.full(len(part), -1)
+        remap[skin_ids] = np.arange(len(skin_ids))
+        skin_f = np.asarray(template["faces"])
+        skin_f = remap[skin_f[np.all(part[skin_f] == SKIN, axis=1)]]
+        theta = jaw_angle(rest[jaw], back, skin_f, pivot, side)
+        hinge = _hinge(theta, pivot, side)
+        jawf = lambda x: headf(hinge(x))                  # noqa: E731
+        report["jaw_deg"] = round(float(np.degrees(theta)), 3)
+    for code, move in ((UPPER_TEETH, headf), (LOWER_TEETH, jawf), (TONGUE, jawf)):
         m = part == code
-        out[m] = move(tv[m])
+        out[m] = move(rest[m])
     cav = part == CAVITY
     if cav.any():
         loop = np.asarray(mouth_loop) if mouth_loop is not None else None
@@ -390,18 +441,21 @@ def place_interior(template: dict, fitted_skin_full: Points, mouth_loop: np.ndar
         d = np.linalg.norm(tv[cav][:, None, :] - tv[loop][None, :, :], axis=2)
         w = 1.0 / np.maximum(d, 1e-4) ** 2
         w /= w.sum(1, keepdims=True)
-        lip_shift = w @ (out[loop] - tv[loop])
         dmin = d.min(1)
         fade = np.clip(dmin / 0.02, 0.0, 1.0)[:, None]   # 0 at the lips, 1 from 20 mm back
         lm_v = tv[lm]
         up_t = lm_v[27] - lm_v[8]
         up_t /= np.linalg.norm(up_t)
         below = ((tv[cav] - lm_v[62]) @ up_t < 0).astype(float)[:, None]
-        rigid = (1 - below) * head(tv[cav]) + below * jawf(tv[cav])
-        out[cav] = (1 - fade) * (tv[cav] + lip_shift) + fade * rigid
+        rigid = (1 - below) * headf(rest[cav]) + below * jawf(rest[cav])
+        if reference is None:
+            lip_shift = w @ (out[loop] - tv[loop])
+            out[cav] = (1 - fade) * (tv[cav] + lip_shift) + fade * rigid
+        else:
+            lip_shift = w @ (out[loop] - headf(rest[loop]))
+            out[cav] = rigid + (1 - fade) * lip_shift
     skin_f = template["faces"][np.all(part[template["faces"]] == SKIN, axis=1)]
     axis = r_h @ np.array([0.0, 0.0, 1.0])
-    up = r_h @ np.array([0.0, 1.0, 0.0])
     if scan is not None and mouth_loop is not None and len(mouth_loop) > 2:
         out, report["scan"] = fit_to_scan(out, np.asarray(template["faces"]), part,
                                           np.asarray(mouth_loop), np.asarray(scan, np.float64),

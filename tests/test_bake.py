@@ -229,12 +229,15 @@ def test_run_writes_outputs_deterministically(tmp_path):
     tex = images.read_exr(a / "texture.exr")
     assert tex.shape == (128, 128, 3)
     # A second viseme with the same photo: what neither photo saw is inpainted again, not
-    # copied from the neutral's own guesses.
+    # copied from the neutral's own guesses; what it takes from the neutral (skin seen near
+    # an occlusion edge) the neutral's photo saw.
     c = run_stage(tmp_path / "c", dict(inputs, neutral=a / "texture.exr",
                                         neutral_coverage=a / "coverage.png"), item="aa")
     rep_c = json.loads((c / "bake.json").read_text())
-    assert rep_c["from_neutral_fraction"] == 0
     assert rep_c["inpainted_fraction"] == report["inpainted_fraction"]
+    cov_a, cov_c = (B.read_coverage(d / "coverage.png", 128) for d in (a, c))
+    taken = cov_c == B.FROM_NEUTRAL
+    assert taken.any() and np.all(cov_a[taken] == B.SEEN)
 
 
 def test_unseen_texels_from_neutral_only_where_it_was_seen():
@@ -290,7 +293,7 @@ def test_coverage_png_matches_the_bake(tmp_path):
     out = run_stage(tmp_path / "a", inputs)
     v, f, uv, part = surface()
     photo = images.read_exr(inputs["photo"])
-    _, coverage = B.bake_texture(photo, v, f, uv, f, look_camera(), 128)
+    _, coverage = B.bake_texture(photo, v, f, uv, f, look_camera(), 128, part=part)
     read = oiio.ImageBuf(str(out / "coverage.png")).get_pixels(oiio.UINT8)
     assert read.shape == (128, 128, 1)
     assert np.array_equal(read[..., 0], coverage)

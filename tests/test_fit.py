@@ -26,15 +26,22 @@ def template():
     return generic_face()
 
 
-def _synthetic_scan(template, seed=0, jaw_mm=0.0):
-    """The template's own skin, widened 4 %, lower face dropped by jaw_mm, sampled + noise."""
+def _synthetic_scan(template, seed=0, jaw_deg=0.0):
+    """The template's own skin, widened 4 %, the face below the lips turned open by jaw_deg
+    about a hinge level with iBUG 0/16 and 80 mm behind the lips (fading in over the 30 mm
+    under the mouth), sampled + noise."""
     rng = np.random.default_rng(seed)
     ids, faces = skin_submesh(template)
     v = template["vertices"][ids].copy()
     v[:, 0] *= 1.04
     lm = template["landmarks"]
-    below = v[:, 1] < template["vertices"][lm[62], 1] - 0.0005
-    v[below, 1] -= jaw_mm * 1e-3 * np.clip((0.0 - v[below, 1]) / 0.03, 0, 1)
+    tv = template["vertices"]
+    below = v[:, 1] < tv[lm[62], 1] - 0.0005
+    pivot_y, pivot_z = 0.5 * (tv[lm[0], 1] + tv[lm[16], 1]), tv[lm[62], 2] - 0.080
+    ang = np.radians(jaw_deg) * np.clip((0.0 - v[below, 1]) / 0.03, 0, 1)
+    ry, rz = v[below, 1] - pivot_y, v[below, 2] - pivot_z
+    v[below, 1] = pivot_y + ry * np.cos(ang) - rz * np.sin(ang)
+    v[below, 2] = pivot_z + ry * np.sin(ang) + rz * np.cos(ang)
     v = v + [0.0, 0.0, -0.52]
     tri = v[faces]
     area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
@@ -85,7 +92,7 @@ def test_open_mouth_from_neutral_moves_jaw_and_teeth(template):
     lm = template["landmarks"]
     lms0 = {i: truth0[lm[i]] for i in range(68)}
     neutral, *_ = fit_viseme(template, pts0, n0, lms0, np.zeros(3), None, FAST)
-    pts, nrm, truth = _synthetic_scan(template, seed=1, jaw_mm=8.0)
+    pts, nrm, truth = _synthetic_scan(template, seed=1, jaw_deg=6.0)
     lms = {i: truth[lm[i]] for i in range(68)}
     full, report, *_ = fit_viseme(template, pts, nrm, lms, np.zeros(3), neutral, FAST)
     opening = np.linalg.norm(full[lm[62]] - full[lm[66]])
@@ -94,6 +101,7 @@ def test_open_mouth_from_neutral_moves_jaw_and_teeth(template):
     part = template["part"]
     drop = (neutral[part == 2] - full[part == 2])[:, 1].mean()     # lower teeth went down
     assert drop > 0.002
+    assert 4.0 < report["interior"]["jaw_deg"] < 8.0                  # the hinge found
     assert np.allclose(full[part == 1], neutral[part == 1], atol=0.0015)   # upper teeth stay
     assert report["interior"]["poking_vertices"] == 0
 
