@@ -5,8 +5,11 @@ model". Here:
 
 * upper teeth move rigidly with the head: the similarity (Umeyama 1991) that takes the template's
   upper-face skin vertices (above the nose base) to their fitted positions;
-* lower teeth and tongue move rigidly with the jaw: the similarity of the chin vertices (between
-  the lower lip and the chin landmark, iBUG 8);
+* lower teeth and tongue move rigidly with the jaw. In the neutral (the rest pose) every row
+  follows the head, at the template's height under its own inner lip; in every other viseme
+  the neutral's lower row and tongue turn about a hinge level with iBUG 0/16 and 8 cm behind
+  the lips, by the angle that lays the neutral's chin onto this viseme's fitted skin
+  (`jaw_angle`), then follow the head's motion since the neutral;
 * the cavity is bound to the inner-lip vertices: each cavity vertex takes the displacement of
   the lip loop interpolated by inverse distance, faded with depth into a blend of the head and
   jaw motions, so the pouch follows the lips and stays attached to them;
@@ -334,6 +337,8 @@ def align_upper_row(vertices: Points, part: np.ndarray, pts: Points, upper_lip: 
 
 
 def _hinge(theta: float, pivot: np.ndarray, side: np.ndarray):
+    """The rotation by theta (radians) about the unit axis `side` through `pivot`, as a
+    function (m, 3) -> (m, 3)."""
     k = np.array([[0.0, -side[2], side[1]], [side[2], 0.0, -side[0]], [-side[1], side[0], 0.0]])
     rot = np.eye(3) + np.sin(theta) * k + (1.0 - np.cos(theta)) * (k @ k)   # Rodrigues
     return lambda x: pivot + (x - pivot) @ rot.T
@@ -384,7 +389,7 @@ def place_interior(template: dict, fitted_skin_full: Points, mouth_loop: np.ndar
     upper face from the template), moved along the head's up so that each row keeps the
     template's height under its lip. Every other viseme moves the neutral's
     interior: the upper row with the head's motion since the neutral, the lower row and tongue
-    with a hinge fitted to the chin's motion since the neutral. Comparing two fits of the same
+    with a hinge whose angle lays the neutral's chin onto this fit's skin (`jaw_angle`). Comparing two fits of the same
     face measures motion only; comparing the template's chin with a fitted one also measured the
     difference in shape as a jaw rotation, and put the lower teeth 10-20 mm too high.
     Returns (vertices (n, 3) float64, report {"pushed_back_m": {...}, "poking_vertices": int,
