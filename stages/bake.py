@@ -27,11 +27,14 @@ that is exactly what baking does:
 4. Visible if it lies in the photo, in front of the camera, within tolerance of the camera's
    depth buffer (every triangle of the fitted mesh, interior included, rasterised in distorted
    pixel space with depth interpolated as 1/z), and not seen too obliquely.
-5. Bilinear sample of the photo. Texels not seen are taken from bake[neutral] where the
-   neutral photo saw them; what is left is filled by pull-push interpolation (Gortler et al.
-   1996) from known texels of the same part (teeth from teeth, skin from skin), then the empty
-   atlas space around the charts (so that mipmaps and bilinear lookups across seams do not
-   bleed black) from everything.
+5. Bilinear sample of the photo. Skin texels not seen, or seen only within edge_margin_m of
+   an occlusion edge of the photo (`depth_edges`: where a millimetre of fitting error gives
+   them the other side's colour), are taken from bake[neutral] where the neutral photo saw
+   them; the mouth's parts never are (the neutral's mouth is closed). What is left is filled
+   from known texels of the same part: skin by pull-push interpolation (Gortler et al. 1996),
+   teeth, tongue and cavity by their median colour; then the empty atlas space around the
+   charts (so that mipmaps and bilinear lookups across seams do not bleed black) from
+   everything.
 
 Gortler, S. J., Grzeszczuk, R., Szeliski, R., Cohen, M. F. (1996). The Lumigraph. SIGGRAPH.
 """
