@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
 import sys
 from pathlib import Path
 
@@ -33,6 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 render = importlib.import_module("stages.render")
+from texture import newest_outputs  # noqa: E402  (bench/texture.py, beside this file)
 
 TARGET_PSNR_DB, TARGET_SSIM = 30.0, 0.95
 
@@ -64,21 +64,6 @@ def render_one(vertices, uv, faces_uv, vertex_of_uv, texture, camera, size, samp
     return render.render_chunk({"scene": scene, "weights": np.ones((1, 1), np.float32)})[0]
 
 
-def latest_outputs(workspace: Path) -> dict[str, dict[str, str]]:
-    """{node label: {output: path}} from the newest run record that has fit and bake nodes."""
-    runs = sorted((workspace / "runs").glob("*.json"), key=lambda p: p.stat().st_mtime, reverse=True)
-    for path in runs:
-        data = json.loads(path.read_text())
-        records = data.get("records") or data.get("nodes") or []
-        if isinstance(records, dict):
-            records = list(records.values())
-        found = {r["label"]: {k: v["path"] for k, v in (r.get("outputs") or {}).items()}
-                 for r in records if isinstance(r, dict) and "label" in r}
-        if any(k.startswith("fit[") for k in found) and any(k.startswith("bake[") for k in found):
-            return found
-    raise SystemExit(f"{workspace}/runs: no run with fit and bake outputs; run `visemesh demo` first")
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--workspace", type=Path, default=ROOT / "workspace")
@@ -89,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     except ImportError as exc:
         raise SystemExit(f"studio.subject is not importable ({exc}); this bench needs the "
                          f"virtual studio's ground truth") from None
-    outputs = latest_outputs(args.workspace)
+    outputs = newest_outputs(args.workspace, "fit", "bake")
     atlas = np.load(outputs["uv_atlas"]["atlas"])
     visemes = sorted(k[4:-1] for k in outputs if k.startswith("fit[") and f"bake[{k[4:-1]}]" in outputs)
     fitted = {v: np.load(outputs[f"fit[{v}]"]["fitted"]) for v in visemes}

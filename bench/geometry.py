@@ -43,7 +43,6 @@ def demo_scan(viseme: str) -> np.ndarray:
 
 
 def bench_demo(visemes: list[str], lm_given: bool, atlas: bool) -> bool:
-    from stages.fit import skin_submesh
     from studio import subject
     t_mean, t_p95, t_lm = (0.4, 1.5, 2.0) if lm_given else (1.0, 3.0, 3.0)
     print(f"demo (studio subject), landmarks given: {lm_given}; targets: face mean <= {t_mean} mm"
@@ -51,7 +50,6 @@ def bench_demo(visemes: list[str], lm_given: bool, atlas: bool) -> bool:
           f"cleanup <= 1 s, fit <= 5 s")
     tmpl = generic_face()
     lm = tmpl["landmarks"]
-    ids, _ = skin_submesh(tmpl)
     neutral = None
     ok = True
     rng_seed = 0
@@ -111,6 +109,7 @@ def bench_ict(visemes: list[str] | None, lm_given: bool) -> bool:
     print(f"ICT-FaceKit, landmarks given: {lm_given}; targets lips mean <= {t_mean} mm, p95 <= "
           f"{t_p95} mm, lip landmarks and opening <= {t_lm} mm, whole mesh <= 1 mm, cleanup <= "
           f"1 s, fit <= 5 s")
+    ok = True
     for vis in visemes or list(gd.VISEME_SHAPES):
         case = gd.ict_case(vis)
         sc = case["scan"]
@@ -132,12 +131,15 @@ def bench_ict(visemes: list[str] | None, lm_given: bool) -> bool:
         lip_lm = np.linalg.norm(full[lm[48:68]] - true[48:68], axis=1).max() * 1e3
         gap = abs(np.linalg.norm(full[lm[62]] - full[lm[66]]) - np.linalg.norm(true[62] - true[66])) * 1e3
         mean, p95 = d.mean() * 1e3, np.percentile(d, 95) * 1e3
+        met = (mean <= t_mean and p95 <= t_p95 and lip_lm <= t_lm and gap <= t_lm
+               and dv.mean() <= 0.001 and rep["collapsed_triangles"] < 0.01)
+        ok &= met
         print(f"{vis:4s} cleanup {t1 - t0:4.2f}s fit {t2 - t1:4.2f}s | lips mean {mean:.2f} "
               f"({mean / t_mean:.2f}x) p95 {p95:.2f} ({p95 / t_p95:.2f}x) | mesh->true "
               f"{dv.mean() * 1e3:.2f} | lip lm max {lip_lm:.2f} ({lip_lm / t_lm:.2f}x) | "
               f"opening err {gap:.2f} | collapsed {rep['collapsed_triangles']:.4f} | "
-              f"poking {rep['interior']['poking_vertices']}")
-    return True
+              f"poking {rep['interior']['poking_vertices']} {'ok' if met else 'MISS'}")
+    return ok
 
 
 def main() -> int:
@@ -149,11 +151,14 @@ def main() -> int:
     args = ap.parse_args()
     chosen = [v for v in args.visemes.split(",") if v]
     lm_given = not args.no_landmarks
+    met = []
     if args.data in ("demo", "all"):
         demo_visemes = chosen or list(INVENTORIES["mpeg4"])
-        bench_demo(demo_visemes, lm_given, args.atlas)
+        met.append(bench_demo(demo_visemes, lm_given, args.atlas))
     if args.data in ("ict", "all"):
-        bench_ict(chosen or None, lm_given)
+        met.append(bench_ict(chosen or None, lm_given))
+    # Figures, not a gate: `make bench` runs every bench whatever it measures.
+    print("every target met" if all(met) else "some targets missed (MISS above)")
     return 0
 
 

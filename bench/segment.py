@@ -32,11 +32,18 @@ def boundaries(phones: list[dict]) -> np.ndarray:
     return np.array([p["start_s"] for p in phones[1:]], dtype=np.float64)
 
 
-def within(reference: np.ndarray, hypothesis: np.ndarray) -> dict[int, float]:
-    """Share of reference boundaries with a hypothesis boundary within each tolerance."""
-    if len(reference) == 0:
+def boundary_gaps(reference: np.ndarray, hypothesis: np.ndarray) -> np.ndarray:
+    """Seconds from each reference boundary to the nearest hypothesis boundary; inf where the
+    hypothesis has none."""
+    if len(hypothesis) == 0:
+        return np.full(len(reference), np.inf)
+    return np.abs(reference[:, None] - hypothesis[None, :]).min(axis=1)
+
+
+def within(gaps: np.ndarray) -> dict[int, float]:
+    """Share of boundary gaps (`boundary_gaps`) within each tolerance; 1.0 without boundaries."""
+    if len(gaps) == 0:
         return {t: 1.0 for t in TOLERANCES_MS}
-    gaps = np.abs(reference[:, None] - hypothesis[None, :]).min(axis=1)
     return {t: float((gaps <= t / 1000 + 1e-9).mean()) for t in TOLERANCES_MS}
 
 
@@ -52,8 +59,8 @@ def main(data: Path) -> int:
             elapsed = time.perf_counter() - t0
             cpu = time.process_time() - c0
             ref, hyp = boundaries(meta["phones"]), boundaries(phones)
-            gaps = np.abs(ref[:, None] - hyp[None, :]).min(axis=1) if len(hyp) else ref * np.inf
-            shares = within(ref, hyp)
+            gaps = boundary_gaps(ref, hyp)
+            shares = within(gaps)
             agg = totals.setdefault(folder, {"gaps": [], "seconds": 0.0, "cpu_s": 0.0,
                                              "audio_s": 0.0})
             agg["gaps"].append(gaps)
@@ -72,7 +79,7 @@ def main(data: Path) -> int:
     ok = True
     for folder, agg in totals.items():
         gaps = np.concatenate(agg["gaps"])
-        shares = {t: float((gaps <= t / 1000 + 1e-9).mean()) for t in TOLERANCES_MS}
+        shares = within(gaps)
         rtf = agg["seconds"] / agg["audio_s"]
         line = " ".join(f"{t}ms {shares[t]:.1%}" for t in TOLERANCES_MS)
         checks = []

@@ -152,8 +152,9 @@ def bench_studio(visemes: tuple[str, ...], size: int) -> None:
                   f"; colour {t_colour:.2f} s, bake {t_bake:.2f} s")
 
 
-def newest_outputs(workspace: Path) -> dict[str, dict[str, str]]:
-    """{node label: {output: path}} from the newest run record holding fit and bake nodes."""
+def newest_outputs(workspace: Path, *stages: str) -> dict[str, dict[str, str]]:
+    """{node label: {output: path}} from the newest run record (runs/*.json) that holds a
+    node of each of `stages` (a stage's name matches its items too: "bake" finds "bake[aa]")."""
     import json
     runs = sorted((workspace / "runs").glob("*.json"), key=lambda p: p.stat().st_mtime,
                   reverse=True)
@@ -161,9 +162,10 @@ def newest_outputs(workspace: Path) -> dict[str, dict[str, str]]:
         nodes = json.loads(path.read_text()).get("nodes") or []
         found = {n["label"]: {k: o["path"] for k, o in (n.get("outputs") or {}).items()}
                  for n in nodes if isinstance(n, dict) and "label" in n}
-        if any(k.startswith("bake[") for k in found) and "uv_atlas" in found:
+        if all(any(k.split("[")[0] == stage for k in found) for stage in stages):
             return found
-    raise SystemExit(f"{workspace}/runs: no run record with bake outputs; run `visemesh demo`")
+    raise SystemExit(f"{workspace}/runs: no run record with {', '.join(stages)} outputs; run "
+                     f"`visemesh demo`")
 
 
 def pipeline_texture_psnr(workspace: Path) -> dict[str, dict[str, float]]:
@@ -173,17 +175,14 @@ def pipeline_texture_psnr(workspace: Path) -> dict[str, dict[str, float]]:
     """
     from studio import subject
     from stages.images import read_exr
-    import OpenImageIO as oiio
-
-    outputs = newest_outputs(workspace)
+    outputs = newest_outputs(workspace, "bake", "uv_atlas")
     atlas = np.load(outputs["uv_atlas"]["atlas"])
     visemes = sorted(k[5:-1] for k in outputs if k.startswith("bake[") and f"fit[{k[5:-1]}]" in outputs)
     result = {}
     for v in visemes:
         tex = read_exr(Path(outputs[f"bake[{v}]"]["texture"]))
         size = tex.shape[0]
-        buf = oiio.ImageBuf(outputs[f"bake[{v}]"]["coverage"])
-        coverage = buf.get_pixels(oiio.UINT8).reshape(size, size, -1)[..., 0].reshape(-1)
+        coverage = B.read_coverage(Path(outputs[f"bake[{v}]"]["coverage"]), size).reshape(-1)
         fitted = np.load(outputs[f"fit[{v}]"]["fitted"])
         raster = B.rasterise_atlas(atlas["uv"], atlas["faces_uv"], size)
         seen = coverage[raster.texel] == B.SEEN

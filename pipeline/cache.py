@@ -33,6 +33,11 @@ def key_of(material: Mapping[str, Any]) -> str:
     return hashlib.sha256(canonical(material)).hexdigest()
 
 
+def entry_id(stage: str, key: str) -> str:
+    """An entry's name in the workspace's state files, "stage/key": its path under cache/."""
+    return f"{stage}/{key}"
+
+
 def digest_file(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:

@@ -153,8 +153,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"visemesh: error: {record['error']}", file=sys.stderr)
         if args.verbose and record.get("traceback"):
             print(record["traceback"], file=sys.stderr)
-    counts = {s: sum(r["status"] == s for r in report.records)
-              for s in ("ran", "cached", "failed", "skipped")}
+    counts = report.counts
     print(f"{counts['ran']} ran, {counts['cached']} cached, {counts['failed']} failed, "
           f"{counts['skipped']} skipped in {report.seconds:.1f}s; outputs in {rel(report.out)}; "
           f"record {rel(report.run_file)}")
@@ -275,6 +274,7 @@ def cmd_explain(args: argparse.Namespace) -> int:
 
 def cmd_clean(args: argparse.Namespace) -> int:
     import shutil
+    from .cache import entry_id
     from .session import load_session
     from . import engine
     workspace = workspace_of(args)
@@ -284,15 +284,15 @@ def cmd_clean(args: argparse.Namespace) -> int:
     with workspace.locked():
         state = workspace.load_state(session.folder)
         mine = set(state.get("history", {}))
-        latest = {f"{label.split('[')[0]}/{n['key']}" for label, n in state["nodes"].items()}
+        latest = {entry_id(n["material"]["stage"], n["key"]) for n in state["nodes"].values()}
         others = set()
         for other in workspace.all_states():
             if other.get("session") != str(session.folder):
-                others |= {f"{label.split('[')[0]}/{n['key']}"
-                           for label, n in other.get("nodes", {}).items()}
+                others |= {entry_id(n["material"]["stage"], n["key"])
+                           for n in other.get("nodes", {}).values()}
         doomed = mine - others - (latest if args.keep_latest else set())
         for entry in sorted(doomed):
-            path = workspace.root / "cache" / entry
+            path = workspace.cache.root / entry
             if path.is_dir():
                 freed += sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
                 shutil.rmtree(path)
@@ -303,7 +303,7 @@ def cmd_clean(args: argparse.Namespace) -> int:
         else:
             workspace.state_path(session.folder).unlink(missing_ok=True)
             shutil.rmtree(workspace.out(session.name), ignore_errors=True)
-        shutil.rmtree(workspace.root / "quarantine", ignore_errors=True)
+        shutil.rmtree(workspace.cache.quarantine_root, ignore_errors=True)
     kept = len(mine) - removed
     print(f"removed {removed} cache entries ({freed / 1e6:.1f} MB); kept {kept} "
           f"({'latest run or ' if args.keep_latest else ''}shared with other sessions)")

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from . import graph
-from .cache import CACHE_SCHEMA, Cache, Corrupt, Entry, digest_file, key_of
+from .cache import CACHE_SCHEMA, Cache, Corrupt, Entry, digest_file, entry_id, key_of
 from .errors import DefinitionError, InputError, PipelineError, StageFailed
 from .params import make_params, params_json
 from .session import Session, load_session
@@ -150,6 +150,7 @@ def node_spec(plan: Plan, node: graph.Node, workspace: Workspace, force: bool,
         "session": str(plan.session.folder) if stage.source else None,
         "workspace": str(workspace.root), "force": force, "previous": previous,
         "scheduler": scheduler, "jobs": jobs, "publish": dict(stage.publish),
+        "upstream": node.upstream,   # for wiring the dask graph; not key material
     }
 
 
@@ -212,14 +213,22 @@ def fmt(value: Any) -> str:
 
 # -- running one node (possibly in a worker) --------------------------------------------------
 
+def new_record(label: str, stage: str, item: str | None, **fields: Any) -> dict[str, Any]:
+    """A node's record, as the run report, progress lines and state read it: a skipped node
+    unless ``fields`` say otherwise."""
+    record = {"label": label, "stage": stage, "item": item, "status": "skipped", "key": None,
+              "reason": "", "seconds": 0.0, "outputs": {}, "material": None, "error": None,
+              "exit_code": 0, "traceback": None}
+    record.update(fields)
+    return record
+
+
 def execute_node(spec_json: str, *upstream: Any) -> dict[str, Any]:
     """Run one node, or find it cached. Never raises: the record says what happened."""
     spec = json.loads(spec_json)
     ups = [json.loads(u) if isinstance(u, str) else u for u in upstream]
     by_label = {u["label"]: u for u in ups}
-    record = {"label": spec["label"], "stage": spec["stage"], "item": spec["item"],
-              "status": "skipped", "key": None, "reason": "", "seconds": 0.0, "outputs": {},
-              "material": None, "error": None, "exit_code": 0, "traceback": None}
+    record = new_record(spec["label"], spec["stage"], spec["item"])
     blocked = sorted(u["label"] for u in ups if u["status"] in ("failed", "skipped"))
     if blocked:
         record["reason"] = f"upstream {', '.join(blocked)} did not complete"
@@ -328,6 +337,15 @@ def mapper_for(scheduler: str, jobs: int) -> Callable[[Callable, list], list] | 
 
 # -- a whole run ------------------------------------------------------------------------------
 
+STATUSES = ("ran", "cached", "failed", "skipped")
+
+
+def status_counts(records: Iterable[Mapping[str, Any]]) -> dict[str, int]:
+    """How many records have each status, every status present (0 where none)."""
+    statuses = [r["status"] for r in records]
+    return {s: statuses.count(s) for s in STATUSES}
+
+
 @dataclass
 class RunReport:
     run_id: str
@@ -343,6 +361,10 @@ class RunReport:
     @property
     def exit_code(self) -> int:
         return max((r["exit_code"] for r in self.failed), default=0)
+
+    @property
+    def counts(self) -> dict[str, int]:
+        return status_counts(self.records)
 
 
 def survey(plan: Plan, workspace: Workspace, state: Mapping[str, Any], force: set[str],
@@ -372,10 +394,8 @@ def survey(plan: Plan, workspace: Workspace, state: Mapping[str, Any], force: se
         if entry is None:
             to_run[node.label] = spec
             continue
-        known[node.label] = {"label": node.label, "stage": node.stage.name, "item": node.item,
-                             "status": "cached", "key": key, "reason": "", "seconds": 0.0,
-                             "outputs": outputs_of(entry), "material": material, "error": None,
-                             "exit_code": 0, "traceback": None}
+        known[node.label] = new_record(node.label, node.stage.name, node.item, status="cached",
+                                       key=key, outputs=outputs_of(entry), material=material)
     return known, to_run
 
 
@@ -419,8 +439,7 @@ def run(session_path: Path, workspace: Workspace, ref: str | None = None,
             "nodes": [{k: r[k] for k in ("label", "status", "key", "reason", "seconds", "error",
                                          "outputs")}
                       for r in ordered],
-            "counts": {s: sum(r["status"] == s for r in ordered)
-                       for s in ("ran", "cached", "failed", "skipped")}})
+            "counts": status_counts(ordered)})
     return RunReport(run_id, ordered, seconds, run_file, workspace.out(plan.session.name))
 
 
@@ -445,15 +464,18 @@ def dispatch(to_run: Mapping[str, dict[str, Any]], known: Mapping[str, dict[str,
     """Run the remaining nodes as one dask graph; returns their records."""
     dsk: dict[Any, Any] = {}
     for label, spec in to_run.items():
-        node_ups = [u["upstream"] for v in spec["inputs"].values() if v
-                    for u in (v["items"].values() if "items" in v else [v]) if "upstream" in u]
-        args = []
-        for up in dict.fromkeys(node_ups):
-            args.append(("node", up) if up in to_run else json.dumps(known[up]))
+        args = [("node", up) if up in to_run else json.dumps(known[up]) for up in spec["upstream"]]
         dsk[("node", label)] = (execute_node, json.dumps(spec), *args)
     keys = list(dsk)
     if scheduler.startswith("tcp://") or scheduler == "local-cluster":
         return run_distributed(dsk, keys, scheduler, jobs, on_record)
+    return run_local(dsk, keys, scheduler, jobs, on_record)
+
+
+def run_local(dsk: Mapping[Any, Any], keys: list, scheduler: str, jobs: int,
+              on_record: Callable[[dict[str, Any]], None] | None) -> dict[str, dict[str, Any]]:
+    """Run the graph in this process (sync, threads) or on local processes; each record goes
+    to ``on_record`` as its task finishes."""
     import dask
     from dask.callbacks import Callback
 
@@ -489,14 +511,7 @@ def run_distributed(dsk: Mapping[Any, Any], keys: list, scheduler: str, jobs: in
             if scheduler != "local-cluster" and not workers_see(client, sample["workspace"]):
                 # The workers cannot read this workspace: stages run here and only their
                 # ctx.map work (plain data) goes to the cluster.
-                import dask
-                with dask.config.set(scheduler="threads"):
-                    results = dask.threaded.get(dsk, keys, num_workers=jobs)
-                out = {r["label"]: r for r in results}
-                if on_record:
-                    for r in out.values():
-                        on_record(r)
-                return out
+                return run_local(dsk, keys, "threads", jobs, on_record)
             futures = client.get(dict(dsk), keys, sync=False)
             out = {}
             for future in as_completed(futures):
@@ -543,6 +558,6 @@ def remember(plan: Plan, workspace: Workspace, state: dict[str, Any],
     for record in records:
         if record["status"] in ("ran", "cached"):
             state["nodes"][record["label"]] = {"key": record["key"], "material": record["material"]}
-            history[f"{record['stage']}/{record['key']}"] = record["label"]
+            history[entry_id(record["stage"], record["key"])] = record["label"]
     state["session"] = str(plan.session.folder)
     workspace.save_state(plan.session.folder, state)

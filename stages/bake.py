@@ -52,9 +52,9 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import InputError, Stage, StageContext
-from stages.images import read_exr, srgb_encode, write_exr, write_png
+from stages.images import read_exr, read_png, srgb_encode, write_exr, write_png
 from stages.formats import Faces, Image, Points, write_json
-from stages.generic_face import SKIN
+from stages.generic_face import PART_NAMES, SKIN
 
 VERSION = 7  # 2: texture.png encoded in float64 (stages.images); 3: coverage.png written as
 #              (h, w, 1): OpenImageIO 3.2 mis-reads a 2-D array (scrambled rows, heap damage);
@@ -67,7 +67,6 @@ VERSION = 7  # 2: texture.png encoded in float64 (stages.images); 3: coverage.pn
 CALIBRATION_FIELDS = ("width", "height", "fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3",
                       "rotation", "translation")
 SEEN, FROM_NEUTRAL, INPAINTED, OUTSIDE = 255, 128, 64, 0
-PART_NAMES = {0: "skin", 1: "upper_teeth", 2: "lower_teeth", 3: "tongue", 4: "cavity"}
 MAX_TEXTURE_PX = 4096
 TEXEL_CHUNK = 1 << 17   # texels per bake work item: fits in cache with its temporaries
 CHUNK = 1 << 20          # candidate pixels per rasterisation chunk: bounds memory
@@ -397,7 +396,8 @@ def pull_push(image: Image, known: np.ndarray) -> Image:
 def bake_texture(photo: Image, vertices: Points, faces: Faces, uv: np.ndarray, faces_uv: Faces,
                  cam: Camera, size: int, neutral: Image | None = None,
                  params: Params = Params(), neutral_seen: np.ndarray | None = None,
-                 part: np.ndarray | None = None) -> tuple[Image, np.ndarray]:
+                 part: np.ndarray | None = None, texel_codes: np.ndarray | None = None
+                 ) -> tuple[Image, np.ndarray]:
     """Bake a photo into the atlas.
 
     photo    : (h, w, 3) float32 linear, h, w == cam.height, cam.width.
@@ -409,6 +409,7 @@ def bake_texture(photo: Image, vertices: Points, faces: Faces, uv: np.ndarray, f
     part     : (n,) uint8 part codes of the mesh vertices, or None. Given, texels inpainted are
                filled from known texels of the same part only (teeth from teeth, not from the
                skin chart packed next to them in the atlas).
+    texel_codes : `texel_parts` of this atlas and `part`, when the caller has them already.
     Returns texture (size, size, 3) float32 (row 0 = top = v = 1) and coverage (size, size)
     uint8 with codes SEEN, FROM_NEUTRAL, INPAINTED, OUTSIDE.
     """
@@ -453,8 +454,10 @@ def bake_texture(photo: Image, vertices: Points, faces: Faces, uv: np.ndarray, f
         texture[seen] = np.concatenate([r[2] for r in results])
     coverage[raster.texel] = INPAINTED
     coverage[seen] = SEEN
-    skin = np.ones(n, bool) if part is None else \
-        texel_parts(raster, faces, np.asarray(part)) == SKIN
+    codes = texel_codes
+    if codes is None and part is not None:
+        codes = texel_parts(raster, faces, np.asarray(part))
+    skin = np.ones(n, bool) if codes is None else codes == SKIN
     # The mouth's parts seen near an edge are left to their part's fill: the neutral's mouth is
     # closed, so what its photo showed over them is lip.
     drop = raster.texel[near_edge & ~skin]
@@ -471,13 +474,13 @@ def bake_texture(photo: Image, vertices: Points, faces: Faces, uv: np.ndarray, f
     texture = texture.reshape(size, size, 3)
     coverage = coverage.reshape(size, size)
     known = (coverage == SEEN) | (coverage == FROM_NEUTRAL)
-    if part is not None:
-        texture, known = _inpaint_by_part(texture, known, raster, faces, np.asarray(part))
+    if codes is not None:
+        texture, known = _inpaint_by_part(texture, known, raster, codes)
     return pull_push(texture, known), coverage
 
 
-def _inpaint_by_part(texture: Image, known: np.ndarray, raster: AtlasRaster, faces: np.ndarray,
-                     part: np.ndarray) -> tuple[Image, np.ndarray]:
+def _inpaint_by_part(texture: Image, known: np.ndarray, raster: AtlasRaster,
+                     codes: np.ndarray) -> tuple[Image, np.ndarray]:
     """Fill each part's unknown texels from that part's known texels alone.
 
     The atlas packs charts of different parts side by side, so one pull-push over the whole
@@ -485,10 +488,10 @@ def _inpaint_by_part(texture: Image, known: np.ndarray, raster: AtlasRaster, fac
     continues smoothly); the mouth's parts take the median colour of their known texels: their
     known texels border the lips, and pull-push spread the lips' colour over the unseen back of
     the cavity, which is dark. Parts with no known texel are left to the final, global pass.
-    Returns the texture and the updated known mask (size, size).
+    codes (p,) is each rasterised texel's part (`texel_parts`). Returns the texture and the
+    updated known mask (size, size).
     """
     size = texture.shape[0]
-    codes = texel_parts(raster, faces, part)
     out = texture.copy()
     flat_known = known.reshape(-1)
     done = flat_known.copy()
@@ -610,14 +613,12 @@ def read_camera(path: Path | None) -> Camera:
 
 def read_coverage(path: Path | None, size: int) -> np.ndarray:
     """coverage.png as (size, size) uint8 codes; InputError names the file."""
-    import OpenImageIO as oiio
     if path is None:
         raise InputError("bake[neutral] coverage.png is missing; re-run bake for the neutral")
-    buf = oiio.ImageBuf(str(path))
-    if buf.has_error or buf.spec().width != size or buf.spec().height != size:
-        raise InputError(f"{Path(path).name}: neutral coverage unreadable or not {size} px; "
-                         f"re-run bake")
-    return buf.get_pixels(oiio.UINT8)[..., 0]
+    codes = read_png(path, fix="re-run bake")
+    if codes.shape[:2] != (size, size):
+        raise InputError(f"{Path(path).name}: neutral coverage is not {size} px; re-run bake")
+    return codes[..., 0]
 
 
 def run(ctx: StageContext, params: Params) -> None:
@@ -640,15 +641,14 @@ def run(ctx: StageContext, params: Params) -> None:
             raise InputError(f"{Path(neutral_path).name}: neutral texture is "
                              f"{neutral.shape[1]} px, expected {size}; re-run bake")
         neutral_seen = read_coverage(ctx.input("neutral_coverage"), size) == SEEN
-    texture, coverage = bake_texture(photo, fitted["vertices"], fitted["faces"], atlas["uv"],
-                                     atlas["faces_uv"], cam, size, neutral, params,
-                                     neutral_seen, fitted["part"])
-    write_exr(ctx.output("texture"), texture, half=True)
-    write_png(ctx.output("texture_png"), np.rint(srgb_encode(texture) * 255).astype(np.uint8))
-    # (h, w, 1), not (h, w): OpenImageIO's write_image reads a 2-D array as garbage.
-    write_png(ctx.output("coverage"), coverage[..., None])
     raster = rasterise_atlas(atlas["uv"], atlas["faces_uv"], size)
     parts = texel_parts(raster, fitted["faces"], fitted["part"])
+    texture, coverage = bake_texture(photo, fitted["vertices"], fitted["faces"], atlas["uv"],
+                                     atlas["faces_uv"], cam, size, neutral, params,
+                                     neutral_seen, fitted["part"], parts)
+    write_exr(ctx.output("texture"), texture, half=True)
+    write_png(ctx.output("texture_png"), np.rint(srgb_encode(texture) * 255).astype(np.uint8))
+    write_png(ctx.output("coverage"), coverage)
     codes = coverage.reshape(-1)[raster.texel]
     in_atlas = len(raster.texel)
     report = {

@@ -30,11 +30,11 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from pipeline import InputError, Stage, StageContext
 
 from .formats import Points, read_ply, write_json, write_ply
+from .scan_import import orient_normals
 
 T = TypeVar("T")
 
@@ -74,6 +74,7 @@ def statistical_outliers(points: Points, neighbours: int, std_ratio: float) -> n
 
     points : (n, 3) float64 metres.
     """
+    from scipy.spatial import cKDTree
     d, _ = cKDTree(points).query(points, k=neighbours + 1)
     mean = d[:, 1:].mean(axis=1)
     return mean > mean.mean() + std_ratio * mean.std()
@@ -107,6 +108,7 @@ def loop_outliers(points: Points, probability: float, neighbours: int) -> np.nda
 @on_meshlab_thread
 def thin(points: Points, spacing_m: float) -> np.ndarray:
     """Indices (sorted) of a Poisson-disk subset with at least `spacing_m` between points."""
+    from scipy.spatial import cKDTree
     if spacing_m <= 0:
         return np.arange(len(points))
     import pymeshlab
@@ -129,9 +131,7 @@ def oriented_normals(points: Points, viewpoint_m: np.ndarray, neighbours: int) -
                                        viewpos=np.asarray(viewpoint_m, np.float64))
     n = np.asarray(ms.current_mesh().vertex_normal_matrix(), np.float64)
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-20)
-    flip = ((np.asarray(viewpoint_m) - points) * n).sum(axis=1) < 0
-    n[flip] *= -1
-    return n.astype(np.float32)
+    return orient_normals(points, n, viewpoint_m).astype(np.float32)
 
 
 def clean(points: Points, viewpoint_m: np.ndarray, params: Params, name: str = "raw_scan"):

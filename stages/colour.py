@@ -47,16 +47,17 @@ import numpy as np
 
 from pipeline import InputError, Stage, StageContext
 from stages.formats import Image, write_json
-from stages.images import srgb_encode, write_exr
+from stages.images import LINEAR_SPACE, srgb_encode, write_exr
 
 VERSION = 2  # 2: previews through stages.images (float64 sRGB encoding)
 
-WORKING_SPACE = "lin_rec709_scene"
+WORKING_SPACE = LINEAR_SPACE
 # Patch grid on the upright chart: 6 columns x 4 rows, patch k (1-based) at column (k-1) % 6,
 # row (k-1) // 6. Corner patches in the order chart_corners_px gives them.
 GRID_COLUMNS, GRID_ROWS = 6, 4
 CORNER_PATCHES = (1, 6, 24, 19)
-CORNER_GRID = np.array([[0.0, 0.0], [5.0, 0.0], [5.0, 3.0], [0.0, 3.0]])
+CORNER_GRID = np.array([[(k - 1) % GRID_COLUMNS, (k - 1) // GRID_COLUMNS]
+                        for k in CORNER_PATCHES], np.float64)
 INNER_FRACTION = 0.4      # of the patch pitch: well inside a patch (patches are ~85 % of it)
 SAMPLES_PER_SIDE = 9
 
@@ -269,7 +270,8 @@ def homography(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
 def patch_centres(corners_px: np.ndarray) -> np.ndarray:
     """Pixel centres (24, 2) of patches 1..24 from the centres of patches 1, 6, 24, 19 (4, 2)."""
     h = homography(CORNER_GRID, corners_px)
-    grid = np.array([[(k % 6), (k // 6)] for k in range(24)], np.float64)
+    grid = np.array([[k % GRID_COLUMNS, k // GRID_COLUMNS]
+                     for k in range(GRID_COLUMNS * GRID_ROWS)], np.float64)
     return _apply_h(h, grid)
 
 
@@ -292,7 +294,7 @@ def sample_patches(image: Image, corners_px: np.ndarray) -> np.ndarray:
     out = np.empty((24, 3))
     height, width = image.shape[:2]
     for k in range(24):
-        pts = _apply_h(h, lattice + [k % 6, k // 6])
+        pts = _apply_h(h, lattice + [k % GRID_COLUMNS, k // GRID_COLUMNS])
         ix, iy = np.rint(pts[:, 0]).astype(int), np.rint(pts[:, 1]).astype(int)
         if ix.min() < 0 or iy.min() < 0 or ix.max() >= width or iy.max() >= height:
             raise InputError(f"chart patch {k + 1} lies outside the photo ({width}x{height}); "

@@ -40,5 +40,3 @@ def register_visemes(subparsers) -> None:
                         help=f"built-in ({', '.join(INVENTORIES)}) or a TOML file")
     parser.set_defaults(handler=handle_visemes)
 
-
-register = register_visemes

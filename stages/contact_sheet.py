@@ -69,18 +69,8 @@ def compose(tiles: list[tuple[str, np.ndarray, str]], tile_px: int, columns: int
     return np.asarray(sheet)
 
 
-def _read_png(path: Path) -> np.ndarray:
-    import OpenImageIO as oiio
-
-    inp = oiio.ImageInput.open(str(path))
-    spec = inp.spec()
-    pixels = np.asarray(inp.read_image(0, 0, 0, 3, "uint8")).reshape(spec.height, spec.width, 3)
-    inp.close()
-    return pixels
-
-
 def run(ctx: StageContext, params: Params) -> None:
-    from stages.images import write_png
+    from stages.images import read_png, write_png
 
     textures, reports = ctx.input("textures"), ctx.input("colour")
     bakes = ctx.input("bake_reports")
@@ -90,7 +80,7 @@ def run(ctx: StageContext, params: Params) -> None:
         bake = json.loads(Path(bakes[viseme]).read_text(encoding="utf-8"))
         caption = (f"dE00 {colour['de2000_before']['mean']:.1f} -> "
                    f"{colour['de2000_after']['mean']:.2f}  seen {100 * bake['seen_fraction']:.0f}%")
-        tiles.append((viseme, _read_png(textures[viseme]), caption))
+        tiles.append((viseme, read_png(textures[viseme], fix="re-run bake")[..., :3], caption))
     write_png(ctx.output("sheet"), compose(tiles, params.tile_px, params.columns))
 
 

@@ -27,6 +27,7 @@ import numpy as np
 from pipeline import InputError, Stage, StageContext
 
 from .formats import write_json
+from .images import read_png
 
 VERSION = 1
 
@@ -88,12 +89,8 @@ def frame_files(folder: Path) -> list[Path]:
 
 def read_frame(path: Path) -> np.ndarray:
     """A PNG frame -> (h, w, 3) uint8, via OpenImageIO."""
-    import OpenImageIO as oiio
-    buf = oiio.ImageBuf(str(path))
-    if buf.has_error:
-        raise InputError(f"{path}: cannot read the frame ({buf.geterror()}); re-run render")
-    pixels = buf.get_pixels(oiio.UINT8)
-    if pixels.ndim != 3 or pixels.shape[2] < 3:
+    pixels = read_png(path, fix="re-run render")
+    if pixels.shape[2] < 3:
         raise InputError(f"{path}: an RGB frame expected, got shape {pixels.shape}; re-run render")
     return np.ascontiguousarray(pixels[..., :3])
 

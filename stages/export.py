@@ -49,16 +49,13 @@ class Params:
 
 
 def vertex_normals(vertices: Points, faces: Faces) -> np.ndarray:
-    """Area-weighted unit vertex normals, (n, 3) float32; (0, 0, 1) where a vertex has no face."""
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces)
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, f[:, k], fn)
-    length = np.linalg.norm(n, axis=1, keepdims=True)
-    out = np.where(length > 0, n / np.maximum(length, 1e-30), [0.0, 0.0, 1.0])
-    return out.astype(np.float32)
+    """Area-weighted unit vertex normals, (n, 3) float32; (0, 0, 1) where a vertex has no face
+    (glTF wants unit normals everywhere)."""
+    from .fit import vertex_normals as unit_normals
+    n = unit_normals(np.asarray(vertices, dtype=np.float64), np.asarray(faces))
+    faceless = ~np.any(n, axis=1)
+    n[faceless] = (0.0, 0.0, 1.0)
+    return n.astype(np.float32)
 
 
 def build_gltf(vertices: np.ndarray, neutral_index: int, uv: UV, faces_uv: Faces,

@@ -49,9 +49,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import scipy.sparse as sp
-import scipy.sparse.linalg as spla
-from scipy.spatial import cKDTree
 
 from pipeline import InputError, Stage, StageContext
 
@@ -152,20 +149,31 @@ def closest_points_on_mesh(points: Points, vertices: Points, faces: Faces,
     compared with the query distances, which holds for fitted faces and their scans).
     Returns (distance (q,) float64, closest (q, 3) float64), metres in, metres out.
     """
+    return mesh_query(vertices, faces, candidates)(points)
+
+
+def mesh_query(vertices: Points, faces: Faces, candidates: int = 12):
+    """`closest_points_on_mesh` for one mesh queried many times: its triangles and their
+    centroids' k-d tree are built once. Returns a function points -> (distance, closest)."""
+    from scipy.spatial import cKDTree
     tri = vertices[faces]
-    centroids = tri.mean(axis=1)
+    tree = cKDTree(tri.mean(axis=1))
     k = min(candidates, len(faces))
-    _, cand = cKDTree(centroids).query(points, k=k)
-    cand = cand.reshape(len(points), k)
-    best_d = np.full(len(points), np.inf)
-    best_p = np.zeros_like(points)
-    for j in range(k):
-        t = tri[cand[:, j]]
-        p = _closest_on_triangles(points, t[:, 0], t[:, 1], t[:, 2])
-        d = np.linalg.norm(points - p, axis=1)
-        better = d < best_d
-        best_d[better], best_p[better] = d[better], p[better]
-    return best_d, best_p
+
+    def query(points: Points) -> tuple[np.ndarray, np.ndarray]:
+        _, cand = tree.query(points, k=k)
+        cand = cand.reshape(len(points), k)
+        best_d = np.full(len(points), np.inf)
+        best_p = np.zeros_like(points)
+        for j in range(k):
+            t = tri[cand[:, j]]
+            p = _closest_on_triangles(points, t[:, 0], t[:, 1], t[:, 2])
+            d = np.linalg.norm(points - p, axis=1)
+            better = d < best_d
+            best_d[better], best_p[better] = d[better], p[better]
+        return best_d, best_p
+
+    return query
 
 
 def _closest_on_triangles(p, a, b, c):
@@ -211,6 +219,7 @@ def scan_border(points: Points, neighbours: int = 12) -> np.ndarray:
     A point whose k nearest neighbours' centroid lies far to one side of it (more than a third
     of their mean distance) sits on a border: inside a surface the neighbours surround it.
     """
+    from scipy.spatial import cKDTree
     tree = cKDTree(points)
     d, idx = tree.query(points, k=neighbours + 1)
     offset = np.linalg.norm(points[idx[:, 1:]].mean(axis=1) - points, axis=1)
@@ -269,6 +278,7 @@ class Regions:
 
 
 def template_regions(vertices: Points, landmarks: np.ndarray, lip_radius_m: float) -> Regions:
+    from scipy.spatial import cKDTree
     lm = vertices[landmarks]
     up = lm[27] - lm[8]
     up /= np.linalg.norm(up)
@@ -297,6 +307,7 @@ def similarity_icp(src: Points, target: Points, with_scale: bool, iterations: in
     Each iteration keeps the `trim` fraction of closest pairs (robust to the parts of the scan
     the template does not cover and to outliers). Returns (s, R, t).
     """
+    from scipy.spatial import cKDTree
     rot = np.eye(3) if rot is None else rot
     t = np.zeros(3) if t is None else t
     tree = cKDTree(target)
@@ -350,15 +361,16 @@ class _Membrane:
     """x = unknown positions (n, 3); stiffness on edge-vector change from the start shape."""
 
     def __init__(self, start: Points, edges: np.ndarray, edge_w: np.ndarray):
+        import scipy.sparse as sp
         n, r = len(start), len(edges)
         m = sp.csr_matrix((np.tile([1.0, -1.0], r), (np.repeat(np.arange(r), 2), edges.ravel())),
                           (r, n))
         self.start = start
         self.lap = (m.T @ sp.diags(edge_w) @ m).tocsc()
-        self.lap_x0 = self.lap @ start
-        self.n = n
 
     def solve(self, alpha: float, diag_w: np.ndarray, rhs_w: np.ndarray) -> Points:
+        import scipy.sparse as sp
+        import scipy.sparse.linalg as spla
         lap = (alpha ** 2) * self.lap
         a = lap + sp.diags(diag_w)
         lu = spla.splu(a.tocsc(), permc_spec="COLAMD")
@@ -369,6 +381,7 @@ class _Affine:
     """Amberg 2007: one 3x4 affine per vertex, stiffness ||(M (x) G) X||^2, gamma = 1."""
 
     def __init__(self, start: Points, edges: np.ndarray, edge_w: np.ndarray):
+        import scipy.sparse as sp
         n, r = len(start), len(edges)
         m = sp.csr_matrix((np.tile([1.0, -1.0], r), (np.repeat(np.arange(r), 2), edges.ravel())),
                           (r, n))
@@ -378,6 +391,8 @@ class _Affine:
         self.n = n
 
     def solve(self, alpha: float, diag_w: np.ndarray, rhs_w: np.ndarray) -> Points:
+        import scipy.sparse as sp
+        import scipy.sparse.linalg as spla
         n, vh = self.n, self.vh
         k = (alpha ** 2) * self.k
         blocks = diag_w[:, None, None] * vh[:, :, None] * vh[:, None, :]
@@ -411,6 +426,7 @@ def nonrigid_icp(start: Points, faces: Faces, scan: Points, scan_normals: np.nda
     (the inner-lip contour) through the reverse term. Returns the deformed vertices and a
     per-step log.
     """
+    from scipy.spatial import cKDTree
     if params.method not in FIT_METHODS:
         raise InputError(f"fit: unknown method {params.method!r}; methods are {sorted(FIT_METHODS)}")
     c = start.mean(axis=0)
@@ -620,6 +636,7 @@ def fit_errors(scan: Points, vertices: Points, faces: Faces, lip_vertices: np.nd
     the lip opening) and they are off to the side of it rather than in front of or behind the
     surface (offset more than 45 degrees from the normal). Those measure where the template
     ends, not how well it fits. Returns (errors dict, distance (N,) metres)."""
+    from scipy.spatial import cKDTree
     d, closest = closest_points_on_mesh(scan, vertices, faces)
     _, near_v = cKDTree(vertices).query(closest)
     rim = boundary_vertices(faces, len(vertices))
@@ -675,6 +692,7 @@ def fit_viseme(template: dict, scan: Points, scan_normals: np.ndarray,
                neutral: Points | None, params: Params, label: str = "fit"):
     """Fit one viseme: skin, then interior. Returns (vertices (n, 3) float64, report,
     per-vertex error mm (n,) for the error map)."""
+    from scipy.spatial import cKDTree
     from .interior import place_interior
     skin, report = fit_skin(template, scan, scan_normals, scan_landmarks, scanner_m, neutral,
                             params)

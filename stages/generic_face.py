@@ -292,7 +292,7 @@ def _cavity(skin: np.ndarray, rim: np.ndarray, rings: int = 5):
             + np.sign(loop[:, 1] - centre[1] + 1e-9) * 14.0 * np.sin(np.pi * s / 2) \
             - 4.0 * s
         ring[:, 2] = centre[2] - 45.0 * s
-        ids = n0 + len(verts) * 0 + sum(len(v) for v in verts) + np.arange(k)
+        ids = n0 + sum(len(v) for v in verts) + np.arange(k)
         verts.append(ring)
         ring_ids.append(ids)
     back = n0 + sum(len(v) for v in verts)

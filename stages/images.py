@@ -86,3 +86,15 @@ def read_exr(path: Path, fix: str = "re-run the stage that wrote it") -> Image:
     finally:
         inp.close()
     return np.asarray(pixels, np.float32).reshape(spec.height, spec.width, 3)
+
+
+def read_png(path: Path, fix: str = "re-run the stage that wrote it") -> np.ndarray:
+    """Read an 8-bit image as (h, w, c) uint8, as stored (sRGB for PNG). InputError names the
+    file and ``fix``."""
+    import OpenImageIO as oiio
+
+    buf = oiio.ImageBuf(str(path))
+    if buf.has_error:
+        raise InputError(f"{path}: cannot read ({buf.geterror().strip()}); {fix}")
+    pixels = buf.get_pixels(oiio.UINT8)
+    return np.ascontiguousarray(pixels.reshape(buf.spec().height, buf.spec().width, -1))

@@ -33,8 +33,8 @@ Pure functions only; `fit` calls `place_interior`.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
+from .fit import mesh_query, skin_submesh, umeyama
 from .formats import Points
 from .generic_face import CAVITY, LOWER_TEETH, SKIN, TONGUE, UPPER_TEETH
 
@@ -54,18 +54,6 @@ ROW_BEHIND_LIP_M = 0.025   # a band front further behind the lip is the back of 
 # front of the ears, about 8 cm behind the lips.
 JAW_PIVOT_BEHIND_LIPS_M = 0.080
 JAW_MIN_DEG, JAW_MAX_DEG = -3.0, 35.0    # the hinge angles searched: at rest the teeth meet
-
-
-def _umeyama(src: Points, dst: Points) -> tuple[float, np.ndarray, np.ndarray]:
-    mu_s, mu_d = src.mean(0), dst.mean(0)
-    a, b = src - mu_s, dst - mu_d
-    u, sig, vt = np.linalg.svd(b.T @ a)
-    d = np.eye(3)
-    if np.linalg.det(u) * np.linalg.det(vt) < 0:
-        d[2, 2] = -1.0
-    rot = u @ d @ vt
-    s = float(np.trace(np.diag(sig) @ d) / (a ** 2).sum())
-    return s, rot, mu_d - s * rot @ mu_s
 
 
 def regions(template_vertices: Points, part: np.ndarray, landmarks: np.ndarray):
@@ -122,6 +110,7 @@ def front_hit(vertices: Points, faces: np.ndarray, query: Points, axis: np.ndarr
     Returns (depth (q,) height along `axis` of the hit, -inf where no triangle covers the
     point; face (q,) int64 index into `faces`, -1 where none).
     """
+    from scipy.spatial import cKDTree
     depth = np.full(len(query), -np.inf)
     hit = np.full(len(query), -1, np.int64)
     if len(faces) == 0 or len(query) == 0:
@@ -180,6 +169,7 @@ def mouth_points(scan: Points, loop_xyz: Points, axis: np.ndarray, up: np.ndarra
     the scanner, it lies inside the loop more than LIP_MARGIN_M from it, and it is more than
     BEHIND_LIPS_M behind the nearest loop vertices (not the lips' own inner surface).
     """
+    from scipy.spatial import cKDTree
     from matplotlib.path import Path as PolyPath
     poly = opening_polygon(view_coords(loop_xyz, axis, up, centre, scale_m))
     q = view_coords(scan, axis, up, centre, scale_m)
@@ -216,6 +206,7 @@ def fit_to_scan(vertices: Points, faces: np.ndarray, part: np.ndarray, loop: np.
     compared along the scanner's rays through the mouth (depth = distance toward the scanner),
     and the parts move along the ray through the mouth's centre. Returns (vertices, report).
     """
+    from scipy.spatial import cKDTree
     out = np.array(vertices, np.float64, copy=True)
     centre = np.asarray(scanner_m, np.float64)
     mouth = out[loop].mean(axis=0)
@@ -355,10 +346,10 @@ def jaw_angle(chin: Points, surface_v: Points, surface_f: np.ndarray, pivot: np.
     but the surface itself is where the scan put it. A grid of whole degrees, then tenths around
     the best, minimising the trimmed mean squared distance.
     """
-    from .fit import closest_points_on_mesh
+    distance_to_surface = mesh_query(surface_v, surface_f)
 
     def cost(theta):
-        d, _ = closest_points_on_mesh(_hinge(theta, pivot, side)(chin), surface_v, surface_f)
+        d, _ = distance_to_surface(_hinge(theta, pivot, side)(chin))
         return float(np.mean(np.sort(d)[: max(1, int(0.8 * len(d)))] ** 2))
 
     coarse = np.radians(np.arange(JAW_MIN_DEG, JAW_MAX_DEG + 1.0, 1.0))
@@ -403,7 +394,7 @@ def place_interior(template: dict, fitted_skin_full: Points, mouth_loop: np.ndar
     if not np.any(part != SKIN):
         return out, report
     upper, jaw = regions(tv, part, lm)
-    s_h, r_h, t_h = _umeyama(tv[upper], out[upper])          # template -> this fit
+    s_h, r_h, t_h = umeyama(tv[upper], out[upper])          # template -> this fit
     up = r_h @ np.array([0.0, 1.0, 0.0])
     if reference is None:
         rest = tv
@@ -417,21 +408,17 @@ def place_interior(template: dict, fitted_skin_full: Points, mouth_loop: np.ndar
         report["jaw_deg"] = 0.0
     else:
         rest = np.asarray(reference, np.float64)
-        s_r, r_r, t_r = _umeyama(tv[upper], rest[upper])      # template -> neutral fit
-        s_m, r_m, t_m = _umeyama(rest[upper], out[upper])     # neutral fit -> this fit
+        s_r, r_r, t_r = umeyama(tv[upper], rest[upper])      # template -> neutral fit
+        s_m, r_m, t_m = umeyama(rest[upper], out[upper])     # neutral fit -> this fit
         headf = lambda x: s_m * x @ r_m.T + t_m           # noqa: E731
         side = r_r @ np.array([1.0, 0.0, 0.0])
         fwd = r_r @ np.array([0.0, 0.0, 1.0])
         ears = 0.5 * (rest[lm[0]] + rest[lm[16]])
         lips = 0.5 * (rest[lm[62]] + rest[lm[66]])
         pivot = ears + ((lips - ears) @ fwd - JAW_PIVOT_BEHIND_LIPS_M * s_r) * fwd
-        skin_ids = np.flatnonzero(part == SKIN)
+        skin_ids, skin_sub_f = skin_submesh(template)
         back = (out[skin_ids] - t_m) @ r_m / s_m        # this skin, in the neutral's frame
-        remap = np.full(len(part), -1)
-        remap[skin_ids] = np.arange(len(skin_ids))
-        skin_f = np.asarray(template["faces"])
-        skin_f = remap[skin_f[np.all(part[skin_f] == SKIN, axis=1)]]
-        theta = jaw_angle(rest[jaw], back, skin_f, pivot, side)
+        theta = jaw_angle(rest[jaw], back, skin_sub_f, pivot, side)
         hinge = _hinge(theta, pivot, side)
         jawf = lambda x: headf(hinge(x))                  # noqa: E731
         report["jaw_deg"] = round(float(np.degrees(theta)), 3)
@@ -477,9 +464,7 @@ def place_interior(template: dict, fitted_skin_full: Points, mouth_loop: np.ndar
         push = float(max(excess[np.isfinite(front)].max(initial=0.0), 0.0))
         out[m] -= push * axis
         report["pushed_back_m"][str(code)] = push
-    for code in (UPPER_TEETH, LOWER_TEETH):
-        m = np.where(part == code)[0]
-        front = skin_front_depth(out, skin_f, out[m], axis, up)
+        # The push runs along the view axis, so the skin in front of each tooth is the same.
         covered = np.isfinite(front)       # in the opening, teeth may show: that is not poking
         report["poking_vertices"] += int(np.sum(covered & (out[m] @ axis > front - 1e-6)))
     return out, report

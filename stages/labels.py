@@ -1,4 +1,5 @@
-"""Readers for manual phone segmentations, checked and mapped onto the internal phone set.
+"""Readers for manual phone segmentations, checked and mapped onto the internal phone set;
+and `write_textgrid`, the one TextGrid writer (timeline's cues, the demo's speech labels).
 
 Formats (chosen by file suffix):
 
@@ -19,6 +20,7 @@ InputError naming the file and line (or tier and interval).
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -96,6 +98,21 @@ def read_textgrid(path: Path) -> list[Label]:
         out.append(Label(float(entry.start), float(entry.end), entry.label, word,
                          f"tier {chosen!r} interval {i}"))
     return out
+
+
+def write_textgrid(path: Path, tiers: Sequence[tuple[str, Sequence[tuple[float, float, str]]]],
+                   duration_s: float) -> None:
+    """A Praat TextGrid (long text format) with one interval tier per ``(name, intervals)``,
+    in order, each spanning 0..``duration_s``.
+
+    intervals : ``(start_s, end_s, label)`` in time order, none empty (praatio refuses
+                end <= start); the gaps between them are written as blank intervals.
+    """
+    from praatio import textgrid
+    grid = textgrid.Textgrid()
+    for name, intervals in tiers:
+        grid.addTier(textgrid.IntervalTier(name, list(intervals), 0.0, duration_s))
+    grid.save(str(path), format="long_textgrid", includeBlankSpaces=True)
 
 
 def parse_audacity(text: str) -> list[Label]:

@@ -46,6 +46,7 @@ IPA: dict[str, str] = {
     "t": "T", "θ": "TH", "ʊ": "UH", "u": "UW", "v": "V", "w": "W", "j": "Y", "z": "Z",
     "ʒ": "ZH", "ʔ": "T", "x": "HH",
 }
+_LONGEST_IPA = max(len(k) for k in IPA)     # characters in the longest IPA symbol
 # X-SAMPA, the ASCII transliteration of the same symbols.
 XSAMPA: dict[str, str] = {
     "A": "AA", "Q": "AA", "a": "AA", "{": "AE", "V": "AH", "@": "AH", "6": "AH", "O": "AO",
@@ -101,6 +102,13 @@ def strip_stress(symbol: str) -> str:
     return symbol.rstrip("012")
 
 
+def _clean_ipa(text: str) -> str:
+    """``text`` without `_IPA_MARKS`, composed again (NFC) so symbols match the `IPA` keys;
+    decomposing first (NFD) exposes marks that precomposed characters carry."""
+    bare = "".join(c for c in unicodedata.normalize("NFD", text) if c not in _IPA_MARKS)
+    return unicodedata.normalize("NFC", bare)
+
+
 def to_arpabet(symbol: str, phone_set: str = "arpabet") -> str | None:
     """One phone label in ``phone_set`` as an internal phone, or None if it is not one.
 
@@ -114,9 +122,7 @@ def to_arpabet(symbol: str, phone_set: str = "arpabet") -> str | None:
         phone = strip_stress(raw.upper())
         return phone if phone in ARPABET else None
     if phone_set == "ipa":
-        clean = "".join(c for c in unicodedata.normalize("NFD", raw) if c not in _IPA_MARKS)
-        clean = unicodedata.normalize("NFC", clean)
-        return IPA.get(clean)
+        return IPA.get(_clean_ipa(raw))
     if phone_set == "xsampa":
         clean = "".join(c for c in raw if c not in _XSAMPA_MARKS)
         return XSAMPA.get(clean)
@@ -142,12 +148,10 @@ def ipa_to_arpabet(text: str) -> list[str]:
     text : e.g. eSpeak NG's ``"həlˈoʊ"``. Unknown characters are skipped: a grapheme-to-phoneme
            fallback should give a usable pronunciation rather than none.
     """
-    clean = "".join(c for c in unicodedata.normalize("NFD", text) if c not in _IPA_MARKS)
-    clean = unicodedata.normalize("NFC", clean)
-    longest = max(len(k) for k in IPA)
+    clean = _clean_ipa(text)
     phones, i = [], 0
     while i < len(clean):
-        for size in range(longest, 0, -1):
+        for size in range(_LONGEST_IPA, 0, -1):
             phone = IPA.get(clean[i:i + size])
             if phone is not None:
                 phones.append(phone)
@@ -185,11 +189,6 @@ def viseme_table(inventory: str, visemes: Sequence[str],
         raise InputError(f"{inventory}: phones {' '.join(missing)} have no viseme; add them to "
                          f"[phonemes] or set base = \"mpeg4\"")
     return {p: table[p] for p in PHONES}
-
-
-def required_visemes(table: Mapping[str, str]) -> list[str]:
-    """The visemes a table can produce, sorted: what a session must have captured."""
-    return sorted(set(table.values()))
 
 
 def normalise_word(word: str) -> str:

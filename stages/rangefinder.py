@@ -91,6 +91,30 @@ def encode_frame(kind: int, seq: int, payload: bytes = b"") -> bytes:
     return SYNC + head + payload + CRC.pack(zlib.crc32(head + payload))
 
 
+def take_frame(buf: bytearray) -> tuple[int, int, bytes] | None:
+    """Pop the first well-formed frame from ``buf``: (type, seq, payload), or None until one
+    has fully arrived. Garbage and corrupt frames are dropped from ``buf`` on the way."""
+    while True:
+        start = buf.find(SYNC)
+        if start < 0:
+            del buf[:max(0, len(buf) - 1)]    # keep a last byte that may begin a sync
+            return None
+        del buf[:start]
+        if len(buf) < 2 + HEADER.size:
+            return None
+        kind, seq, length = HEADER.unpack_from(buf, 2)
+        total = 2 + HEADER.size + length + CRC.size
+        if len(buf) < total:
+            return None
+        head = bytes(buf[2:2 + HEADER.size])
+        payload = bytes(buf[2 + HEADER.size:2 + HEADER.size + length])
+        (crc,) = CRC.unpack_from(buf, total - CRC.size)
+        if zlib.crc32(head + payload) == crc:
+            del buf[:total]
+            return kind, seq, payload
+        del buf[:2]                           # not a frame after all: resync further on
+
+
 def pack_text(text: str) -> bytes:
     data = text.encode("utf-8")[:255]
     return bytes([len(data)]) + data
@@ -130,6 +154,12 @@ def decode_range(stream: bytes, encoding: int, width: int, height: int) -> np.nd
         return np.frombuffer(raw, "<u2").reshape(height, width).copy()
     delta = np.frombuffer(raw, "<i2").reshape(height, width).astype(np.int64)
     return (np.cumsum(delta, axis=1) % 65536).astype(np.uint16)
+
+
+def scan_check(counts: np.ndarray) -> tuple[int, int]:
+    """The END check of a scan, computed the same on both ends: (points, crc) = the number of
+    non-zero counts and the CRC-32 of the raw counts."""
+    return int(np.count_nonzero(counts)), zlib.crc32(counts.tobytes())
 
 
 def range_to_points(counts: np.ndarray, info: ScanInfo) -> tuple[np.ndarray, np.ndarray]:
@@ -249,7 +279,6 @@ class RangeFinder:
         self._serial = None
         self._seq = 0
         self._skipped = 0
-        self.identity: Identity | None = None
 
     # -- the port ---------------------------------------------------------------------------
 
@@ -409,8 +438,7 @@ class RangeFinder:
             serial_no, pos = unpack_text(body, pos)
             firmware, pos = unpack_text(body, pos)
             max_w, max_h = struct.unpack_from("<HH", body, pos)
-            self.identity = Identity(model, serial_no, firmware, version, max_w, max_h)
-            return self.identity
+            return Identity(model, serial_no, firmware, version, max_w, max_h)
         if "valid VMRF" in last:
             raise DeviceError(f"{self.url}: the device here is not a VMRF range finder ({last}); "
                               f"check [capture] port")
@@ -435,8 +463,7 @@ class RangeFinder:
         except ValueError as exc:
             raise DeviceError(f"{self.url}: scan {pose!r} arrived but does not decode ({exc}); "
                               f"capture again") from None
-        got_crc = zlib.crc32(counts.tobytes())
-        got_points = int(np.count_nonzero(counts))
+        got_points, got_crc = scan_check(counts)
         if got_crc != crc or got_points != points:
             raise DeviceError(f"{self.url}: scan {pose!r} failed its end check (crc "
                               f"{got_crc:08x} vs {crc:08x}, {got_points} vs {points} points); "

@@ -46,9 +46,10 @@ from pipeline import InputError, Stage, StageContext
 
 from . import gl
 from .formats import Faces, Image, Points, UV, write_json
-from .images import srgb_decode, srgb_encode
+from .images import read_exr, srgb_decode, srgb_encode, write_image
 
-VERSION = 2                # 2: PNG frames written with the "up" filter (other bytes)
+VERSION = 3                # 2: PNG frames written with the "up" filter (other bytes);
+#                            3: EXR frames without a time stamp (they differed run to run)
 
 MAX_ACTIVE = 16            # textures one frame may blend (sampler units in the shader)
 WEIGHT_EPS = 1e-6          # weights below this are treated as 0 (timeline rounding)
@@ -462,11 +463,8 @@ def encode_frame(image: np.ndarray, frame_format: str) -> bytes:
     else:
         spec = oiio.ImageSpec(w, h, c, oiio.HALF)
         spec.attribute("compression", "zip")
-    out = oiio.ImageOutput.create(str(path))
-    if out is None or not out.open(str(path), spec):
-        raise InputError(f"{path}: OpenImageIO cannot write a {frame_format} frame ({oiio.geterror()})")
-    out.write_image(np.ascontiguousarray(image))
-    out.close()
+        spec.attribute("DateTime", "")     # else OpenEXR stamps the time: not reproducible
+    write_image(path, np.ascontiguousarray(image), spec)
     try:
         return path.read_bytes()
     finally:
@@ -517,20 +515,11 @@ def read_fitted(path: Path) -> dict[str, np.ndarray]:
 
 def read_texture(path: Path) -> Image:
     """texture.exr -> (px, px, 3) float32 linear, row 0 = top; InputError names the file."""
-    import OpenImageIO as oiio
-    inp = oiio.ImageInput.open(str(path))
-    if inp is None:
-        raise InputError(f"{path}: cannot read the texture ({oiio.geterror()}); re-run bake")
-    try:
-        spec = inp.spec()
-        pixels = inp.read_image(0, 0, 0, min(spec.nchannels, 3), oiio.FLOAT)
-    finally:
-        inp.close()
-    if pixels is None or spec.nchannels < 3:
-        raise InputError(f"{path}: an RGB texture expected, got {spec.nchannels} channel(s); re-run bake")
-    if spec.width != spec.height:
-        raise InputError(f"{path}: a square texture expected, got {spec.width}x{spec.height}; re-run bake")
-    return np.asarray(pixels, dtype=np.float32).reshape(spec.height, spec.width, 3)
+    pixels = read_exr(path, fix="re-run bake")
+    if pixels.shape[0] != pixels.shape[1]:
+        raise InputError(f"{path}: a square texture expected, got {pixels.shape[1]}x"
+                         f"{pixels.shape[0]}; re-run bake")
+    return pixels
 
 
 def check_weights(weights: np.ndarray, visemes: tuple[str, ...], where: str) -> np.ndarray:

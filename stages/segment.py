@@ -48,7 +48,7 @@ from pipeline import InputError, Stage, StageContext
 
 from .formats import write_json
 from .labels import read_labels
-from .phonemes import ARPABET, SILENCE, normalise_word
+from .phonemes import ARPABET, SILENCE, normalise_word, strip_stress, to_arpabet
 
 VERSION = 2
 RATE = 16000              # the en-us acoustic model's sample rate
@@ -218,7 +218,7 @@ def pronounce(words: list[str], lookup, table: dict) -> tuple[dict[str, str], di
         if word in table:
             given = table[word]
             phones = (given.split() if isinstance(given, str) else list(given))
-            phones = [p.upper().rstrip("012") for p in phones]
+            phones = [strip_stress(p.upper()) for p in phones]
             bad = [p for p in phones if p not in ARPABET]
             if bad or not phones:
                 raise InputError(f"[speech.pronunciations] {word} = {given!r}: {bad or 'empty'} "
@@ -343,10 +343,11 @@ def phone_pass(decoder, pcm: np.ndarray, words: list[str],
         name = re.sub(r"\(\d+\)$", "", word.name)
         filler = name.startswith(("<", "[", "+"))
         for phone in word:
-            label = SILENCE if filler or phone.name in ("SIL", "+NSN+", "+SPN+") else phone.name
+            # The model's noise phones (+NSN+, +SPN+) are no ARPAbet phone: silence too.
+            label = SILENCE if filler else (to_arpabet(phone.name) or SILENCE)
             phones.append({"start_s": phone.start * FRAME_S,
                            "end_s": (phone.start + phone.duration) * FRAME_S,
-                           "phone": label if label in ARPABET else SILENCE,
+                           "phone": label,
                            "word": None if label == SILENCE else name})
     return phones
 

@@ -10,11 +10,13 @@ from dataclasses import dataclass, field
 
 from pipeline import session_file, setting
 
+from .visemes import INVENTORIES
+
 
 @dataclass(frozen=True)
 class SessionSection:
     name: str = setting("", doc="folder under out/; default: the session folder's name")
-    visemes: str = session_file("mpeg4", builtins=("mpeg4", "preston-blair", "rhubarb"),
+    visemes: str = session_file("mpeg4", builtins=tuple(INVENTORIES),
                                 doc="built-in viseme inventory, or a TOML file")
 
 

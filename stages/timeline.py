@@ -40,6 +40,7 @@ import numpy as np
 from pipeline import InputError, Stage, StageContext
 
 from .formats import write_json
+from .labels import write_textgrid
 from .phonemes import PHONES, TABLES
 from .visemes import check_coverage, inventory_table
 
@@ -209,15 +210,13 @@ def rhubarb_tsv(cues: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_textgrid(path: Path, segments: list[dict], phones: list[dict], duration: float) -> None:
-    from praatio import textgrid
-    from praatio.utilities.constants import Interval
-    grid = textgrid.Textgrid()
+def cue_tiers(segments: list[dict], phones: list[dict]) -> list[tuple[str, list[tuple]]]:
+    """The TextGrid tiers of the cues: "visemes" and "phones", empty intervals left out."""
+    tiers = []
     for name, rows in (("visemes", [(s["start_s"], s["end_s"], s["viseme"]) for s in segments]),
                        ("phones", [(p["start_s"], p["end_s"], p["phone"]) for p in phones])):
-        entries = [Interval(a, b, v) for a, b, v in rows if b > a]
-        grid.addTier(textgrid.IntervalTier(name, entries, 0.0, duration))
-    grid.save(str(path), format="long_textgrid", includeBlankSpaces=True)
+        tiers.append((name, [(a, b, v) for a, b, v in rows if b > a]))
+    return tiers
 
 
 def plot(path: Path, weights: np.ndarray, fps: float, visemes: list[str],
@@ -272,7 +271,7 @@ def run(ctx: StageContext, params: Params) -> None:
         "metadata": {"soundFile": Path(audio_path).name if audio_path else "",
                      "duration": round(duration, 2)},
         "mouthCues": cues})
-    write_textgrid(ctx.output("cues_textgrid"), segments, phones, duration)
+    write_textgrid(ctx.output("cues_textgrid"), cue_tiers(segments, phones), duration)
     audio = None
     if audio_path and Path(audio_path).exists():
         from .segment import read_audio

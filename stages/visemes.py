@@ -36,8 +36,15 @@ def load_inventory(value: str | Path) -> tuple[tuple[str, ...], str]:
     value : a built-in name (`INVENTORIES`) or the path of a user TOML file with
             ``visemes = [...]`` and ``neutral = "..."`` (default: the first viseme).
     """
+    visemes, neutral, _ = _read_inventory(value)
+    return visemes, neutral
+
+
+def _read_inventory(value: str | Path) -> tuple[tuple[str, ...], str, dict | None]:
+    """`load_inventory`, plus the parsed user TOML (None for a built-in name), so that
+    `inventory_table` reads its ``base`` and ``[phonemes]`` without parsing the file again."""
     if isinstance(value, str) and value in INVENTORIES:
-        return INVENTORIES[value], NEUTRAL[value]
+        return INVENTORIES[value], NEUTRAL[value], None
     import tomllib
     path = Path(value)
     try:
@@ -55,7 +62,7 @@ def load_inventory(value: str | Path) -> tuple[tuple[str, ...], str]:
     neutral = data.get("neutral", visemes[0])
     if neutral not in visemes:
         raise InputError(f"{path}: neutral viseme {neutral!r} is not in 'visemes' {visemes}")
-    return tuple(visemes), neutral
+    return tuple(visemes), neutral, data
 
 
 def inventory_table(value: str | Path) -> tuple[tuple[str, ...], str, dict[str, str]]:
@@ -65,12 +72,10 @@ def inventory_table(value: str | Path) -> tuple[tuple[str, ...], str, dict[str, 
             (`stages.phonemes.viseme_table`); without either every phone must be listed.
     """
     from .phonemes import TABLES, viseme_table
-    visemes, neutral = load_inventory(value)
-    if isinstance(value, str) and value in INVENTORIES:
+    visemes, neutral, data = _read_inventory(value)
+    if data is None:
         return visemes, neutral, viseme_table(value, visemes)
-    import tomllib
     path = Path(value)
-    data = tomllib.loads(path.read_text(encoding="utf-8"))
     base = data.get("base")
     if base is not None and base not in TABLES:
         raise InputError(f"{path}: base {base!r} is not a built-in inventory; use one of "

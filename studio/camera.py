@@ -20,6 +20,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from stages.images import write_image
+
 from . import subject
 from .raster import rasterize
 
@@ -196,11 +198,7 @@ def write_photo(path, image: np.ndarray) -> None:
     spec.attribute("oiio:ColorSpace", "sRGB")
     spec.attribute("Software", "visemesh virtual studio")
     spec.attribute("DateTime", "2000:01:01 00:00:00")    # fixed: same bytes every time
-    out = oiio.ImageOutput.create(str(path))
-    if out is None or not out.open(str(path), spec):
-        raise OSError(f"{path}: cannot write ({oiio.geterror()})")
-    out.write_image(data)
-    out.close()
+    write_image(path, data, spec)
 
 
 def delta_e_2000(srgb_encoded: np.ndarray, reference_linear: np.ndarray) -> np.ndarray:

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from stages.formats import write_json
+from stages.labels import write_textgrid
 from stages.visemes import INVENTORIES
 
 log = logging.getLogger(__name__)
@@ -93,19 +94,17 @@ def _speech():
     return speak(SPEECH_TEXT)
 
 
-def write_textgrid(path: Path, phones: list[dict], words: list[dict], duration_s: float) -> None:
-    """A Praat TextGrid (long text format) with interval tiers "words" and "phones".
+def speech_tiers(phones: list[dict], words: list[dict]) -> list[tuple[str, list[tuple]]]:
+    """The TextGrid tiers of the speech labels (`stages.labels.write_textgrid`): "words", then
+    "phones".
 
-    phones : contiguous ``{"start_s", "end_s", "phone"}``, "sil" for silence (written as an
-             empty interval, as Praat and MFA do). words : ``{"start_s", "end_s", "word"}``.
+    phones : contiguous ``{"start_s", "end_s", "phone"}``, "sil" for silence (left out, so it is
+             written as a blank interval, as Praat and MFA do). words : ``{"start_s", "end_s",
+             "word"}``.
     """
-    from praatio import textgrid
-    grid = textgrid.Textgrid()
-    for name, rows, key in (("words", words, "word"), ("phones", phones, "phone")):
-        entries = [(r["start_s"], r["end_s"], r[key]) for r in rows
-                   if r[key] and r[key] != "sil"]
-        grid.addTier(textgrid.IntervalTier(name, entries, 0.0, duration_s))
-    grid.save(str(path), format="long_textgrid", includeBlankSpaces=True)
+    return [(name, [(r["start_s"], r["end_s"], r[key]) for r in rows
+                    if r[key] and r[key] != "sil"])
+            for name, rows, key in (("words", words, "word"), ("phones", phones, "phone"))]
 
 
 def write_wav(path: Path, samples: np.ndarray, rate: int) -> None:
@@ -119,6 +118,8 @@ def write_wav(path: Path, samples: np.ndarray, rate: int) -> None:
 
 def build_session(folder: Path, workers: int = 2) -> Path:
     """Write the demo session into ``folder``; returns the session.toml path."""
+    from stages.colour import CORNER_PATCHES
+
     from . import camera, subject
     folder = Path(folder)
     (folder / "photos").mkdir(parents=True, exist_ok=True)
@@ -139,12 +140,12 @@ def build_session(folder: Path, workers: int = 2) -> Path:
     if speech:
         write_wav(folder / "speech.wav", spoken.samples, spoken.rate)
         (folder / "speech.txt").write_text(SPEECH_TEXT + "\n", encoding="utf-8")
-        write_textgrid(folder / "speech.TextGrid", spoken.phones, spoken.words,
+        write_textgrid(folder / "speech.TextGrid", speech_tiers(spoken.phones, spoken.words),
                        spoken.duration_s)
     else:
         log.warning("stages.espeak is not available: the demo session has no speech")
     pix = camera.chart_patch_pixels(cal)
-    corners = [pix[0], pix[5], pix[23], pix[18]]        # patches 1, 6, 24, 19
+    corners = [pix[k - 1] for k in CORNER_PATCHES]      # patch numbers are 1-based
     toml = folder / "session.toml"
     toml.write_text(session_toml(chart_corners=corners, speech=speech), encoding="utf-8")
     return toml

@@ -24,7 +24,6 @@ import struct
 import threading
 import time
 import tty
-import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -90,7 +89,6 @@ class Emulator:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._silent = False
-        self.requests: list[int] = []      # request types seen, for tests
         self._master = self._slave = None
         self._server: socket.socket | None = None
         self._conn: socket.socket | None = None
@@ -194,11 +192,10 @@ class Emulator:
                 continue
             buf += data
             while True:
-                frame = _take_frame(buf)
+                frame = rf.take_frame(buf)
                 if frame is None:
                     break
                 kind, seq, payload = frame
-                self.requests.append(kind)
                 self._handle(io, kind, seq, payload, buf)
 
     def _reply(self, io, kind: int, seq: int, payload: bytes = b"") -> None:
@@ -233,8 +230,7 @@ class Emulator:
             chunks = max(1, -(-len(stream) // self.chunk_bytes))
             scan_id = self._next_id
             self._next_id += 1
-            self.scans[scan_id] = (stream, int(np.count_nonzero(counts)),
-                                   zlib.crc32(counts.tobytes()))
+            self.scans[scan_id] = (stream, *rf.scan_check(counts))
             g = self.grid
             self._reply(io, rf.SCAN_OK, seq, rf.SCAN_OK_FMT.pack(
                 scan_id, g.width, g.height, g.fx, g.fy, g.cx, g.cy, DEPTH_UNIT_M, self.encoding,
@@ -301,29 +297,6 @@ class Emulator:
                     time.sleep(ahead)
         end = rf.END_FMT.pack(scan_id, chunks, points, crc)
         io.write(rf.encode_frame(rf.END, chunks, end))
-
-
-def _take_frame(buf: bytearray) -> tuple[int, int, bytes] | None:
-    """Pop the first well-formed request frame from ``buf``; skip garbage and corrupt frames."""
-    while True:
-        start = buf.find(rf.SYNC)
-        if start < 0:
-            del buf[:max(0, len(buf) - 1)]
-            return None
-        del buf[:start]
-        if len(buf) < 2 + rf.HEADER.size:
-            return None
-        kind, seq, length = rf.HEADER.unpack_from(buf, 2)
-        total = 2 + rf.HEADER.size + length + rf.CRC.size
-        if len(buf) < total:
-            return None
-        head = bytes(buf[2:2 + rf.HEADER.size])
-        payload = bytes(buf[2 + rf.HEADER.size:2 + rf.HEADER.size + length])
-        (crc,) = rf.CRC.unpack_from(buf, total - rf.CRC.size)
-        if zlib.crc32(head + payload) == crc:
-            del buf[:total]
-            return kind, seq, payload
-        del buf[:2]                           # not a frame after all: resync further on
 
 
 class _PtyIO:

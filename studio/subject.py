@@ -38,11 +38,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from stages.generic_face import CAVITY, LOWER_TEETH, SKIN, TONGUE, UPPER_TEETH
 from stages.visemes import INVENTORIES
-
-SKIN, UPPER_TEETH, LOWER_TEETH, TONGUE, CAVITY = 0, 1, 2, 3, 4
-PARTS = {"skin": SKIN, "upper_teeth": UPPER_TEETH, "lower_teeth": LOWER_TEETH,
-         "tongue": TONGUE, "cavity": CAVITY}
 
 # Where the head sits in the scanner frame: its centre 0.58 m in front of the scanner, so the
 # cheeks are near z = -0.49 and the nose tip near -0.47.
@@ -194,7 +191,7 @@ class Mesh:
     """A ground-truth mesh, scanner frame.
 
     vertices : (n, 3) float64 metres.   faces : (m, 3) int32.   uv : (n, 2) float32 in [0, 1],
-    v up.   part : (n,) uint8 part codes.   skin_param : (n_skin, 2) the skin's (s, t).
+    v up.   part : (n,) uint8 part codes (the template's: `stages.generic_face.SKIN`, ...).
     """
 
     vertices: np.ndarray
@@ -252,10 +249,8 @@ def _topology() -> dict:
     rest_all = np.concatenate(verts)
     return {"rest": rest_all, "faces": np.concatenate(fcs).astype(np.int32),
             "uv": np.concatenate(uvs).astype(np.float32), "part": np.concatenate(codes),
-            "n_skin": n_skin, "is_lower": np.r_[is_lower, np.zeros(len(rest_all) - n_skin, bool)],
-            "is_upper_slit": np.r_[is_upper_slit, np.zeros(len(rest_all) - n_skin, bool)],
-            "skin_param": skin_param, "z_lip": z_lip, "index": index, "slit_cols": slit_cols,
-            "lower": lower}
+            "is_lower": np.r_[is_lower, np.zeros(len(rest_all) - n_skin, bool)],
+            "is_upper_slit": np.r_[is_upper_slit, np.zeros(len(rest_all) - n_skin, bool)]}
 
 
 def _sheet(nu: int, nv: int, point) -> tuple[np.ndarray, np.ndarray]:

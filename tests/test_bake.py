@@ -275,7 +275,7 @@ def test_inpainting_stays_within_a_part():
     skin = code == 0                           # part 0 (skin) seen everywhere: dark red
     known[skin] = True
     texture[skin] = (0.3, 0.05, 0.05)
-    filled, done = B._inpaint_by_part(texture, known, raster, faces, part)
+    filled, done = B._inpaint_by_part(texture, known, raster, B.texel_parts(raster, faces, part))
     hole = (code == 1) & (col >= 12)
     assert done[hole].all()
     assert np.allclose(filled[hole], 0.9, atol=1e-5)       # white, not pink

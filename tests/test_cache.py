@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import copy
+import hashlib
 import json
 
 import pytest
@@ -70,7 +71,7 @@ def test_commit_renames_into_place_and_records_digests(tmp_path):
     manifest = json.loads((entry.path / "manifest.json").read_text())
     assert manifest["material"] == MATERIAL
     assert manifest["outputs"]["data"]["bytes"] == 1000
-    assert cache.lookup("fit", key).digest("data") == entry.digest("data")
+    assert cache.lookup("fit", key).digest("data") == hashlib.sha256(b"\x00" * 1000).hexdigest()
 
 
 @pytest.mark.parametrize("damage", ["truncate", "flip", "delete", "manifest"])

@@ -155,6 +155,6 @@ def test_port_lock_held_elsewhere_times_out_with_a_device_error(tmp_path):
         with pytest.raises(DeviceError, match="still in use by another capture"):
             with capture.port_lock(port, wait_s=0.2):
                 pass
-        start, end = held.result()
+        held.result()
     with capture.port_lock(port, wait_s=1):                   # free again once released
-        assert time.monotonic() >= end
+        pass

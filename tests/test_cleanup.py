@@ -66,9 +66,10 @@ def test_stage_deterministic_and_reports(tmp_path, sphere_cap):
         STAGE.run(ctx, Params())
         blobs.append((tmp_path / d / "clean_scan.ply").read_bytes())
     assert blobs[0] == blobs[1]
-    assert read_ply(tmp_path / "a" / "clean_scan.ply").normals is not None
+    written = read_ply(tmp_path / "a" / "clean_scan.ply")
+    assert written.normals is not None
     rep = json.loads((tmp_path / "a" / "cleanup.json").read_text())
-    assert rep["points_in"] == rep["outliers_removed"] + rep["thinned_away"] + rep["kept"]
+    assert rep["points_in"] == len(pts) and rep["kept"] == len(written.points)   # as written
 
 
 def test_bad_scans():

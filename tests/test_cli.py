@@ -1,6 +1,7 @@
 """The command line: help, exit codes, one-line errors, -v tracebacks, python -m pipeline."""
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 
@@ -11,14 +12,22 @@ def test_python_m_pipeline_help_lists_the_commands():
     done = subprocess.run([sys.executable, "-m", "pipeline", "--help"], capture_output=True,
                           text=True, cwd=ROOT)
     assert done.returncode == 0
-    for command in ("run", "status", "explain", "clean"):
-        assert command in done.stdout
+    for command in ("run", "status", "explain", "clean"):      # the commands' listing lines
+        assert re.search(rf"^\s+{command}\s", done.stdout, re.M), command
 
 
 def test_help_does_not_import_heavy_modules():
     code = ("import sys; from pipeline.cli import build_parser; build_parser(['--help']); "
             "heavy = sorted(m for m in ('numpy', 'dask', 'distributed', 'stages', 'rich') "
             "if m in sys.modules); print(heavy)")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    assert done.stdout.strip() == "[]", done.stderr
+
+
+def test_a_plugin_command_does_not_import_every_stage():
+    # `visemesh visemes` imports stages.commands; the package must not pull in scipy with it.
+    code = ("import sys; import stages.commands; "
+            "print(sorted(m for m in ('scipy', 'stages.fit', 'stages.bake') if m in sys.modules))")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     assert done.stdout.strip() == "[]", done.stderr
 

@@ -63,13 +63,13 @@ def test_param_change_reruns_only_what_depends_on_it(visemesh, toy_session):
     (toy_session / "session.toml").write_text(
         (toy_session / "session.toml").read_text() + "\n[params.clean]\nrepeat = 2\n")
     code, out, _ = visemesh("run", str(toy_session))
-    assert ran(out) == set()
+    assert code == 0 and ran(out) == set()
 
 
 def test_float_param_given_as_int_gives_the_same_key(visemesh, toy_session):
     visemesh("run", str(toy_session), "--set", "clean.gain=2")
     code, out, _ = visemesh("run", str(toy_session), "--set", "clean.gain=2.0")
-    assert ran(out) == set()
+    assert code == 0 and ran(out) == set()
 
 
 def test_version_bump_with_identical_output_stops_early(visemesh, toy_session):
@@ -142,7 +142,7 @@ def test_source_runs_once_unless_recaptured(visemesh, toy_session):
     (toy_session / "session.toml").write_text(
         (toy_session / "session.toml").read_text() + '[text]\nport = "/dev/ttyUSB7"\n')
     code, out, _ = visemesh("run", str(toy_session))
-    assert ran(out) == set()                       # the port says where, not what
+    assert code == 0 and ran(out) == set()         # the port says where, not what
     code, out, _ = visemesh("run", str(toy_session), "--recapture")
     assert {"capture[a]", "capture[b]", "capture[c]"} <= ran(out)
     assert "clean[a]" not in ran(out)              # same bytes captured: cut off
@@ -178,7 +178,7 @@ def test_clean_removes_this_sessions_entries(visemesh, toy_session):
     code, out, _ = visemesh("clean", str(toy_session), "--keep-latest")
     assert code == 0 and "removed 7 cache entries" in out
     code, out, _ = visemesh("run", str(toy_session), "--set", "clean.repeat=2")
-    assert ran(out) == set()
+    assert code == 0 and ran(out) == set()
     code, out, _ = visemesh("clean", str(toy_session))
     assert "removed 12 cache entries" in out
     assert not (visemesh.workspace / "out" / "toy").exists()

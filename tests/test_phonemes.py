@@ -7,7 +7,7 @@ import re
 import pytest
 
 from pipeline import InputError
-from stages.commands import format_table, register_visemes
+from stages.commands import register_visemes
 from stages.phonemes import (PHONES, TABLES, detect_phone_set, ipa_to_arpabet, to_arpabet,
                              viseme_table)
 from stages.visemes import INVENTORIES, check_coverage, inventory_table, load_inventory
@@ -84,6 +84,5 @@ def test_visemes_command_prints_table(capsys):
     assert args.handler(args) == 0
     out = capsys.readouterr().out
     assert re.search(r"^MBP +B M P$", out, re.M) and "neutral rest" in out
-    assert format_table("mpeg4") == format_table("mpeg4")
     args = parser.parse_args(["visemes", "--inventory", "nope.toml"])
     assert args.handler(args) == 2

@@ -9,7 +9,7 @@ import pytest
 
 from pipeline import DeviceError
 from stages import rangefinder as rf
-from studio.emulator import Emulator, Fault, _take_frame
+from studio.emulator import Emulator, Fault
 from studio.subject import ScannerGrid
 
 SMALL = ScannerGrid(width=64, height=76, fx=125.0, fy=125.0)
@@ -32,9 +32,9 @@ def test_frame_round_trip_and_corrupt_frames_are_skipped():
     bad = bytearray(rf.encode_frame(rf.IDENT, 6))
     bad[-1] ^= 0xFF
     buf = bytearray(b"noise" + bytes(bad) + good)
-    kind, seq, payload = _take_frame(buf)
+    kind, seq, payload = rf.take_frame(buf)
     assert (kind, seq, rf.unpack_text(payload, 0)[0]) == (rf.SCAN, 7, "aa")
-    assert _take_frame(buf) is None
+    assert rf.take_frame(buf) is None
 
 
 @pytest.mark.parametrize("encoding", [rf.ENCODING_RAW, rf.ENCODING_DELTA_ZLIB])

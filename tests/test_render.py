@@ -4,6 +4,7 @@ from __future__ import annotations
 import importlib
 
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -243,6 +244,13 @@ def test_png_frames_are_lossless_srgb8_and_thread_independent(face3, tmp_path, m
         assert np.array_equal(decode_png(data, tmp_path), frame)      # lossless, 8-bit RGB
     serial = [render.encode_frame(f, "png") for f in frames]           # no encoder threads
     assert serial == chunk["frames"]
+
+
+def test_exr_frames_carry_no_time_stamp():
+    frame = np.linspace(0, 1, 4 * 5 * 3, dtype=np.float32).reshape(4, 5, 3)
+    first = render.encode_frame(frame, "exr")
+    time.sleep(1.1)                        # the stamp, where written, has one-second steps
+    assert render.encode_frame(frame, "exr") == first
 
 
 def test_stage_bytes_repeat_and_do_not_depend_on_chunks_with_msaa(tmp_path, monkeypatch):

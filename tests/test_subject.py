@@ -9,6 +9,8 @@ import pytest
 
 from studio import camera, subject
 from studio.demo import session_toml, set_port
+from stages.colour import CORNER_PATCHES
+from stages.fit import umeyama
 from stages.visemes import INVENTORIES
 
 
@@ -129,7 +131,8 @@ def test_photo_file_is_16_bit_and_reproducible(tmp_path):
 
 def test_session_toml_parses_and_port_can_be_set(tmp_path):
     toml = tmp_path / "session.toml"
-    toml.write_text(session_toml(chart_corners=camera.chart_patch_pixels()[[0, 5, 23, 18]]))
+    corners = camera.chart_patch_pixels()[[k - 1 for k in CORNER_PATCHES]]
+    toml.write_text(session_toml(chart_corners=corners))
     set_port(toml, "/dev/pts/9")
     data = tomllib.loads(toml.read_text())
     assert data["capture"]["port"] == "/dev/pts/9" and data["capture"]["source"] == "serial"
@@ -140,12 +143,10 @@ def test_session_toml_parses_and_port_can_be_set(tmp_path):
 
 
 def _similarity(src: np.ndarray, dst: np.ndarray):
-    """The least-squares similarity transform (Umeyama 1991) taking src onto dst, as a function."""
-    ms, md = src.mean(axis=0), dst.mean(axis=0)
-    u, s, vt = np.linalg.svd((src - ms).T @ (dst - md))
-    rot = (u @ vt).T
-    scale = s.sum() / ((src - ms) ** 2).sum()
-    return lambda x: scale * (x - ms) @ rot.T + md
+    """The least-squares similarity transform (`stages.fit.umeyama`) taking src onto dst, as a
+    function."""
+    scale, rot, shift = umeyama(src, dst)
+    return lambda x: scale * x @ rot.T + shift
 
 
 def test_subject_is_a_different_person_from_the_template():
@@ -179,12 +180,14 @@ def test_subject_is_a_different_person_from_the_template():
 def _demo_speech_files(folder: str) -> dict[str, bytes]:
     """In a fresh process: the demo's speech files, as build_session writes them."""
     from pathlib import Path
+    from stages.labels import write_textgrid
     from studio import demo
     spoken = demo._speech()
     out = Path(folder)
     out.mkdir(parents=True, exist_ok=True)
     demo.write_wav(out / "speech.wav", spoken.samples, spoken.rate)
-    demo.write_textgrid(out / "speech.TextGrid", spoken.phones, spoken.words, spoken.duration_s)
+    write_textgrid(out / "speech.TextGrid", demo.speech_tiers(spoken.phones, spoken.words),
+                   spoken.duration_s)
     return {name: (out / name).read_bytes() for name in ("speech.wav", "speech.TextGrid")}
 
 
