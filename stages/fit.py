@@ -55,7 +55,7 @@ from pipeline import InputError, Stage, StageContext
 from .formats import Faces, Points, read_ply, write_json
 from .generic_face import SKIN
 
-VERSION = 8
+VERSION = 9
 
 # iBUG-68 groups used by the fit
 STABLE_LANDMARKS = tuple(range(17, 48))          # brows, nose, eyes: do not move with the mouth
@@ -84,6 +84,10 @@ class Params:
     border_fade_mm: float = 6.0             # data weight ramps from 0 at the scan border to 1
     icp_iterations: int = 25
     min_scan_points: int = 2000
+    jaw_start: bool = True                  # with no lip landmarks, a viseme starts with its jaw turned
+    profile_landmarks: bool = True          # lip landmarks from the scan's midline profile
+    profile_window_mm: float = 8.0          # ... each searched this far from its prediction
+    profile_weight: float = 1.0             # ... weight of each, relative to a given landmark
 
 
 def _check_points(points: np.ndarray, name: str) -> None:
@@ -519,6 +523,93 @@ def nonrigid_icp(start: Points, faces: Faces, scan: Points, scan_normals: np.nda
     return x * scale_m + c, log
 
 
+# --------------------------------------------------------------------------- the jaw's start
+
+
+def harmonic_weights(n: int, faces: Faces, zero: np.ndarray, one: np.ndarray) -> np.ndarray:
+    """(n,) in [0, 1]: the harmonic function on the mesh's edge graph that is 0 on the vertex
+    ids `zero`, 1 on `one` and smooth elsewhere (a uniform-Laplacian Dirichlet problem)."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+    e = edges_of(faces)
+    adj = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])),
+                        (n, n)).tocsr()
+    lap = (sp.diags(np.asarray(adj.sum(axis=1)).ravel()) - adj).tocsr()
+    w = np.zeros(n)
+    w[one] = 1.0
+    fixed = np.zeros(n, bool)
+    fixed[zero] = fixed[one] = True
+    free = np.where(~fixed)[0]
+    reachable = np.asarray(adj[free].sum(axis=1)).ravel() > 0
+    if len(free):
+        a = lap[free][:, free] + sp.eye(len(free)) * 1e-9
+        w[free] = spla.spsolve(a.tocsc(), -(lap[free][:, fixed] @ w[fixed]))
+        w[free[~reachable]] = 0.0
+    return np.clip(w, 0.0, 1.0)
+
+
+def jaw_weights(tmpl: Points, faces: Faces, lm_skin: np.ndarray, loop: np.ndarray,
+                regions: Regions) -> np.ndarray:
+    """(n,) in [0, 1]: how much each skin vertex of the template follows the jaw.
+
+    1 on the lower half of the inner-lip loop (between iBUG 60 and 64, through 66), on the
+    chin's patch and below the chin; 0 on the upper half and the upper face; harmonic between,
+    so the mouth corners and cheeks take a share and nothing tears at the corners.
+    """
+    from .interior import regions as interior_regions
+    lm = np.maximum(lm_skin, 0)
+    pos = {k: int(np.argmin(np.linalg.norm(tmpl[loop] - tmpl[lm[k]], axis=1)))
+           for k in (60, 64, 66)}
+    a, b = sorted((pos[60], pos[64]))
+    arc = np.arange(a + 1, b)
+    other = np.r_[np.arange(b + 1, len(loop)), np.arange(0, a)]
+    lower_arc, upper_arc = (arc, other) if a < pos[66] < b else (other, arc)
+    _, chin = interior_regions(tmpl, np.full(len(tmpl), SKIN), lm)
+    up = tmpl[lm[27]] - tmpl[lm[8]]
+    up /= np.linalg.norm(up)
+    below_chin = (tmpl - tmpl[lm[8]]) @ up < 0
+    one = np.unique(np.r_[loop[lower_arc], np.where(chin | below_chin)[0]])
+    zero = np.unique(np.r_[loop[upper_arc], np.where(regions.upper)[0]])
+    return harmonic_weights(len(tmpl), faces, zero, np.setdiff1d(one, zero))
+
+
+def open_jaw(start: Points, tmpl: Points, faces: Faces, lm_skin: np.ndarray,
+             loop: np.ndarray, regions: Regions, scan: Points, scan_normals: np.ndarray,
+             lower_inner_lip: np.ndarray | None = None) -> tuple[Points, float]:
+    """The neutral fit `start` (n, 3) (already aligned on this viseme's upper face) with its
+    jaw turned to where the scan's chin is: the hinge angle that lays the chin's patch onto the
+    scan (point-to-plane on the 4 nearest scan points), applied by `jaw_weights`. The fit then
+    starts from an open mouth on open visemes: starting closed, the lips slid under the open
+    mouth's skin (on ICT's "aa" the lower inner lip stayed 18 mm too high).
+    Returns (vertices (n, 3), angle in degrees)."""
+    from scipy.spatial import cKDTree
+    from .interior import _hinge, jaw_angle, jaw_pivot, regions as interior_regions
+    lm = np.maximum(lm_skin, 0)
+    s_r, r_r, _ = umeyama(tmpl[regions.upper], start[regions.upper])
+    pivot, side = jaw_pivot(start, lm, s_r, r_r)
+    _, chin = interior_regions(tmpl, np.full(len(tmpl), SKIN), lm)
+    tree = cKDTree(scan)
+
+    def distance_to_scan(x):
+        _, idx = tree.query(x, k=4)
+        q = scan[idx].mean(axis=1)
+        nq = scan_normals[idx].sum(axis=1)
+        nq /= np.maximum(np.linalg.norm(nq, axis=1, keepdims=True), 1e-12)
+        return np.abs(((x - q) * nq).sum(1)) + 0.1 * np.linalg.norm(x - q, axis=1)
+
+    if lower_inner_lip is not None:
+        # the opening's bottom edge found on the scan (lip_features): the angle that takes the
+        # start's lower inner-lip midpoint (iBUG 66) nearest to it
+        target = np.asarray(lower_inner_lip, np.float64)[None]
+        theta = jaw_angle(start[[lm[66]]], lambda x: np.linalg.norm(x - target, axis=1),
+                          pivot, side)
+    else:
+        theta = jaw_angle(start[chin], distance_to_scan, pivot, side)
+    w = jaw_weights(tmpl, faces, lm_skin, loop, regions)
+    moved = _hinge(theta, pivot, side)(start)
+    return start + w[:, None] * (moved - start), float(np.degrees(theta))
+
+
 # --------------------------------------------------------------------------- one viseme
 
 
@@ -585,13 +676,34 @@ def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
                                    s, rot, t)
         how += " + rigid ICP on the upper face"
         start = _apply(s, rot, t, base)
+    lip_given = any(i in scan_landmarks for i in LIP_LANDMARKS)
+    found_ids, found_pos, found = np.zeros(0, np.int64), np.zeros((0, 3)), {}
+    if params.profile_landmarks and not lip_given:
+        from .lip_features import scan_lip_landmarks, template_features
+        window = params.profile_window_mm * 1e-3
+        feats = template_features(tmpl, faces, np.maximum(lm_skin, 0), window)
+        fwd0, up0 = head_axes(tmpl, start, regions.upper)
+        found_ids, found_pos, found = scan_lip_landmarks(scan, start, np.maximum(lm_skin, 0),
+                                                         feats, fwd0, up0, window)
+        report["profile_landmarks"] = {k: [round(float(c), 6) for c in p]
+                                       for k, p in found.items()}
+    loop0 = skin_mouth_loop(template, ids)
+    if neutral is not None and params.jaw_start and loop0 is not None and not lip_given:
+        # (given lip landmarks pull the jaw open themselves; starting it turned made the ICT
+        # lips' p95 worse: oh 2.04 -> 2.65 mm) The lower inner-lip midpoint where the profile
+        # found it (the opening's bottom or the meeting line), else the chin's surface.
+        target = found.get("opening_bottom", found.get("stomion"))
+        start, report["jaw_start_deg"] = open_jaw(start, tmpl, faces, lm_skin, loop0,
+                                                  regions, scan, scan_normals, target)
+        how += (f", jaw turned {report['jaw_start_deg']:.1f} deg to the scan's "
+                f"{'lower inner lip' if target is not None else 'chin'}")
     report["alignment"] = {"method": how, "scale": s, "rotation": rot.tolist(),
                            "translation_m": t.tolist()}
     t1 = time.perf_counter()
     known = sorted(i for i in scan_landmarks if 0 <= i < 68 and lm_skin[i] >= 0)
-    lm_ids = np.array([lm_skin[i] for i in known], np.int64)
-    lm_pos = np.array([scan_landmarks[i] for i in known]).reshape(-1, 3)
-    lm_w = np.ones(len(known))
+    lm_ids = np.r_[np.array([lm_skin[i] for i in known], np.int64), found_ids]
+    lm_pos = np.r_[np.array([scan_landmarks[i] for i in known]).reshape(-1, 3), found_pos]
+    lm_w = np.r_[np.ones(len(known)), np.full(len(found_ids), params.profile_weight)]
     border = scan_border(scan, params.border_neighbours)
     loop = skin_mouth_loop(template, ids)
     axes = head_axes(tmpl, start, regions.upper)

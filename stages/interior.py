@@ -335,21 +335,32 @@ def _hinge(theta: float, pivot: np.ndarray, side: np.ndarray):
     return lambda x: pivot + (x - pivot) @ rot.T
 
 
-def jaw_angle(chin: Points, surface_v: Points, surface_f: np.ndarray, pivot: np.ndarray,
-              side: np.ndarray) -> float:
+def jaw_pivot(rest: Points, lm: np.ndarray, s_r: float, r_r: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """(pivot (3,), side (3,) unit): the jaw's hinge for a fit `rest` (n, 3) of the template,
+    whose iBUG landmarks are vertices `lm` (68,) and which the similarity (s_r, r_r) takes
+    from the template's frame: level with iBUG 0/16 and JAW_PIVOT_BEHIND_LIPS_M behind the
+    lips (scaled with the face), about the head's left-right axis."""
+    side = r_r @ np.array([1.0, 0.0, 0.0])
+    fwd = r_r @ np.array([0.0, 0.0, 1.0])
+    ears = 0.5 * (rest[lm[0]] + rest[lm[16]])
+    lips = 0.5 * (rest[lm[62]] + rest[lm[66]])
+    return ears + ((lips - ears) @ fwd - JAW_PIVOT_BEHIND_LIPS_M * s_r) * fwd, side
+
+
+def jaw_angle(chin: Points, distance, pivot: np.ndarray, side: np.ndarray) -> float:
     """The hinge angle (radians) about the axis `side` (unit, (3,)) through `pivot` that lays
-    the neutral's chin vertices `chin` (k, 3) best onto the viseme's fitted skin surface
-    (`surface_v`, `surface_f`, brought into the neutral's head frame).
+    the neutral's chin vertices `chin` (k, 3) best onto a surface: `distance` maps points
+    (m, 3) to their distances (m,) from it (the viseme's fitted skin brought into the
+    neutral's head frame, or its scan).
 
     Shape, not correspondence: the fit's vertices slide along the smooth chin (on the demo's
     wide-open viseme most chin vertices had moved through half the angle the chin point had),
     but the surface itself is where the scan put it. A grid of whole degrees, then tenths around
     the best, minimising the trimmed mean squared distance.
     """
-    distance_to_surface = mesh_query(surface_v, surface_f)
-
     def cost(theta):
-        d, _ = distance_to_surface(_hinge(theta, pivot, side)(chin))
+        d = distance(_hinge(theta, pivot, side)(chin))
         return float(np.mean(np.sort(d)[: max(1, int(0.8 * len(d)))] ** 2))
 
     coarse = np.radians(np.arange(JAW_MIN_DEG, JAW_MAX_DEG + 1.0, 1.0))
@@ -411,14 +422,11 @@ def place_interior(template: dict, fitted_skin_full: Points, mouth_loop: np.ndar
         s_r, r_r, t_r = umeyama(tv[upper], rest[upper])      # template -> neutral fit
         s_m, r_m, t_m = umeyama(rest[upper], out[upper])     # neutral fit -> this fit
         headf = lambda x: s_m * x @ r_m.T + t_m           # noqa: E731
-        side = r_r @ np.array([1.0, 0.0, 0.0])
-        fwd = r_r @ np.array([0.0, 0.0, 1.0])
-        ears = 0.5 * (rest[lm[0]] + rest[lm[16]])
-        lips = 0.5 * (rest[lm[62]] + rest[lm[66]])
-        pivot = ears + ((lips - ears) @ fwd - JAW_PIVOT_BEHIND_LIPS_M * s_r) * fwd
+        pivot, side = jaw_pivot(rest, lm, s_r, r_r)
         skin_ids, skin_sub_f = skin_submesh(template)
         back = (out[skin_ids] - t_m) @ r_m / s_m        # this skin, in the neutral's frame
-        theta = jaw_angle(rest[jaw], back, skin_sub_f, pivot, side)
+        distance_to_skin = mesh_query(back, skin_sub_f)
+        theta = jaw_angle(rest[jaw], lambda x: distance_to_skin(x)[0], pivot, side)
         hinge = _hinge(theta, pivot, side)
         jawf = lambda x: headf(hinge(x))                  # noqa: E731
         report["jaw_deg"] = round(float(np.degrees(theta)), 3)

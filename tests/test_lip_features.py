@@ -1,0 +1,68 @@
+"""lip_features: the midline profile's lips, meeting line and opening, found on point sets."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from stages.lip_features import HeadFrame, drop_hidden, find_features, profile_features
+
+FRAME = HeadFrame(np.zeros(3), np.eye(3)[0], np.eye(3)[1], np.eye(3)[2])
+PREDICTED = {"subnasale": -0.012, "upper_lip": -0.022, "stomion": -0.030, "lower_lip": -0.036,
+             "sulcus": -0.048, "chin": -0.060}
+
+
+def _bump(y, centre, height, width):
+    return height * np.exp(-0.5 * ((y - centre) / width) ** 2)
+
+
+def face_sheet(opening: tuple[float, float] | None, seed: int = 0, n: int = 40000):
+    """A face-like sheet seen from the front (depth toward +z): nose, upper lip, a meeting line
+    at y = -30 mm (a crease) or an opening between the given heights (teeth 8 mm behind the
+    lips), lower lip, sulcus, chin; 0.1 mm noise. Returns (points (n, 3), stomion height)."""
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-0.02, 0.02, n)
+    y = rng.uniform(-0.075, 0.005, n)
+    z = (_bump(y, 0.0, 0.02, 0.006) + _bump(y, -0.024, 0.004, 0.003)
+         + _bump(y, -0.036, 0.003, 0.003) + _bump(y, -0.060, 0.004, 0.005)
+         + 0.2 * (y < -0.065) * (y + 0.065))
+    z = z - 0.0015 * np.exp(-0.5 * ((y + 0.030) / 0.0006) ** 2)       # the lips' meeting crease
+    if opening is not None:
+        top, bottom = opening
+        inside = (y < top) & (y > bottom)
+        z[inside] -= 0.008
+    z = z + rng.normal(0, 1e-4, n)
+    return np.c_[x, y, z], -0.030
+
+
+def test_closed_mouth_gives_the_meeting_line():
+    pts, stomion = face_sheet(None)
+    found = profile_features(pts, FRAME, PREDICTED, 0.008)
+    assert "opening_top" not in found
+    assert abs(found["stomion"][1] - stomion) < 0.001
+    assert abs(found["upper_lip"][1] - -0.024) < 0.0015
+    assert abs(found["lower_lip"][1] - -0.036) < 0.0015
+
+
+@pytest.mark.parametrize("opening", [(-0.029, -0.034), (-0.029, -0.050)])
+def test_open_mouth_gives_the_opening_edges(opening):
+    """The opening's edges, also when its bottom is far lower than the template predicts the
+    meeting line (a wide-open jaw: 20 mm below)."""
+    pts, _ = face_sheet(opening)
+    found = profile_features(pts, FRAME, PREDICTED, 0.008)
+    assert "stomion" not in found
+    assert abs(found["opening_top"][1] - opening[0]) < 0.001
+    assert abs(found["opening_bottom"][1] - opening[1]) < 0.001
+
+
+def test_hidden_bins_are_dropped_but_an_opening_is_kept():
+    depth = np.zeros(40)
+    depth[10] = -0.01                 # one bin that caught only what lies behind
+    depth[20:30] = -0.01              # an opening 5 mm tall
+    out = drop_hidden(depth)
+    assert np.isnan(out[10])
+    assert np.isfinite(out[20:30]).all()
+
+
+def test_no_profile_finds_nothing():
+    v = np.arange(0.0, -0.08, -0.0005)
+    assert find_features(v, np.full(len(v), np.nan), PREDICTED, 0.008) == {}
