@@ -515,8 +515,9 @@ def nonrigid_icp(start: Points, faces: Faces, scan: Points, scan_normals: np.nda
             np.add.at(diag, vi, wr)
             np.add.at(rhs, vi, wr[:, None] * p[rev])
             # landmarks
-            np.add.at(diag, landmark_ids, params.landmark_weight * landmark_w)
-            np.add.at(rhs, landmark_ids, params.landmark_weight * landmark_w[:, None] * lm_pos)
+            wl = params.landmark_weight * landmark_w
+            np.add.at(diag, landmark_ids, wl)
+            np.add.at(rhs, landmark_ids, wl[:, None] * lm_pos)
             x = model.solve(alpha, diag + 1e-8, rhs)
         log.append({"stiffness": alpha, "matched": int(ok.sum()),
                     "mean_distance_mm": float(d[ok].mean() * scale_m * 1e3) if ok.any() else None})
@@ -692,7 +693,7 @@ def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
         # (given lip landmarks pull the jaw open themselves; starting it turned made the ICT
         # lips' p95 worse: oh 2.04 -> 2.65 mm) The lower inner-lip midpoint where the profile
         # found it (the opening's bottom or the meeting line), else the chin's surface.
-        target = found.get("opening_bottom", found.get("stomion"))
+        target = found.get("ibug_66")
         start, report["jaw_start_deg"] = open_jaw(start, tmpl, faces, lm_skin, loop0,
                                                   regions, scan, scan_normals, target)
         how += (f", jaw turned {report['jaw_start_deg']:.1f} deg to the scan's "

@@ -138,10 +138,11 @@ def find_features(v: np.ndarray, depth: np.ndarray, predicted: dict[str, float],
 
     The upper lip is the bulge within predicted +- window_m, the subnasale the hollow above it.
     The profile is cut into pieces of continuous surface (`surface_runs`). Below the upper lip's
-    piece, a piece that a later one starts in front of is the mouth's inside (teeth, tongue:
-    going down, the lower lip comes forward again) and is skipped; the first piece that is not
-    is the lower lip's, and the mouth is open: the upper piece's last bin and the lower piece's
-    first are the opening's edges (iBUG 62 and 66 on the midline). When the upper lip's piece
+    piece, the longest is the lower face's; pieces right above it that are not behind the line
+    from the upper lip's end to it are its too (a lower lip whose underside the scanner did not
+    see), and the rest between are the mouth's inside (teeth, tongue). Then the mouth is open: the
+    upper piece's last bin and the lower lip's piece's first are the opening's edges (iBUG 62
+    and 66 on the midline). When the upper lip's piece
     runs on, the mouth is closed and the stomion is the crease (a hollow) within a window below
     the upper lip. The lower lip is the bulge below the opening or stomion (against its window's
     trend), the chin the bulge below it and the sulcus the hollow between them (against the
@@ -164,10 +165,26 @@ def find_features(v: np.ndarray, depth: np.ndarray, predicted: dict[str, float],
         return out
     keep("subnasale", _extremum(v, filled, -1, predicted["subnasale"] + window_m, v[ul]))
     runs = surface_runs(d)
-    k = next(i for i, (a, b) in enumerate(runs) if a <= ul <= b)
-    below = [r for r in runs[k + 1:] if v[r[0]] > v[runs[k][1]] - 3 * window_m]
-    lower = next((j for j, r in enumerate(below)
-                  if not any(d[s[0]] - d[r[1]] > JUMP_M for s in below[j + 1:])), None)
+    if not runs:
+        return out
+    # the upper lip's piece (its bulge may sit in an empty bin the smoothing filled)
+    k = int(np.argmin([0 if a <= ul <= b else min(abs(ul - a), abs(ul - b)) for a, b in runs]))
+    below = [r for r in runs[k + 1:] if v[r[0]] > v[runs[k][1]] - 4 * window_m]
+    lower = None
+    if below:
+        # the lower face: the longest piece; the pieces right above it that are not behind the
+        # line from the upper lip's end to it belong to it too (a lower lip whose underside the
+        # scanner did not see); teeth, tongue and the mouth's back lie behind that line
+        lower = int(np.argmax([b - a for a, b in below]))
+        v0, d0 = v[runs[k][1]], d[runs[k][1]]
+        v1, d1 = v[below[lower][0]], d[below[lower][0]]
+        while lower > 0:
+            a, b = below[lower - 1]
+            seg = np.flatnonzero(np.isfinite(d[a:b + 1])) + a
+            line = d0 + (d1 - d0) * (v[seg] - v0) / (v1 - v0)
+            if np.median(d[seg] - line) < -JUMP_M:
+                break
+            lower -= 1
     # an upper lip's surface that runs on far below its bulge went over a closed mouth (lips
     # pressed, or the lower lip tucked under the upper teeth) and broke somewhere else
     if lower is not None and v[runs[k][1]] > v[ul] - 1.5 * window_m:
@@ -212,53 +229,304 @@ def predicted_heights(vertices: Points, lm: np.ndarray, frame: HeadFrame) -> dic
             "sulcus": h[57] + 0.4 * (h[8] - h[57]), "chin": h[57] + 0.75 * (h[8] - h[57])}
 
 
-def profile_features(points: Points, frame: HeadFrame, predicted: dict[str, float],
-                     window_m: float) -> dict[str, np.ndarray]:
-    """{feature: (3,) point} found on a point set's midline profile (`find_features`)."""
+def _profile(points: Points, frame: HeadFrame, predicted: dict[str, float], window_m: float):
     top = predicted["subnasale"] + 2 * window_m
     bottom = predicted["chin"] - 4 * window_m
     v, depth = midline_profile(points, frame, top, bottom)
-    return {k: frame.from_profile(*vd) for k, vd in find_features(v, depth, predicted,
-                                                                  window_m).items()}
+    return v, depth, find_features(v, depth, predicted, window_m)
 
 
-# the features that pair a template vertex with a scan point; the inner lip pairs with iBUG
+def profile_features(points: Points, frame: HeadFrame, predicted: dict[str, float],
+                     window_m: float) -> dict[str, np.ndarray]:
+    """{feature: (3,) point} found on a point set's midline profile (`find_features`)."""
+    return {k: frame.from_profile(*vd) for k, vd in _profile(points, frame, predicted,
+                                                             window_m)[2].items()}
+
+
+# --------------------------------------------------------------------------- the mouth's corners
+
+PIXEL_M = 0.0005             # the front depth image's pixel
+CREASE_REACH_M = 0.004       # a crease's hollowness is measured against the front this far away
+CREASE_MIN_M = 0.0004        # the lips' line ends where it is less hollow than this
+OPENING_MIN_M = 0.002        # an opening is followed as one while it is this hollow
+
+
+def front_depth_image(points: Points, frame: HeadFrame, half_width_m: float, v_top: float,
+                      v_bottom: float) -> np.ndarray:
+    """(rows, cols) the front-most depth per PIXEL_M pixel seen along frame.forward, row 0 at
+    v_top, column 0 at u = -half_width_m; pixels far behind their 2.5 mm neighbourhood's front
+    (what the scanner saw through gaps) and empty ones take the nearest kept pixel's depth."""
+    from scipy.ndimage import distance_transform_edt, maximum_filter
+    u, v, d = frame.to_profile(points)
+    rows = int(np.ceil((v_top - v_bottom) / PIXEL_M))
+    cols = int(np.ceil(2 * half_width_m / PIXEL_M))
+    r = np.floor((v_top - v) / PIXEL_M).astype(np.int64)
+    c = np.floor((u + half_width_m) / PIXEL_M).astype(np.int64)
+    inside = (r >= 0) & (r < rows) & (c >= 0) & (c < cols)
+    img = np.full((rows, cols), -np.inf)
+    np.maximum.at(img, (r[inside], c[inside]), d[inside])
+    front = maximum_filter(img, size=5)
+    keep = np.isfinite(img) & (img >= front - GAP_BEHIND_M)
+    if not keep.any():
+        return np.full((rows, cols), np.nan)
+    idx = distance_transform_edt(~keep, return_distances=False, return_indices=True)
+    return img[tuple(idx)]
+
+
+def hollowness(img: np.ndarray, reach_m: float) -> np.ndarray:
+    """(rows, cols) metres: how far each pixel of a depth image lies behind the lower of the
+    front-most depths within reach_m above and below it in its column: about zero on a slope
+    or a bulge, a crease's depth where the lips meet, the teeth's depth behind the lips in an
+    opening no taller than about twice reach_m."""
+    reach = max(1, int(reach_m / PIXEL_M))
+    above = np.full(img.shape, -np.inf)
+    below = np.full(img.shape, -np.inf)
+    for k in range(1, reach + 1):
+        above[k:] = np.fmax(above[k:], img[:-k])
+        below[:-k] = np.fmax(below[:-k], img[k:])
+    out = np.minimum(above, below) - img
+    out[~np.isfinite(out)] = 0.0
+    return out
+
+
+def _meeting_point(edges: list, col: int, step: int) -> tuple[int, int] | None:
+    """(row, col) where the opening's top and bottom edges (`edges` [(col, top row, bottom
+    row)] over its last columns) meet when extended by straight lines, if that is within
+    5 mm beyond column `col`; else None."""
+    if len(edges) < 3:
+        return None
+    c, top, bottom = (np.array(x, np.float64) for x in zip(*edges))
+    kt, bt = np.polyfit(c, top, 1)
+    kb, bb = np.polyfit(c, bottom, 1)
+    if abs(kt - kb) < 1e-9:
+        return None
+    c_meet = (bb - bt) / (kt - kb)
+    if not 0 <= (c_meet - col) * step <= 0.005 / PIXEL_M:
+        return None
+    return int(round(kt * c_meet + bt)), int(round(c_meet))
+
+
+def lip_line_ends(depth_image: np.ndarray, row: int, centre_col: int, opening_m: float = 0.0
+                  ) -> tuple[tuple[int, int], tuple[int, int]] | None:
+    """((row, col) at -u, (row, col) at +u): where the lips' line ends on either side.
+
+    The line (the lips' meeting crease, or the opening) is followed outward from `row` at
+    `centre_col`: in each column the most hollow pixel (`hollowness`) within a pixel of the row
+    before. It ends where it is less hollow than CREASE_MIN_M three columns in a row. An opening
+    `opening_m` tall on the midline is followed by its middle (on a hollowness measured that
+    far away, so its middle does not look flat) until it narrows into a crease; where no crease
+    goes on, the corner is where the opening's edges meet (`_meeting_point`)."""
+    from scipy.ndimage import gaussian_filter
+    img = gaussian_filter(depth_image, 1.0)
+    crease = hollowness(img, CREASE_REACH_M)
+    wide = hollowness(img, max(0.7 * opening_m, CREASE_REACH_M)) if opening_m > 0 else None
+    rows = img.shape[0]
+    ends = []
+    for step in (-1, 1):
+        r, col, low, path = row, centre_col, 0, []
+        hollow = crease if wide is None else wide
+        edges, meeting = [], None
+        while 0 <= col < img.shape[1]:
+            if hollow is wide:
+                # inside the opening: its middle, which rises or falls with the lips' line (the
+                # deepest point inside need not)
+                inside = wide[:, col] >= OPENING_MIN_M
+                if inside[r]:
+                    top, bottom = r, r
+                    while top > 0 and inside[top - 1]:
+                        top -= 1
+                    while bottom < rows - 1 and inside[bottom + 1]:
+                        bottom += 1
+                    r = (top + bottom) // 2
+                    edges.append((col, top, bottom))
+                else:
+                    hollow = crease
+                    meeting = _meeting_point(edges[-8:], col, step)
+                    if meeting is not None:
+                        r = min(max(meeting[0], 0), rows - 1)
+                    path_at_switch = len(path)
+            if hollow is crease:
+                lo, hi = max(0, r - 1), min(rows, r + 2)
+                r = lo + int(np.argmax(hollow[lo:hi, col]))
+            path.append((r, col))
+            low = low + 1 if hollow[r, col] < CREASE_MIN_M else 0
+            if low == 3:
+                break
+            col += step
+        else:
+            return None          # ran off the image: no end found
+        if len(path) < 5:
+            return None
+        if meeting is not None and len(path) - path_at_switch < 5:
+            ends.append(meeting)     # no crease beyond the opening: where its edges meet
+        else:
+            ends.append(path[-4])
+    return ends[0], ends[1]
+
+
+def mouth_corners(points: Points, frame: HeadFrame, v_line: float, opening_m: float = 0.0,
+                  half_width_m: float = 0.045) -> tuple[np.ndarray, np.ndarray] | None:
+    """(point at -u, point at +u) (3,) each: the ends of the lips' line (`lip_line_ends`) on a
+    point set, starting on the midline at height v_line (the middle of an opening `opening_m`
+    tall, or the lips' meeting line); None where no end is found."""
+    top, bottom = v_line + 0.02 + opening_m / 2, v_line - 0.025 - opening_m / 2
+    img = front_depth_image(points, frame, half_width_m, top, bottom)
+    if not np.isfinite(img).all():
+        return None
+    row = int((top - v_line) / PIXEL_M)
+    ends = lip_line_ends(img, row, int(half_width_m / PIXEL_M), opening_m)
+    if ends is None:
+        return None
+    return tuple(frame.origin + (c * PIXEL_M - half_width_m + PIXEL_M / 2) * frame.side
+                 + (top - (r + 0.5) * PIXEL_M) * frame.up + img[r, c] * frame.forward
+                 for r, c in ends)
+
+
+# ------------------------------------------------------------------ landmarks for the fit
+
+# Vertical lines through the lips, each named by its iBUG landmarks (outer upper, outer lower,
+# inner upper, inner lower): the midline and one line either side through 50/58 and 52/56.
+COLUMNS = ((51, 57, 62, 66), (50, 58, 61, 67), (52, 56, 63, 65))
+# the features that pair a template vertex with a scan point on each line
 SURFACE_FEATURES = ("subnasale", "upper_lip", "lower_lip", "sulcus", "chin")
-INNER_LIP = {"opening_top": (62,), "opening_bottom": (66,), "stomion": (62, 66)}
+# The outer lip landmarks (the vermilion borders) lie between a lip's bulge and the hollow
+# beyond it, where no feature of the profile marks them: at the template's share of the way.
+OUTER_BETWEEN = (("subnasale", "upper_lip"), ("lower_lip", "sulcus"))
+MIN_CORNER_M = 0.008         # a mouth corner found nearer the midline than this is a failure
+INNER_SLACK_M = 0.002        # the inner lip off the midline: within this of the midline's span
+
+
+@dataclass(frozen=True)
+class TemplateFeatures:
+    """The template's profile features on each of COLUMNS: `offset` (c,) its distance from the
+    nose tip along the side axis; `vertex` [{feature: vertex id}] per column; `share`
+    [{iBUG index: share of the way between the two features of OUTER_BETWEEN}] per column."""
+
+    offset: tuple
+    vertex: tuple
+    share: tuple
+
+
+def _column_frame(frame: HeadFrame, offset: float) -> HeadFrame:
+    return HeadFrame(frame.origin + offset * frame.side, frame.side, frame.up, frame.forward)
 
 
 def template_features(vertices: Points, faces: Faces, lm: np.ndarray, window_m: float
-                      ) -> dict[str, int]:
-    """{feature: vertex id} on a template whose frame is the house one (+y up, +z toward the
-    viewer) with iBUG landmark vertices `lm` (68,): the vertex nearest to each feature that
-    `profile_features` finds on its sampled surface."""
-    frame = HeadFrame(np.asarray(vertices[lm[30]], np.float64), np.eye(3)[0], np.eye(3)[1],
-                      np.eye(3)[2])
-    found = profile_features(surface_points(vertices, faces), frame,
-                             predicted_heights(vertices, lm, frame), window_m)
-    return {name: int(np.argmin(np.linalg.norm(vertices - p, axis=1)))
-            for name, p in found.items() if name in SURFACE_FEATURES}
+                      ) -> TemplateFeatures:
+    """The features `profile_features` finds on a template's sampled surface along each of
+    COLUMNS, for a template in the house frame (+y up, +z toward the viewer) with iBUG landmark
+    vertices `lm` (68,)."""
+    nose = HeadFrame(np.asarray(vertices[lm[30]], np.float64), np.eye(3)[0], np.eye(3)[1],
+                     np.eye(3)[2])
+    surface = surface_points(vertices, faces)
+    offsets, vertex, share = [], [], []
+    for column in COLUMNS:
+        offset = float(np.mean([(vertices[lm[i]] - nose.origin) @ nose.side for i in column]))
+        frame = _column_frame(nose, offset)
+        predicted = predicted_heights(vertices, lm, frame)
+        predicted.update(_column_predictions(vertices, lm, column, frame))
+        found = profile_features(surface, frame, predicted, window_m)
+        height = {k: float((p - frame.origin) @ frame.up) for k, p in found.items()}
+        shares = {}
+        for i, (a, b) in zip(column[:2], OUTER_BETWEEN):
+            if a in height and b in height and abs(height[b] - height[a]) > 1e-4:
+                h = float((vertices[lm[i]] - frame.origin) @ frame.up)
+                shares[i] = (h - height[a]) / (height[b] - height[a])
+        offsets.append(offset)
+        vertex.append({name: int(np.argmin(np.linalg.norm(vertices - p, axis=1)))
+                       for name, p in found.items() if name in SURFACE_FEATURES})
+        share.append(shares)
+    return TemplateFeatures(tuple(offsets), tuple(vertex), tuple(share))
 
 
-def scan_lip_landmarks(scan: Points, start: Points, lm: np.ndarray, features: dict[str, int],
+def _column_predictions(vertices: Points, lm: np.ndarray, column: tuple, frame: HeadFrame
+                        ) -> dict[str, float]:
+    """Heights of a column's lips where its own landmarks put them (off the midline, the
+    midline's 51/57/62/66 would put them too high or low where the lips curve)."""
+    h = [float((vertices[lm[i]] - frame.origin) @ frame.up) for i in column]
+    return {"upper_lip": 0.5 * (h[0] + h[2]), "stomion": 0.5 * (h[2] + h[3]),
+            "lower_lip": 0.5 * (h[3] + h[1])}
+
+
+def scan_lip_landmarks(scan: Points, start: Points, lm: np.ndarray, features: TemplateFeatures,
                        forward: np.ndarray, up: np.ndarray, window_m: float
                        ) -> tuple[np.ndarray, Points, dict[str, np.ndarray]]:
-    """Landmarks for the fit from the scan's midline profile.
+    """Landmarks for the fit from the scan's profiles along COLUMNS and the lips' line.
 
     scan (N, 3); start (n, 3) the fit's starting skin, aligned to the scan, with iBUG vertices
-    `lm`; features the template's {feature: vertex id} (`template_features`); forward, up the
-    head's axes. Predictions are where `start` puts each feature. Returns (vertex ids (k,),
-    target points (k, 3), {feature: (3,) point found}).
+    `lm`; features the template's (`template_features`); forward, up the head's axes.
+    Predictions are where `start` puts each feature. On each column the opening's edges (or the
+    meeting line) give the inner lip's landmarks, the outer ones sit at the template's share of
+    the way between the features about them (OUTER_BETWEEN), and each surface feature pulls the
+    template vertex at the template's own. Returns (vertex ids (k,), target points (k, 3),
+    {name: (3,) point found}).
     """
-    frame = HeadFrame(np.asarray(start[lm[30]], np.float64), np.cross(up, forward), up, forward)
-    predicted = predicted_heights(start, lm, frame)
-    predicted.update({name: float((start[i] - frame.origin) @ up) for name, i in features.items()})
-    found = profile_features(scan, frame, predicted, window_m)
-    ids, pos = [], []
-    for name, p in found.items():
-        targets = [features[name]] if name in features else [lm[i] for i in INNER_LIP.get(name, ())]
-        for vid in targets:
-            ids.append(vid)
-            pos.append(p)
-    return np.array(ids, np.int64), np.array(pos, np.float64).reshape(-1, 3), found
+    nose = HeadFrame(np.asarray(start[lm[30]], np.float64), np.cross(up, forward), up, forward)
+    ids, pos, found = [], [], {}
 
+    def pull(name, vid, point):
+        found[name] = point
+        ids.append(vid)
+        pos.append(point)
+
+    midline_heights = None
+    for k, column in enumerate(COLUMNS):
+        frame = _column_frame(nose, features.offset[k])
+        predicted = predicted_heights(start, lm, frame)
+        predicted.update(_column_predictions(start, lm, column, frame))
+        predicted.update({name: float((start[i] - frame.origin) @ up)
+                          for name, i in features.vertex[k].items()})
+        v, depth, found_vd = _profile(scan, frame, predicted, window_m)
+        height = {name: vd[0] for name, vd in found_vd.items()}
+        if k == 0:
+            midline_heights = height
+            inner = [height[n] for n in ("opening_top", "opening_bottom", "stomion") if n in height]
+            if not inner:
+                break        # the midline found no lips: the side lines would guess
+            inner_span = (max(inner) + INNER_SLACK_M, min(inner) - INNER_SLACK_M)
+            inner_front = max(found_vd[n][1] for n in ("opening_top", "opening_bottom",
+                                                       "stomion") if n in found_vd)
+        for name, vd in found_vd.items():
+            if (k > 0 and name in ("opening_top", "opening_bottom", "stomion")
+                    and not (inner_span[1] <= vd[0] <= inner_span[0]
+                             and vd[1] <= inner_front + INNER_SLACK_M)):
+                # the lips' line off the midline stays near the midline's height, and the lips
+                # curve back from the midline, not forward
+                continue
+            point = frame.from_profile(*vd)
+            if name in features.vertex[k] and (k == 0 or name != "subnasale"):
+                pull(f"{name}_{k}", features.vertex[k][name], point)
+            elif name == "opening_top":
+                pull(f"ibug_{column[2]}", lm[column[2]], point)
+            elif name == "opening_bottom":
+                pull(f"ibug_{column[3]}", lm[column[3]], point)
+            elif name == "stomion":
+                pull(f"ibug_{column[2]}", lm[column[2]], point)
+                pull(f"ibug_{column[3]}", lm[column[3]], point)
+        filled = _fill(v, drop_hidden(depth))
+        for i, (a, b) in zip(column[:2], OUTER_BETWEEN):
+            if k > 0 and a == "subnasale":
+                continue     # off the midline the hollow above the upper lip is the nostril's
+            if i in features.share[k] and a in height and b in height:
+                h = height[a] + features.share[k][i] * (height[b] - height[a])
+                pull(f"ibug_{i}", lm[i], frame.from_profile(h, float(np.interp(-h, -v, filled))))
+    height = midline_heights or {}
+    if "opening_top" in height and "opening_bottom" in height:
+        corners = mouth_corners(scan, nose, 0.5 * (height["opening_top"] + height["opening_bottom"]),
+                                height["opening_top"] - height["opening_bottom"])
+    elif "stomion" in height:
+        corners = mouth_corners(scan, nose, height["stomion"])
+    else:
+        corners = None
+    if corners is not None:
+        side = [float((c - nose.origin) @ nose.side) for c in corners]
+        if min(abs(side[0]), abs(side[1])) >= max(MIN_CORNER_M, 0.5 * max(map(abs, side))):
+            # the outer corners (iBUG 48, 54), each on its own side of the midline
+            right_is_minus = float((start[lm[48]] - nose.origin) @ nose.side) < 0
+            right, left = corners if right_is_minus else corners[::-1]
+            pull("ibug_48", lm[48], right)
+            pull("ibug_54", lm[54], left)
+            # the inner corners keep their offset from the outer ones in the start
+            pull("ibug_60", lm[60], right + start[lm[60]] - start[lm[48]])
+            pull("ibug_64", lm[64], left + start[lm[64]] - start[lm[54]])
+    return np.array(ids, np.int64), np.array(pos, np.float64).reshape(-1, 3), found

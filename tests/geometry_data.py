@@ -106,7 +106,9 @@ def ict_case(viseme: str, seed: int = 0, n_points: int = 60000, landmark_noise_m
     v = ict_shape(z, viseme)
     f = z["faces"]
     scan = sample_scan(v, f, seed, n_points)
-    rng = np.random.default_rng(seed + 1000)
+    # each viseme its own landmark noise (one draw shared by all would put the same error on
+    # the same landmark in every viseme)
+    rng = np.random.default_rng([seed + 1000, list(VISEME_SHAPES).index(viseme)])
     true_lm = v[z["landmarks68"]]
     noisy_lm = true_lm + rng.normal(0, landmark_noise_m / np.sqrt(3), true_lm.shape)
     return {"scan": scan, "vertices": v, "faces": f, "face_tri": face_triangles(z),

@@ -169,6 +169,32 @@ def test_ict_open_mouth_with_landmarks(template):
         assert abs(gap) < 0.002
 
 
+@pytest.mark.shared_data
+@pytest.mark.skipif(not gd.have_ict() and not gd.IN_CI,
+                    reason="../shared/data/ict-facekit is absent")
+def test_ict_open_mouth_without_landmarks_finds_the_lips(template):
+    """No landmarks: the lips come from the scan's profile (lip_features) and the jaw opens to
+    the opening found. Before, the fit kept aa's jaw closed (lower inner lip 19 mm too high)
+    and left the neutral's lip landmarks up to 10 mm off; the issue's target (3 mm) is not met
+    yet, so this checks the gain: within 6 mm, the opening within 2 mm."""
+    from stages.cleanup import Params as CleanParams, clean
+    lm = template["landmarks"]
+    neutral = None
+    for vis in ("sil", "aa"):
+        case = gd.ict_case(vis)
+        pts, nrm, _ = clean(case["scan"]["points"], np.zeros(3), CleanParams())
+        full, report, *_ = fit_viseme(template, pts, nrm.astype(float), {}, np.zeros(3),
+                                      neutral, Params())
+        if neutral is None:
+            neutral = full
+        true = case["true_landmarks"]
+        assert {"ibug_62", "ibug_66"} <= set(report["profile_landmarks"])
+        assert np.linalg.norm(full[lm[48:68]] - true[48:68], axis=1).max() < 0.006
+        gap = np.linalg.norm(full[lm[62]] - full[lm[66]]) - np.linalg.norm(true[62] - true[66])
+        assert abs(gap) < 0.002
+    assert report["jaw_start_deg"] > 8.0
+
+
 def test_mouth_interior_points_are_those_seen_through_the_opening():
     # an elliptic inner-lip loop 30 x 10 mm at z = 0, looking along +z
     a = np.linspace(0, 2 * np.pi, 40, endpoint=False)

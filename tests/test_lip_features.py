@@ -4,7 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stages.lip_features import HeadFrame, drop_hidden, find_features, profile_features
+from stages.lip_features import (HeadFrame, drop_hidden, find_features, mouth_corners,
+                                 profile_features)
 
 FRAME = HeadFrame(np.zeros(3), np.eye(3)[0], np.eye(3)[1], np.eye(3)[2])
 PREDICTED = {"subnasale": -0.012, "upper_lip": -0.022, "stomion": -0.030, "lower_lip": -0.036,
@@ -15,20 +16,28 @@ def _bump(y, centre, height, width):
     return height * np.exp(-0.5 * ((y - centre) / width) ** 2)
 
 
-def face_sheet(opening: tuple[float, float] | None, seed: int = 0, n: int = 40000):
+def face_sheet(opening: tuple[float, float] | None, seed: int = 0, n: int = 40000,
+               half_width: float = 0.02, mouth_half_width: float = 0.06):
     """A face-like sheet seen from the front (depth toward +z): nose, upper lip, a meeting line
     at y = -30 mm (a crease) or an opening between the given heights (teeth 8 mm behind the
-    lips), lower lip, sulcus, chin; 0.1 mm noise. Returns (points (n, 3), stomion height)."""
+    lips), lower lip, sulcus, chin; 0.1 mm noise. The crease and the opening end at
+    |x| = mouth_half_width, the opening narrowing to nothing there. Returns (points (n, 3),
+    stomion height)."""
     rng = np.random.default_rng(seed)
-    x = rng.uniform(-0.02, 0.02, n)
+    x = rng.uniform(-half_width, half_width, n)
     y = rng.uniform(-0.075, 0.005, n)
-    z = (_bump(y, 0.0, 0.02, 0.006) + _bump(y, -0.024, 0.004, 0.003)
-         + _bump(y, -0.036, 0.003, 0.003) + _bump(y, -0.060, 0.004, 0.005)
+    mouth = np.abs(x) < mouth_half_width
+    lips = np.clip(1 - (x / mouth_half_width) ** 4, 0, 1)               # the lips end at the corners
+    z = (_bump(y, 0.0, 0.02, 0.006) + lips * _bump(y, -0.024, 0.004, 0.003)
+         + lips * _bump(y, -0.036, 0.003, 0.003) + _bump(y, -0.060, 0.004, 0.005)
          + 0.2 * (y < -0.065) * (y + 0.065))
-    z = z - 0.0015 * np.exp(-0.5 * ((y + 0.030) / 0.0006) ** 2)       # the lips' meeting crease
+    crease = 0.0015 * np.exp(-0.5 * ((y + 0.030) / 0.0006) ** 2)        # the lips' meeting crease
+    z = z - crease * mouth
     if opening is not None:
         top, bottom = opening
-        inside = (y < top) & (y > bottom)
+        narrowing = np.sqrt(np.clip(1 - (x / mouth_half_width) ** 2, 0, 1))
+        inside = mouth & (y < -0.030 + (top + 0.030) * narrowing) \
+            & (y > -0.030 + (bottom + 0.030) * narrowing)
         z[inside] -= 0.008
     z = z + rng.normal(0, 1e-4, n)
     return np.c_[x, y, z], -0.030
@@ -66,3 +75,21 @@ def test_hidden_bins_are_dropped_but_an_opening_is_kept():
 def test_no_profile_finds_nothing():
     v = np.arange(0.0, -0.08, -0.0005)
     assert find_features(v, np.full(len(v), np.nan), PREDICTED, 0.008) == {}
+
+
+@pytest.mark.parametrize("opening", [None, (-0.027, -0.040)])
+def test_mouth_corners_are_where_the_lips_line_ends(opening):
+    pts, stomion = face_sheet(opening, n=150000, half_width=0.04, mouth_half_width=0.022)
+    mid = stomion if opening is None else 0.5 * (opening[0] + opening[1])
+    height = 0.0 if opening is None else opening[0] - opening[1]
+    corners = mouth_corners(pts, FRAME, mid, height)
+    assert corners is not None
+    right, left = corners
+    assert abs(right[0] + 0.022) < 0.002 and abs(left[0] - 0.022) < 0.002
+    assert abs(right[1] - stomion) < 0.0015 and abs(left[1] - stomion) < 0.0015
+
+
+def test_no_crease_no_corners():
+    rng = np.random.default_rng(3)
+    pts = np.c_[rng.uniform(-0.04, 0.04, (60000, 2)), rng.normal(0, 1e-4, 60000)]
+    assert mouth_corners(pts, FRAME, -0.03) is None
