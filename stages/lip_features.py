@@ -32,6 +32,7 @@ BAND_HALF_WIDTH_M = 0.0025   # the profile's band about the symmetry plane
 BIN_M = 0.0005               # profile sampling along the head's up axis
 GAP_BEHIND_M = 0.003         # a bin this far behind the front on both sides saw no front
 JUMP_M = 0.0025              # a step this deep between neighbouring bins leaves the surface
+MIN_PROMINENCE_M = 0.00015   # a bulge or hollow less marked than this is not a feature
 
 
 @dataclass(frozen=True)
@@ -102,7 +103,7 @@ def _smooth(x: np.ndarray, sigma_bins: float = 2.0) -> np.ndarray:
 def _extremum(v, d, sign, v_hi, v_lo, line=None):
     """Index of the bulge (sign +1) or hollow (-1) of d within heights [v_lo, v_hi]: the
     extremum after removing a linear trend (`line` (v0, d0, v1, d1), else the window's own
-    fit); None when it falls on the window's edge."""
+    fit); None when it falls on the window's edge or stands out less than MIN_PROMINENCE_M."""
     sel = np.flatnonzero((v <= v_hi) & (v >= v_lo))
     if len(sel) < 5:
         return None
@@ -113,7 +114,9 @@ def _extremum(v, d, sign, v_hi, v_lo, line=None):
         v0, d0, v1, d1 = line
         trend = d0 + (d1 - d0) * (vs - v0) / (v1 - v0)
     i = int(np.argmax(sign * (ds - trend)))
-    return None if i in (0, len(vs) - 1) else int(sel[i])
+    if i in (0, len(vs) - 1) or sign * (ds[i] - trend[i]) < MIN_PROMINENCE_M:
+        return None
+    return int(sel[i])
 
 
 def surface_runs(depth: np.ndarray, max_missing: int = 3) -> list[tuple[int, int]]:
@@ -503,7 +506,7 @@ def scan_lip_landmarks(scan: Points, start: Points, lm: np.ndarray, features: Te
             elif name == "stomion":
                 pull(f"ibug_{column[2]}", lm[column[2]], point)
                 pull(f"ibug_{column[3]}", lm[column[3]], point)
-        filled = _fill(v, drop_hidden(depth))
+        filled = _fill(v, drop_hidden(depth)) if height else None
         for i, (a, b) in zip(column[:2], OUTER_BETWEEN):
             if k > 0 and a == "subnasale":
                 continue     # off the midline the hollow above the upper lip is the nostril's

@@ -93,3 +93,23 @@ def test_no_crease_no_corners():
     rng = np.random.default_rng(3)
     pts = np.c_[rng.uniform(-0.04, 0.04, (60000, 2)), rng.normal(0, 1e-4, 60000)]
     assert mouth_corners(pts, FRAME, -0.03) is None
+
+
+def test_a_scan_without_a_face_gives_no_landmarks():
+    """A flat patch (no lips to find): no landmark, no error; the fit goes on without them."""
+    from stages.fit import skin_submesh
+    from stages.generic_face import generic_face
+    from stages.lip_features import scan_lip_landmarks, template_features
+    t = generic_face()
+    ids, faces = skin_submesh(t)
+    remap = -np.ones(len(t["part"]), np.int64)
+    remap[ids] = np.arange(len(ids))
+    lm = remap[t["landmarks"]]
+    skin = t["vertices"][ids].astype(np.float64)
+    feats = template_features(skin, faces, lm, 0.008)
+    assert {"upper_lip", "lower_lip"} <= set(feats.vertex[0])
+    rng = np.random.default_rng(4)
+    flat = np.c_[rng.uniform(-0.08, 0.08, (20000, 2)), rng.normal(0, 1e-4, 20000)]
+    got_ids, got_pos, found = scan_lip_landmarks(flat, skin, lm, feats, np.array([0.0, 0, 1]),
+                                                 np.array([0.0, 1, 0]), 0.008)
+    assert len(got_ids) == len(got_pos) == len(found) == 0
