@@ -23,7 +23,10 @@ Method
    algorithms for surface registration" (CVPR): for a decreasing stiffness schedule, repeat
    {closest points, reject matches that are far, on the scan's border or with inconsistent
    normals; solve one sparse linear least-squares problem (data + stiffness + landmarks)}.
-   Stiffness is lower around the lips. The data target is point-to-plane on the mean of the
+   Stiffness is lower around the lips. With no lip landmarks given, landmarks come from the
+   scan's geometry (stages/lip_features.py: the lips' profiles, the meeting line or opening,
+   the mouth's corners), and a viseme's start has its jaw turned to the opening found
+   (`open_jaw`). The data target is point-to-plane on the mean of the
    4 nearest scan points (no tangential pull: point-to-point pulls crumpled the mesh, 3-8 % of
    triangles collapsed), and data weights fade in over 6 mm from the scan's border (not at the
    lips) so that the template's rim where it overhangs the scan stays smooth. Besides template->scan matches, scan points pull their
@@ -55,7 +58,7 @@ from pipeline import InputError, Stage, StageContext
 from .formats import Faces, Points, read_ply, write_json
 from .generic_face import SKIN
 
-VERSION = 9
+VERSION = 10
 
 # iBUG-68 groups used by the fit
 STABLE_LANDMARKS = tuple(range(17, 48))          # brows, nose, eyes: do not move with the mouth
@@ -85,7 +88,7 @@ class Params:
     icp_iterations: int = 25
     min_scan_points: int = 2000
     jaw_start: bool = True                  # with no lip landmarks, a viseme starts with its jaw turned
-    profile_landmarks: bool = True          # lip landmarks from the scan's midline profile
+    profile_landmarks: bool = True          # none given: lip landmarks from the scan (lip_features)
     profile_window_mm: float = 8.0          # ... each searched this far from its prediction
     profile_weight: float = 1.0             # ... weight of each, relative to a given landmark
 
@@ -515,9 +518,8 @@ def nonrigid_icp(start: Points, faces: Faces, scan: Points, scan_normals: np.nda
             np.add.at(diag, vi, wr)
             np.add.at(rhs, vi, wr[:, None] * p[rev])
             # landmarks
-            wl = params.landmark_weight * landmark_w
-            np.add.at(diag, landmark_ids, wl)
-            np.add.at(rhs, landmark_ids, wl[:, None] * lm_pos)
+            np.add.at(diag, landmark_ids, params.landmark_weight * landmark_w)
+            np.add.at(rhs, landmark_ids, params.landmark_weight * landmark_w[:, None] * lm_pos)
             x = model.solve(alpha, diag + 1e-8, rhs)
         log.append({"stiffness": alpha, "matched": int(ok.sum()),
                     "mean_distance_mm": float(d[ok].mean() * scale_m * 1e3) if ok.any() else None})
@@ -578,11 +580,13 @@ def open_jaw(start: Points, tmpl: Points, faces: Faces, lm_skin: np.ndarray,
              loop: np.ndarray, regions: Regions, scan: Points, scan_normals: np.ndarray,
              lower_inner_lip: np.ndarray | None = None) -> tuple[Points, float]:
     """The neutral fit `start` (n, 3) (already aligned on this viseme's upper face) with its
-    jaw turned to where the scan's chin is: the hinge angle that lays the chin's patch onto the
-    scan (point-to-plane on the 4 nearest scan points), applied by `jaw_weights`. The fit then
-    starts from an open mouth on open visemes: starting closed, the lips slid under the open
-    mouth's skin (on ICT's "aa" the lower inner lip stayed 18 mm too high).
-    Returns (vertices (n, 3), angle in degrees)."""
+    jaw turned, applied by `jaw_weights`: the hinge angle that takes the start's lower inner-lip
+    midpoint (iBUG 66) nearest to `lower_inner_lip` (3,) where the scan's profile found it
+    (lip_features), else the angle that lays the chin's patch onto the scan (point-to-plane on
+    the 4 nearest scan points; a smooth chin lets it slide, and it found 2.8 of about 10 deg on
+    ICT's "aa"). The fit then starts from an open mouth on open visemes: starting closed, the
+    lips slid under the open mouth's skin (on ICT's "aa" the lower inner lip stayed 18 mm too
+    high). Returns (vertices (n, 3), angle in degrees)."""
     from scipy.spatial import cKDTree
     from .interior import _hinge, jaw_angle, jaw_pivot, regions as interior_regions
     lm = np.maximum(lm_skin, 0)
@@ -865,8 +869,10 @@ def run(ctx: StageContext, params: Params) -> None:
     label = f"fit[{ctx.item}]" if ctx.item else "fit"
     full, report, verr, faces, skin = fit_viseme(template, scan.points, scan.normals.astype(float),
                                                  lms, scanner_m, neutral, params, label)
-    report["landmark_source"] = ("capture landmarks.json (session, scanner or photos)"
-                                 if lms else "none: geometry only")
+    report["landmark_source"] = (
+        "capture landmarks.json (session, scanner or photos)" if lms else
+        "the scan's profile (lip_features): " + ", ".join(sorted(report["profile_landmarks"]))
+        if report.get("profile_landmarks") else "none: geometry only")
     report["viseme"] = ctx.item
     report["reference"] = "template" if neutral is None else "fit[neutral]"
     from .formats import write_npz

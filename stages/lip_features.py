@@ -1,21 +1,27 @@
 """Lip features found on a scan's geometry: landmarks for a fit that was given none.
 
 A surface distance cannot tell lips that slid along the face from lips in the right place, so a
-fit with no landmarks needs correspondences from somewhere. The face's midline profile (the
-front-most scan points in a thin band about the head's symmetry plane, seen side-on) carries
-them: below the nose it runs through the subnasale (a hollow), the upper lip (a bulge), the
-lips' meeting line or the mouth's opening, the lower lip (a bulge), the mentolabial sulcus (a
-hollow) and the chin (a bulge). The same detector runs on the template's surface and on the
-scan, and each feature found on both becomes a landmark: the template vertex at the template's
-feature is pulled to the scan's. Where the mouth is open, the opening's top and bottom edges on
-the midline are the inner-lip midpoints (iBUG 62 and 66); where it is closed, both sit on the
-meeting line.
+fit with no landmarks needs correspondences from somewhere. A profile of the face (the
+front-most scan points in a thin vertical band, seen side-on) carries them: below the nose it
+runs through the subnasale (a hollow), the upper lip (a bulge), the lips' meeting line or the
+mouth's opening, the lower lip (a bulge), the mentolabial sulcus (a hollow) and the chin (a
+bulge). Profiles are read on the midline and on a line either side through iBUG 50/58 and
+52/56 (`COLUMNS`). The same detector runs on the template's surface and on the scan:
+
+* each bulge or hollow found on both pulls the template vertex at the template's to the scan's;
+* the opening's top and bottom edges are the inner lip's landmarks on that line (62 and 66 on
+  the midline); a closed mouth's meeting line takes both;
+* the outer lip's landmarks (the vermilion borders, 51/57 on the midline) sit at the template's
+  share of the way between a lip's bulge and the hollow beyond it;
+* the mouth's corners (48, 54) are where the lips' line, followed sideways from the midline on
+  a front depth image, ends (`mouth_corners`); 60 and 64 keep their offset from them.
 
 Each feature is searched near where the current start puts it (within `window_m`), as the
-extremum of the profile after removing the window's linear trend, so that a head pitched
-differently from the template does not move it. Features are kept in order down the face.
+extremum of the profile after removing a linear trend, so that a head pitched differently
+from the template does not move it. What this cannot see: a closed mouth with no crease (the
+corners), lips tucked out of the scanner's sight, a wide opening's corners above its middle.
 
-Pure functions only; `fit` calls `scan_lip_landmarks`.
+Pure functions only; `fit` calls `template_features` and `scan_lip_landmarks`.
 """
 from __future__ import annotations
 
@@ -25,9 +31,6 @@ import numpy as np
 
 from .formats import Faces, Points
 
-# (name, +1 for a bulge (a maximum of the depth toward the viewer), -1 for a hollow)
-FEATURES = (("subnasale", -1), ("upper_lip", 1), ("stomion", -1), ("lower_lip", 1),
-            ("sulcus", -1), ("chin", 1))
 BAND_HALF_WIDTH_M = 0.0025   # the profile's band about the symmetry plane
 BIN_M = 0.0005               # profile sampling along the head's up axis
 GAP_BEHIND_M = 0.003         # a bin this far behind the front on both sides saw no front
@@ -223,13 +226,12 @@ def surface_points(vertices: Points, faces: Faces, per_m2: float = 4e6, seed: in
 
 
 def predicted_heights(vertices: Points, lm: np.ndarray, frame: HeadFrame) -> dict[str, float]:
-    """Where the template's iBUG landmarks put each feature, as heights along frame.up:
-    the subnasale at 33, the lips halfway between their outer and inner midpoints, the
-    stomion between 62 and 66, the sulcus and chin between 57 and 8."""
-    h = {i: float((vertices[lm[i]] - frame.origin) @ frame.up) for i in (33, 51, 57, 62, 66, 8)}
+    """Where iBUG landmarks (vertex ids `lm` of `vertices`) put the features the search starts
+    from, as heights along frame.up: the subnasale at 33, the upper lip halfway between its
+    outer and inner midpoints (51, 62), the chin three quarters of the way from 57 to 8."""
+    h = {i: float((vertices[lm[i]] - frame.origin) @ frame.up) for i in (33, 51, 57, 62, 8)}
     return {"subnasale": h[33], "upper_lip": 0.5 * (h[51] + h[62]),
-            "stomion": 0.5 * (h[62] + h[66]), "lower_lip": 0.5 * (h[66] + h[57]),
-            "sulcus": h[57] + 0.4 * (h[8] - h[57]), "chin": h[57] + 0.75 * (h[8] - h[57])}
+            "chin": h[57] + 0.75 * (h[8] - h[57])}
 
 
 def _profile(points: Points, frame: HeadFrame, predicted: dict[str, float], window_m: float):
@@ -444,11 +446,10 @@ def template_features(vertices: Points, faces: Faces, lm: np.ndarray, window_m: 
 
 def _column_predictions(vertices: Points, lm: np.ndarray, column: tuple, frame: HeadFrame
                         ) -> dict[str, float]:
-    """Heights of a column's lips where its own landmarks put them (off the midline, the
-    midline's 51/57/62/66 would put them too high or low where the lips curve)."""
-    h = [float((vertices[lm[i]] - frame.origin) @ frame.up) for i in column]
-    return {"upper_lip": 0.5 * (h[0] + h[2]), "stomion": 0.5 * (h[2] + h[3]),
-            "lower_lip": 0.5 * (h[3] + h[1])}
+    """The upper lip's height on a column where the column's own landmarks put it (off the
+    midline, 51 and 62 would put it too high or low where the lips curve)."""
+    h = [float((vertices[lm[i]] - frame.origin) @ frame.up) for i in column[::2]]
+    return {"upper_lip": 0.5 * (h[0] + h[1])}
 
 
 def scan_lip_landmarks(scan: Points, start: Points, lm: np.ndarray, features: TemplateFeatures,

@@ -121,7 +121,7 @@ def test_stage_outputs_and_errors(tmp_path, template):
         assert z["vertices"].dtype == np.float32
         assert np.array_equal(z["faces"], template["faces"])
     rep = json.loads((tmp_path / "out" / "fit.json").read_text())
-    assert rep["landmark_source"].startswith("none")
+    assert rep["landmark_source"].startswith("the scan's profile")   # none given
     assert {"mean_mm", "p95_mm", "max_mm"} <= set(rep["errors"]["lips"])
     lmj = json.loads((tmp_path / "out" / "landmarks.json").read_text())
     assert lmj["scheme"] == "ibug68" and len(lmj["points"]) == 68
