@@ -29,7 +29,7 @@ from pipeline import InputError, Stage, StageContext
 from .formats import write_json
 from .images import read_png
 
-VERSION = 1
+VERSION = 2  # 2: audio read by stages/audio.py; more than two channels mixed to mono
 
 AAC_RATES = (96000, 88200, 64000, 48000, 44100, 32000, 24000, 22050, 16000, 12000, 11025, 8000)
 
@@ -42,36 +42,16 @@ class Params:
 
 
 def read_audio(path: Path) -> tuple[np.ndarray, int, str]:
-    """Decode an audio file to planar float32.
-
-    Returns (channels, n_samples) float32 in [-1, 1], the sample rate in Hz, and the channel
-    layout name ("mono", "stereo").  InputError (one line, naming the file) when it cannot be
-    decoded or holds no audio.
-    """
-    import av
-    try:
-        with av.open(str(path)) as container:
-            if not container.streams.audio:
-                raise InputError(f"{path}: no audio stream; give a speech recording (WAV, FLAC, MP3)")
-            stream = container.streams.audio[0]
-            # A WAV without a channel mask reports "1 channels"; name the layout by its count.
-            layout = "mono" if stream.layout.nb_channels == 1 else "stereo"
-            resampler = av.AudioResampler(format="fltp", layout=layout, rate=stream.rate)
-            chunks = []
-            for frame in container.decode(stream):
-                for out in resampler.resample(frame):
-                    chunks.append(out.to_ndarray())
-            for out in resampler.resample(None):
-                chunks.append(out.to_ndarray())
-            rate = stream.rate
-    except InputError:
-        raise
-    except (av.FFmpegError, OSError, ValueError) as exc:
-        raise InputError(f"{path}: cannot decode the audio ({exc}); give a WAV, FLAC or MP3 "
-                         f"file that ffmpeg can play") from None
-    if not chunks:
-        raise InputError(f"{path}: the audio stream is empty; record the speech again")
-    return np.concatenate(chunks, axis=1).astype(np.float32), int(rate), layout
+    """The speech as the AAC encoder takes it: (channels, n_samples) float32 in [-1, 1], the
+    sample rate in Hz and the layout ("mono", "stereo"; more channels are mixed to mono).
+    Decoded by stages/audio.py, the reader segment and timeline use: InputError (one line,
+    naming the file) when it cannot be decoded or holds no audio."""
+    from .audio import read_audio as decode
+    samples, rate = decode(path)
+    if samples.shape[1] > 2:
+        samples = samples.mean(axis=1, keepdims=True)
+    layout = "mono" if samples.shape[1] == 1 else "stereo"
+    return np.ascontiguousarray(samples.T, np.float32), int(rate), layout
 
 
 def frame_files(folder: Path) -> list[Path]:

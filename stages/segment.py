@@ -37,7 +37,6 @@ the stage never fails on a hard recording.
 from __future__ import annotations
 
 import re
-import wave
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,11 +45,12 @@ import numpy as np
 
 from pipeline import InputError, Stage, StageContext
 
+from .audio import read_audio
 from .formats import write_json
 from .labels import read_labels
 from .phonemes import ARPABET, SILENCE, normalise_word, strip_stress, to_arpabet
 
-VERSION = 2
+VERSION = 3  # 3: compressed integer audio scaled by 2 ** (bits - 1), as WAV (stages/audio.py)
 RATE = 16000              # the en-us acoustic model's sample rate
 FRAME_S = 0.01            # pocketsphinx's frame period (frate 100)
 # Beams from pocketsphinx's default (1e-48) outwards: a wider beam keeps more hypotheses alive
@@ -77,53 +77,6 @@ METHODS = ("auto", "labels", "align", "recognise")
 
 
 # --- audio -----------------------------------------------------------------------------------
-
-def read_audio(path: Path) -> tuple[np.ndarray, int]:
-    """Decode an audio file: (samples (n, channels) float32 in [-1, 1], sample rate in Hz).
-
-    PCM WAV is read with the standard library (bit-exact, fast); anything else with PyAV.
-    """
-    path = Path(path)
-    try:
-        with wave.open(str(path), "rb") as w:
-            width, channels, rate = w.getsampwidth(), w.getnchannels(), w.getframerate()
-            raw = w.readframes(w.getnframes())
-        if width == 3:
-            b = np.frombuffer(raw, np.uint8).reshape(-1, 3)
-            ints = (b[:, 0].astype(np.int32) | (b[:, 1].astype(np.int32) << 8)
-                    | (b[:, 2].astype(np.int8).astype(np.int32) << 16))
-            data = ints / 2.0 ** 23
-        elif width == 1:
-            data = (np.frombuffer(raw, np.uint8).astype(np.float64) - 128) / 128
-        else:
-            dtype = {2: "<i2", 4: "<i4"}[width]
-            data = np.frombuffer(raw, dtype) / float(2 ** (8 * width - 1))
-        return data.reshape(-1, channels).astype(np.float32), rate
-    except (wave.Error, EOFError, KeyError):
-        pass                                    # not PCM WAV: let FFmpeg decode it
-    except OSError as exc:
-        raise InputError(f"{path}: cannot read the audio ({exc.strerror})") from None
-    return _read_av(path)
-
-
-def _read_av(path: Path) -> tuple[np.ndarray, int]:
-    import av
-    try:
-        with av.open(str(path)) as container:
-            stream = next(s for s in container.streams if s.type == "audio")
-            frames = [f.to_ndarray() for f in container.decode(stream)]
-            rate, channels = stream.rate, stream.channels
-    except (av.error.FFmpegError, StopIteration, ValueError) as exc:
-        raise InputError(f"{path}: not a readable audio file ({exc}); export it as WAV") from None
-    if not frames:
-        raise InputError(f"{path}: the audio stream is empty; record or export it again")
-    # Planar frames are (channels, n), packed ones (1, n * channels).
-    data = np.concatenate([f.reshape(channels, -1) if f.shape[0] == channels
-                           else f.reshape(-1, channels).T for f in frames], axis=1).T
-    if data.dtype.kind == "i":
-        data = data / float(np.iinfo(data.dtype).max)
-    return data.astype(np.float32), rate
-
 
 def to_pcm16(samples: np.ndarray, rate: int) -> np.ndarray:
     """Mix to mono and resample to 16 kHz (soxr, high quality): (n,) int16.

@@ -38,7 +38,7 @@ def test_read_audio_and_convert_any_rate_and_channels(tmp_path):
 
 def test_read_audio_rejects_garbage(tmp_path):
     (tmp_path / "x.wav").write_bytes(b"not audio at all")
-    with pytest.raises(InputError, match=r"x\.wav: not a readable audio file"):
+    with pytest.raises(InputError, match=r"x\.wav: cannot decode the audio"):
         read_audio(tmp_path / "x.wav")
 
 
