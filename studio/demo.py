@@ -174,6 +174,8 @@ def run_demo(args: argparse.Namespace) -> int:
         set_port(toml, port)
         print(f"emulated range finder on {port}")
         argv = ["run", str(folder), "--workspace", str(workspace)]
+        for override in getattr(args, "overrides", None) or []:
+            argv += ["--set", override]
         if getattr(args, "verbose", 0):
             argv.insert(0, "-" + "v" * int(args.verbose))
         try:
@@ -197,4 +199,7 @@ def register_demo(subparsers) -> None:
                                            "to end")
     p.add_argument("dir", nargs="?", default=None,
                    help="session folder (default: <workspace>/demo)")
+    p.add_argument("--set", action="append", default=[], dest="overrides",
+                   metavar="STAGE.PARAM=VALUE", help="override a stage parameter, as for run "
+                   "(repeatable)")
     p.set_defaults(handler=run_demo)

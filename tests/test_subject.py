@@ -248,7 +248,7 @@ def test_demo_command_says_where_the_outputs_are(tmp_path, monkeypatch, capsys):
         toml = (tmp_path / "ws" / "demo" / "session.toml").read_text()
         seen["port"] = tomllib.loads(toml)["capture"]["port"]
         seen["argv"] = argv
-        (tmp_path / "ws" / "out" / "demo" / "frames").mkdir(parents=True)
+        (tmp_path / "ws" / "out" / "demo" / "frames").mkdir(parents=True, exist_ok=True)
         (tmp_path / "ws" / "out" / "demo" / "video.mp4").write_bytes(b"")
         return 0
 
@@ -266,6 +266,11 @@ def test_demo_command_says_where_the_outputs_are(tmp_path, monkeypatch, capsys):
     # The session is left as built: the pty of this run is gone.
     toml = (tmp_path / "ws" / "demo" / "session.toml").read_text()
     assert tomllib.loads(toml)["capture"]["port"] == demo.PLACEHOLDER_PORT
+    # Parameters reach the run, as `visemesh run --set` takes them.
+    args = argparse.Namespace(workspace=tmp_path / "ws", dir=None, verbose=0,
+                              overrides=["render.samples=0", "fit.iterations_per_step=2"])
+    assert demo.run_demo(args) == 0
+    assert seen["argv"][-4:] == ["--set", "render.samples=0", "--set", "fit.iterations_per_step=2"]
 
 
 def _skin_hits(mesh, origin, target):
