@@ -387,6 +387,36 @@ def mouth_corners(points: Points, frame: HeadFrame, v_line: float, opening_m: fl
                  for r, c in ends)
 
 
+def symmetry_offset(points: Points, frame: HeadFrame, v_top: float, v_bottom: float,
+                    half_width_m: float = 0.03, search_m: float = 0.012) -> float:
+    """How far along frame.side the face's symmetry plane lies from frame.origin: the shift
+    (metres, within +- search_m, 0.5 mm steps) that makes the front depth image between
+    heights v_top > v_bottom most alike to its mirror image (mean absolute difference over
+    half_width_m either side), or 0 when that is within MIN_SYMMETRY_SHIFT_M.
+    The start's nose tip puts the plane a few millimetres off on a turned head (6 mm at the
+    lips on an ICT head turned 15 and tipped 10 degrees), and a midline profile that far off
+    missed the lips' features."""
+    wide = half_width_m + search_m
+    img = front_depth_image(points, frame, wide, v_top, v_bottom)
+    if not np.isfinite(img).all():
+        return 0.0
+    cols = img.shape[1]
+    centre = cols // 2
+    half = int(half_width_m / PIXEL_M)
+    best, best_err = 0, np.inf
+    for k in range(-int(search_m / PIXEL_M), int(search_m / PIXEL_M) + 1):
+        c = centre + k
+        left = img[:, c - half:c][:, ::-1]
+        right = img[:, c + 1:c + 1 + half]
+        if left.shape != right.shape or left.shape[1] < half:
+            continue
+        err = float(np.mean(np.abs(left - right)))
+        if err < best_err:
+            best, best_err = k, err
+    # within a millimetre is the face's own asymmetry and the image's pixel: the start stays
+    return best * PIXEL_M if abs(best) * PIXEL_M > MIN_SYMMETRY_SHIFT_M else 0.0
+
+
 # ------------------------------------------------------------------ landmarks for the fit
 
 # Vertical lines through the lips, each named by its iBUG landmarks (outer upper, outer lower,
@@ -398,6 +428,7 @@ SURFACE_FEATURES = ("subnasale", "upper_lip", "lower_lip", "sulcus", "chin")
 # beyond it, where no feature of the profile marks them: at the template's share of the way.
 OUTER_BETWEEN = (("subnasale", "upper_lip"), ("lower_lip", "sulcus"))
 MIN_CORNER_M = 0.008         # a mouth corner found nearer the midline than this is a failure
+MIN_SYMMETRY_SHIFT_M = 0.001  # the symmetry plane moves from the start's only by more than this
 INNER_SLACK_M = 0.002        # the inner lip off the midline: within this of the midline's span
 
 
@@ -466,6 +497,9 @@ def scan_lip_landmarks(scan: Points, start: Points, lm: np.ndarray, features: Te
     {name: (3,) point found}).
     """
     nose = HeadFrame(np.asarray(start[lm[30]], np.float64), np.cross(up, forward), up, forward)
+    heights = predicted_heights(start, lm, nose)
+    nose = _column_frame(nose, symmetry_offset(scan, nose, heights["subnasale"],
+                                               heights["chin"]))
     ids, pos, found = [], [], {}
 
     def pull(name, vid, point):

@@ -113,3 +113,15 @@ def test_a_scan_without_a_face_gives_no_landmarks():
     got_ids, got_pos, found = scan_lip_landmarks(flat, skin, lm, feats, np.array([0.0, 0, 1]),
                                                  np.array([0.0, 1, 0]), 0.008)
     assert len(got_ids) == len(got_pos) == len(found) == 0
+
+
+@pytest.mark.parametrize("shift", [0.0, 0.004])
+def test_the_symmetry_plane_is_found_where_the_start_misses_it(shift):
+    """A face 4 mm to the side of where the start puts its midline (a turned head): the
+    profile's plane moves there; a face where the start says stays (shifts within 1 mm are the
+    face's own asymmetry)."""
+    from stages.lip_features import symmetry_offset
+    pts, _ = face_sheet((-0.028, -0.036), n=200000, half_width=0.05, mouth_half_width=0.022)
+    pts[:, 0] += shift
+    got = symmetry_offset(pts, FRAME, -0.005, -0.065)
+    assert abs(got - shift) <= 0.0005
