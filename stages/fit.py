@@ -58,7 +58,7 @@ from pipeline import InputError, Stage, StageContext
 from .formats import Faces, Points, read_ply, write_json
 from .generic_face import SKIN
 
-VERSION = 11
+VERSION = 12
 
 # iBUG-68 groups used by the fit
 STABLE_LANDMARKS = tuple(range(17, 48))          # brows, nose, eyes: do not move with the mouth
@@ -220,17 +220,24 @@ def _closest_on_triangles(p, a, b, c):
     return out
 
 
-def scan_border(points: Points, neighbours: int = 12) -> np.ndarray:
+def scan_border(points: Points, neighbours: int = 12, normals: np.ndarray | None = None
+                ) -> np.ndarray:
     """(n,) bool: points on a border of the scanned surface (a hole, the lip opening, the edge).
 
     A point whose k nearest neighbours' centroid lies far to one side of it (more than a third
     of their mean distance) sits on a border: inside a surface the neighbours surround it.
+    Given the points' unit normals (n, 3), only the offset along the surface counts: the range
+    noise moves a point off its neighbours' centroid along the normal, and at 0.4 mm of it
+    (about a third of the points' spacing) that flagged so much of the face as border that the
+    fit, its data faded there, diverged.
     """
     from scipy.spatial import cKDTree
     tree = cKDTree(points)
     d, idx = tree.query(points, k=neighbours + 1)
-    offset = np.linalg.norm(points[idx[:, 1:]].mean(axis=1) - points, axis=1)
-    return offset > 0.33 * d[:, 1:].mean(axis=1)
+    off = points[idx[:, 1:]].mean(axis=1) - points
+    if normals is not None:
+        off = off - (off * normals).sum(axis=1, keepdims=True) * normals
+    return np.linalg.norm(off, axis=1) > 0.33 * d[:, 1:].mean(axis=1)
 
 
 def mouth_interior_points(scan: Points, loop_xyz: Points, forward: np.ndarray,
@@ -709,7 +716,7 @@ def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
     lm_ids = np.r_[np.array([lm_skin[i] for i in known], np.int64), found_ids]
     lm_pos = np.r_[np.array([scan_landmarks[i] for i in known]).reshape(-1, 3), found_pos]
     lm_w = np.r_[np.ones(len(known)), np.full(len(found_ids), params.profile_weight)]
-    border = scan_border(scan, params.border_neighbours)
+    border = scan_border(scan, params.border_neighbours, scan_normals)
     loop = skin_mouth_loop(template, ids)
     axes = head_axes(tmpl, start, regions.upper)
     fitted, steps = nonrigid_icp(start, faces, scan, scan_normals, border, lm_ids, lm_pos, lm_w,

@@ -148,14 +148,16 @@ def test_ict_open_mouth_with_landmarks(template):
     params = Params()
     lm = template["landmarks"]
     neutral = None
+    from stages.cleanup import Params as CleanParams, clean
     for vis in ("sil", "aa"):
         case = gd.ict_case(vis)
         sc = case["scan"]
         good = ~np.isnan(sc["clean"][:, 0])
-        nrm = np.where(good[:, None], sc["normals"], [0.0, 0.0, 1.0])
+        # as the pipeline fits it: cleaned, with the normals cleanup estimates
+        pts, nrm, _ = clean(sc["points"], np.zeros(3), CleanParams())
         lms = {i: case["landmarks"][i] for i in range(68)}
-        full, report, _, faces, skin = fit_viseme(template, sc["points"], nrm, lms, np.zeros(3),
-                                                  neutral, params)
+        full, report, _, faces, skin = fit_viseme(template, pts, nrm.astype(float), lms,
+                                                  np.zeros(3), neutral, params)
         if neutral is None:
             neutral = full
         true = case["true_landmarks"]
@@ -252,3 +254,45 @@ def test_skin_beyond_the_scan_stays_smooth(template):
     # edge vectors beyond the scan keep the template's (up to the 4 % width and alignment)
     assert np.percentile(change, 95) < 0.0006
     assert report["collapsed_triangles"] < 0.01
+
+
+def test_scan_border_ignores_range_noise_along_the_normal():
+    """A 60 x 60 mm patch seen as a range image (a 1 mm grid) with 0.4 mm of range noise: only
+    its rim is border. Without the normals the noise alone flagged a quarter of the inside
+    (and the fit of a noisy ICT scan diverged)."""
+    from stages.fit import scan_border
+    rng = np.random.default_rng(2)
+    g = np.arange(-0.03, 0.0301, 0.001)
+    xx, yy = np.meshgrid(g, g)
+    xy = np.c_[xx.ravel(), yy.ravel()] + rng.normal(0, 1e-4, (xx.size, 2))
+    pts = np.c_[xy, rng.normal(0, 0.0004, len(xy))]
+    normals = np.tile([0.0, 0.0, 1.0], (len(xy), 1))
+    inside = np.max(np.abs(xy), axis=1) < 0.025
+    rim = np.max(np.abs(xy), axis=1) > 0.0295
+    with_normals = scan_border(pts, 12, normals)
+    assert with_normals[inside].mean() < 0.02 and with_normals[rim].mean() > 0.9
+    assert scan_border(pts, 12)[inside].mean() > 0.1
+
+
+@pytest.mark.shared_data
+@pytest.mark.skipif(not gd.have_ict() and not gd.IN_CI,
+                    reason="../shared/data/ict-facekit is absent")
+def test_ict_scan_with_half_a_millimetre_of_noise_fits(template):
+    """Range noise of 0.5 mm (2.5 times the issue's) and no landmarks: the fit converges; it
+    diverged (mean 2.7 mm, half the scan beyond 10 mm) while scan_border counted noise as
+    border."""
+    from stages.cleanup import Params as CleanParams, clean
+    z = gd.load_ict()
+    sc = gd.sample_scan(gd.ict_shape(z, "sil"), z["faces"], 0, noise_m=0.0005)
+    pts, nrm, _ = clean(sc["points"], np.zeros(3), CleanParams())
+    _, report, _, faces, skin = fit_viseme(template, pts, nrm.astype(float), {}, np.zeros(3),
+                                           None, Params())
+    assert report["errors"]["face"]["mean_mm"] < 1.2
+    # the noise-free surface about the mouth, as bench/geometry.py measures it
+    v = gd.ict_shape(z, "sil")
+    mouth = v[z["landmarks68"][48:68]].mean(axis=0)
+    good = ~np.isnan(sc["clean"][:, 0])
+    near = good & gd.face_triangles(z)[np.maximum(sc["tri"], 0)] & (
+        np.linalg.norm(sc["clean"] - mouth, axis=1) < 0.025)
+    d, _ = closest_points_on_mesh(sc["clean"][near], skin, faces)
+    assert d.mean() < 0.001
