@@ -363,7 +363,9 @@ def lip_line_ends(depth_image: np.ndarray, row: int, centre_col: int, opening_m:
         if len(path) < 5:
             return None
         if meeting is not None and len(path) - path_at_switch < 5:
-            ends.append(meeting)     # no crease beyond the opening: where its edges meet
+            # no crease beyond the opening: where its edges meet (kept on the image)
+            ends.append((meeting[0] if 0 <= meeting[0] < rows else r,
+                         min(max(meeting[1], 0), img.shape[1] - 1)))
         else:
             ends.append(path[-4])
     return ends[0], ends[1]
