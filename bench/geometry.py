@@ -12,6 +12,8 @@ demo (default): the studio's synthetic subject (studio/subject.py), scanned as t
 ict: scans sampled from ICT-FaceKit shapes (../shared/data/ict-facekit), figures measured from
     the noise-free scan points on the lips and skin within 25 mm of the mouth centre.
 --atlas: also times uv_atlas on the neutral fit and prints its chart count.
+--noise-mm, --turn-deg (ict): robustness beyond the issue's scans: range noise, and the head
+    turned by yaw,pitch degrees before it is scanned.
 Ratios are figure / target (<= 1 meets the target).
 """
 from __future__ import annotations
@@ -97,7 +99,8 @@ def bench_demo(visemes: list[str], lm_given: bool, atlas: bool) -> bool:
     return ok
 
 
-def bench_ict(visemes: list[str] | None, lm_given: bool) -> bool:
+def bench_ict(visemes: list[str] | None, lm_given: bool, noise_m: float = 0.0002,
+              turn_deg: tuple[float, float] = (0.0, 0.0)) -> bool:
     import geometry_data as gd
     if not gd.have_ict():
         print("ict-facekit data absent (../shared/data/ict-facekit)")
@@ -108,10 +111,11 @@ def bench_ict(visemes: list[str] | None, lm_given: bool) -> bool:
     neutral = None
     print(f"ICT-FaceKit, landmarks given: {lm_given}; targets lips mean <= {t_mean} mm, p95 <= "
           f"{t_p95} mm, lip landmarks and opening <= {t_lm} mm, whole mesh <= 1 mm, cleanup <= "
-          f"1 s, fit <= 5 s")
+          f"1 s, fit <= 5 s; range noise {noise_m * 1e3:.2f} mm, head turned {turn_deg} deg "
+          f"(yaw, pitch)")
     ok = True
     for vis in visemes or list(gd.VISEME_SHAPES):
-        case = gd.ict_case(vis)
+        case = gd.ict_case(vis, noise_m=noise_m, turn_deg=turn_deg)
         sc = case["scan"]
         t0 = time.perf_counter()
         pts, nrm, crep = clean(sc["points"], np.zeros(3), CleanParams())
@@ -148,6 +152,8 @@ def main() -> int:
     ap.add_argument("--no-landmarks", action="store_true")
     ap.add_argument("--visemes", default="")
     ap.add_argument("--atlas", action="store_true")
+    ap.add_argument("--noise-mm", type=float, default=0.2, help="ict: range noise (issue: 0.2)")
+    ap.add_argument("--turn-deg", default="0,0", help="ict: head turned by yaw,pitch degrees")
     args = ap.parse_args()
     chosen = [v for v in args.visemes.split(",") if v]
     lm_given = not args.no_landmarks
@@ -156,7 +162,8 @@ def main() -> int:
         demo_visemes = chosen or list(INVENTORIES["mpeg4"])
         met.append(bench_demo(demo_visemes, lm_given, args.atlas))
     if args.data in ("ict", "all"):
-        met.append(bench_ict(chosen or None, lm_given))
+        turn = tuple(float(x) for x in args.turn_deg.split(","))
+        met.append(bench_ict(chosen or None, lm_given, args.noise_mm * 1e-3, turn))
     # Figures, not a gate: `make bench` runs every bench whatever it measures.
     print("every target met" if all(met) else "some targets missed (MISS above)")
     return 0

@@ -100,12 +100,24 @@ def sample_scan(vertices: np.ndarray, faces: np.ndarray, seed: int, n_points: in
             "normals": np.vstack([fn[pick[idx]], np.zeros((n_out, 3))])}
 
 
-def ict_case(viseme: str, seed: int = 0, n_points: int = 60000, landmark_noise_m: float = 0.0015):
-    """One ICT viseme: scan, true landmarks, perturbed landmarks, true mesh."""
+def head_turn(yaw_deg: float, pitch_deg: float) -> np.ndarray:
+    """(3, 3) rotation turning a head by yaw (about +y) then pitch (about +x), degrees."""
+    y, p = np.radians(yaw_deg), np.radians(pitch_deg)
+    ry = np.array([[np.cos(y), 0, np.sin(y)], [0, 1, 0], [-np.sin(y), 0, np.cos(y)]])
+    rx = np.array([[1, 0, 0], [0, np.cos(p), -np.sin(p)], [0, np.sin(p), np.cos(p)]])
+    return ry @ rx
+
+
+def ict_case(viseme: str, seed: int = 0, n_points: int = 60000, landmark_noise_m: float = 0.0015,
+             noise_m: float = 0.0002, turn_deg: tuple[float, float] = (0.0, 0.0)):
+    """One ICT viseme: scan, true landmarks, perturbed landmarks, true mesh. noise_m is the
+    scan's range noise; turn_deg (yaw, pitch) turns the head about its placement first."""
     z = load_ict()
     v = ict_shape(z, viseme)
+    if any(turn_deg):
+        v = (v - PLACE) @ head_turn(*turn_deg).T + PLACE
     f = z["faces"]
-    scan = sample_scan(v, f, seed, n_points)
+    scan = sample_scan(v, f, seed, n_points, noise_m=noise_m)
     # each viseme its own landmark noise (one draw shared by all would put the same error on
     # the same landmark in every viseme)
     rng = np.random.default_rng([seed + 1000, list(VISEME_SHAPES).index(viseme)])
