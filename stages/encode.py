@@ -26,6 +26,7 @@ import numpy as np
 
 from pipeline import InputError, Stage, StageContext
 
+from .audio import read_audio as decode_audio
 from .formats import write_json
 from .images import read_png
 
@@ -46,8 +47,7 @@ def read_audio(path: Path) -> tuple[np.ndarray, int, str]:
     sample rate in Hz and the layout ("mono", "stereo"; more channels are mixed to mono).
     Decoded by stages/audio.py, the reader segment and timeline use: InputError (one line,
     naming the file) when it cannot be decoded or holds no audio."""
-    from .audio import read_audio as decode
-    samples, rate = decode(path)
+    samples, rate = decode_audio(path)
     if samples.shape[1] > 2:
         samples = samples.mean(axis=1, keepdims=True)
     layout = "mono" if samples.shape[1] == 1 else "stereo"

@@ -594,21 +594,10 @@ def open_jaw(start: Points, tmpl: Points, faces: Faces, lm_skin: np.ndarray,
     ICT's "aa"). The fit then starts from an open mouth on open visemes: starting closed, the
     lips slid under the open mouth's skin (on ICT's "aa" the lower inner lip stayed 18 mm too
     high). Returns (vertices (n, 3), angle in degrees)."""
-    from scipy.spatial import cKDTree
     from .interior import _hinge, jaw_angle, jaw_pivot, regions as interior_regions
     lm = np.maximum(lm_skin, 0)
     s_r, r_r, _ = umeyama(tmpl[regions.upper], start[regions.upper])
     pivot, side = jaw_pivot(start, lm, s_r, r_r)
-    _, chin = interior_regions(tmpl, np.full(len(tmpl), SKIN), lm)
-    tree = cKDTree(scan)
-
-    def distance_to_scan(x):
-        _, idx = tree.query(x, k=4)
-        q = scan[idx].mean(axis=1)
-        nq = scan_normals[idx].sum(axis=1)
-        nq /= np.maximum(np.linalg.norm(nq, axis=1, keepdims=True), 1e-12)
-        return np.abs(((x - q) * nq).sum(1)) + 0.1 * np.linalg.norm(x - q, axis=1)
-
     if lower_inner_lip is not None:
         # the opening's bottom edge found on the scan (lip_features): the angle that takes the
         # start's lower inner-lip midpoint (iBUG 66) nearest to it
@@ -616,6 +605,17 @@ def open_jaw(start: Points, tmpl: Points, faces: Faces, lm_skin: np.ndarray,
         theta = jaw_angle(start[[lm[66]]], lambda x: np.linalg.norm(x - target, axis=1),
                           pivot, side)
     else:
+        from scipy.spatial import cKDTree
+        _, chin = interior_regions(tmpl, np.full(len(tmpl), SKIN), lm)
+        tree = cKDTree(scan)
+
+        def distance_to_scan(x):
+            _, idx = tree.query(x, k=4)
+            q = scan[idx].mean(axis=1)
+            nq = scan_normals[idx].sum(axis=1)
+            nq /= np.maximum(np.linalg.norm(nq, axis=1, keepdims=True), 1e-12)
+            return np.abs(((x - q) * nq).sum(1)) + 0.1 * np.linalg.norm(x - q, axis=1)
+
         theta = jaw_angle(start[chin], distance_to_scan, pivot, side)
     w = jaw_weights(tmpl, faces, lm_skin, loop, regions)
     moved = _hinge(theta, pivot, side)(start)
@@ -693,19 +693,19 @@ def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
     if params.profile_landmarks and not lip_given:
         from .lip_features import scan_lip_landmarks, template_features
         window = params.profile_window_mm * 1e-3
-        feats = template_features(tmpl, faces, np.maximum(lm_skin, 0), window)
-        fwd0, up0 = head_axes(tmpl, start, regions.upper)
-        found_ids, found_pos, found = scan_lip_landmarks(scan, start, np.maximum(lm_skin, 0),
-                                                         feats, fwd0, up0, window)
+        lm0 = np.maximum(lm_skin, 0)
+        feats = template_features(tmpl, faces, lm0, window)
+        found_ids, found_pos, found = scan_lip_landmarks(
+            scan, start, lm0, feats, *head_axes(tmpl, start, regions.upper), window)
         report["profile_landmarks"] = {k: [round(float(c), 6) for c in p]
                                        for k, p in found.items()}
-    loop0 = skin_mouth_loop(template, ids)
-    if neutral is not None and params.jaw_start and loop0 is not None and not lip_given:
+    loop = skin_mouth_loop(template, ids)
+    if neutral is not None and params.jaw_start and loop is not None and not lip_given:
         # (given lip landmarks pull the jaw open themselves; starting it turned made the ICT
         # lips' p95 worse: oh 2.04 -> 2.65 mm) The lower inner-lip midpoint where the profile
         # found it (the opening's bottom or the meeting line), else the chin's surface.
         target = found.get("ibug_66")
-        start, report["jaw_start_deg"] = open_jaw(start, tmpl, faces, lm_skin, loop0,
+        start, report["jaw_start_deg"] = open_jaw(start, tmpl, faces, lm_skin, loop,
                                                   regions, scan, scan_normals, target)
         how += (f", jaw turned {report['jaw_start_deg']:.1f} deg to the scan's "
                 f"{'lower inner lip' if target is not None else 'chin'}")
@@ -717,7 +717,6 @@ def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
     lm_pos = np.r_[np.array([scan_landmarks[i] for i in known]).reshape(-1, 3), found_pos]
     lm_w = np.r_[np.ones(len(known)), np.full(len(found_ids), params.profile_weight)]
     border = scan_border(scan, params.border_neighbours, scan_normals)
-    loop = skin_mouth_loop(template, ids)
     axes = head_axes(tmpl, start, regions.upper)
     fitted, steps = nonrigid_icp(start, faces, scan, scan_normals, border, lm_ids, lm_pos, lm_w,
                                  regions.lips, params, scale_m=0.1, mouth_loop=loop,

@@ -63,15 +63,12 @@ def midline_profile(points: Points, frame: HeadFrame, v_top: float, v_bottom: fl
     keep = (np.abs(u) < BAND_HALF_WIDTH_M) & (v <= v_top) & (v >= v_bottom)
     edges = np.arange(v_top, v_bottom - BIN_M, -BIN_M)
     centres = edges[:-1] - BIN_M / 2
-    depth = np.full(len(centres), np.nan)
     b = np.clip(((v_top - v[keep]) / BIN_M).astype(np.int64), 0, len(centres) - 1)
-    order = np.argsort(b, kind="stable")
-    b, dk = b[order], d[keep][order]
-    starts = np.r_[0, np.flatnonzero(np.diff(b)) + 1]
-    for s, e in zip(starts, np.r_[starts[1:], len(b)]):
-        # the front-most point: the band also holds surfaces behind the face's (the mouth's
-        # inside seen through a gap between samples, the far side of a fold)
-        depth[b[s]] = float(dk[s:e].max())
+    # the front-most point: the band also holds surfaces behind the face's (the mouth's inside
+    # seen through a gap between samples, the far side of a fold)
+    depth = np.full(len(centres), -np.inf)
+    np.maximum.at(depth, b, d[keep])
+    depth[~np.isfinite(depth)] = np.nan
     return centres, depth
 
 
@@ -146,11 +143,10 @@ def find_features(v: np.ndarray, depth: np.ndarray, predicted: dict[str, float],
     The profile is cut into pieces of continuous surface (`surface_runs`). Below the upper lip's
     piece, the longest is the lower face's; pieces right above it that are not behind the line
     from the upper lip's end to it are its too (a lower lip whose underside the scanner did not
-    see), and the rest between are the mouth's inside (teeth, tongue). Then the mouth is open: the
-    upper piece's last bin and the lower lip's piece's first are the opening's edges (iBUG 62
-    and 66 on the midline). When the upper lip's piece
-    runs on, the mouth is closed and the stomion is the crease (a hollow) within a window below
-    the upper lip. The lower lip is the bulge below the opening or stomion (against its window's
+    see), and the rest between are the mouth's inside (teeth, tongue). Then the mouth is open:
+    the upper piece's last bin and the lower lip's piece's first are the opening's edges (iBUG
+    62 and 66 on the midline). When the upper lip's piece runs on, the mouth is closed and the
+    stomion is the crease (a hollow) within a window below the upper lip. The lower lip is the bulge below the opening or stomion (against its window's
     trend), the chin the bulge below it and the sulcus the hollow between them (against the
     line joining the ends of their search).
     """

@@ -274,7 +274,7 @@ def run(ctx: StageContext, params: Params) -> None:
     write_textgrid(ctx.output("cues_textgrid"), cue_tiers(segments, phones), duration)
     audio = None
     if audio_path and Path(audio_path).exists():
-        from .segment import read_audio
+        from .audio import read_audio
         audio = read_audio(audio_path)
     plot(ctx.output("plot"), weights, fps, captured, audio)
     ctx.log.info("%d keyframes, %d frames at %g fps (%s)", len(keys), len(weights), fps,
