@@ -15,7 +15,11 @@ model". Here:
   jaw motions, so the pouch follows the lips and stays attached to them;
 * given the viseme's scan, the parts are then moved to where the scanner saw them through the
   opening (`fit_to_scan`): scan points inside the fitted inner-lip loop and behind the lips are
-  the teeth, tongue and cavity of the person. Seen along the head's forward axis, each such point
+  the teeth, tongue and cavity of the person. First each rigid part takes the shift in the
+  head's midsagittal plane that its rays agree with best (`visibility_shift`: a point seen
+  behind the part on its ray says the part is not there, a point on its surface says it is),
+  never out in front of the skin; on the demo's open visemes 85-244 rays went through the
+  generic tongue before, 0-15 after. Then, seen along the head's forward axis, each such point
   is compared with the front-most teeth/tongue surface over it; each teeth row and the tongue
   moves rigidly along the axis by the median depth difference of the points it covers (a few
   rounds, capped), and the cavity's vertices behind the opening take the depth of the points
@@ -50,6 +54,12 @@ BAND_M = 0.005             # its front is read in a band this tall under the upp
 BAND_HALF_WIDTH_M = 0.008  # ... and this far either side of the midline
 ROW_BEHIND_LIP_M = 0.025   # a band front further behind the lip is the back of the mouth seen
                            # past a hidden row (rounded lips), not the row
+# The rigid parts' shift from what the scanner saw past them (`visibility_shift`), metres.
+VISIBILITY_PARTS = (UPPER_TEETH, TONGUE, LOWER_TEETH)
+SEEN_TOLERANCE_M = 0.0015  # a scan point this near a part's surface on its ray is the part
+SEARCH_M, SEARCH_STEP_M = 0.010, 0.001
+SHIFT_COST = 0.2           # scan points per millimetre of shift
+RASTER_M = 0.00025         # the view's raster, fine against the 1 mm steps
 # The jaw's hinge: the condyles sit level with the top of the jaw line (iBUG 0 and 16), just in
 # front of the ears, about 8 cm behind the lips.
 JAW_PIVOT_BEHIND_LIPS_M = 0.080
@@ -227,6 +237,15 @@ def fit_to_scan(vertices: Points, faces: np.ndarray, part: np.ndarray, loop: np.
                     & (part[faces].min(axis=1) > SKIN)]
     codes = (UPPER_TEETH, LOWER_TEETH, TONGUE)
     total = {code: np.zeros(3) for code in codes}
+    fwd = head_axis - (head_axis @ head_up) * head_up
+    fwd /= np.linalg.norm(fwd)
+    skin_f = faces[np.all(part[faces] == SKIN, axis=1)]
+    for code in VISIBILITY_PARTS:
+        shift, vis = visibility_shift(out, faces[np.all(part[faces] == code, axis=1)], skin_f,
+                                      pts, axis, up, head_up, fwd, **view)
+        out[part == code] += shift
+        total[code] = shift
+        report.setdefault("visibility", {})[str(code)] = vis
     # Samples on the rigid parts' triangles (corners, centre and three inner points): their
     # vertices alone are centimetres apart along the dental arch.
     bary = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1 / 3, 1 / 3, 1 / 3],
@@ -288,6 +307,103 @@ def fit_to_scan(vertices: Points, faces: np.ndarray, part: np.ndarray, loop: np.
     out[cav] += (new - cd)[:, None] * axis
     report["cavity_vertices_moved"] = int(changed.sum())
     return out, report
+
+
+def _nearest_distance(vertices: Points, faces: np.ndarray, lo: np.ndarray, shape: tuple[int, int],
+                      axis: np.ndarray, up: np.ndarray, centre: np.ndarray | None = None,
+                      scale_m: float = 1.0) -> np.ndarray:
+    """The distance along -`axis` (from the viewer) of the nearest of `faces` over each pixel
+    of a RASTER_M grid whose first pixel sits at view coordinates `lo` (2,) (`view_coords`:
+    a pinhole at `centre`, or orthographic); (h, w) float64, inf where no face covers it."""
+    from .bake import rasterise
+    h, w = shape
+    used = np.unique(faces)
+    remap = np.zeros(len(vertices), np.int64)
+    remap[used] = np.arange(len(used))
+    v2 = (view_coords(vertices[used], axis, up, centre, scale_m) - lo) / RASTER_M
+    dist = -(vertices[used] @ axis) + (0.0 if centre is None else float(centre @ axis))
+    f = remap[faces]
+    pix, _, _, z = rasterise(v2[f], w, h, dist[f])
+    out = np.full(w * h, np.inf)
+    np.minimum.at(out, pix, z)
+    return out.reshape(h, w)
+
+
+def _grid(xy: np.ndarray) -> tuple[np.ndarray, tuple[int, int]]:
+    """A RASTER_M grid over view coordinates xy (k, 2) and SEARCH_M around: (first pixel's
+    coordinates (2,), (rows, columns))."""
+    lo = xy.min(axis=0) - SEARCH_M - 2 * RASTER_M
+    w, h = np.ceil((xy.max(axis=0) + SEARCH_M + 2 * RASTER_M - lo) / RASTER_M).astype(int) + 1
+    return lo, (int(h), int(w))
+
+
+def visibility_shift(vertices: Points, part_faces: np.ndarray, skin_faces: np.ndarray,
+                     pts: Points, axis: np.ndarray, up: np.ndarray, head_up: np.ndarray,
+                     head_fwd: np.ndarray, centre: np.ndarray, scale_m: float
+                     ) -> tuple[np.ndarray, dict]:
+    """The shift (3,) of one rigid part (its faces `part_faces`) that agrees best with what the
+    scanner saw through the mouth opening (`pts`, (p, 3) metres).
+
+    A scan point seen more than SEEN_TOLERANCE_M behind the part's surface on its ray is a ray
+    that passed through where the part stands: the part is not there (counted against). A point
+    within SEEN_TOLERANCE_M of that surface is the part seen (counted for). The nearest-point
+    ICP that follows cannot tell these apart: from a start a centimetre off (a generic tongue
+    lying higher than this person's) the nearest points are the back of the mouth, and the
+    part stays in the way of what the scanner saw past it. Shifts in the head's midsagittal
+    plane (`head_up`, `head_fwd`) up to SEARCH_M in SEARCH_STEP_M steps, each mm costing
+    SHIFT_COST points (a part seen nowhere stays near its place), and none that brings more of
+    the part's vertices in front of the skin (`skin_faces`) on their rays than stood there
+    before: the tongue must not come out through the lip. Along the scanner's rays a small shift moves the image and the depth alike,
+    so the part is rasterised once. Returns (shift (3,), report).
+    """
+    if len(part_faces) == 0 or len(pts) < MIN_POINTS:
+        return np.zeros(3), {}
+    side = np.cross(up, axis)
+    view = dict(axis=axis, up=up, centre=centre, scale_m=scale_m)
+    mine = np.unique(part_faces)
+    q = view_coords(pts, **view)
+    lo, (h, w) = _grid(np.r_[q, view_coords(vertices[mine], **view)])
+    part_depth = _nearest_distance(vertices, part_faces, lo, (h, w), **view).reshape(-1)
+    dist_p = (centre - pts) @ axis
+    # The skin check looks along the head's own axis: from the scanner, above the face, the
+    # lower lip hides a tongue that comes out under it.
+    front_side = np.cross(head_up, head_fwd)
+    qv = view_coords(vertices[mine], head_fwd, head_up)
+    lo_s, (h_s, w_s) = _grid(qv)
+    skin_depth = _nearest_distance(vertices, skin_faces, lo_s, (h_s, w_s), head_fwd,
+                                   head_up).reshape(-1)
+    dist_v = -(vertices[mine] @ head_fwd)
+
+    def lookup(image, lo_px, shape, xy, shift2):
+        col = np.rint((xy[:, 0] + shift2[0] - lo_px[0]) / RASTER_M).astype(int)
+        row = np.rint((xy[:, 1] + shift2[1] - lo_px[1]) / RASTER_M).astype(int)
+        return image[np.clip(row, 0, shape[0] - 1) * shape[1] + np.clip(col, 0, shape[1] - 1)]
+
+    def in_front(t):
+        over = lookup(skin_depth, lo_s, (h_s, w_s), qv, (t @ front_side, t @ head_up))
+        return int(np.sum(dist_v - t @ head_fwd < over))
+
+    allowed = in_front(np.zeros(3))     # the placement may start with a vertex in the lip
+    steps = np.arange(-SEARCH_M, SEARCH_M + 1e-9, SEARCH_STEP_M)
+    best, start = None, None
+    for a in steps:
+        for b in steps:
+            t = a * head_up + b * head_fwd
+            if in_front(t) > allowed:
+                continue                       # more of it would stand in front of the skin
+            hit = lookup(part_depth, lo, (h, w), q, (-(t @ side), -(t @ up))) - t @ axis
+            through = int(np.sum(hit < dist_p - SEEN_TOLERANCE_M))
+            seen = int(np.sum(np.abs(hit - dist_p) <= SEEN_TOLERANCE_M))
+            cost = through - seen + SHIFT_COST * np.hypot(a, b) / SEARCH_STEP_M
+            if abs(a) < 1e-12 and abs(b) < 1e-12:
+                start = (through, seen)
+            if best is None or cost < best[0]:
+                best = (cost, t, through, seen)
+    report = {"shift_m": [round(float(c), 6) for c in best[1]], "rays_through": best[2],
+              "seen": best[3]}
+    if start is not None:
+        report["rays_through_before"], report["seen_before"] = start
+    return best[1], report
 
 
 def align_upper_row(vertices: Points, part: np.ndarray, pts: Points, upper_lip: int,

@@ -91,3 +91,58 @@ def test_upper_row_takes_the_depth_scanned_under_the_upper_lip(open_face):
     assert change is not None and change < -0.005
     d = moved[part == UPPER_TEETH] - base[part == UPPER_TEETH]
     assert np.allclose(d[:, 1], 0.0) and np.allclose(d[:, 2], change, atol=1e-5)
+
+
+def _plate(y, z0, z1, half_x=0.01):
+    """A horizontal square (two triangles) at height y from depth z0 to z1, metres."""
+    v = np.array([[-half_x, y, z0], [half_x, y, z0], [half_x, y, z1], [-half_x, y, z1]])
+    return v, np.array([[0, 1, 2], [0, 2, 3]])
+
+
+def _grid_points(y, z0, z1, n=12, half_x=0.008):
+    x, z = np.meshgrid(np.linspace(-half_x, half_x, n), np.linspace(z0, z1, n))
+    return np.c_[x.ravel(), np.full(x.size, y), z.ravel()]
+
+
+def _visibility(part_v, part_f, skin_v, skin_f, pts):
+    from stages.interior import visibility_shift
+    vertices = np.r_[part_v, skin_v]
+    skin_f = skin_f + len(part_v)
+    centre = np.zeros(3)
+    mouth = np.array([0.0, -0.06, -0.5])
+    axis = (centre - mouth) / np.linalg.norm(centre - mouth)
+    up = np.array([0.0, 1.0, 0.0])
+    up = up - (up @ axis) * axis
+    up /= np.linalg.norm(up)
+    return visibility_shift(vertices, part_f, skin_f, pts, axis, up, np.array([0.0, 1.0, 0.0]),
+                            np.array([0.0, 0.0, 1.0]), centre, float(np.linalg.norm(mouth)))
+
+
+def test_visibility_moves_a_part_out_of_the_rays_the_scanner_saw_past_it():
+    """A generic tongue 6 mm higher than the person's: the scanner, above the face, saw the
+    person's tongue through where the generic one stands. Nearest-point matching would pull it
+    to the back wall as much as to the tongue; the rays move it down to the one it saw."""
+    tongue_v, tongue_f = _plate(-0.065, -0.53, -0.51)
+    far_v, far_f = _plate(-0.2, -0.30, -0.29)          # skin far from the mouth: no constraint
+    wall_x, wall_y = np.meshgrid(np.linspace(-0.008, 0.008, 9), np.linspace(-0.072, -0.066, 7))
+    pts = np.r_[_grid_points(-0.071, -0.528, -0.512),                 # the person's tongue
+                np.c_[wall_x.ravel(), wall_y.ravel(), np.full(wall_x.size, -0.56)]]   # back
+    shift, report = _visibility(tongue_v, tongue_f, far_v, far_f, pts)
+    assert report["rays_through_before"] > 20
+    assert report["rays_through"] < report["rays_through_before"] / 5
+    assert report["seen"] > report["seen_before"]
+    assert abs(shift[1] + 0.006) <= 0.0011 and abs(shift[2]) <= 0.0011 and shift[0] == 0
+
+
+def test_visibility_never_brings_a_part_out_in_front_of_the_skin():
+    """The scan asks for the part 8 mm forward; the lip 3 mm in front of it stops it there."""
+    tongue_v, tongue_f = _plate(-0.07, -0.53, -0.51)
+    pts = _grid_points(-0.07, -0.522, -0.502)
+    free, _ = _visibility(tongue_v, tongue_f, *_plate(-0.2, -0.30, -0.29), pts)
+    assert abs(free[2] - 0.008) <= 0.0011
+    lip_v = np.array([[-0.02, -0.09, -0.507], [0.02, -0.09, -0.507], [0.02, -0.05, -0.507],
+                      [-0.02, -0.05, -0.507]])
+    held, _ = _visibility(tongue_v, tongue_f, lip_v, np.array([[0, 1, 2], [0, 2, 3]]), pts)
+    assert held[2] <= 0.003 + 1e-9
+    moved = tongue_v + held
+    assert moved[:, 2].max() <= -0.507
