@@ -28,11 +28,14 @@ that is exactly what baking does:
    depth buffer (every triangle of the fitted mesh, interior included, rasterised in distorted
    pixel space with depth interpolated as 1/z), and not seen too obliquely.
 5. Bilinear sample of the photo. Skin texels not seen, or seen only within edge_margin_m of
-   an occlusion edge of the photo (`depth_edges`: where a millimetre of fitting error gives
-   them the other side's colour), are taken from bake[neutral] where the neutral photo saw
-   them; the mouth's parts never are (the neutral's mouth is closed). What is left is filled
-   from known texels of the same part: skin by pull-push interpolation (Gortler et al. 1996),
-   teeth, tongue and cavity by their median colour; then the empty atlas space around the
+   an occlusion edge of the photo or of a boundary between parts in it (`depth_edges`: where
+   a millimetre of fitting error gives them the other side's colour, the lips' rim against
+   the cavity included), are taken from bake[neutral] where the neutral photo saw them; the
+   mouth's parts never are (the neutral's mouth is closed). What is left is filled from known
+   texels of the same part: skin by pull-push interpolation (Gortler et al. 1996), teeth,
+   tongue and cavity by their median colour (a part seen clear of edges on fewer than
+   MIN_PART_SEEN of its texels, as the upper teeth in a band between lip and cavity are, by
+   the median of its samples near edges too); then the empty atlas space around the
    charts (so that mipmaps and bilinear lookups across seams do not bleed black) from
    everything.
 
@@ -56,17 +59,20 @@ from stages.images import read_exr, read_png, srgb_encode, write_exr, write_png
 from stages.formats import Faces, Image, Points, write_json
 from stages.generic_face import PART_NAMES, SKIN
 
-VERSION = 7  # 2: texture.png encoded in float64 (stages.images); 3: coverage.png written as
+VERSION = 11  # 2: texture.png encoded in float64 (stages.images); 3: coverage.png written as
 #              (h, w, 1): OpenImageIO 3.2 mis-reads a 2-D array (scrambled rows, heap damage);
 #              unseen texels: neutral only where its photo saw them, inpainting per part;
 #              4: a face's part is its highest corner code (the cavity's rim ring is cavity);
 #              5: unseen teeth, tongue and cavity texels take their part's median colour;
 #              6, 7: skin texels near the photo's occlusion edges come from the neutral
-#              (depth_edges); the mouth's parts never do
+#              (depth_edges); the mouth's parts never do; 8-10: part boundaries are edges,
+#              a part seen only near edges takes the median of those samples
 
 CALIBRATION_FIELDS = ("width", "height", "fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3",
                       "rotation", "translation")
 SEEN, FROM_NEUTRAL, INPAINTED, OUTSIDE = 255, 128, 64, 0
+MIN_PART_SEEN = 0.01    # a mouth part's colour from fewer of its texels seen clear of edges
+                        # also counts those seen near one
 MAX_TEXTURE_PX = 4096
 TEXEL_CHUNK = 1 << 17   # texels per bake work item: fits in cache with its temporaries
 CHUNK = 1 << 20          # candidate pixels per rasterisation chunk: bounds memory
@@ -290,11 +296,14 @@ def rasterise_atlas(uv: np.ndarray, faces_uv: Faces, size: int) -> AtlasRaster:
     return raster
 
 
-def depth_buffer(vertices: Points, faces: Faces, cam: Camera, max_px: int
-                 ) -> tuple[np.ndarray, float]:
+def depth_buffer(vertices: Points, faces: Faces, cam: Camera, max_px: int,
+                 face_part: np.ndarray | None = None
+                 ) -> tuple[np.ndarray, float, np.ndarray | None]:
     """The camera's nearest depth per pixel of a (possibly coarser) depth image.
 
-    Returns (zbuf (hd, wd) float32 metres, inf where empty; scale = depth px per photo px).
+    face_part : (m,) uint8 part code per face, or None.
+    Returns (zbuf (hd, wd) float32 metres, inf where empty; scale = depth px per photo px;
+    the part code of the nearest face per pixel (hd, wd) int16, -1 where empty, or None).
     """
     scale = min(1.0, max_px / max(cam.width, cam.height))
     wd, hd = max(1, int(round(cam.width * scale))), max(1, int(round(cam.height * scale)))
@@ -303,13 +312,20 @@ def depth_buffer(vertices: Points, faces: Faces, cam: Camera, max_px: int
     front = (tri_z > 1e-6).all(axis=1)
     # Depth pixel centres sit at photo coordinates (i + 0.5) / scale - 0.5.
     dpx = (px + 0.5) * scale - 0.5
-    pix, _, _, zz = rasterise(dpx[faces[front]], wd, hd, tri_z[front])
+    pix, tri, _, zz = rasterise(dpx[faces[front]], wd, hd, tri_z[front])
     zbuf = np.full(wd * hd, np.inf, np.float32)
     np.minimum.at(zbuf, pix, zz)
-    return zbuf.reshape(hd, wd), scale
+    labels = None
+    if face_part is not None:
+        labels = np.full(wd * hd, -1, np.int16)
+        nearest = zz <= zbuf[pix]
+        labels[pix[nearest]] = np.asarray(face_part)[np.flatnonzero(front)[tri[nearest]]]
+        labels = labels.reshape(hd, wd)
+    return zbuf.reshape(hd, wd), scale, labels
 
 
-def depth_edges(zbuf: np.ndarray, jump_m: float, margin_px: float) -> np.ndarray:
+def depth_edges(zbuf: np.ndarray, jump_m: float, margin_px: float,
+                labels: np.ndarray | None = None) -> np.ndarray:
     """Pixels of a depth buffer (h, w) within `margin_px` of an occlusion edge, (h, w) bool.
 
     An edge is where the depth of 4-neighbouring pixels differs by more than `jump_m` (both
@@ -318,6 +334,10 @@ def depth_edges(zbuf: np.ndarray, jump_m: float, margin_px: float) -> np.ndarray
     (the teeth on the lip's rim, the lip on the cavity); they are taken from the neutral's
     texture where its photo saw them, and from this photo only where it did not. The outline against the background is not an edge here: the
     texels there are seen obliquely and are already rejected by `min_cos` where they matter.
+
+    labels (h, w) int, given: where neighbouring pixels show different parts (the lips' rim
+    against the cavity, which the fit joins to the lips without a jump in depth) is an edge too,
+    for the same reason: a millimetre off, the lip takes the cavity's colour.
     """
     from scipy import ndimage
     edge = np.zeros(zbuf.shape, bool)
@@ -325,6 +345,9 @@ def depth_edges(zbuf: np.ndarray, jump_m: float, margin_px: float) -> np.ndarray
         a = np.moveaxis(zbuf, axis, 0)
         with np.errstate(invalid="ignore"):            # inf - inf where both are empty
             jump = np.isfinite(a[1:]) & np.isfinite(a[:-1]) & (np.abs(a[1:] - a[:-1]) > jump_m)
+        if labels is not None:
+            lab = np.moveaxis(labels, axis, 0)
+            jump |= (lab[1:] >= 0) & (lab[:-1] >= 0) & (lab[1:] != lab[:-1])
         e = np.moveaxis(edge, axis, 0)
         e[1:] |= jump
         e[:-1] |= jump
@@ -420,11 +443,12 @@ def bake_texture(photo: Image, vertices: Points, faces: Faces, uv: np.ndarray, f
                          f"the atlas must be made from the same template (re-run uv_atlas)")
     raster = rasterise_atlas(uv, faces_uv, size)
     v = np.asarray(vertices, np.float64)
-    zbuf, scale = depth_buffer(v, faces, cam, params.depth_buffer_px)
+    face_part = None if part is None else np.asarray(part)[faces].max(axis=1)
+    zbuf, scale, labels = depth_buffer(v, faces, cam, params.depth_buffer_px, face_part)
     # The margin in depth-buffer pixels at the mesh's median depth (faces vary little in depth).
     depth = float(np.median(zbuf[np.isfinite(zbuf)])) if np.isfinite(zbuf).any() else 1.0
     edges = depth_edges(zbuf, params.edge_jump_m,
-                        params.edge_margin_m * cam.fx * scale / max(depth, 1e-6))
+                        params.edge_margin_m * cam.fx * scale / max(depth, 1e-6), labels)
     # Obliquity per triangle (they are small): its normal against the direction to the camera,
     # either side, since the depth test already rejects the far side of the head.
     tri_v = v[faces]
@@ -475,12 +499,15 @@ def bake_texture(photo: Image, vertices: Points, faces: Faces, uv: np.ndarray, f
     coverage = coverage.reshape(size, size)
     known = (coverage == SEEN) | (coverage == FROM_NEUTRAL)
     if codes is not None:
-        texture, known = _inpaint_by_part(texture, known, raster, codes)
+        weak = np.zeros(size * size, bool)
+        weak[drop] = True
+        texture, known = _inpaint_by_part(texture, known, raster, codes, weak.reshape(size, size))
     return pull_push(texture, known), coverage
 
 
 def _inpaint_by_part(texture: Image, known: np.ndarray, raster: AtlasRaster,
-                     codes: np.ndarray) -> tuple[Image, np.ndarray]:
+                     codes: np.ndarray, weak: np.ndarray | None = None
+                     ) -> tuple[Image, np.ndarray]:
     """Fill each part's unknown texels from that part's known texels alone.
 
     The atlas packs charts of different parts side by side, so one pull-push over the whole
@@ -488,19 +515,26 @@ def _inpaint_by_part(texture: Image, known: np.ndarray, raster: AtlasRaster,
     continues smoothly); the mouth's parts take the median colour of their known texels: their
     known texels border the lips, and pull-push spread the lips' colour over the unseen back of
     the cavity, which is dark. Parts with no known texel are left to the final, global pass.
-    codes (p,) is each rasterised texel's part (`texel_parts`). Returns the texture and the
-    updated known mask (size, size).
+    codes (p,) is each rasterised texel's part (`texel_parts`). weak (size, size) bool, or None:
+    texels seen only near an edge, whose samples are still in `texture`; they count for a mouth
+    part's median when fewer than MIN_PART_SEEN of its texels are known. Returns the texture
+    and the updated known mask (size, size).
     """
     size = texture.shape[0]
     out = texture.copy()
     flat_known = known.reshape(-1)
     done = flat_known.copy()
+    flat_weak = np.zeros_like(flat_known) if weak is None else weak.reshape(-1)
     for code in np.unique(codes):
         texels = raster.texel[codes == code]
         have = flat_known[texels]
-        if have.all() or not have.any():
-            continue
         todo = texels[~have]
+        if code != SKIN and have.sum() < MIN_PART_SEEN * len(texels):
+            # Seen (almost) only near edges (the upper teeth between lip and cavity): the
+            # median of those samples, which bears a share of the neighbours' colours.
+            have = have | flat_weak[texels]
+        if len(todo) == 0 or not have.any():
+            continue
         if code == SKIN:
             mine = np.zeros(size * size, bool)
             mine[texels[have]] = True

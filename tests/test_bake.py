@@ -310,3 +310,44 @@ def test_missing_calibration_file_is_an_input_error(tmp_path):
     inputs = stage_inputs(tmp_path)
     with pytest.raises(InputError, match="calibration is not set"):
         run_stage(tmp_path / "out", dict(inputs, calibration=None))
+
+
+def test_part_boundaries_are_edges_even_without_a_depth_jump():
+    """The cavity joins the lips without a step in depth; where the depth buffer's nearest part
+    changes is an edge all the same, `margin_px` wide on either side."""
+    zbuf = np.full((20, 30), 0.5, np.float32)
+    labels = np.zeros((20, 30), np.int16)
+    labels[:, 15:] = 4
+    assert not B.depth_edges(zbuf, 0.004, 2).any()
+    edges = B.depth_edges(zbuf, 0.004, 2, labels)
+    assert edges[:, 12:18].all()
+    assert not edges[:, :12].any() and not edges[:, 18:].any()
+
+
+def test_a_part_seen_only_near_edges_takes_the_median_of_those_samples():
+    """Teeth seen only in a band between the lip and the cavity: their samples are not used as
+    texels, but their median (robust to the lip and cavity colours mixed in) fills the part."""
+    uv = np.array([[0, 0], [0.45, 0], [0.45, 1], [0, 1], [0.45, 0], [1, 0], [1, 1], [0.45, 1]],
+                  np.float32)
+    faces = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]], np.int32)
+    part = np.array([1, 1, 1, 1, 0, 0, 0, 0], np.uint8)
+    size = 64
+    raster = B.rasterise_atlas(uv, faces, size)
+    code = np.full(size * size, 255, np.uint8)
+    code[raster.texel] = B.texel_parts(raster, faces, part)
+    code = code.reshape(size, size)
+    col = np.arange(size)[None, :].repeat(size, 0)
+    texture = np.zeros((size, size, 3), np.float32)
+    skin = code == 0
+    texture[skin] = (0.3, 0.05, 0.05)
+    weak = (code == 1) & (col < 12)
+    texture[weak] = 0.9
+    texture[weak & (col < 3)] = (0.3, 0.05, 0.05)      # a quarter of them took the lip's colour
+    filled, done = B._inpaint_by_part(texture, skin.copy(), raster,
+                                      B.texel_parts(raster, faces, part), weak)
+    teeth = code == 1
+    assert done[teeth].all()
+    assert np.allclose(filled[teeth], 0.9, atol=1e-5)
+    # Without the near-edge samples the part is left to the global fill: the lip's colour.
+    _, left = B._inpaint_by_part(texture, skin.copy(), raster, B.texel_parts(raster, faces, part))
+    assert not left[teeth].any()
