@@ -33,9 +33,12 @@ Method
    closest template vertex (the symmetric term), which lets an open mouth's lips follow the scan
    instead of sliding under it; matches whose template end lies on the template's border are
    dropped, as Amberg drops matches on the target's border. Scan points seen through the
-   current mouth opening (the person's teeth, tongue and cavity: `mouth_interior_points`) are
-   left out of the skin's data terms, and fit.json measures them apart, against the placed
-   interior, instead of counting them as lip error.
+   current mouth opening (the person's teeth, tongue and cavity: `mouth_interior_points`), and
+   inside the given inner-lip landmarks' contour, are left out of the skin's data terms, and
+   fit.json measures them apart, against the placed interior, instead of counting them as lip
+   error. A lip vertex where the scanner saw past it (the scan's point on that ray lies
+   further) is pulled behind the edge of its own lip that hid what lay beyond (`FreeSpace`):
+   no match holds the template's inner lip, which otherwise stands up into the opening.
    Two deformation models (``method=``):
    * "Amberg 2007": one affine 3x4 transform per vertex, stiffness on the difference of
      neighbours' transforms (the paper's formulation; a 4n x 4n sparse solve per iteration).
@@ -58,7 +61,7 @@ from pipeline import InputError, Stage, StageContext
 from .formats import Faces, Points, read_ply, write_json
 from .generic_face import SKIN
 
-VERSION = 18
+VERSION = 31
 
 # iBUG-68 groups used by the fit
 STABLE_LANDMARKS = tuple(range(17, 48))          # brows, nose, eyes: do not move with the mouth
@@ -87,10 +90,18 @@ class Params:
     border_fade_mm: float = 6.0             # data weight ramps from 0 at the scan border to 1
     icp_iterations: int = 25
     min_scan_points: int = 2000
-    jaw_start: bool = True                  # with no lip landmarks, a viseme starts with its jaw turned
+    jaw_start: bool = True                  # a viseme starts with its jaw turned to the opening
+    jaw_start_with_landmarks: bool = False  # ... also when lip landmarks are given (to the
+                                            # chin). Off: ICT PP's lips p95 went 1.1 -> 3.1 mm
+                                            # and the demo's E texture 31.0 -> 27.9 dB; to the
+                                            # given 66 it overshot on ICT aa (12 deg for 3.5)
     profile_landmarks: bool = True          # none given: lip landmarks from the scan (lip_features)
     profile_window_mm: float = 8.0          # ... each searched this far from its prediction
     profile_weight: float = 1.0             # ... weight of each, relative to a given landmark
+    free_space_weight: float = 1.0          # a lip vertex where the scanner saw past it is
+                                            # pulled behind the lip edge that it saw (0: off)
+    free_space_mm: float = 2.0              # ... seen this much further than the vertex
+    free_space_reach_mm: float = 3.0        # ... from an edge at most this far (the scanner's view)
 
 
 def _check_points(points: np.ndarray, name: str) -> None:
@@ -422,11 +433,81 @@ class _Affine:
 FIT_METHODS = {"Amberg 2007": _Affine, "membrane": _Membrane}
 
 
+MIN_SEEN_PAST = 3   # scan points on a vertex's ray, all further, for it to stand in free space
+
+
+class FreeSpace:
+    """What the scanner saw past: a lip vertex on a ray along which the scan's point lies
+    further than the vertex (by `tolerance`) stands in free space; the rays near the opening
+    pass the lips' edge and reach the teeth or the back of the mouth. A template's lip carries
+    a strip of inner lip that no scan point matches (the scan's border is rejected), and left
+    to the stiffness it stands up into the opening: on the demo's aa 6 mm above the true
+    lower lip, where the camera sees the cavity (the baked lips took the cavity's colour
+    there: texture PSNR 29.3 -> 31.5 dB with this term).
+
+    `tuck` gives such a vertex the position on the ray of the nearest scan point (in the
+    scanner's view) on its own lip's side (below it for the lower lip, above for the upper:
+    the upper teeth level with the lips in E are no place for the lower lip) that lies no
+    further than the vertex: just behind the lip edge that hid what lay behind, at the vertex's
+    own distance or that point's, whichever is further. Coordinates as the caller's (the fit's
+    normalised units); scanner (3,); up (3,) the head's up.
+    """
+
+    def __init__(self, scan: Points, scanner: np.ndarray, up: np.ndarray, tolerance: float,
+                 reach: float, k: int = 24):
+        from scipy.spatial import cKDTree
+        rel = scan - scanner
+        self.dist = np.linalg.norm(rel, axis=1)
+        self.dirs = rel / self.dist[:, None]
+        self.tree = cKDTree(self.dirs)
+        self.scanner, self.up, self.tolerance, self.k = scanner, up, tolerance, k
+        self.reach = reach
+        spacing, _ = self.tree.query(self.dirs[:: max(1, len(scan) // 2000)], k=2)
+        self.radius = 1.5 * float(np.median(spacing[:, 1]))   # a ray's own scan points
+
+    def tuck(self, x: Points, side: np.ndarray) -> tuple[np.ndarray, Points]:
+        """x (m, 3) lip vertices, side (m,) -1 lower lip, +1 upper lip. Returns (indices into x
+        of those in free space with an edge to go behind, their targets (t, 3))."""
+        rel = x - self.scanner
+        dist = np.linalg.norm(rel, axis=1)
+        vdir = rel / dist[:, None]
+        d, nn = self.tree.query(vdir, k=self.k)
+        near = d <= self.radius
+        seen = self.dist[nn]
+        # Several of the ray's own points, every one of them further: one far point in a gap
+        # between samples is not a view through.
+        past = (near.sum(axis=1) >= MIN_SEEN_PAST) \
+            & np.all(~near | (seen > dist[:, None] + self.tolerance), axis=1)
+        ids = np.flatnonzero(past)
+        pick = np.full(len(ids), -1, np.int64)
+        rows = nn[ids]
+        for k in (self.k, 16 * self.k):       # most lie next to the edge; the rest look wider
+            todo = np.flatnonzero(pick < 0)
+            if len(todo) == 0:
+                break
+            v = ids[todo]
+            if k > self.k:
+                _, rows = self.tree.query(vdir[v], k=min(k, len(self.dist)))
+            else:
+                rows = rows[todo]
+            own_side = side[v, None] * ((self.dirs[rows] - vdir[v, None]) @ self.up) > 0
+            front = own_side & (self.dist[rows] <= dist[v, None] + self.tolerance)
+            found = front.any(axis=1)                  # neighbours come nearest first
+            pick[todo[found]] = rows[found, np.argmax(front[found], axis=1)]
+        ids, pick = ids[pick >= 0], pick[pick >= 0]
+        # Only next to an edge: the stiffness brings the rest of a strip along.
+        close = np.linalg.norm(self.dirs[pick] - vdir[ids], axis=1) * dist[ids] <= self.reach
+        ids, pick = ids[close], pick[close]
+        reach = np.maximum(dist[ids], self.dist[pick])
+        return ids, self.scanner + self.dirs[pick] * reach[:, None]
+
+
 def nonrigid_icp(start: Points, faces: Faces, scan: Points, scan_normals: np.ndarray,
                  scan_is_border: np.ndarray, landmark_ids: np.ndarray, landmark_pos: Points,
                  landmark_w: np.ndarray, lip_weight: np.ndarray, params: Params,
                  scale_m: float, mouth_loop: np.ndarray | None = None,
-                 head_axes: tuple[np.ndarray, np.ndarray] | None = None
+                 head_axes: tuple[np.ndarray, np.ndarray] | None = None,
+                 scanner_m: np.ndarray | None = None, inner_lip_m: Points | None = None
                  ) -> tuple[Points, list[dict]]:
     """Deform `start` (n, 3) onto the scan; see the module docstring.
 
@@ -437,8 +518,9 @@ def nonrigid_icp(start: Points, faces: Faces, scan: Points, scan_normals: np.nda
     (forward, up) unit (3,): given both, scan points seen through the current mouth opening (the
     teeth, tongue and cavity: `mouth_interior_points`) are left out of the skin's data terms,
     and the scan's border points on the lips' inner edge pull the template's lip-opening rim
-    (the inner-lip contour) through the reverse term. Returns the deformed vertices and a
-    per-step log.
+    (the inner-lip contour) through the reverse term. scanner_m (3,) where the scanner stood,
+    given: lip vertices where it saw past them are tucked behind the lip edge it saw
+    (`FreeSpace`). Returns the deformed vertices and a per-step log.
     """
     from scipy.spatial import cKDTree
     if params.method not in FIT_METHODS:
@@ -462,10 +544,15 @@ def nonrigid_icp(start: Points, faces: Faces, scan: Points, scan_normals: np.nda
     rev = np.sort(rng.choice(usable, size=min(params.reverse_points, len(usable)), replace=False))
     track_mouth = mouth_loop is not None and head_axes is not None and len(mouth_loop) > 2
     inmouth = np.zeros(len(p), bool)
+    given_mouth = np.zeros(len(p), bool)
     if track_mouth:
         # scan points near the mouth: the only candidates for the interior
         mc = x0[mouth_loop].mean(axis=0)
         near_mouth = np.linalg.norm(p - mc, axis=1) < 0.045 / scale_m
+        if inner_lip_m is not None:
+            cand = np.where(near_mouth)[0]
+            given_mouth[cand[mouth_interior_points(p[cand] * scale_m + c, inner_lip_m,
+                                                   *head_axes)]] = True
     cos_max = np.cos(np.radians(params.max_normal_angle_deg))
     # Data weight by distance to the scan's border: matches fade in over border_fade_mm instead
     # of switching on and off between neighbouring vertices (which left the template's rim
@@ -476,6 +563,16 @@ def nonrigid_icp(start: Points, faces: Faces, scan: Points, scan_normals: np.nda
         fade = fade * fade * (3 - 2 * fade)
     else:
         fade = (~scan_is_border).astype(float)
+    free = None
+    if scanner_m is not None and params.free_space_weight > 0:
+        lips = np.flatnonzero(lip_weight > 0)
+        up = head_axes[1] if head_axes is not None else np.array([0.0, 1.0, 0.0])
+        free = FreeSpace(p, (np.asarray(scanner_m, np.float64) - c) / scale_m, up,
+                         params.free_space_mm * 1e-3 / scale_m,
+                         params.free_space_reach_mm * 1e-3 / scale_m)
+        # which lip each vertex belongs to: its side of the mouth's centre in the start
+        centre = x0[mouth_loop].mean(axis=0) if track_mouth else x0[lips].mean(axis=0)
+        lip_side = np.where((x0[lips] - centre) @ up > 0, 1.0, -1.0)
     x = x0.copy()
     steps = len(params.stiffness)
     log = []
@@ -487,7 +584,7 @@ def nonrigid_icp(start: Points, faces: Faces, scan: Points, scan_normals: np.nda
             vn = vertex_normals(x, faces)
             if track_mouth:
                 cand = np.where(near_mouth)[0]
-                inmouth[:] = False
+                inmouth[:] = given_mouth
                 inmouth[cand[mouth_interior_points(p[cand] * scale_m, x[mouth_loop] * scale_m,
                                                    *head_axes)]] = True
             kq = params.data_neighbours
@@ -524,11 +621,18 @@ def nonrigid_icp(start: Points, faces: Faces, scan: Points, scan_normals: np.nda
             wr = params.reverse_weight * okr * (n / len(rev))
             np.add.at(diag, vi, wr)
             np.add.at(rhs, vi, wr[:, None] * p[rev])
+            tucked = 0
+            if free is not None:
+                ids_fs, target_fs = free.tuck(x[lips], lip_side)
+                w_fs = params.free_space_weight
+                diag[lips[ids_fs]] = w_fs
+                rhs[lips[ids_fs]] = w_fs * target_fs
+                tucked = len(ids_fs)
             # landmarks
             np.add.at(diag, landmark_ids, params.landmark_weight * landmark_w)
             np.add.at(rhs, landmark_ids, params.landmark_weight * landmark_w[:, None] * lm_pos)
             x = model.solve(alpha, diag + 1e-8, rhs)
-        log.append({"stiffness": alpha, "matched": int(ok.sum()),
+        log.append({"stiffness": alpha, "matched": int(ok.sum()), "tucked": tucked,
                     "mean_distance_mm": float(d[ok].mean() * scale_m * 1e3) if ok.any() else None})
     return x * scale_m + c, log
 
@@ -700,11 +804,14 @@ def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
         report["profile_landmarks"] = {k: [round(float(c), 6) for c in p]
                                        for k, p in found.items()}
     loop = skin_mouth_loop(template, ids)
-    if neutral is not None and params.jaw_start and loop is not None and not lip_given:
-        # (given lip landmarks pull the jaw open themselves; starting it turned made the ICT
-        # lips' p95 worse: oh 2.04 -> 2.65 mm) The lower inner-lip midpoint where the profile
-        # found it (the opening's bottom or the meeting line), else the chin's surface.
-        target = found.get("ibug_66")
+    if neutral is not None and params.jaw_start and loop is not None \
+            and (params.jaw_start_with_landmarks or not lip_given):
+        # Started closed, the lower lip's rows next to the opening can find the upper teeth
+        # nearer than their own lip (the demo's E: 3.7 mm up on them, 0.5 with this turn).
+        # The turn goes to the lower inner-lip midpoint the profile found (the opening's
+        # bottom or the meeting line), else, and always when lip landmarks are given (they
+        # pull the lips open themselves), to the chin's surface.
+        target = None if lip_given else found.get("ibug_66")
         start, report["jaw_start_deg"] = open_jaw(start, tmpl, faces, lm_skin, loop,
                                                   regions, scan, scan_normals, target)
         how += (f", jaw turned {report['jaw_start_deg']:.1f} deg to the scan's "
@@ -718,9 +825,13 @@ def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
     lm_w = np.r_[np.ones(len(known)), np.full(len(found_ids), params.profile_weight)]
     border = scan_border(scan, params.border_neighbours, scan_normals)
     axes = head_axes(tmpl, start, regions.upper)
+    inner = np.array([scan_landmarks[i] for i in INNER_LIP]) \
+        if all(i in scan_landmarks for i in INNER_LIP) else None
     fitted, steps = nonrigid_icp(start, faces, scan, scan_normals, border, lm_ids, lm_pos, lm_w,
                                  regions.lips, params, scale_m=0.1, mouth_loop=loop,
-                                 head_axes=axes)
+                                 head_axes=axes, inner_lip_m=inner,
+                                 # the neutral's mouth is closed: nothing to see past there
+                                 scanner_m=None if neutral is None else scanner_m)
     t2 = time.perf_counter()
     report["steps"] = steps
     report["timing_s"] = {"align": round(t1 - t0, 3), "nonrigid": round(t2 - t1, 3)}

@@ -58,6 +58,7 @@ ROW_BEHIND_LIP_M = 0.025   # a band front further behind the lip is the back of 
 VISIBILITY_PARTS = (UPPER_TEETH, TONGUE, LOWER_TEETH)
 SEEN_TOLERANCE_M = 0.0015  # a scan point this near a part's surface on its ray is the part
 SEARCH_M, SEARCH_STEP_M = 0.010, 0.001
+COARSE_STEPS = 2
 SHIFT_COST = 0.2           # scan points per millimetre of shift
 RASTER_M = 0.00025         # the view's raster, fine against the 1 mm steps
 # The jaw's hinge: the condyles sit level with the top of the jaw line (iBUG 0 and 16), just in
@@ -384,25 +385,32 @@ def visibility_shift(vertices: Points, part_faces: np.ndarray, skin_faces: np.nd
         return int(np.sum(dist_v - t @ head_fwd < over))
 
     allowed = in_front(np.zeros(3))     # the placement may start with a vertex in the lip
-    steps = np.arange(-SEARCH_M, SEARCH_M + 1e-9, SEARCH_STEP_M)
-    best, start = None, None
-    for a in steps:
-        for b in steps:
-            t = a * head_up + b * head_fwd
-            if in_front(t) > allowed:
-                continue                       # more of it would stand in front of the skin
-            hit = lookup(part_depth, lo, (h, w), q, (-(t @ side), -(t @ up))) - t @ axis
-            through = int(np.sum(hit < dist_p - SEEN_TOLERANCE_M))
-            seen = int(np.sum(np.abs(hit - dist_p) <= SEEN_TOLERANCE_M))
-            cost = through - seen + SHIFT_COST * np.hypot(a, b) / SEARCH_STEP_M
-            if abs(a) < 1e-12 and abs(b) < 1e-12:
-                start = (through, seen)
-            if best is None or cost < best[0]:
-                best = (cost, t, through, seen)
+    def score(a, b):
+        t = a * head_up + b * head_fwd
+        if in_front(t) > allowed:
+            return None                    # more of it would stand in front of the skin
+        hit = lookup(part_depth, lo, (h, w), q, (-(t @ side), -(t @ up))) - t @ axis
+        through = int(np.sum(hit < dist_p - SEEN_TOLERANCE_M))
+        seen = int(np.sum(np.abs(hit - dist_p) <= SEEN_TOLERANCE_M))
+        return through - seen + SHIFT_COST * np.hypot(a, b) / SEARCH_STEP_M, t, through, seen
+
+    # Coarse (COARSE_STEPS steps) then fine around the best: the cost is smooth at that scale.
+    coarse = np.arange(-SEARCH_M, SEARCH_M + 1e-9, COARSE_STEPS * SEARCH_STEP_M)
+    best, centre_ab = None, (0.0, 0.0)
+    for grid in ([(a, b) for a in coarse for b in coarse], None):
+        if grid is None:
+            fine = np.arange(-COARSE_STEPS, COARSE_STEPS + 1) * SEARCH_STEP_M
+            grid = [(np.clip(centre_ab[0] + a, -SEARCH_M, SEARCH_M),
+                     np.clip(centre_ab[1] + b, -SEARCH_M, SEARCH_M)) for a in fine for b in fine]
+        for a, b in grid:
+            r = score(a, b)
+            if r is not None and (best is None or r[0] < best[0]):
+                best, centre_ab = r, (a, b)
+    start = score(0.0, 0.0)
     report = {"shift_m": [round(float(c), 6) for c in best[1]], "rays_through": best[2],
               "seen": best[3]}
     if start is not None:
-        report["rays_through_before"], report["seen_before"] = start
+        report["rays_through_before"], report["seen_before"] = start[2], start[3]
     return best[1], report
 
 

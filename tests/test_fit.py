@@ -296,3 +296,55 @@ def test_ict_scan_with_half_a_millimetre_of_noise_fits(template):
         np.linalg.norm(sc["clean"] - mouth, axis=1) < 0.025)
     d, _ = closest_points_on_mesh(sc["clean"][near], skin, faces)
     assert d.mean() < 0.001
+
+
+def test_free_space_tucks_a_vertex_the_scanner_saw_past_behind_the_edge():
+    """A lower lip (a plane at 0.5 m, below y = 0) and the back of the mouth 5 cm behind it,
+    seen through the opening above: a lip vertex standing 3 mm up in the opening, at the lip's
+    depth, is where the scanner saw the back wall; it goes behind the lip's edge on the ray of
+    the edge, at its own distance. Vertices on the lip or behind the wall stay."""
+    from stages.fit import FreeSpace
+    y, x = np.meshgrid(np.arange(-0.02, 0.02, 0.0005), np.arange(-0.01, 0.01, 0.0005))
+    x, y = x.ravel(), y.ravel()
+    lip = y < 0
+    scan = np.c_[x, y, np.where(lip, -0.5, -0.55) * np.ones_like(x)]
+    free = FreeSpace(scan, np.zeros(3), np.array([0.0, 1.0, 0.0]), 0.002, 0.004)
+    verts = np.array([[0.0, 0.003, -0.5], [0.0, -0.005, -0.5], [0.0, 0.003, -0.56]])
+    ids, targets = free.tuck(verts, np.array([-1.0, -1.0, -1.0]))
+    assert ids.tolist() == [0]
+    t = targets[0]
+    assert -0.0012 < t[1] < 0.0 and abs(t[0]) < 0.0006
+    assert abs(np.linalg.norm(t) - np.linalg.norm(verts[0])) < 1e-9   # its own distance
+    assert abs(t[2] + 0.5) < 0.0005
+
+
+@pytest.mark.slow
+def test_demo_lower_lip_does_not_ride_up_onto_the_upper_teeth(template):
+    """Studio subject, E from the neutral fit with the demo's landmarks: the lower lip's middle
+    went down with the jaw. Started closed, its rows next to the opening found the upper teeth
+    (level with the lips in E) nearer than their own lip and stayed 9-11 mm above the true
+    inner-lip midpoint, with the landmark pulling one vertex down through them; the free-space
+    term tucked them onto the teeth as readily as behind their own lip. Now 3.7 mm (0.5 with
+    fit.jaw_start_with_landmarks, which costs the ICT scans' closed lips more)."""
+    from stages.cleanup import Params as CleanParams, clean
+    from studio.subject import ScannerGrid, landmarks, landmarks_json, range_image
+    lm = template["landmarks"]
+    tv = template["vertices"]
+    g = ScannerGrid()
+    neutral = None
+    for vis in ("sil", "E"):
+        depth = range_image(vis, g, seed=0)
+        rows, cols = np.nonzero(depth)
+        d = depth[rows, cols]
+        raw = np.stack([(cols - g.cx) / g.fx * d, -(rows - g.cy) / g.fy * d, -d], axis=1)
+        pts, nrm, _ = clean(raw, np.zeros(3), CleanParams())
+        js = landmarks_json(vis, noise_m=0.0005, seed=0)
+        lms = {int(k): np.asarray(p) for k, p in js["points"].items()}
+        full, *_ = fit_viseme(template, pts, nrm.astype(float), lms, np.zeros(3), neutral,
+                              Params())
+        neutral = full if neutral is None else neutral
+    lower_middle = (template["part"] == 0) & (np.abs(tv[:, 0]) < 0.008) \
+        & (tv[:, 1] < tv[lm[66], 1]) & (tv[:, 1] > tv[lm[57], 1]) \
+        & (np.abs(tv[:, 2] - tv[lm[66], 2]) < 0.01)
+    assert lower_middle.sum() > 20
+    assert full[lower_middle, 1].max() < landmarks("E")[66][1] + 0.005
