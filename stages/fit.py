@@ -61,7 +61,7 @@ from pipeline import InputError, Stage, StageContext
 from .formats import Faces, Points, read_ply, write_json
 from .generic_face import SKIN
 
-VERSION = 31
+VERSION = 33
 
 # iBUG-68 groups used by the fit
 STABLE_LANDMARKS = tuple(range(17, 48))          # brows, nose, eyes: do not move with the mouth
@@ -434,6 +434,7 @@ FIT_METHODS = {"Amberg 2007": _Affine, "membrane": _Membrane}
 
 
 MIN_SEEN_PAST = 3   # scan points on a vertex's ray, all further, for it to stand in free space
+RAY_POINTS = 8      # ... looked at, at most
 
 
 class FreeSpace:
@@ -463,7 +464,8 @@ class FreeSpace:
         self.scanner, self.up, self.tolerance, self.k = scanner, up, tolerance, k
         self.reach = reach
         spacing, _ = self.tree.query(self.dirs[:: max(1, len(scan) // 2000)], k=2)
-        self.radius = 1.5 * float(np.median(spacing[:, 1]))   # a ray's own scan points
+        self.spacing = float(np.median(spacing[:, 1]))        # between rays, as directions
+        self.radius = 1.5 * self.spacing                      # a ray's own scan points
 
     def tuck(self, x: Points, side: np.ndarray) -> tuple[np.ndarray, Points]:
         """x (m, 3) lip vertices, side (m,) -1 lower lip, +1 upper lip. Returns (indices into x
@@ -471,25 +473,25 @@ class FreeSpace:
         rel = x - self.scanner
         dist = np.linalg.norm(rel, axis=1)
         vdir = rel / dist[:, None]
-        d, nn = self.tree.query(vdir, k=self.k)
-        near = d <= self.radius
-        seen = self.dist[nn]
+        d, nn = self.tree.query(vdir, k=RAY_POINTS, distance_upper_bound=self.radius)
+        near = np.isfinite(d)
+        seen = self.dist[np.minimum(nn, len(self.dist) - 1)]
         # Several of the ray's own points, every one of them further: one far point in a gap
         # between samples is not a view through.
         past = (near.sum(axis=1) >= MIN_SEEN_PAST) \
             & np.all(~near | (seen > dist[:, None] + self.tolerance), axis=1)
         ids = np.flatnonzero(past)
         pick = np.full(len(ids), -1, np.int64)
-        rows = nn[ids]
-        for k in (self.k, 16 * self.k):       # most lie next to the edge; the rest look wider
+        # Most lie next to the edge; the rest look as far as `reach` (the scan points within it,
+        # from the spacing, with a margin).
+        wide = int(np.clip(1.5 * np.pi * (self.reach / max(float(dist.mean()), 1e-9)
+                                          / self.spacing) ** 2, self.k + 1, 16 * self.k))
+        for k in (self.k, wide):
             todo = np.flatnonzero(pick < 0)
             if len(todo) == 0:
                 break
             v = ids[todo]
-            if k > self.k:
-                _, rows = self.tree.query(vdir[v], k=min(k, len(self.dist)))
-            else:
-                rows = rows[todo]
+            _, rows = self.tree.query(vdir[v], k=min(k, len(self.dist)))
             own_side = side[v, None] * ((self.dirs[rows] - vdir[v, None]) @ self.up) > 0
             front = own_side & (self.dist[rows] <= dist[v, None] + self.tolerance)
             found = front.any(axis=1)                  # neighbours come nearest first
@@ -580,9 +582,10 @@ def nonrigid_icp(start: Points, faces: Faces, scan: Points, scan_normals: np.nda
         frac = k / max(steps - 1, 1)
         thr = (params.max_distance_mm + (params.final_distance_mm - params.max_distance_mm) * frac)
         thr = thr * 1e-3 / scale_m
-        for _ in range(params.iterations_per_step):
+        for it in range(params.iterations_per_step):
             vn = vertex_normals(x, faces)
-            if track_mouth:
+            if track_mouth and it == 0:
+                # once per stiffness step: within one the loop moves a fraction of a millimetre
                 cand = np.where(near_mouth)[0]
                 inmouth[:] = given_mouth
                 inmouth[cand[mouth_interior_points(p[cand] * scale_m, x[mouth_loop] * scale_m,
