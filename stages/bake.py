@@ -71,8 +71,8 @@ VERSION = 11  # 2: texture.png encoded in float64 (stages.images); 3: coverage.p
 CALIBRATION_FIELDS = ("width", "height", "fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3",
                       "rotation", "translation")
 SEEN, FROM_NEUTRAL, INPAINTED, OUTSIDE = 255, 128, 64, 0
-MIN_PART_SEEN = 0.01    # a mouth part's colour from fewer of its texels seen clear of edges
-                        # also counts those seen near one
+MIN_PART_SEEN = 0.01    # a mouth part seen clear of edges on fewer than this share of its
+                        # texels takes its colour from its samples near edges too
 MAX_TEXTURE_PX = 4096
 TEXEL_CHUNK = 1 << 17   # texels per bake work item: fits in cache with its temporaries
 CHUNK = 1 << 20          # candidate pixels per rasterisation chunk: bounds memory

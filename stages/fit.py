@@ -443,8 +443,8 @@ class FreeSpace:
     pass the lips' edge and reach the teeth or the back of the mouth. A template's lip carries
     a strip of inner lip that no scan point matches (the scan's border is rejected), and left
     to the stiffness it stands up into the opening: on the demo's aa 6 mm above the true
-    lower lip, where the camera sees the cavity (the baked lips took the cavity's colour
-    there: texture PSNR 29.3 -> 31.5 dB with this term).
+    lower lip, where the camera sees the cavity, so that the baked lip there took the
+    cavity's colour and a render showed lip where the person's mouth is open.
 
     `tuck` gives such a vertex the position on the ray of the nearest scan point (in the
     scanner's view) on its own lip's side (below it for the lower lip, above for the upper:
@@ -626,6 +626,7 @@ def nonrigid_icp(start: Points, faces: Faces, scan: Points, scan_normals: np.nda
             np.add.at(rhs, vi, wr[:, None] * p[rev])
             tucked = 0
             if free is not None:
+                # replaces the vertex's data and reverse terms: what they matched lies beyond it
                 ids_fs, target_fs = free.tuck(x[lips], lip_side)
                 w_fs = params.free_space_weight
                 diag[lips[ids_fs]] = w_fs

@@ -351,11 +351,12 @@ def visibility_shift(vertices: Points, part_faces: np.ndarray, skin_faces: np.nd
     ICP that follows cannot tell these apart: from a start a centimetre off (a generic tongue
     lying higher than this person's) the nearest points are the back of the mouth, and the
     part stays in the way of what the scanner saw past it. Shifts in the head's midsagittal
-    plane (`head_up`, `head_fwd`) up to SEARCH_M in SEARCH_STEP_M steps, each mm costing
-    SHIFT_COST points (a part seen nowhere stays near its place), and none that brings more of
-    the part's vertices in front of the skin (`skin_faces`) on their rays than stood there
-    before: the tongue must not come out through the lip. Along the scanner's rays a small shift moves the image and the depth alike,
-    so the part is rasterised once. Returns (shift (3,), report).
+    plane (`head_up`, `head_fwd`) up to SEARCH_M (a COARSE_STEPS * SEARCH_STEP_M grid, then
+    SEARCH_STEP_M steps around its best), each mm costing SHIFT_COST points (a part seen
+    nowhere stays near its place), and none that brings more of the part's vertices in front
+    of the skin (`skin_faces`, seen along the head's axis) than stood there before: the tongue
+    must not come out under the lip. Along the scanner's rays a small shift moves the image
+    and the depth alike, so the part is rasterised once. Returns (shift (3,), report).
     """
     if len(part_faces) == 0 or len(pts) < MIN_POINTS:
         return np.zeros(3), {}
