@@ -121,14 +121,18 @@ def _extremum(v, d, sign, v_hi, v_lo, line=None):
 
 def surface_runs(depth: np.ndarray, max_missing: int = 3) -> list[tuple[int, int]]:
     """[(first bin, last bin)] of the profile's pieces of continuous surface, top to bottom: a
-    piece ends at a step deeper than JUMP_M per bin between valid bins or after more than
-    max_missing empty bins in a row (the mouth's opening, a part the scanner could not see)."""
+    piece ends at a step deeper than JUMP_M per bin between valid bins (2 JUMP_M at most) or
+    after more than max_missing empty bins in a row (the mouth's opening, a part the scanner
+    could not see)."""
     ok = np.flatnonzero(np.isfinite(depth))
     if len(ok) == 0:
         return []
     gap = np.diff(ok)
     step = np.abs(np.diff(depth[ok]))
-    cut = np.flatnonzero((gap > max_missing + 1) | (step > JUMP_M * gap))
+    # The allowed step grows with the empty bins between (a steep slope sampled sparsely), but
+    # not past two bins' worth: the demo's aa, thinned to ~1 mm, had its upper lip's edge and
+    # the incisors 7.5 mm behind it four bins apart, one "surface" that put 62 on the teeth.
+    cut = np.flatnonzero((gap > max_missing + 1) | (step > JUMP_M * np.minimum(gap, 2)))
     starts = np.r_[ok[0], ok[cut + 1]]
     ends = np.r_[ok[cut], ok[-1]]
     return list(zip(starts.tolist(), ends.tolist()))

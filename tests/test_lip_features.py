@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from stages.lip_features import (HeadFrame, drop_hidden, find_features, mouth_corners,
-                                 profile_features)
+                                 profile_features, surface_runs)
 
 FRAME = HeadFrame(np.zeros(3), np.eye(3)[0], np.eye(3)[1], np.eye(3)[2])
 PREDICTED = {"subnasale": -0.012, "upper_lip": -0.022, "stomion": -0.030, "lower_lip": -0.036,
@@ -125,3 +125,17 @@ def test_the_symmetry_plane_is_found_where_the_start_misses_it(shift):
     pts[:, 0] += shift
     got = symmetry_offset(pts, FRAME, -0.005, -0.065)
     assert abs(got - shift) <= 0.0005
+
+
+def test_a_step_behind_the_lip_edge_ends_the_surface_even_across_empty_bins():
+    """Thinned scans leave empty bins: the demo's aa had its upper lip's edge and the incisors
+    7.5 mm behind it four bins apart. A slope of 2.5 mm per bin over them joined the two into
+    one surface (and 62 went onto the teeth); a step of two bins' worth or more does not."""
+    lip = -0.4928 + np.arange(6) * -0.0002
+    depth = np.r_[lip, [np.nan] * 3, [-0.5003, np.nan, -0.5001, np.nan, -0.5005]]
+    runs = surface_runs(depth)
+    assert runs[0] == (0, 5) and runs[1][0] == 9
+    # a steep surface, sampled every other bin, stays one piece
+    steep = -0.49 - np.arange(12) * 0.001
+    steep[1::2] = np.nan
+    assert surface_runs(steep) == [(0, 10)]
