@@ -16,7 +16,13 @@ comparison is over the face the pipeline reproduces; the share of the ground tru
 this covers is printed beside each figure so that a fit that shrank cannot hide. SSIM is Wang et al. 2004 (Gaussian window
 sigma 1.5, K1 0.01, K2 0.03) on luma, averaged over the mask.
 
-    .venv/bin/python bench/fidelity.py [--workspace workspace] [--size 512]
+    .venv/bin/python bench/fidelity.py [--workspace workspace] [--size 512] [--by-part]
+
+--by-part: where each viseme's error lies. Both meshes are rendered once more with a texture
+holding each texel's part code (skin, upper teeth, lower teeth, tongue, cavity), and the
+squared error over the face is split by (the truth's part, ours) at each pixel: "truth cavity,
+ours skin" is our lip where the person's mouth is open, "truth upper teeth, ours cavity" teeth
+that our interior does not show there.
 """
 from __future__ import annotations
 
@@ -32,6 +38,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 render = importlib.import_module("stages.render")
+bake = importlib.import_module("stages.bake")
 from texture import newest_outputs  # noqa: E402  (bench/texture.py, beside this file)
 
 TARGET_PSNR_DB, TARGET_SSIM = 30.0, 0.95
@@ -64,10 +71,55 @@ def render_one(vertices, uv, faces_uv, vertex_of_uv, texture, camera, size, samp
     return render.render_chunk({"scene": scene, "weights": np.ones((1, 1), np.float32)})[0]
 
 
+PART_LABELS = ("skin", "upper teeth", "lower teeth", "tongue", "cavity")
+
+
+def part_texture(uv: np.ndarray, faces_uv: np.ndarray, faces: np.ndarray, part: np.ndarray,
+                 size: int, part_uv: dict | None = None) -> np.ndarray:
+    """(size, size, 3) float32 texture whose value encodes the part code of each texel's
+    triangle ((code + 0.5) / 5 in every channel), texels outside every triangle taking the
+    nearest one's. part_uv {code: (u, v)}: parts whose triangles all sit on one uv point (the
+    studio subject's interior) painted as a square around it."""
+    from scipy import ndimage
+    raster = bake.rasterise_atlas(uv, faces_uv, size)
+    code = np.full(size * size, -1.0)
+    code[raster.texel] = bake.texel_parts(raster, faces, part)
+    code = code.reshape(size, size)
+    _, (ri, ci) = ndimage.distance_transform_edt(code < 0, return_indices=True)
+    code = code[ri, ci]
+    half = size // 20
+    for c, (u, v) in (part_uv or {}).items():
+        r0, c0 = int((1 - v) * size), int(u * size)
+        code[max(r0 - half, 0):r0 + half, max(c0 - half, 0):c0 + half] = c
+    return np.repeat(((code + 0.5) / len(PART_LABELS))[..., None], 3, axis=2).astype(np.float32)
+
+
+def decode_parts(image: np.ndarray) -> np.ndarray:
+    """Part codes (h, w) from a frame rendered with `part_texture` (sRGB uint8, no MSAA)."""
+    x = image[..., 0].astype(np.float64) / 255.0
+    linear = np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+    return np.clip(np.floor(linear * len(PART_LABELS)), 0, len(PART_LABELS) - 1).astype(int)
+
+
+def error_by_part(ours, truth, ours_parts, truth_parts, mask, top: int = 4) -> list[tuple]:
+    """[(share of the squared error, truth's part, our part, pixels)] over mask, largest first."""
+    se = ((ours.astype(np.float64) - truth.astype(np.float64)) ** 2).sum(axis=2)
+    total = max(float(se[mask].sum()), 1e-12)
+    rows = []
+    for a in range(len(PART_LABELS)):
+        for b in range(len(PART_LABELS)):
+            m = mask & (truth_parts == a) & (ours_parts == b)
+            if m.any():
+                rows.append((float(se[m].sum()) / total, a, b, int(m.sum())))
+    return sorted(rows, reverse=True)[:top]
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--workspace", type=Path, default=ROOT / "workspace")
     ap.add_argument("--size", type=int, default=512)
+    ap.add_argument("--by-part", action="store_true",
+                    help="split each viseme's squared error by (true part, our part)")
     args = ap.parse_args(argv)
     try:
         from studio import subject
@@ -101,11 +153,25 @@ def main(argv: list[str] | None = None) -> int:
         share = mask.sum() / max(truth_mask.sum(), 1)
         p, s = psnr(ours, truth, mask), ssim(ours, truth, mask)
         ok &= p >= TARGET_PSNR_DB and s >= TARGET_SSIM
-        rows.append((v, p, s, share))
-    for v, p, s, share in rows:
+        split = []
+        if args.by_part:
+            ours_parts = decode_parts(render_one(
+                fitted[v]["vertices"], atlas["uv"], atlas["faces_uv"], atlas["vertex_of_uv"],
+                part_texture(atlas["uv"], atlas["faces_uv"], fitted[v]["faces"],
+                             fitted[v]["part"], tex.shape[0]), camera, size, 0))
+            truth_parts = decode_parts(render_one(
+                gt.vertices, gt.uv, gt.faces, idx,
+                part_texture(gt.uv, gt.faces, gt.faces, gt.part, tex.shape[0], subject.PART_UV),
+                camera, size, 0))
+            split = error_by_part(ours, truth, ours_parts, truth_parts, mask)
+        rows.append((v, p, s, share, split))
+    for v, p, s, share, split in rows:
         print(f"{v:6s} PSNR {p:6.2f} dB (target {TARGET_PSNR_DB:.0f}, ratio {p / TARGET_PSNR_DB:4.2f})  "
               f"SSIM {s:.4f} (target {TARGET_SSIM}, ratio {s / TARGET_SSIM:4.2f})  "
               f"over {share:5.1%} of the true head's pixels")
+        for frac, a, b, n in split:
+            print(f"         {frac:6.1%} of the squared error: truth {PART_LABELS[a]}, ours "
+                  f"{PART_LABELS[b]} ({n} px)")
     print("all visemes meet the targets" if ok else "some visemes miss the targets")
     return 0 if ok else 1
 
