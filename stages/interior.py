@@ -587,8 +587,10 @@ def place_interior(template: dict, fitted_skin_full: Points, mouth_loop: np.ndar
                                           axis, up, np.zeros(3) if scanner_m is None
                                           else np.asarray(scanner_m, np.float64),
                                           upper_lip=int(lm[62]) if lm[62] >= 0 else None)
-    # No teeth in front of the lips: push each teeth group back along the head's -z.
-    for code in (UPPER_TEETH, LOWER_TEETH):
+    # No teeth or tongue in front of the lips: push each back along the head's -z (the tongue
+    # too: on the demo it stood 6-59 vertices out through the lower lip and chin, in every
+    # viseme, the neutral's included).
+    for code in (UPPER_TEETH, LOWER_TEETH, TONGUE):
         m = np.where(part == code)[0]
         if len(m) == 0:
             continue

@@ -146,3 +146,24 @@ def test_visibility_never_brings_a_part_out_in_front_of_the_skin():
     assert held[2] <= 0.003 + 1e-9
     moved = tongue_v + held
     assert moved[:, 2].max() <= -0.507
+
+
+def test_a_tongue_through_the_lip_is_pushed_back_behind_it(open_face):
+    """The teeth were kept behind the lips, the tongue was not: on the demo it stood out through
+    the lower lip and chin in every viseme (6-59 vertices). A template tongue moved 15 mm
+    forward comes back behind the skin."""
+    from stages.interior import skin_front_depth
+    t, skin_full = open_face
+    part = t["part"]
+    moved = dict(t)
+    v = t["vertices"].astype(np.float64).copy()
+    v[part == TONGUE, 2] += 0.015
+    moved["vertices"] = v
+    out, report = place_interior(moved, skin_full, t.get("mouth_loop"))
+    skin_f = t["faces"][np.all(part[t["faces"]] == SKIN, axis=1)]
+    tongue = np.flatnonzero(part == TONGUE)
+    front = skin_front_depth(out, skin_f, out[tongue], np.array([0.0, 0.0, 1.0]),
+                             np.array([0.0, 1.0, 0.0]))
+    assert report["pushed_back_m"][str(TONGUE)] > 0.005
+    assert not np.any(np.isfinite(front) & (out[tongue, 2] > front))
+    assert report["poking_vertices"] == 0
