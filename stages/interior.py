@@ -29,8 +29,9 @@ model". Here:
 * the upper row's depth comes from what the scanner saw first just under the upper inner lip
   (`align_upper_row`): the incisors' fronts, compared along the scanner's rays; matching the
   nearest surface does not move a row that starts a centimetre in front of them;
-* finally teeth that would stand in front of the fitted lips are pushed back along the head's
-  -z axis until they clear the skin by `clearance_m` (the "no teeth through the lips" rule).
+* finally teeth and tongue that would stand in front of the fitted lips are pushed back along
+  the head's -z axis until they clear the skin by `clearance_m` (the "no teeth through the
+  lips" rule; the tongue's tip otherwise came out under the lower lip).
 
 Pure functions only; `fit` calls `place_interior`.
 """
