@@ -80,7 +80,6 @@ def part_texture(uv: np.ndarray, faces_uv: np.ndarray, faces: np.ndarray, part: 
     triangle ((code + 0.5) / 5 in every channel), texels outside every triangle taking the
     nearest one's. part_uv {code: (u, v)}: parts whose triangles all sit on one uv point (the
     studio subject's interior) painted as a square around it."""
-    from scipy import ndimage
     raster = bake.rasterise_atlas(uv, faces_uv, size)
     code = np.full(size * size, -1.0)
     code[raster.texel] = bake.texel_parts(raster, faces, part)

@@ -479,8 +479,8 @@ def bake_texture(photo: Image, vertices: Points, faces: Faces, uv: np.ndarray, f
     coverage[raster.texel] = INPAINTED
     coverage[seen] = SEEN
     codes = texel_codes
-    if codes is None and part is not None:
-        codes = texel_parts(raster, faces, np.asarray(part))
+    if codes is None and face_part is not None:
+        codes = face_part[raster.tri]          # = texel_parts(raster, faces, part)
     skin = np.ones(n, bool) if codes is None else codes == SKIN
     # The mouth's parts seen near an edge are left to their part's fill: the neutral's mouth is
     # closed, so what its photo showed over them is lip.

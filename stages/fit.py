@@ -798,13 +798,14 @@ def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
         start = _apply(s, rot, t, base)
     lip_given = any(i in scan_landmarks for i in LIP_LANDMARKS)
     found_ids, found_pos, found = np.zeros(0, np.int64), np.zeros((0, 3)), {}
+    # the head's axes from the upper face, which the jaw's turn below leaves where it is
+    axes = head_axes(tmpl, start, regions.upper)
     if params.profile_landmarks and not lip_given:
         from .lip_features import scan_lip_landmarks, template_features
         window = params.profile_window_mm * 1e-3
         lm0 = np.maximum(lm_skin, 0)
         feats = template_features(tmpl, faces, lm0, window)
-        found_ids, found_pos, found = scan_lip_landmarks(
-            scan, start, lm0, feats, *head_axes(tmpl, start, regions.upper), window)
+        found_ids, found_pos, found = scan_lip_landmarks(scan, start, lm0, feats, *axes, window)
         report["profile_landmarks"] = {k: [round(float(c), 6) for c in p]
                                        for k, p in found.items()}
     loop = skin_mouth_loop(template, ids)
@@ -828,7 +829,6 @@ def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
     lm_pos = np.r_[np.array([scan_landmarks[i] for i in known]).reshape(-1, 3), found_pos]
     lm_w = np.r_[np.ones(len(known)), np.full(len(found_ids), params.profile_weight)]
     border = scan_border(scan, params.border_neighbours, scan_normals)
-    axes = head_axes(tmpl, start, regions.upper)
     inner = np.array([scan_landmarks[i] for i in INNER_LIP]) \
         if all(i in scan_landmarks for i in INNER_LIP) else None
     fitted, steps = nonrigid_icp(start, faces, scan, scan_normals, border, lm_ids, lm_pos, lm_w,

@@ -387,6 +387,7 @@ def visibility_shift(vertices: Points, part_faces: np.ndarray, skin_faces: np.nd
         return int(np.sum(dist_v - t @ head_fwd < over))
 
     allowed = in_front(np.zeros(3))     # the placement may start with a vertex in the lip
+
     def score(a, b):
         t = a * head_up + b * head_fwd
         if in_front(t) > allowed:

@@ -254,28 +254,34 @@ def test_unseen_texels_from_neutral_only_where_it_was_seen():
     assert np.allclose(tex[ncov == B.SEEN], neutral[ncov == B.SEEN])
 
 
-def test_inpainting_stays_within_a_part():
-    """Unseen texels of a part take colour from that part's seen texels, not from the chart of
-    another part packed next to it (teeth beside skin in the atlas)."""
-    # Two parts, two charts side by side: part 1 on u in [0, 0.5], part 0 on [0.5, 1].
+def _two_part_atlas(size=64):
+    """Two parts, two charts side by side: part 1 on u in [0, 0.45], part 0 (skin) on
+    [0.45, 1]. Returns (raster, texel codes (p,), code per texel (size, size), 255 outside,
+    column index per texel (size, size))."""
     uv = np.array([[0, 0], [0.45, 0], [0.45, 1], [0, 1], [0.45, 0], [1, 0], [1, 1], [0.45, 1]],
                   np.float32)
     faces = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]], np.int32)
     part = np.array([1, 1, 1, 1, 0, 0, 0, 0], np.uint8)
-    size = 64
     raster = B.rasterise_atlas(uv, faces, size)
+    codes = B.texel_parts(raster, faces, part)
+    code = np.full(size * size, 255, np.uint8)
+    code[raster.texel] = codes
+    return raster, codes, code.reshape(size, size), np.arange(size)[None, :].repeat(size, 0)
+
+
+def test_inpainting_stays_within_a_part():
+    """Unseen texels of a part take colour from that part's seen texels, not from the chart of
+    another part packed next to it (teeth beside skin in the atlas)."""
+    size = 64
+    raster, codes, code, col = _two_part_atlas(size)
     texture = np.zeros((size, size, 3), np.float32)
     known = np.zeros((size, size), bool)
-    col = np.arange(size)[None, :].repeat(size, 0)
-    code = np.full(size * size, 255, np.uint8)
-    code[raster.texel] = B.texel_parts(raster, faces, part)
-    code = code.reshape(size, size)
     known[(code == 1) & (col < 12)] = True     # part 1 seen on its left side only: white
     texture[known] = 0.9
     skin = code == 0                           # part 0 (skin) seen everywhere: dark red
     known[skin] = True
     texture[skin] = (0.3, 0.05, 0.05)
-    filled, done = B._inpaint_by_part(texture, known, raster, B.texel_parts(raster, faces, part))
+    filled, done = B._inpaint_by_part(texture, known, raster, codes)
     hole = (code == 1) & (col >= 12)
     assert done[hole].all()
     assert np.allclose(filled[hole], 0.9, atol=1e-5)       # white, not pink
@@ -327,27 +333,18 @@ def test_part_boundaries_are_edges_even_without_a_depth_jump():
 def test_a_part_seen_only_near_edges_takes_the_median_of_those_samples():
     """Teeth seen only in a band between the lip and the cavity: their samples are not used as
     texels, but their median (robust to the lip and cavity colours mixed in) fills the part."""
-    uv = np.array([[0, 0], [0.45, 0], [0.45, 1], [0, 1], [0.45, 0], [1, 0], [1, 1], [0.45, 1]],
-                  np.float32)
-    faces = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]], np.int32)
-    part = np.array([1, 1, 1, 1, 0, 0, 0, 0], np.uint8)
     size = 64
-    raster = B.rasterise_atlas(uv, faces, size)
-    code = np.full(size * size, 255, np.uint8)
-    code[raster.texel] = B.texel_parts(raster, faces, part)
-    code = code.reshape(size, size)
-    col = np.arange(size)[None, :].repeat(size, 0)
+    raster, codes, code, col = _two_part_atlas(size)
     texture = np.zeros((size, size, 3), np.float32)
     skin = code == 0
     texture[skin] = (0.3, 0.05, 0.05)
     weak = (code == 1) & (col < 12)
     texture[weak] = 0.9
     texture[weak & (col < 3)] = (0.3, 0.05, 0.05)      # a quarter of them took the lip's colour
-    filled, done = B._inpaint_by_part(texture, skin.copy(), raster,
-                                      B.texel_parts(raster, faces, part), weak)
+    filled, done = B._inpaint_by_part(texture, skin.copy(), raster, codes, weak)
     teeth = code == 1
     assert done[teeth].all()
     assert np.allclose(filled[teeth], 0.9, atol=1e-5)
     # Without the near-edge samples the part is left to the global fill: the lip's colour.
-    _, left = B._inpaint_by_part(texture, skin.copy(), raster, B.texel_parts(raster, faces, part))
+    _, left = B._inpaint_by_part(texture, skin.copy(), raster, codes)
     assert not left[teeth].any()
