@@ -59,14 +59,16 @@ from stages.images import read_exr, read_png, srgb_encode, write_exr, write_png
 from stages.formats import Faces, Image, Points, write_json
 from stages.generic_face import PART_NAMES, SKIN
 
-VERSION = 11  # 2: texture.png encoded in float64 (stages.images); 3: coverage.png written as
+VERSION = 14  # 2: texture.png encoded in float64 (stages.images); 3: coverage.png written as
 #              (h, w, 1): OpenImageIO 3.2 mis-reads a 2-D array (scrambled rows, heap damage);
 #              unseen texels: neutral only where its photo saw them, inpainting per part;
 #              4: a face's part is its highest corner code (the cavity's rim ring is cavity);
 #              5: unseen teeth, tongue and cavity texels take their part's median colour;
 #              6, 7: skin texels near the photo's occlusion edges come from the neutral
-#              (depth_edges); the mouth's parts never do; 8-10: part boundaries are edges,
-#              a part seen only near edges takes the median of those samples
+#              (depth_edges); the mouth's parts never do; 8-11: part boundaries are edges,
+#              a part seen only near edges takes the median of those samples; 12, 14: a
+#              texel is seen only where its own part is nearest in its pixel; 13: an
+#              experiment (mouth colours pooled over the visemes; dropped)
 
 CALIBRATION_FIELDS = ("width", "height", "fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3",
                       "rotation", "translation")
@@ -466,7 +468,7 @@ def bake_texture(photo: Image, vertices: Points, faces: Faces, uv: np.ndarray, f
 
     def one(span: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
         return _bake_span(raster, span, faces, columns, facing, cam, zbuf, edges, scale, photo,
-                          params.depth_tolerance_m)
+                          params.depth_tolerance_m, labels, face_part)
 
     results = _thread_map(one, spans)
     visible = np.concatenate([r[0] for r in results]) if results else np.zeros(0, bool)
@@ -548,9 +550,14 @@ def _inpaint_by_part(texture: Image, known: np.ndarray, raster: AtlasRaster,
 
 def _bake_span(raster: AtlasRaster, span: tuple[int, int], faces: np.ndarray,
                columns: list[np.ndarray], facing: np.ndarray, cam: Camera, zbuf: np.ndarray,
-               edges: np.ndarray, scale: float, photo: Image, tolerance_m: float) -> tuple[np.ndarray, np.ndarray]:
+               edges: np.ndarray, scale: float, photo: Image, tolerance_m: float,
+               labels: np.ndarray | None = None, face_part: np.ndarray | None = None
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Texels raster[span]: whether each is seen (n,) bool, whether it is seen near an
-    occlusion edge (n,) bool, and the colours of the seen ones (seen, 3)."""
+    occlusion edge (n,) bool, and the colours of the seen ones (seen, 3). Given the depth
+    buffer's part `labels` and each face's part, a texel is seen only where the nearest
+    surface in its pixel is of its own part: the depth tolerance alone let the teeth a few
+    millimetres behind closed lips take the lips' colour as their own."""
     lo, hi = span
     tri = raster.tri[lo:hi]
     b = raster.bary[lo:hi]
@@ -566,6 +573,8 @@ def _bake_span(raster: AtlasRaster, span: tuple[int, int], faces: np.ndarray,
     dy = np.clip(np.rint((pv + 0.5) * scale - 0.5), 0, hd - 1).astype(np.int64)
     at = dy * wd + dx
     visible &= z <= np.take(zbuf.reshape(-1), at) + tolerance_m
+    if labels is not None and face_part is not None:
+        visible &= np.take(labels.reshape(-1), at) == np.take(face_part, tri)
     near_edge = np.take(edges.reshape(-1), at) & visible
     return visible, near_edge, bilinear(photo, pu[visible], pv[visible])
 

@@ -23,7 +23,11 @@ Method
    algorithms for surface registration" (CVPR): for a decreasing stiffness schedule, repeat
    {closest points, reject matches that are far, on the scan's border or with inconsistent
    normals; solve one sparse linear least-squares problem (data + stiffness + landmarks)}.
-   Stiffness is lower around the lips. With no lip landmarks given, landmarks come from the
+   Stiffness is lower around the lips. Given landmarks are first put onto the scan's surface
+   along its normal (`onto_scan`; not the inner lip's where the lips meet, which lie in the
+   crease), and the given lip landmarks' independent errors are reduced by priors on how they
+   moved (`lip_landmark_prior`: contour neighbours, mirror partners, paired corners); the scan
+   cannot correct a landmark's error along the surface. With no lip landmarks given, landmarks come from the
    scan's geometry (stages/lip_features.py: the lips' profiles, the meeting line or opening,
    the mouth's corners), and a viseme's start has its jaw turned to the opening found
    (`open_jaw`). The data target is point-to-plane on the mean of the
@@ -61,12 +65,16 @@ from pipeline import InputError, Stage, StageContext
 from .formats import Faces, Points, read_ply, write_json
 from .generic_face import SKIN
 
-VERSION = 42  # (34-36, 38 and 40 were experiments whose cache entries may still exist)
+VERSION = 43  # (34-36, 38 and 40 were experiments whose cache entries may still exist)
 
 # iBUG-68 groups used by the fit
 STABLE_LANDMARKS = tuple(range(17, 48))          # brows, nose, eyes: do not move with the mouth
 LIP_LANDMARKS = tuple(range(48, 68))
 INNER_LIP = tuple(range(60, 68))
+OUTER_LIP = tuple(range(48, 60))
+_MIRROR_PAIRS = ((48, 54), (49, 53), (50, 52), (59, 55), (58, 56), (60, 64), (61, 63), (67, 65),
+                 (51, 51), (57, 57), (62, 62), (66, 66))
+LIP_MIRROR = {**dict(_MIRROR_PAIRS), **{b: a for a, b in _MIRROR_PAIRS}}
 
 
 @dataclass(frozen=True)
@@ -102,6 +110,15 @@ class Params:
                                             # pulled behind the lip edge that it saw (0: off)
     free_space_mm: float = 2.0              # ... seen this much further than the vertex
     free_space_reach_mm: float = 3.0        # ... from an edge at most this far (the scanner's view)
+    # priors on the given lip landmarks' displacements (`lip_landmark_prior`; 0: off)
+    lip_contour_smoothing: float = 0.25     # ... toward their contour neighbours'
+    lip_symmetry: float = 0.3               # ... toward their mirrored left-right partner's
+    lip_corner_pairing: float = 0.4         # ... outer and inner mouth corner toward each other
+    lip_prior_tolerance_mm: float = 4.0     # ... a prior this far off weighs half
+    lips_apart_mm: float = 3.0              # inner-lip landmarks this far from their partner
+                                            # across the opening are on its edge, not in the crease
+    landmarks_onto_scan_mm: float = 2.0     # a given landmark this near the scan's surface is
+                                            # moved onto it (0: off)
 
 
 def _check_points(points: np.ndarray, name: str) -> None:
@@ -504,6 +521,67 @@ class FreeSpace:
         return ids, self.scanner + self.dirs[pick] * reach[:, None]
 
 
+def lip_landmark_prior(given: Points, reference: Points, lateral: np.ndarray,
+                       params: Params) -> Points:
+    """The 20 given lip landmarks (iBUG 48-67, (20, 3)) with their independent errors reduced.
+
+    Across the surface only the landmarks say where the lips' contours lie, and the landmark
+    term follows them: on ICT, with 1.5 mm perturbations, the fitted lip landmarks kept all of
+    theirs. Three priors on each landmark's displacement from `reference` (the same landmarks on
+    the fit's start, so the priors bear on how the lips moved, not on their shape):
+    * along each contour it is near its two neighbours' mean (lip_contour_smoothing; not the
+      corners, where the contour turns);
+    * it mirrors its left-right partner's about the head's midsagittal plane, `lateral` (3,)
+      unit being that plane's normal (lip_symmetry; a midline point's sideways part shrinks);
+    * each outer mouth corner moves with its inner one (lip_corner_pairing).
+    Each moves the displacement its share of the way to the prior's prediction, less so the
+    further that is: by 1 / (1 + (gap / lip_prior_tolerance_mm)^2), so a real departure (the
+    demo's wide "aa" bends the inner contour by 8 mm between neighbours) is kept, not averaged.
+    On ICT (seeds 0-2) the lip landmarks' mean error fell from about 1.3 to 0.85 mm.
+    """
+    d = given - reference
+    at = {i: k for k, i in enumerate(LIP_LANDMARKS)}
+    neighbours = np.empty_like(d)
+    for loop in (OUTER_LIP, INNER_LIP):
+        rows = [at[i] for i in loop]
+        neighbours[rows] = 0.5 * (np.roll(d[rows], 1, axis=0) + np.roll(d[rows], -1, axis=0))
+    partner_of = {48: 60, 60: 48, 54: 64, 64: 54}
+    corners = np.isin(LIP_LANDMARKS, list(partner_of))
+    mirror = d[[at[LIP_MIRROR[i]] for i in LIP_LANDMARKS]]
+    mirrored = mirror - 2 * (mirror @ lateral)[:, None] * lateral
+    partner = d[[at[partner_of.get(i, i)] for i in LIP_LANDMARKS]]
+    tolerance = params.lip_prior_tolerance_mm * 1e-3
+    out = d.copy()
+    for share, prediction in ((np.where(corners, 0.0, params.lip_contour_smoothing), neighbours),
+                              (np.full(len(d), params.lip_symmetry), mirrored),
+                              (np.where(corners, params.lip_corner_pairing, 0.0), partner)):
+        gap = prediction - d
+        weight = share / (1 + (np.linalg.norm(gap, axis=1) / tolerance) ** 2)
+        out += weight[:, None] * gap
+    return reference + out
+
+
+def onto_scan(points: Points, scan: Points, scan_normals: np.ndarray, max_m: float,
+              k: int = 4) -> tuple[Points, int]:
+    """`points` (m, 3) moved along the scan's normal onto its local surface (the plane of the
+    k nearest scan points), where all k lie within max_m and their normals agree (not across
+    a crease or a fold).
+
+    A landmark's error across the surface is one the scan can correct: left in, the landmark
+    term held the lips off the scan by it (on ICT the fitted lip landmarks kept all of their
+    1.5 mm perturbation, 0.6 mm of it along the normal). Returns (points, how many moved).
+    """
+    from scipy.spatial import cKDTree
+    d, idx = cKDTree(scan).query(points, k=k)
+    q = scan[idx].mean(axis=1)
+    nq = scan_normals[idx].sum(axis=1)
+    nq /= np.maximum(np.linalg.norm(nq, axis=1, keepdims=True), 1e-12)
+    ok = (d.max(axis=1) < max_m) & ((scan_normals[idx] * nq[:, None]).sum(2).min(axis=1) > 0.7)
+    out = points.copy()
+    out[ok] -= ((points[ok] - q[ok]) * nq[ok]).sum(1, keepdims=True) * nq[ok]
+    return out, int(ok.sum())
+
+
 def nonrigid_icp(start: Points, faces: Faces, scan: Points, scan_normals: np.ndarray,
                  scan_is_border: np.ndarray, landmark_ids: np.ndarray, landmark_pos: Points,
                  landmark_w: np.ndarray, lip_weight: np.ndarray, params: Params,
@@ -829,6 +907,24 @@ def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
     lm_pos = np.r_[np.array([scan_landmarks[i] for i in known]).reshape(-1, 3), found_pos]
     lm_w = np.r_[np.ones(len(known)), np.full(len(found_ids), params.profile_weight)]
     border = scan_border(scan, params.border_neighbours, scan_normals)
+    if all(i in known for i in LIP_LANDMARKS):
+        rows = [known.index(i) for i in LIP_LANDMARKS]
+        lateral = np.cross(axes[1], axes[0])
+        prior = lip_landmark_prior(lm_pos[rows], start[lm_skin[list(LIP_LANDMARKS)]],
+                                   lateral / np.linalg.norm(lateral), params)
+        report["lip_landmark_prior_mean_mm"] = round(
+            float(np.linalg.norm(prior - lm_pos[rows], axis=1).mean() * 1e3), 3)
+        lm_pos[rows] = prior
+    if params.landmarks_onto_scan_mm > 0 and len(known):
+        # not the inner lip's where the lips meet: there they lie in the crease between the
+        # lips, behind the scan's nearest surface (on the edge of an open mouth they do not)
+        pair = {61: 67, 62: 66, 63: 65, 65: 63, 66: 62, 67: 61}
+        opening = {i: np.linalg.norm(scan_landmarks[i] - scan_landmarks[pair[i]])
+                   if pair.get(i) in scan_landmarks else 0.0 for i in INNER_LIP}
+        on_surface = np.flatnonzero([i not in INNER_LIP or opening[i] > params.lips_apart_mm
+                                     * 1e-3 for i in known])
+        lm_pos[on_surface], report["landmarks_onto_scan"] = onto_scan(
+            lm_pos[on_surface], scan, scan_normals, params.landmarks_onto_scan_mm * 1e-3)
     inner = np.array([scan_landmarks[i] for i in INNER_LIP]) \
         if all(i in scan_landmarks for i in INNER_LIP) else None
     fitted, steps = nonrigid_icp(start, faces, scan, scan_normals, border, lm_ids, lm_pos, lm_w,

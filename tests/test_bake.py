@@ -348,3 +348,26 @@ def test_a_part_seen_only_near_edges_takes_the_median_of_those_samples():
     # Without the near-edge samples the part is left to the global fill: the lip's colour.
     _, left = B._inpaint_by_part(texture, skin.copy(), raster, codes)
     assert not left[teeth].any()
+
+
+def test_teeth_just_behind_closed_lips_are_not_seen():
+    """A teeth plate 1-1.5 mm behind the skin (within the depth tolerance, as the teeth sit
+    behind closed lips): with the parts known, none of its texels is seen (the photo there
+    shows the lips); the depth test alone took them as seen, in the lips' colour."""
+    v, f, uv, part = surface(occluder=False)
+    n = len(v)
+    plate = np.array([[-0.01, -0.01, -0.4815], [0.01, -0.01, -0.4815], [-0.01, 0.01, -0.4815],
+                      [0.01, 0.01, -0.4815]])
+    v = np.r_[v, plate]
+    uv = np.r_[uv, [[0.7, 0.3], [0.95, 0.3], [0.7, 0.55], [0.95, 0.55]]].astype(np.float32)
+    f = np.r_[f, [[n, n + 2, n + 1], [n + 1, n + 2, n + 3]]].astype(np.int32)
+    part = np.r_[part, np.full(4, 1, np.uint8)]
+    cam = look_camera()
+    photo = np.full((cam.height, cam.width, 3), 0.5, np.float32)
+    raster = B.rasterise_atlas(uv, f, 128)
+    teeth = raster.texel[B.texel_parts(raster, f, part) == 1]
+    assert len(teeth) > 100
+    _, with_parts = B.bake_texture(photo, v, f, uv, f, cam, 128, part=part)
+    _, depth_only = B.bake_texture(photo, v, f, uv, f, cam, 128)
+    assert (with_parts.reshape(-1)[teeth] == B.SEEN).sum() == 0
+    assert (depth_only.reshape(-1)[teeth] == B.SEEN).mean() > 0.5

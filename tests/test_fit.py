@@ -161,7 +161,8 @@ def test_ict_open_mouth_with_landmarks(template):
         if neutral is None:
             neutral = full
         true = case["true_landmarks"]
-        assert np.linalg.norm(full[lm[48:68]] - true[48:68], axis=1).max() < 0.0025
+        # the issue's 2 mm (1.16 and 1.11 measured; 2.0 and 2.04 before lip_landmark_prior)
+        assert np.linalg.norm(full[lm[48:68]] - true[48:68], axis=1).max() < 0.002
         mouth = true[48:68].mean(0)
         near = good & case["face_tri"][np.maximum(sc["tri"], 0)] & (
             np.linalg.norm(sc["clean"] - mouth, axis=1) < 0.025)
@@ -316,6 +317,60 @@ def test_free_space_tucks_a_vertex_the_scanner_saw_past_behind_the_edge():
     assert -0.0012 < t[1] < 0.0 and abs(t[0]) < 0.0006
     assert abs(np.linalg.norm(t) - np.linalg.norm(verts[0])) < 1e-9   # its own distance
     assert abs(t[2] + 0.5) < 0.0005
+
+
+def _lip_reference(template):
+    from stages.fit import LIP_LANDMARKS
+    return template["vertices"][template["landmarks"][list(LIP_LANDMARKS)]].astype(float)
+
+
+def test_lip_landmark_prior_averages_independent_landmark_noise(template):
+    """The lip landmarks moved as a jaw opens them (the lower lip down, more at the middle) and
+    perturbed by 1.5 mm as the issue's ICT landmarks are: after the prior they lie nearer the
+    truth on average (the noise partly cancels between neighbours, mirror partners and the
+    corners' pairs)."""
+    from stages.fit import lip_landmark_prior
+    ref = _lip_reference(template)
+    lateral = np.array([1.0, 0.0, 0.0])
+    lower = ref[:, 1] < ref[:, 1].mean()
+    true = ref.copy()
+    true[lower, 1] -= 0.004 + 0.003 * np.cos(np.pi * ref[lower, 0] / 0.05)
+    rng = np.random.default_rng(5)
+    before, after = [], []
+    for _ in range(200):
+        given = true + rng.normal(0, 0.0015 / np.sqrt(3), true.shape)
+        out = lip_landmark_prior(given, ref, lateral, Params())
+        before.append(np.linalg.norm(given - true, axis=1).mean())
+        after.append(np.linalg.norm(out - true, axis=1).mean())
+    assert np.mean(after) < 0.85 * np.mean(before)
+    off = Params(lip_contour_smoothing=0.0, lip_symmetry=0.0, lip_corner_pairing=0.0)
+    assert np.allclose(lip_landmark_prior(given, ref, lateral, off), given)
+
+
+def test_lip_landmark_prior_keeps_a_real_departure(template):
+    """Noise-free landmarks where the lower inner lip's midpoint (iBUG 66) alone went 8 mm down
+    (a wide "aa" bends the inner contour that sharply): no landmark moves a millimetre."""
+    from stages.fit import lip_landmark_prior
+    ref = _lip_reference(template)
+    true = ref.copy()
+    true[66 - 48, 1] -= 0.008
+    out = lip_landmark_prior(true, ref, np.array([1.0, 0.0, 0.0]), Params())
+    assert np.linalg.norm(out - true, axis=1).max() < 0.001
+
+
+def test_onto_scan_moves_a_landmark_along_the_normal_only():
+    """A plane scan (1 mm grid at z = 0): a landmark 0.8 mm in front of it lands on it where it
+    was across it; one 5 mm off (beyond reach) stays."""
+    from stages.fit import onto_scan
+    g = np.arange(-0.02, 0.0201, 0.001)
+    xx, yy = np.meshgrid(g, g)
+    scan = np.c_[xx.ravel(), yy.ravel(), np.zeros(xx.size)]
+    normals = np.tile([0.0, 0.0, 1.0], (len(scan), 1))
+    pts = np.array([[0.0023, -0.0041, 0.0008], [0.0, 0.0, 0.005]])
+    out, moved = onto_scan(pts, scan, normals, 0.002)
+    assert moved == 1
+    assert np.allclose(out[0], [0.0023, -0.0041, 0.0], atol=1e-9)
+    assert np.array_equal(out[1], pts[1])
 
 
 @pytest.mark.slow
