@@ -14,7 +14,9 @@ bulge). Profiles are read on the midline and on a line either side through iBUG 
 * the outer lip's landmarks (the vermilion borders, 51/57 on the midline) sit at the template's
   share of the way between a lip's bulge and the hollow beyond it;
 * the mouth's corners (48, 54) are where the lips' line, followed sideways from the midline on
-  a front depth image, ends (`mouth_corners`); 60 and 64 keep their offset from them.
+  a front depth image, ends (`mouth_corners`): a closed mouth's crease where it is less than
+  CREASE_FRACTION as deep as near the midline (the cheek's shallow fold beyond the corner goes
+  on); 60 and 64 keep their offset from them.
 
 Each feature is searched near where the current start puts it (within `window_m`), as the
 extremum of the profile after removing a linear trend, so that a head pitched differently
@@ -253,6 +255,8 @@ def profile_features(points: Points, frame: HeadFrame, predicted: dict[str, floa
 PIXEL_M = 0.0005             # the front depth image's pixel
 CREASE_REACH_M = 0.004       # a crease's hollowness is measured against the front this far away
 CREASE_MIN_M = 0.0004        # the lips' line ends where it is less hollow than this
+CREASE_FRACTION = 0.4        # ... or than this share of its depth near the midline (closed)
+CREASE_REFERENCE_COLUMNS = 10  # ... measured over this many columns from the midline
 OPENING_MIN_M = 0.002        # an opening is followed as one while it is this hollow
 
 
@@ -317,7 +321,9 @@ def lip_line_ends(depth_image: np.ndarray, row: int, centre_col: int, opening_m:
 
     The line (the lips' meeting crease, or the opening) is followed outward from `row` at
     `centre_col`: in each column the most hollow pixel (`hollowness`) within a pixel of the row
-    before. It ends where it is less hollow than CREASE_MIN_M three columns in a row. An opening
+    before. It ends where it is less hollow than CREASE_MIN_M three columns in a row (a closed
+    mouth's crease also where less than CREASE_FRACTION of its median hollowness over its first
+    CREASE_REFERENCE_COLUMNS columns: a cheek's fold carries on beyond the corner). An opening
     `opening_m` tall on the midline is followed by its middle (on a hollowness measured that
     far away, so its middle does not look flat) until it narrows into a crease; where no crease
     goes on, the corner is where the opening's edges meet (`_meeting_point`)."""
@@ -354,7 +360,14 @@ def lip_line_ends(depth_image: np.ndarray, row: int, centre_col: int, opening_m:
                 lo, hi = max(0, r - 1), min(rows, r + 2)
                 r = lo + int(np.argmax(hollow[lo:hi, col]))
             path.append((r, col))
-            low = low + 1 if hollow[r, col] < CREASE_MIN_M else 0
+            floor = CREASE_MIN_M
+            if wide is None and len(path) > CREASE_REFERENCE_COLUMNS:
+                # a closed mouth's crease: it ends where it is much shallower than near the
+                # midline (beyond the corner the cheek's fold goes on, shallow, out and down)
+                if len(path) == CREASE_REFERENCE_COLUMNS + 1:
+                    reference = float(np.median([crease[p] for p in path]))
+                floor = max(CREASE_MIN_M, CREASE_FRACTION * reference)
+            low = low + 1 if hollow[r, col] < floor else 0
             if low == 3:
                 break
             col += step

@@ -89,6 +89,24 @@ def test_mouth_corners_are_where_the_lips_line_ends(opening):
     assert abs(right[1] - stomion) < 0.0015 and abs(left[1] - stomion) < 0.0015
 
 
+def test_the_corner_is_not_followed_along_the_cheeks_shallow_fold(monkeypatch):
+    """Beyond a closed mouth's corners a shallow fold (0.8 mm deep; the crease between the lips
+    1.5 mm, between their bulges) goes on out and down, as a cheek's fold does: the corner is where the lips' deep crease ends. Past
+    CREASE_MIN_M alone the line went on down the fold, and the corners came out wide and low
+    (2-4 mm on ICT's scans)."""
+    import stages.lip_features as lf
+    pts, stomion = face_sheet(None, n=150000, half_width=0.04, mouth_half_width=0.022)
+    ax = np.abs(pts[:, 0])
+    fold_y = -0.030 - 0.5 * (ax - 0.021)
+    fold = (ax > 0.021) & (ax < 0.036)
+    pts[:, 2] -= fold * 0.0008 * np.exp(-0.5 * ((pts[:, 1] - fold_y) / 0.0006) ** 2)
+    right, left = mouth_corners(pts, FRAME, stomion)
+    assert abs(right[0] + 0.022) < 0.002 and abs(left[0] - 0.022) < 0.002
+    monkeypatch.setattr(lf, "CREASE_FRACTION", 0.0)
+    right, left = mouth_corners(pts, FRAME, stomion)
+    assert min(-right[0], left[0]) > 0.026
+
+
 def test_no_crease_no_corners():
     rng = np.random.default_rng(3)
     pts = np.c_[rng.uniform(-0.04, 0.04, (60000, 2)), rng.normal(0, 1e-4, 60000)]
