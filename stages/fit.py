@@ -65,7 +65,7 @@ from pipeline import InputError, Stage, StageContext
 from .formats import Faces, Points, read_ply, write_json
 from .generic_face import SKIN
 
-VERSION = 44  # (34-36, 38 and 40 were experiments whose cache entries may still exist)
+VERSION = 45  # (34-36, 38 and 40 were experiments whose cache entries may still exist)
 
 # iBUG-68 groups used by the fit
 STABLE_LANDMARKS = tuple(range(17, 48))          # brows, nose, eyes: do not move with the mouth

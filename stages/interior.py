@@ -61,6 +61,7 @@ SEEN_TOLERANCE_M = 0.0015  # a scan point this near a part's surface on its ray 
 SEARCH_M, SEARCH_STEP_M = 0.010, 0.001
 COARSE_STEPS = 2
 SHIFT_COST = 0.2           # scan points per millimetre of shift
+MIN_SEEN_POINTS = 10       # fewer scan points on a part's surface do not count as seeing it
 RASTER_M = 0.00025         # the view's raster, fine against the 1 mm steps
 # The jaw's hinge: the condyles sit level with the top of the jaw line (iBUG 0 and 16), just in
 # front of the ears, about 8 cm behind the lips.
@@ -348,7 +349,8 @@ def visibility_shift(vertices: Points, part_faces: np.ndarray, skin_faces: np.nd
 
     A scan point seen more than SEEN_TOLERANCE_M behind the part's surface on its ray is a ray
     that passed through where the part stands: the part is not there (counted against). A point
-    within SEEN_TOLERANCE_M of that surface is the part seen (counted for). The nearest-point
+    within SEEN_TOLERANCE_M of that surface is the part seen (counted for, from
+    MIN_SEEN_POINTS such points: a few are no sighting). The nearest-point
     ICP that follows cannot tell these apart: from a start a centimetre off (a generic tongue
     lying higher than this person's) the nearest points are the back of the mouth, and the
     part stays in the way of what the scanner saw past it. Shifts in the head's midsagittal
@@ -395,7 +397,10 @@ def visibility_shift(vertices: Points, part_faces: np.ndarray, skin_faces: np.nd
         hit = lookup(part_depth, lo, (h, w), q, (-(t @ side), -(t @ up))) - t @ axis
         through = int(np.sum(hit < dist_p - SEEN_TOLERANCE_M))
         seen = int(np.sum(np.abs(hit - dist_p) <= SEEN_TOLERANCE_M))
-        return through - seen + SHIFT_COST * np.hypot(a, b) / SEARCH_STEP_M, t, through, seen
+        # a few points are no sighting (three stray ones drew the demo aa's lower teeth 10 mm
+        # back into the mouth)
+        credit = seen if seen >= MIN_SEEN_POINTS else 0
+        return through - credit + SHIFT_COST * np.hypot(a, b) / SEARCH_STEP_M, t, through, seen
 
     # Coarse (COARSE_STEPS steps) then fine around the best: the cost is smooth at that scale.
     coarse = np.arange(-SEARCH_M, SEARCH_M + 1e-9, COARSE_STEPS * SEARCH_STEP_M)

@@ -134,6 +134,26 @@ def test_visibility_moves_a_part_out_of_the_rays_the_scanner_saw_past_it():
     assert abs(shift[1] + 0.006) <= 0.0011 and abs(shift[2]) <= 0.0011 and shift[0] == 0
 
 
+def test_a_few_points_do_not_draw_a_part_away():
+    """A row (a plate facing the scanner) that no ray passes through; 8 mm below it the
+    scanner saw a surface. Four points there are no sighting (the row stays; three stray points
+    drew the demo aa's lower teeth 10 mm back); sixteen are (it goes down to them)."""
+    part_v = np.array([[-0.01, -0.071, -0.52], [0.01, -0.071, -0.52], [0.01, -0.065, -0.52],
+                       [-0.01, -0.065, -0.52]])
+    part_f = np.array([[0, 1, 2], [0, 2, 3]])
+    far = _plate(-0.2, -0.30, -0.29)
+
+    def below(n):
+        x, y = np.meshgrid(np.linspace(-0.008, 0.008, n), np.linspace(-0.0785, -0.0735, n))
+        return np.c_[x.ravel(), y.ravel(), np.full(x.size, -0.52)]
+
+    back = _grid_points(-0.095, -0.60, -0.59, n=3, half_x=0.004)     # far off: no sighting
+    stays, report = _visibility(part_v, part_f, *far, np.r_[below(2), back])
+    assert report["rays_through"] == 0 and np.allclose(stays, 0.0)
+    goes, report = _visibility(part_v, part_f, *far, np.r_[below(4), back])
+    assert report["seen"] >= 10 and abs(goes[1] + 0.008) <= 0.0015
+
+
 def test_visibility_never_brings_a_part_out_in_front_of_the_skin():
     """The scan asks for the part 8 mm forward; the lip 3 mm in front of it stops it there."""
     tongue_v, tongue_f = _plate(-0.07, -0.53, -0.51)
