@@ -27,10 +27,10 @@ Method
    along its normal (`onto_scan`; not the inner lip's where the lips meet, which lie in the
    crease), and the given lip landmarks' independent errors are reduced by priors on how they
    moved (`lip_landmark_prior`: contour neighbours, mirror partners, paired corners); the scan
-   cannot correct a landmark's error along the surface. With no lip landmarks given, landmarks come from the
-   scan's geometry (stages/lip_features.py: the lips' profiles, the meeting line or opening,
-   the mouth's corners), and a viseme's start has its jaw turned to the opening found
-   (`open_jaw`). The data target is point-to-plane on the mean of the
+   cannot correct a landmark's error along the surface. With no lip landmarks given,
+   landmarks come from the scan's geometry (stages/lip_features.py: the lips' profiles, the
+   meeting line or opening, the mouth's corners), and a viseme's start has its jaw turned to
+   the opening found (`open_jaw`). The data target is point-to-plane on the mean of the
    4 nearest scan points (no tangential pull: point-to-point pulls crumpled the mesh, 3-8 % of
    triangles collapsed), and data weights fade in over 6 mm from the scan's border (not at the
    lips) so that the template's rim where it overhangs the scan stays smooth. Besides template->scan matches, scan points pull their
@@ -921,8 +921,8 @@ def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
         pair = {61: 67, 62: 66, 63: 65, 65: 63, 66: 62, 67: 61}
         opening = {i: np.linalg.norm(scan_landmarks[i] - scan_landmarks[pair[i]])
                    if pair.get(i) in scan_landmarks else 0.0 for i in INNER_LIP}
-        on_surface = np.flatnonzero([i not in INNER_LIP or opening[i] > params.lips_apart_mm
-                                     * 1e-3 for i in known])
+        apart = params.lips_apart_mm * 1e-3
+        on_surface = np.flatnonzero([i not in INNER_LIP or opening[i] > apart for i in known])
         lm_pos[on_surface], report["landmarks_onto_scan"] = onto_scan(
             lm_pos[on_surface], scan, scan_normals, params.landmarks_onto_scan_mm * 1e-3)
     inner = np.array([scan_landmarks[i] for i in INNER_LIP]) \
