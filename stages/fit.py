@@ -27,7 +27,8 @@ Method
    along its normal (`onto_scan`; not the inner lip's where the lips meet, which lie in the
    crease), and the given lip landmarks' independent errors are reduced by priors on how they
    moved (`lip_landmark_prior`: contour neighbours, mirror partners, paired corners); the scan
-   cannot correct a landmark's error along the surface. With no lip landmarks given,
+   cannot correct a landmark's error along the surface, but for an open mouth's midline inner
+   lip (62, 66) it shows the lip's edge (`lip_edge_height`). With no lip landmarks given,
    landmarks come from the scan's geometry (stages/lip_features.py: the lips' profiles, the
    meeting line or opening, the mouth's corners), and a viseme's start has its jaw turned to
    the opening found (`open_jaw`). The data target is point-to-plane on the mean of the
@@ -65,13 +66,14 @@ from pipeline import InputError, Stage, StageContext
 from .formats import Faces, Points, read_ply, write_json
 from .generic_face import SKIN
 
-VERSION = 45  # (34-36, 38 and 40 were experiments whose cache entries may still exist)
+VERSION = 48  # (34-36, 38 and 40 were experiments whose cache entries may still exist)
 
 # iBUG-68 groups used by the fit
 STABLE_LANDMARKS = tuple(range(17, 48))          # brows, nose, eyes: do not move with the mouth
 LIP_LANDMARKS = tuple(range(48, 68))
 INNER_LIP = tuple(range(60, 68))
 OUTER_LIP = tuple(range(48, 60))
+EDGE_REACH_M = 0.0025      # an open lip's edge found further from a given 62 or 66 is not its own
 _MIRROR_PAIRS = ((48, 54), (49, 53), (50, 52), (59, 55), (58, 56), (60, 64), (61, 63), (67, 65),
                  (51, 51), (57, 57), (62, 62), (66, 66))
 LIP_MIRROR = {**dict(_MIRROR_PAIRS), **{b: a for a, b in _MIRROR_PAIRS}}
@@ -115,6 +117,9 @@ class Params:
     lip_symmetry: float = 0.3               # ... toward their mirrored left-right partner's
     lip_corner_pairing: float = 0.4         # ... outer and inner mouth corner toward each other
     lip_prior_tolerance_mm: float = 4.0     # ... a prior this far off weighs half
+    lip_edge_share: float = 0.7             # an open mouth's 62 and 66 move this share of the
+                                            # way to the lip's edge on the scan (0: off)
+    lip_edge_opening_mm: float = 6.0        # ... where the given 62 and 66 are this far apart
     lips_apart_mm: float = 3.0              # inner-lip landmarks this far from their partner
                                             # across the opening are on its edge, not in the crease
     landmarks_onto_scan_mm: float = 2.0     # a given landmark this near the scan's surface is
@@ -561,6 +566,29 @@ def lip_landmark_prior(given: Points, reference: Points, lateral: np.ndarray,
     return reference + out
 
 
+def lip_edge_height(landmark: np.ndarray, scan: Points, axes: tuple[np.ndarray, np.ndarray],
+                    sign: float) -> float | None:
+    """How far (metres, along the head's up axis, axes = (forward, up)) the edge of an open
+    mouth's lip lies from a midline inner-lip `landmark`: the lowest (sign -1, the upper lip) or
+    highest (sign +1, the lower lip) scan point in a column 3 mm wide and 5 mm deep about it,
+    within 5 mm of it; None when fewer than 3 points lie there or the edge is more than
+    EDGE_REACH_M away. On ICT's open visemes this edge
+    was within 0.4 mm (upper) and 0.9 mm (lower) of the true iBUG 62 and 66, given landmarks
+    within 2.3."""
+    fwd, up = axes
+    side = np.cross(up, fwd)
+    rel = scan - landmark
+    band = ((np.abs(rel @ side) < 0.0015) & (np.abs(rel @ fwd) < 0.0025)
+            & (np.abs(rel @ up) < 0.005))
+    if band.sum() < 3:
+        return None
+    height = rel[band] @ up
+    edge = float(height.max() if sign > 0 else height.min())
+    # further than a landmark's error goes, the edge is something else's: the demo's TH
+    # tongue, out between the lips, stood 4.8 mm above its lower lip's 66
+    return edge if abs(edge) <= EDGE_REACH_M else None
+
+
 def onto_scan(points: Points, scan: Points, scan_normals: np.ndarray, max_m: float,
               k: int = 4) -> tuple[Points, int]:
     """`points` (m, 3) moved along the scan's normal onto its local surface (the plane of the
@@ -915,6 +943,17 @@ def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
         report["lip_landmark_prior_mean_mm"] = round(
             float(np.linalg.norm(prior - lm_pos[rows], axis=1).mean() * 1e3), 3)
         lm_pos[rows] = prior
+    if params.lip_edge_share > 0:
+        moved = {}
+        for i, pair, sign in ((62, 66, -1.0), (66, 62, 1.0)):
+            if i in known and pair in scan_landmarks and np.linalg.norm(
+                    scan_landmarks[i] - scan_landmarks[pair]) > params.lip_edge_opening_mm * 1e-3:
+                row = known.index(i)
+                edge = lip_edge_height(lm_pos[row], scan, axes, sign)
+                if edge is not None:
+                    lm_pos[row] += params.lip_edge_share * edge * axes[1]
+                    moved[str(i)] = round(float(edge * 1e3), 3)
+        report["lip_edge_mm"] = moved
     if params.landmarks_onto_scan_mm > 0 and len(known):
         # not the inner lip's where the lips meet: there they lie in the crease between the
         # lips, behind the scan's nearest surface (on the edge of an open mouth they do not)

@@ -373,6 +373,28 @@ def test_onto_scan_moves_a_landmark_along_the_normal_only():
     assert np.array_equal(out[1], pts[1])
 
 
+def test_lip_edge_height_finds_an_open_lips_edge_and_not_the_tongue():
+    """A mouth 10 mm open seen from the front (sheets at z = 0, 0.5 mm grid): the upper lip
+    ends at y = 0, the lower at y = -10 mm. A given 62 0.8 mm too high is 0.8 mm above its edge;
+    with a tongue out between the lips 3.5 mm above the lower lip, the lower lip's 66 gets no
+    edge (the tongue's is too far to be its own)."""
+    from stages.fit import lip_edge_height
+    g = np.arange(-0.01, 0.01, 0.0005)
+    xx, yy = np.meshgrid(g, np.arange(-0.02, 0.01, 0.0005))
+    x, y = xx.ravel(), yy.ravel()
+    lips = (y >= -1e-9) | (y <= -0.010 + 1e-9)
+    scan = np.c_[x[lips], y[lips], np.zeros(lips.sum())]
+    axes = (np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0]))
+    assert lip_edge_height(np.array([0.0, 0.0008, 0.0]), scan, axes, -1.0) == pytest.approx(
+        -0.0008, abs=1e-6)
+    assert lip_edge_height(np.array([0.0, -0.0112, 0.0]), scan, axes, 1.0) == pytest.approx(
+        0.0012, abs=1e-6)
+    tongue = (np.abs(x) < 0.005) & (y > -0.010 + 1e-9) & (y <= -0.0065 + 1e-9)
+    with_tongue = np.r_[scan, np.c_[x[tongue], y[tongue], np.zeros(tongue.sum())]]
+    assert lip_edge_height(np.array([0.0, -0.0102, 0.0]), with_tongue, axes, 1.0) is None
+    assert lip_edge_height(np.array([0.0, 0.05, 0.0]), scan, axes, 1.0) is None   # nothing there
+
+
 @pytest.mark.slow
 def test_demo_lower_lip_does_not_ride_up_onto_the_upper_teeth(template):
     """Studio subject, E from the neutral fit with the demo's landmarks: the lower lip's middle
