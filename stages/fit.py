@@ -572,9 +572,8 @@ def lip_edge_height(landmark: np.ndarray, scan: Points, axes: tuple[np.ndarray, 
     mouth's lip lies from a midline inner-lip `landmark`: the lowest (sign -1, the upper lip) or
     highest (sign +1, the lower lip) scan point in a column 3 mm wide and 5 mm deep about it,
     within 5 mm of it; None when fewer than 3 points lie there or the edge is more than
-    EDGE_REACH_M away. On ICT's open visemes this edge
-    was within 0.4 mm (upper) and 0.9 mm (lower) of the true iBUG 62 and 66, given landmarks
-    within 2.3."""
+    EDGE_REACH_M away. On ICT's open visemes this edge was within 0.4 mm (upper) and 0.9 mm
+    (lower) of the true iBUG 62 and 66, the given landmarks within 2.3."""
     fwd, up = axes
     side = np.cross(up, fwd)
     rel = scan - landmark
