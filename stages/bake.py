@@ -445,7 +445,7 @@ def bake_texture(photo: Image, vertices: Points, faces: Faces, uv: np.ndarray, f
                          f"the atlas must be made from the same template (re-run uv_atlas)")
     raster = rasterise_atlas(uv, faces_uv, size)
     v = np.asarray(vertices, np.float64)
-    face_part = None if part is None else np.asarray(part)[faces].max(axis=1)
+    face_part = None if part is None else face_parts(faces, part)
     zbuf, scale, labels = depth_buffer(v, faces, cam, params.depth_buffer_px, face_part)
     # The margin in depth-buffer pixels at the mesh's median depth (faces vary little in depth).
     depth = float(np.median(zbuf[np.isfinite(zbuf)])) if np.isfinite(zbuf).any() else 1.0
@@ -482,7 +482,7 @@ def bake_texture(photo: Image, vertices: Points, faces: Faces, uv: np.ndarray, f
     coverage[seen] = SEEN
     codes = texel_codes
     if codes is None and face_part is not None:
-        codes = face_part[raster.tri]          # = texel_parts(raster, faces, part)
+        codes = face_part[raster.tri]          # texel_parts, from the faces' parts above
     skin = np.ones(n, bool) if codes is None else codes == SKIN
     # The mouth's parts seen near an edge are left to their part's fill: the neutral's mouth is
     # closed, so what its photo showed over them is lip.
@@ -555,7 +555,7 @@ def _bake_span(raster: AtlasRaster, span: tuple[int, int], faces: np.ndarray,
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Texels raster[span]: whether each is seen (n,) bool, whether it is seen near an
     occlusion edge (n,) bool, and the colours of the seen ones (seen, 3). Given the depth
-    buffer's part `labels` and each face's part, a texel is seen only where the nearest
+    buffer's part `labels` (made from `face_part`), a texel is seen only where the nearest
     surface in its pixel is of its own part: the depth tolerance alone let the teeth a few
     millimetres behind closed lips take the lips' colour as their own."""
     lo, hi = span
@@ -573,7 +573,7 @@ def _bake_span(raster: AtlasRaster, span: tuple[int, int], faces: np.ndarray,
     dy = np.clip(np.rint((pv + 0.5) * scale - 0.5), 0, hd - 1).astype(np.int64)
     at = dy * wd + dx
     visible &= z <= np.take(zbuf.reshape(-1), at) + tolerance_m
-    if labels is not None and face_part is not None:
+    if labels is not None:
         visible &= np.take(labels.reshape(-1), at) == np.take(face_part, tri)
     near_edge = np.take(edges.reshape(-1), at) & visible
     return visible, near_edge, bilinear(photo, pu[visible], pv[visible])
@@ -588,13 +588,16 @@ def _thread_map(func, work: list) -> list:
         return list(pool.map(func, work))
 
 
-def texel_parts(raster: AtlasRaster, faces: Faces, part: np.ndarray) -> np.ndarray:
-    """The part code (skin, teeth, ...) of each rasterised texel, (p,) uint8.
+def face_parts(faces: Faces, part: np.ndarray) -> np.ndarray:
+    """The part code (skin, teeth, ...) of each face, (m,): the highest code of its corners
+    (the cavity's first ring of faces shares its rim vertices with the inner lips, skin, and
+    is cavity, not skin to be filled like lips)."""
+    return np.asarray(part)[np.asarray(faces)].max(axis=1)
 
-    A face takes the highest code of its corners: the cavity's first ring of faces shares its
-    rim vertices with the inner lips (skin), and is cavity, not skin to be filled like lips.
-    """
-    return np.asarray(part)[np.asarray(faces)[raster.tri]].max(axis=1)
+
+def texel_parts(raster: AtlasRaster, faces: Faces, part: np.ndarray) -> np.ndarray:
+    """The part code of each rasterised texel, (p,): its face's (`face_parts`)."""
+    return face_parts(faces, part)[raster.tri]
 
 
 def render_view(vertices: Points, faces: Faces, uv: np.ndarray, faces_uv: Faces,

@@ -74,6 +74,8 @@ LIP_LANDMARKS = tuple(range(48, 68))
 INNER_LIP = tuple(range(60, 68))
 OUTER_LIP = tuple(range(48, 60))
 EDGE_REACH_M = 0.0025      # an open lip's edge found further from a given 62 or 66 is not its own
+# each inner-lip landmark's partner across the mouth's opening (upper <-> lower lip)
+ACROSS_OPENING = {61: 67, 62: 66, 63: 65, 65: 63, 66: 62, 67: 61}
 _MIRROR_PAIRS = ((48, 54), (49, 53), (50, 52), (59, 55), (58, 56), (60, 64), (61, 63), (67, 65),
                  (51, 51), (57, 57), (62, 62), (66, 66))
 LIP_MIRROR = {**dict(_MIRROR_PAIRS), **{b: a for a, b in _MIRROR_PAIRS}}
@@ -942,11 +944,17 @@ def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
         report["lip_landmark_prior_mean_mm"] = round(
             float(np.linalg.norm(prior - lm_pos[rows], axis=1).mean() * 1e3), 3)
         lm_pos[rows] = prior
+    def opening(i: int) -> float:
+        """How far apart the given inner-lip landmark i and its partner across the mouth are
+        (0 for a landmark with no partner given)."""
+        pair = ACROSS_OPENING.get(i)
+        return float(np.linalg.norm(scan_landmarks[i] - scan_landmarks[pair])) \
+            if pair in scan_landmarks else 0.0
+
     if params.lip_edge_share > 0:
         moved = {}
-        for i, pair, sign in ((62, 66, -1.0), (66, 62, 1.0)):
-            if i in known and pair in scan_landmarks and np.linalg.norm(
-                    scan_landmarks[i] - scan_landmarks[pair]) > params.lip_edge_opening_mm * 1e-3:
+        for i, sign in ((62, -1.0), (66, 1.0)):
+            if i in known and opening(i) > params.lip_edge_opening_mm * 1e-3:
                 row = known.index(i)
                 edge = lip_edge_height(lm_pos[row], scan, axes, sign)
                 if edge is not None:
@@ -956,11 +964,8 @@ def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
     if params.landmarks_onto_scan_mm > 0 and len(known):
         # not the inner lip's where the lips meet: there they lie in the crease between the
         # lips, behind the scan's nearest surface (on the edge of an open mouth they do not)
-        pair = {61: 67, 62: 66, 63: 65, 65: 63, 66: 62, 67: 61}
-        opening = {i: np.linalg.norm(scan_landmarks[i] - scan_landmarks[pair[i]])
-                   if pair.get(i) in scan_landmarks else 0.0 for i in INNER_LIP}
         apart = params.lips_apart_mm * 1e-3
-        on_surface = np.flatnonzero([i not in INNER_LIP or opening[i] > apart for i in known])
+        on_surface = np.flatnonzero([i not in INNER_LIP or opening(i) > apart for i in known])
         lm_pos[on_surface], report["landmarks_onto_scan"] = onto_scan(
             lm_pos[on_surface], scan, scan_normals, params.landmarks_onto_scan_mm * 1e-3)
     inner = np.array([scan_landmarks[i] for i in INNER_LIP]) \

@@ -322,8 +322,9 @@ def lip_line_ends(depth_image: np.ndarray, row: int, centre_col: int, opening_m:
     The line (the lips' meeting crease, or the opening) is followed outward from `row` at
     `centre_col`: in each column the most hollow pixel (`hollowness`) within a pixel of the row
     before. It ends where it is less hollow than CREASE_MIN_M three columns in a row (a closed
-    mouth's crease also where less than CREASE_FRACTION of its median hollowness over its first
-    CREASE_REFERENCE_COLUMNS columns: a cheek's fold carries on beyond the corner). An opening
+    mouth's crease also where less than CREASE_FRACTION of its median hollowness over the
+    CREASE_REFERENCE_COLUMNS + 1 columns nearest the midline: a cheek's fold carries on beyond
+    the corner). An opening
     `opening_m` tall on the midline is followed by its middle (on a hollowness measured that
     far away, so its middle does not look flat) until it narrows into a crease; where no crease
     goes on, the corner is where the opening's edges meet (`_meeting_point`)."""
