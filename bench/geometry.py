@@ -2,6 +2,7 @@
 
 Run: .venv/bin/python bench/geometry.py [--data demo|ict|all] [--no-landmarks]
                                         [--visemes sil,aa,...] [--atlas]
+                                        [--set fit.param=value ...]
 
 demo (default): the studio's synthetic subject (studio/subject.py), scanned as the emulated
     range finder scans it (same grid, 0.2 mm noise, 1 % outliers, holes, seed 0) with the
@@ -12,6 +13,8 @@ demo (default): the studio's synthetic subject (studio/subject.py), scanned as t
 ict: scans sampled from ICT-FaceKit shapes (../shared/data/ict-facekit), figures measured from
     the noise-free scan points on the lips and skin within 25 mm of the mouth centre.
 --atlas: also times uv_atlas on the neutral fit and prints its chart count.
+--set: fit parameters as `visemesh --set` takes them (fit.rim_edge_weight=0), to measure a
+    step's share without editing the code.
 --noise-mm, --turn-deg (ict): robustness beyond the issue's scans: range noise, and the head
     turned by yaw,pitch degrees before it is scanned.
 Ratios are figure / target (<= 1 meets the target).
@@ -30,6 +33,7 @@ sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 
 from stages.cleanup import Params as CleanParams, clean  # noqa: E402
 from stages.fit import Params, closest_points_on_mesh, fit_viseme  # noqa: E402
+from pipeline.params import make_params, parse_overrides  # noqa: E402
 from stages.generic_face import generic_face  # noqa: E402
 from stages.visemes import INVENTORIES  # noqa: E402
 
@@ -44,7 +48,8 @@ def demo_scan(viseme: str) -> np.ndarray:
     return np.stack([(cols - g.cx) / g.fx * d, -(rows - g.cy) / g.fy * d, -d], axis=1)
 
 
-def bench_demo(visemes: list[str], lm_given: bool, atlas: bool) -> bool:
+def bench_demo(visemes: list[str], lm_given: bool, atlas: bool, params: Params = Params()
+               ) -> bool:
     from studio import subject
     t_mean, t_p95, t_lm = (0.4, 1.5, 2.0) if lm_given else (1.0, 3.0, 3.0)
     print(f"demo (studio subject), landmarks given: {lm_given}; targets: face mean <= {t_mean} mm"
@@ -65,7 +70,7 @@ def bench_demo(visemes: list[str], lm_given: bool, atlas: bool) -> bool:
             js = subject.landmarks_json(vis, noise_m=0.0005, seed=rng_seed)
             lms = {int(k): np.asarray(p) for k, p in js["points"].items()}
         full, rep, _, faces, skin = fit_viseme(tmpl, pts, nrm.astype(float), lms, np.zeros(3),
-                                               neutral, Params(), f"fit[{vis}]")
+                                               neutral, params, f"fit[{vis}]")
         t2 = time.perf_counter()
         if neutral is None:
             neutral = full
@@ -100,7 +105,7 @@ def bench_demo(visemes: list[str], lm_given: bool, atlas: bool) -> bool:
 
 
 def bench_ict(visemes: list[str] | None, lm_given: bool, noise_m: float = 0.0002,
-              turn_deg: tuple[float, float] = (0.0, 0.0)) -> bool:
+              turn_deg: tuple[float, float] = (0.0, 0.0), params: Params = Params()) -> bool:
     import geometry_data as gd
     if not gd.have_ict():
         print("ict-facekit data absent (../shared/data/ict-facekit)")
@@ -122,7 +127,7 @@ def bench_ict(visemes: list[str] | None, lm_given: bool, noise_m: float = 0.0002
         t1 = time.perf_counter()
         lms = {i: case["landmarks"][i] for i in range(68)} if lm_given else {}
         full, rep, _, faces, skin = fit_viseme(tmpl, pts, nrm.astype(float), lms, np.zeros(3),
-                                               neutral, Params(), f"fit[{vis}]")
+                                               neutral, params, f"fit[{vis}]")
         t2 = time.perf_counter()
         if neutral is None:
             neutral = full
@@ -154,16 +159,22 @@ def main() -> int:
     ap.add_argument("--atlas", action="store_true")
     ap.add_argument("--noise-mm", type=float, default=0.2, help="ict: range noise (issue: 0.2)")
     ap.add_argument("--turn-deg", default="0,0", help="ict: head turned by yaw,pitch degrees")
+    ap.add_argument("--set", action="append", default=[], dest="overrides",
+                    help="fit.param=value, as visemesh --set")
     args = ap.parse_args()
+    overrides = parse_overrides(args.overrides)
+    if set(overrides) - {"fit"}:
+        raise SystemExit(f"--set: only fit parameters here, not {sorted(set(overrides) - {'fit'})}")
+    params = make_params("fit", Params, overrides.get("fit", {}))
     chosen = [v for v in args.visemes.split(",") if v]
     lm_given = not args.no_landmarks
     met = []
     if args.data in ("demo", "all"):
         demo_visemes = chosen or list(INVENTORIES["mpeg4"])
-        met.append(bench_demo(demo_visemes, lm_given, args.atlas))
+        met.append(bench_demo(demo_visemes, lm_given, args.atlas, params))
     if args.data in ("ict", "all"):
         turn = tuple(float(x) for x in args.turn_deg.split(","))
-        met.append(bench_ict(chosen or None, lm_given, args.noise_mm * 1e-3, turn))
+        met.append(bench_ict(chosen or None, lm_given, args.noise_mm * 1e-3, turn, params))
     # Figures, not a gate: `make bench` runs every bench whatever it measures.
     print("every target met" if all(met) else "some targets missed (MISS above)")
     return 0

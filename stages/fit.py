@@ -66,13 +66,16 @@ from pipeline import InputError, Stage, StageContext
 from .formats import Faces, Points, read_ply, write_json
 from .generic_face import SKIN
 
-VERSION = 48  # (34-36, 38 and 40 were experiments whose cache entries may still exist)
+VERSION = 50  # (34-36, 38, 40, 46, 47 and 49 were experiments whose cache entries may still exist)
 
 # iBUG-68 groups used by the fit
 STABLE_LANDMARKS = tuple(range(17, 48))          # brows, nose, eyes: do not move with the mouth
 LIP_LANDMARKS = tuple(range(48, 68))
 INNER_LIP = tuple(range(60, 68))
 OUTER_LIP = tuple(range(48, 60))
+COLUMN_HALF_WIDTH_M = 0.0015   # `lip_edges_in_view`: its image columns at least this wide
+GAP_M = 0.002                  # ... an empty stretch this long in one ends the lip
+BEYOND_M = 0.001               # ... and so does one this long seen past it
 EDGE_REACH_M = 0.0025      # an open lip's edge found further from a given 62 or 66 is not its own
 # each inner-lip landmark's partner across the mouth's opening (upper <-> lower lip)
 ACROSS_OPENING = {61: 67, 62: 66, 63: 65, 65: 63, 66: 62, 67: 61}
@@ -126,6 +129,10 @@ class Params:
                                             # across the opening are on its edge, not in the crease
     landmarks_onto_scan_mm: float = 2.0     # a given landmark this near the scan's surface is
                                             # moved onto it (0: off)
+    rim_edge_weight: float = 2.0            # the lip-opening rim pulled to the lips' edges the
+                                            # scanner saw (`lip_edges_in_view`; 0: off)
+    rim_edge_window_mm: float = 6.0         # ... each looked for this far from its rim vertex
+    rim_edge_jump_mm: float = 3.0           # ... past it the next sample is this much further
 
 
 def _check_points(points: np.ndarray, name: str) -> None:
@@ -491,9 +498,17 @@ class FreeSpace:
         self.spacing = float(np.median(spacing[:, 1]))        # between rays, as directions
         self.radius = 1.5 * self.spacing                      # a ray's own scan points
 
-    def tuck(self, x: Points, side: np.ndarray) -> tuple[np.ndarray, Points]:
-        """x (m, 3) lip vertices, side (m,) -1 lower lip, +1 upper lip. Returns (indices into x
-        of those in free space with an edge to go behind, their targets (t, 3))."""
+    def tuck(self, x: Points, side: np.ndarray, interior: np.ndarray | None = None
+             ) -> tuple[np.ndarray, Points]:
+        """x (m, 3) lip vertices, side (m,) -1 lower lip, +1 upper lip; interior (N,) bool the
+        scan points known to lie in the mouth, or None. Returns (indices into x of those in
+        free space with an edge to go behind, their targets (t, 3)).
+
+        A ray onto the mouth's interior passes the lips whatever its depth (the upper teeth
+        stand a few millimetres behind the lips' edge, inside the `tolerance` of a vertex
+        that is itself behind the lip), and no interior point is an edge to go behind: on the
+        demo's TH the lower lip's rim, tucked behind the upper teeth, stood 4 mm up into
+        the opening between its landmarks."""
         rel = x - self.scanner
         dist = np.linalg.norm(rel, axis=1)
         vdir = rel / dist[:, None]
@@ -502,8 +517,10 @@ class FreeSpace:
         seen = self.dist[np.minimum(nn, len(self.dist) - 1)]
         # Several of the ray's own points, every one of them further: one far point in a gap
         # between samples is not a view through.
-        past = (near.sum(axis=1) >= MIN_SEEN_PAST) \
-            & np.all(~near | (seen > dist[:, None] + self.tolerance), axis=1)
+        beyond = seen > dist[:, None] + self.tolerance
+        if interior is not None:
+            beyond |= interior[np.minimum(nn, len(self.dist) - 1)]
+        past = (near.sum(axis=1) >= MIN_SEEN_PAST) & np.all(~near | beyond, axis=1)
         ids = np.flatnonzero(past)
         pick = np.full(len(ids), -1, np.int64)
         # Most lie next to the edge; the rest look as far as `reach` (the scan points within it,
@@ -518,6 +535,8 @@ class FreeSpace:
             _, rows = self.tree.query(vdir[v], k=min(k, len(self.dist)))
             own_side = side[v, None] * ((self.dirs[rows] - vdir[v, None]) @ self.up) > 0
             front = own_side & (self.dist[rows] <= dist[v, None] + self.tolerance)
+            if interior is not None:
+                front &= ~interior[rows]
             found = front.any(axis=1)                  # neighbours come nearest first
             pick[todo[found]] = rows[found, np.argmax(front[found], axis=1)]
         ids, pick = ids[pick >= 0], pick[pick >= 0]
@@ -611,13 +630,127 @@ def onto_scan(points: Points, scan: Points, scan_normals: np.ndarray, max_m: flo
     return out, int(ok.sum())
 
 
+def loop_sides(loop_xyz: Points, axes: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """(k,) +1 on the upper lip's arc of the inner-lip loop `loop_xyz` (k, 3) (in order), -1 on
+    the lower lip's, 0 at the two corners (its vertices furthest left and right); axes
+    (forward, up) of the head. By the loop's order, not by each vertex's height: a lower-lip
+    rim vertex that stood up into the opening is still the lower lip's. Give it a loop whose
+    lips are apart (the template's rest pose): in a fitted closed mouth the upper lip's rim,
+    tucked in, can lie lower than the lower lip's, and the arcs were taken the wrong way
+    round (the walk then went from the opening into the other lip)."""
+    fwd, up = axes
+    u = loop_xyz @ np.cross(up, fwd)
+    i, j = sorted((int(np.argmin(u)), int(np.argmax(u))))
+    side = np.zeros(len(loop_xyz))
+    between = np.arange(i + 1, j)
+    around = np.r_[np.arange(j + 1, len(loop_xyz)), np.arange(0, i)]
+    if len(between) and len(around):
+        higher = (loop_xyz[between] @ up).mean() > (loop_xyz[around] @ up).mean()
+        side[between], side[around] = (1.0, -1.0) if higher else (-1.0, 1.0)
+    return side
+
+
+def lip_edges_in_view(scan: Points, scanner: np.ndarray, axes: tuple[np.ndarray, np.ndarray],
+                      rim: Points, side: np.ndarray, spacing_rad: float, window: float,
+                      jump: float, unit: float = 1.0) -> tuple[np.ndarray, Points]:
+    """Where the scanner saw each lip's inner edge, for the rim vertices `rim` (m, 3) of the
+    lip-opening loop: side (m,) +1 upper lip, -1 lower lip, 0 none (`loop_sides`); axes
+    (forward, up) of the head; spacing_rad the scan's spacing as seen from the scanner.
+
+    In the scanner's view a lip's edge over an open mouth is a depth discontinuity: the next
+    sample past it lies on the teeth, the tongue or the back of the mouth, several millimetres
+    further (the demo's TH: the upper lip's edge 497 mm from the scanner, the teeth next below
+    it in the image 505, the cavity 555). Nothing else finds it: the teeth stand too close
+    behind the lips for a depth threshold, and the given landmarks are eight points of a
+    curved contour. For each rim vertex the scan points in its image column (about 3 mm wide)
+    are walked from `window` out on its lip's own side toward the opening, from the first at
+    the rim's depth (within 2 `jump`: on the lip, not already in the opening). Samples more
+    than `jump` further than the lip's surface so far are passed over (a randomly sampled scan
+    lets some of what lies behind a lip through); the lip ends where such samples alone fill a
+    stretch of BEYOND_M, where no sample of it follows for GAP_M, or where the window holds no
+    more of it (then the edge is its last sample in the vertex's own column, one spacing each
+    side: the wide column's last one stands a millimetre or more into the opening where the
+    edge curves toward a corner). Something nearer in front of the lip (two samples more than
+    `jump` nearer) ends the walk with no edge, and so does a lip that runs on to the window's
+    end (a closed mouth's lips meet).
+    Units as the caller's. Returns (indices into rim with an edge, their edge points (t, 3)).
+    """
+    fwd, up = axes
+    lateral = np.cross(up, fwd)
+    rel, rim_rel = scan - scanner, rim - scanner
+    dist, rim_dist = np.linalg.norm(rel, axis=1), np.linalg.norm(rim_rel, axis=1)
+    ahead = np.maximum(-(rel @ fwd), 1e-12)          # the scanner looks along -forward
+    rim_ahead = np.maximum(-(rim_rel @ fwd), 1e-12)
+    ref = float(np.median(rim_ahead))                 # image plane at the rim's distance
+    a, b = (rel @ lateral) / ahead * ref, (rel @ up) / ahead * ref
+    ra, rb = (rim_rel @ lateral) / rim_ahead * ref, (rim_rel @ up) / rim_ahead * ref
+    spacing = spacing_rad * ref
+    # A column about 3 mm wide and a gap of 2 mm: on a randomly sampled scan a column one
+    # spacing wide has gaps of 2.5 spacings every few points (on ICT the lower lip's walk
+    # stopped 5-10 mm short of its edge), and a scan on a grid has its rows a spacing apart.
+    half_width = max(COLUMN_HALF_WIDTH_M / unit, 1.5 * spacing)
+    gap = max(GAP_M / unit, 2.5 * spacing)
+    narrow, beyond = spacing, max(BEYOND_M / unit, spacing)
+    near = np.flatnonzero((np.abs(a - ra.mean()) < np.ptp(ra) / 2 + window)
+                          & (np.abs(b - rb.mean()) < np.ptp(rb) / 2 + 2 * window))
+    a, b, dist = a[near], b[near], dist[near]
+    found, points = [], []
+    for j in np.flatnonzero(side != 0):
+        along = a - ra[j]
+        rise_all = -side[j] * (b - rb[j])               # toward the opening
+        col = np.flatnonzero((np.abs(along) < half_width) & (np.abs(rise_all) < window))
+        if len(col) < 4:
+            continue
+        col = col[np.argsort(rise_all[col])]          # from the lip's own side
+        rise = rise_all[col]
+        on_lip = np.flatnonzero(np.abs(dist[col] - rim_dist[j]) <= 2 * jump)
+        if len(on_lip) == 0 or rise[on_lip[0]] > rise[0] + window / 2:
+            continue                # the window starts in the opening, not on the lip
+        first = int(on_lip[0])
+        surface, last, edge, nearer, deeper = dist[col[first]], first, -1, 0, 0
+        front = [first]
+        for k in range(first + 1, len(col)):
+            d = dist[col[k]]
+            if d > surface + jump:
+                # seen past the lip, or a sample of something behind it that the lip's own
+                # sampling let through: past, once they alone fill a stretch of `beyond`
+                deeper += 1
+                if deeper >= 2 and rise[k] - rise[last] >= beyond:
+                    edge = last
+                    break
+                continue
+            if d < surface - jump:
+                nearer += 1         # two in a row: something in front of the lip
+                if nearer == 2:
+                    break
+                continue
+            nearer = deeper = 0
+            if rise[k] - rise[last] > gap:
+                edge = last
+                break
+            surface, last = 0.5 * (surface + d), k
+            front.append(k)
+        else:
+            if window - rise[last] > gap:
+                edge = last         # the rest of the window holds no more of the lip
+        if edge <= first:
+            continue
+        front = np.array(front)
+        own = front[np.abs(along[col[front]]) < narrow]
+        if len(own):
+            edge = int(own[-1])
+        found.append(j)
+        points.append(scan[near[col[edge]]])
+    return np.array(found, np.int64), np.array(points, np.float64).reshape(-1, 3)
+
+
 def nonrigid_icp(start: Points, faces: Faces, scan: Points, scan_normals: np.ndarray,
                  scan_is_border: np.ndarray, landmark_ids: np.ndarray, landmark_pos: Points,
                  landmark_w: np.ndarray, lip_weight: np.ndarray, params: Params,
                  scale_m: float, mouth_loop: np.ndarray | None = None,
                  head_axes: tuple[np.ndarray, np.ndarray] | None = None,
-                 scanner_m: np.ndarray | None = None, inner_lip_m: Points | None = None
-                 ) -> tuple[Points, list[dict]]:
+                 scanner_m: np.ndarray | None = None, inner_lip_m: Points | None = None,
+                 rim_side: np.ndarray | None = None) -> tuple[Points, list[dict]]:
     """Deform `start` (n, 3) onto the scan; see the module docstring.
 
     Coordinates are divided by `scale_m` internally (about the face size) so that the stiffness
@@ -629,7 +762,9 @@ def nonrigid_icp(start: Points, faces: Faces, scan: Points, scan_normals: np.nda
     and the scan's border points on the lips' inner edge pull the template's lip-opening rim
     (the inner-lip contour) through the reverse term. scanner_m (3,) where the scanner stood,
     given: lip vertices where it saw past them are tucked behind the lip edge it saw
-    (`FreeSpace`). Returns the deformed vertices and a per-step log.
+    (`FreeSpace`), and, with rim_side (k,) (`loop_sides` of mouth_loop), the rim's vertices
+    are pulled to the lips' edges it saw (`lip_edges_in_view`). Returns the deformed vertices
+    and a per-step log.
     """
     from scipy.spatial import cKDTree
     if params.method not in FIT_METHODS:
@@ -672,7 +807,7 @@ def nonrigid_icp(start: Points, faces: Faces, scan: Points, scan_normals: np.nda
         fade = fade * fade * (3 - 2 * fade)
     else:
         fade = (~scan_is_border).astype(float)
-    free = None
+    free, on_edge = None, 0
     if scanner_m is not None and params.free_space_weight > 0:
         lips = np.flatnonzero(lip_weight > 0)
         up = head_axes[1] if head_axes is not None else np.array([0.0, 1.0, 0.0])
@@ -682,6 +817,9 @@ def nonrigid_icp(start: Points, faces: Faces, scan: Points, scan_normals: np.nda
         # which lip each vertex belongs to: its side of the mouth's centre in the start
         centre = x0[mouth_loop].mean(axis=0) if track_mouth else x0[lips].mean(axis=0)
         lip_side = np.where((x0[lips] - centre) @ up > 0, 1.0, -1.0)
+    # the rim's own lip edges: where the scanner saw past the lips (not the neutral's closed mouth)
+    if free is None or not track_mouth or params.rim_edge_weight <= 0:
+        rim_side = None
     x = x0.copy()
     steps = len(params.stiffness)
     log = []
@@ -734,16 +872,26 @@ def nonrigid_icp(start: Points, faces: Faces, scan: Points, scan_normals: np.nda
             tucked = 0
             if free is not None:
                 # replaces the vertex's data and reverse terms: what they matched lies beyond it
-                ids_fs, target_fs = free.tuck(x[lips], lip_side)
+                ids_fs, target_fs = free.tuck(x[lips], lip_side, inmouth if track_mouth else None)
                 w_fs = params.free_space_weight
                 diag[lips[ids_fs]] = w_fs
                 rhs[lips[ids_fs]] = w_fs * target_fs
                 tucked = len(ids_fs)
+            if rim_side is not None:
+                if it == 0:     # once per stiffness step, as the interior above
+                    rim_ids, rim_edge = lip_edges_in_view(
+                        p, free.scanner, head_axes, x[mouth_loop], rim_side, free.spacing,
+                        params.rim_edge_window_mm * 1e-3 / scale_m,
+                        params.rim_edge_jump_mm * 1e-3 / scale_m, scale_m)
+                diag[mouth_loop[rim_ids]] += params.rim_edge_weight
+                rhs[mouth_loop[rim_ids]] += params.rim_edge_weight * rim_edge
+                on_edge = len(rim_ids)
             # landmarks
             np.add.at(diag, landmark_ids, params.landmark_weight * landmark_w)
             np.add.at(rhs, landmark_ids, params.landmark_weight * landmark_w[:, None] * lm_pos)
             x = model.solve(alpha, diag + 1e-8, rhs)
         log.append({"stiffness": alpha, "matched": int(ok.sum()), "tucked": tucked,
+                    "rim_on_edge": on_edge,
                     "mean_distance_mm": float(d[ok].mean() * scale_m * 1e3) if ok.any() else None})
     return x * scale_m + c, log
 
@@ -974,7 +1122,12 @@ def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
                                  regions.lips, params, scale_m=0.1, mouth_loop=loop,
                                  head_axes=axes, inner_lip_m=inner,
                                  # the neutral's mouth is closed: nothing to see past there
-                                 scanner_m=None if neutral is None else scanner_m)
+                                 scanner_m=None if neutral is None else scanner_m,
+                                 # which lip each rim vertex is on: the template's rest pose
+                                 # has its lips apart (a fitted closed mouth may not)
+                                 rim_side=None if loop is None else loop_sides(
+                                     tmpl[loop], (np.array([0.0, 0.0, 1.0]),
+                                                  np.array([0.0, 1.0, 0.0]))))
     t2 = time.perf_counter()
     report["steps"] = steps
     report["timing_s"] = {"align": round(t1 - t0, 3), "nonrigid": round(t2 - t1, 3)}

@@ -319,6 +319,78 @@ def test_free_space_tucks_a_vertex_the_scanner_saw_past_behind_the_edge():
     assert abs(t[2] + 0.5) < 0.0005
 
 
+def test_free_space_counts_a_ray_onto_the_mouth_interior_as_seen_past():
+    """The upper teeth 1.5 mm behind a lower-lip vertex are within the free-space tolerance (2
+    mm), so by depth alone the scanner did not see past it. Told that those points are the
+    mouth's interior, it did, and its target is behind the lip's edge, not on the teeth."""
+    from stages.fit import FreeSpace
+    y, x = np.meshgrid(np.arange(-0.02, 0.02, 0.0005), np.arange(-0.01, 0.01, 0.0005))
+    x, y = x.ravel(), y.ravel()
+    lip = y < 0
+    scan = np.c_[x, y, np.where(lip, -0.5, -0.5035) * np.ones_like(x)]
+    free = FreeSpace(scan, np.zeros(3), np.array([0.0, 1.0, 0.0]), 0.002, 0.004)
+    vertex = np.array([[0.0, 0.002, -0.502]])
+    ids, _ = free.tuck(vertex, np.array([-1.0]))
+    assert ids.tolist() == []
+    ids, targets = free.tuck(vertex, np.array([-1.0]), interior=~lip)
+    assert ids.tolist() == [0]
+    assert -0.0012 < targets[0, 1] < 0.0            # just behind the lip's edge at y = 0
+
+
+def _open_mouth_scan(leak: bool = False) -> np.ndarray:
+    """An open mouth on a 0.5 mm image grid seen from the origin down -z (image plane at 0.5 m):
+    upper lip (z = -0.5) down to the image row b = 0, the upper teeth 8 mm behind it in the
+    three rows below, the back of the mouth (-0.55) down to b = -8 mm, the lower lip (-0.503)
+    from b = -8.5 mm down. leak: a tenth of the lower lip's samples lie 20 mm behind it
+    instead (what ICT's sampling lets through a lip)."""
+    b, a = np.meshgrid(np.arange(-40, 24) * 0.0005, np.arange(-20, 20) * 0.0005)
+    a, b = a.ravel(), b.ravel()
+    depth = np.select([b > -0.00025, b > -0.00175, b > -0.00825], [0.5, 0.508, 0.55], 0.503)
+    if leak:
+        lower = np.flatnonzero(b <= -0.008)
+        depth[lower[::10]] += 0.02
+    return np.c_[a * depth / 0.5, b * depth / 0.5, -depth]
+
+
+def test_lip_edges_in_view_finds_each_lips_edge():
+    """Rim vertices standing 3 mm into the opening get the last sample of their own lip: the
+    upper lip's at y = 0 (not the teeth just below it, which are level with the lips in the
+    image), the lower lip's at b = -8.5 mm (y = -8.55 at its depth), also with samples of what
+    lies behind leaking through the lower lip. A closed mouth has no edge; neither has a
+    corner (side 0)."""
+    from stages.fit import lip_edges_in_view
+    axes = (np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0]))
+    rim = np.array([[0.0, -0.003, -0.5], [0.0, -0.005, -0.503], [0.004, -0.004, -0.5]])
+    side = np.array([1.0, -1.0, 0.0])
+    for leak in (False, True):
+        scan = _open_mouth_scan(leak)
+        ids, edge = lip_edges_in_view(scan, np.zeros(3), axes, rim, side, 0.001, 0.006, 0.003)
+        assert ids.tolist() == [0, 1]
+        assert abs(edge[0, 1]) < 1e-9 and abs(edge[0, 2] + 0.5) < 1e-9
+        assert edge[1, 1] == pytest.approx(-0.0085 * 0.503 / 0.5) and edge[1, 2] == -0.503
+    b, a = np.meshgrid(np.arange(-40, 24) * 0.0005, np.arange(-20, 20) * 0.0005)
+    closed = np.c_[a.ravel(), b.ravel(), np.full(a.size, -0.5)]
+    ids, _ = lip_edges_in_view(closed, np.zeros(3), axes, rim, side, 0.001, 0.006, 0.003)
+    assert ids.tolist() == []
+
+
+def test_loop_sides_split_the_template_loop_at_its_corners(template):
+    """The generic template's inner-lip loop: 61-63 on the upper lip's arc, 65-67 on the lower
+    lip's, the corners 60 and 64 on neither."""
+    from stages.fit import loop_sides, skin_mouth_loop, skin_submesh
+    ids, _ = skin_submesh(template)
+    loop = skin_mouth_loop(template, ids)
+    remap = -np.ones(len(template["part"]), np.int64)
+    remap[ids] = np.arange(len(ids))
+    side = loop_sides(template["vertices"][ids][loop],
+                      (np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0])))
+    at = {k: side[list(loop).index(remap[template["landmarks"][k]])] for k in range(60, 68)}
+    assert [at[k] for k in (61, 62, 63)] == [1.0] * 3
+    assert [at[k] for k in (65, 66, 67)] == [-1.0] * 3
+    assert at[60] == at[64] == 0.0
+    assert (side == 1.0).sum() == (side == -1.0).sum() == len(loop) // 2 - 1
+
+
 def _lip_reference(template):
     from stages.fit import LIP_LANDMARKS
     return template["vertices"][template["landmarks"][list(LIP_LANDMARKS)]].astype(float)
@@ -395,6 +467,40 @@ def test_lip_edge_height_finds_an_open_lips_edge_and_not_the_tongue():
     assert lip_edge_height(np.array([0.0, 0.05, 0.0]), scan, axes, 1.0) is None   # nothing there
 
 
+def _demo_fits(template, visemes):
+    """fit_viseme on the studio's scans (as the range finder takes them, seed 0) with the
+    demo's landmarks (truth + 0.5 mm, seed 0), the neutral first: {viseme: vertices}."""
+    from stages.cleanup import Params as CleanParams, clean
+    from studio.subject import ScannerGrid, landmarks_json, range_image
+    g = ScannerGrid()
+    out, neutral = {}, None
+    for vis in visemes:
+        depth = range_image(vis, g, seed=0)
+        rows, cols = np.nonzero(depth)
+        d = depth[rows, cols]
+        raw = np.stack([(cols - g.cx) / g.fx * d, -(rows - g.cy) / g.fy * d, -d], axis=1)
+        pts, nrm, _ = clean(raw, np.zeros(3), CleanParams())
+        js = landmarks_json(vis, noise_m=0.0005, seed=0)
+        lms = {int(k): np.asarray(p) for k, p in js["points"].items()}
+        out[vis], *_ = fit_viseme(template, pts, nrm.astype(float), lms, np.zeros(3), neutral,
+                                  Params())
+        neutral = out[vis] if neutral is None else neutral
+    return out
+
+
+@pytest.mark.slow
+def test_demo_open_lips_rims_keep_to_their_own_lip(template):
+    """The demo's TH (tongue between the teeth): each inner-lip landmark of the fit within
+    1.5 mm of the truth. With the rim's lips told apart by the fitted neutral's heights (its
+    tucked upper rim lies below the lower one) the walks for the lower lip's rim started in
+    the opening and found the upper lip: 67 went 1.5 mm up into the opening (2.1-2.4 mm off)."""
+    from studio.subject import landmarks
+    full = _demo_fits(template, ("sil", "TH"))["TH"]
+    lm = template["landmarks"]
+    err = np.linalg.norm(full[lm[60:68]] - landmarks("TH")[60:68], axis=1)
+    assert err.max() < 0.0015, np.round(err * 1e3, 2)
+
+
 @pytest.mark.slow
 def test_demo_lower_lip_does_not_ride_up_onto_the_upper_teeth(template):
     """Studio subject, E from the neutral fit with the demo's landmarks: the lower lip's middle
@@ -403,23 +509,10 @@ def test_demo_lower_lip_does_not_ride_up_onto_the_upper_teeth(template):
     inner-lip midpoint, with the landmark pulling one vertex down through them; the free-space
     term tucked them onto the teeth as readily as behind their own lip. Now 3.7 mm (0.5 with
     fit.jaw_start_with_landmarks, which costs the ICT scans' closed lips more)."""
-    from stages.cleanup import Params as CleanParams, clean
-    from studio.subject import ScannerGrid, landmarks, landmarks_json, range_image
+    from studio.subject import landmarks
     lm = template["landmarks"]
     tv = template["vertices"]
-    g = ScannerGrid()
-    neutral = None
-    for vis in ("sil", "E"):
-        depth = range_image(vis, g, seed=0)
-        rows, cols = np.nonzero(depth)
-        d = depth[rows, cols]
-        raw = np.stack([(cols - g.cx) / g.fx * d, -(rows - g.cy) / g.fy * d, -d], axis=1)
-        pts, nrm, _ = clean(raw, np.zeros(3), CleanParams())
-        js = landmarks_json(vis, noise_m=0.0005, seed=0)
-        lms = {int(k): np.asarray(p) for k, p in js["points"].items()}
-        full, *_ = fit_viseme(template, pts, nrm.astype(float), lms, np.zeros(3), neutral,
-                              Params())
-        neutral = full if neutral is None else neutral
+    full = _demo_fits(template, ("sil", "E"))["E"]
     lower_middle = (template["part"] == 0) & (np.abs(tv[:, 0]) < 0.008) \
         & (tv[:, 1] < tv[lm[66], 1]) & (tv[:, 1] > tv[lm[57], 1]) \
         & (np.abs(tv[:, 2] - tv[lm[66], 2]) < 0.01)
