@@ -22,7 +22,8 @@ model". Here:
   generic tongue before, 0-15 after. Then, seen along the head's forward axis, each such point
   is compared with the front-most teeth/tongue surface over it; each teeth row and the tongue
   moves rigidly along the axis by the median depth difference of the points it covers (a few
-  rounds, capped), and the cavity's vertices behind the opening take the depth of the points
+  rounds, capped; not a lower row or tongue seen nowhere, whose nearest points are the back of
+  the mouth: it keeps the rays' place), and the cavity's vertices behind the opening take the depth of the points
   that no tooth or tongue explains (the back of the mouth), so what the photo shows through the
   opening lands on a surface at the right depth when bake projects it. Cavity vertices are kept
   behind the teeth and tongue, so that the pouch's roof does not hide the upper teeth;
@@ -243,12 +244,18 @@ def fit_to_scan(vertices: Points, faces: np.ndarray, part: np.ndarray, loop: np.
     fwd = head_axis - (head_axis @ head_up) * head_up
     fwd /= np.linalg.norm(fwd)
     skin_f = faces[np.all(part[faces] == SKIN, axis=1)]
+    unseen = set()
     for code in VISIBILITY_PARTS:
         shift, vis = visibility_shift(out, faces[np.all(part[faces] == code, axis=1)], skin_f,
                                       pts, axis, up, head_up, fwd, **view)
         out[part == code] += shift
         total[code] = shift
         report.setdefault("visibility", {})[str(code)] = vis
+        if vis and vis["seen"] < MIN_SEEN_POINTS and code != UPPER_TEETH:
+            # Out of the rays' way and seen nowhere: the nearest points below are the back of
+            # the mouth, and they pulled the demo E's lower teeth back up into the opening
+            # (9 mm down by the rays, 2.6 after), where the camera then saw them.
+            unseen.add(code)
     # Samples on the rigid parts' triangles (corners, centre and three inner points): their
     # vertices alone are centimetres apart along the dental arch.
     bary = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1 / 3, 1 / 3, 1 / 3],
@@ -263,6 +270,8 @@ def fit_to_scan(vertices: Points, faces: np.ndarray, part: np.ndarray, loop: np.
         dist, near = cKDTree(samples).query(pts)
         owner = sample_part[near]
         for code in codes:
+            if code in unseen:
+                continue
             sel = (owner == code) & (dist < radius)
             if sel.sum() < MIN_POINTS:
                 continue

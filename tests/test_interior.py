@@ -66,6 +66,30 @@ def test_no_scan_points_in_a_closed_mouth_leaves_the_placement(open_face):
     assert {UPPER_TEETH, LOWER_TEETH, CAVITY} <= set(np.unique(t["part"]).tolist())
 
 
+def test_a_row_seen_nowhere_keeps_to_where_the_rays_put_it(open_face):
+    """A person whose lower teeth do not show: through the opening the scanner saw the back of
+    the mouth where the template's lower row stands. The rays move the row out of their way;
+    it was then pulled back toward the back wall by nearest-point matching (the demo's E: 9 mm
+    down by the rays, 2.6 after it, and seen by the camera where the person's cavity is). Seen
+    nowhere, it stays where the rays put it."""
+    from stages.interior import fit_to_scan
+    t, skin_full = open_face
+    part, faces = t["part"], t["faces"]
+    base, _ = place_interior(t, skin_full, t.get("mouth_loop"))
+    shown = np.all((part[faces] == SKIN) | (part[faces] == CAVITY), axis=1)
+    scan = _samples(base, faces[shown], 60000, seed=5)
+    placed = base.copy()
+    placed[part == LOWER_TEETH, 1] += 0.004            # a generic row standing too high
+    out, rep = fit_to_scan(placed, faces, part, np.asarray(t["mouth_loop"]), scan,
+                           np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0]), np.zeros(3))
+    base = placed
+    lower = rep["visibility"][str(LOWER_TEETH)]
+    assert lower["seen"] == 0 and lower["rays_through_before"] > 20 and lower["rays_through"] == 0
+    assert rep["shift_m"][str(LOWER_TEETH)] == lower["shift_m"]
+    moved = (out[part == LOWER_TEETH] - base[part == LOWER_TEETH]).mean(axis=0)
+    assert np.allclose(moved, lower["shift_m"], atol=1e-6)
+
+
 def test_upper_row_takes_the_depth_scanned_under_the_upper_lip(open_face):
     """A row placed 8 mm in front of the person's (too far for nearest-surface matching to
     notice) moves back to the crowns the scanner saw under the upper lip, along its rays.
