@@ -242,8 +242,10 @@ def _arch(half_width: float, front_z: float, depth: float, y: float, n: int) -> 
 
 
 def _teeth(upper: bool, lip_z: float):
-    # Incisor edges meet just behind the lip line; the arch runs back to the molars.
-    y = MOUTH_Y_MM + (1.0 if upper else -1.5)
+    # The upper incisors' edges 2 mm below the lip line, behind the closed lower lip (a relaxed
+    # mouth's usual display; 1 mm above it they showed a third of the teeth that the demo's
+    # open visemes show), the lower ones just behind them; the arch runs back to the molars.
+    y = MOUTH_Y_MM + (-2.0 if upper else -1.5)
     front = lip_z - (4.0 if upper else 6.0)
     path = _arch(21.0 if upper else 19.0, front, 26.0, y, 15)
     h = 9.0 if upper else 8.0

@@ -27,7 +27,7 @@ from pipeline import InputError, Stage, StageContext
 from .formats import read_obj, read_ply, write_json, write_npz
 from .generic_face import PART_NAMES, SKIN, generic_face
 
-VERSION = 2
+VERSION = 3  # 3: the generic face's upper incisors 2 mm below its lip line (1 mm above)
 BUILTIN = "builtin:generic-face"
 REQUIRED_LANDMARKS = (8, 27, 30, 33, 36, 39, 42, 45, 48, 51, 54, 57, 62, 66)
 

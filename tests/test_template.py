@@ -42,6 +42,22 @@ def test_builtin_is_manifold_with_a_lip_opening(face):
     assert any(face["landmarks"][62] in lp and face["landmarks"][66] in lp for lp in loops)
 
 
+def test_builtin_upper_incisors_show_below_the_lip_line(face):
+    """The upper incisors' edges 1.5-3 mm below the lip line (between iBUG 62 and 66) and
+    behind the lips, the lower row's edge above theirs (an overbite): a relaxed mouth's display.
+    With the edges 1 mm above the line the demo's open visemes showed a third of the teeth
+    their photos show."""
+    from stages.generic_face import LOWER_TEETH, UPPER_TEETH
+    v, part, lm = face["vertices"], face["part"], face["landmarks"]
+    line = (v[lm[62], 1] + v[lm[66], 1]) / 2
+    front = np.abs(v[:, 0]) < 0.004
+    upper_edge = v[(part == UPPER_TEETH) & front, 1].min()
+    lower_edge = v[(part == LOWER_TEETH) & front, 1].max()
+    assert -0.003 <= upper_edge - line <= -0.0015
+    assert lower_edge > upper_edge
+    assert v[part == UPPER_TEETH, 2].max() < v[lm[51], 2]   # behind the upper lip's front
+
+
 def test_stage_bytes_are_deterministic(tmp_path):
     out = []
     for d in ("a", "b"):
