@@ -56,6 +56,7 @@ BAND_M = 0.005             # its front is read in a band this tall under the upp
 BAND_HALF_WIDTH_M = 0.008  # ... and this far either side of the midline
 ROW_BEHIND_LIP_M = 0.025   # a band front further behind the lip is the back of the mouth seen
                            # past a hidden row (rounded lips), not the row
+ROW_BACK_M = 0.010         # ... and so is one further than this behind the row's own front
 # The rigid parts' shift from what the scanner saw past them (`visibility_shift`), metres.
 VISIBILITY_PARTS = (UPPER_TEETH, TONGUE, LOWER_TEETH)
 SEEN_TOLERANCE_M = 0.0015  # a scan point this near a part's surface on its ray is the part
@@ -446,7 +447,8 @@ def align_upper_row(vertices: Points, part: np.ndarray, pts: Points, upper_lip: 
     front-most vertex over the same columns has that depth. The move goes along the ray made
     square to the head's up, so that it does not change the row's height. Nothing moves with
     fewer than MIN_POINTS in the band or when their front lies more than ROW_BEHIND_LIP_M
-    behind the lip (the row is hidden behind a rounded lip; the scanner saw past it).
+    behind the lip or ROW_BACK_M behind the row's own front (the row is hidden behind a
+    rounded lip; the scanner saw past it).
     Returns (vertices, the depth change in metres or None).
     """
     out = np.array(vertices, np.float64, copy=True)
@@ -463,6 +465,10 @@ def align_upper_row(vertices: Points, part: np.ndarray, pts: Points, upper_lip: 
     if front < float(out[upper_lip] @ axis) - ROW_BEHIND_LIP_M:
         return out, None
     change = front - float((out[m[cols]] @ axis).max())
+    if change < -ROW_BACK_M:
+        # the back of the mouth seen past a row that the lips hide from the scanner: the
+        # demo's ou, lips rounded forward, had its row sent 15 mm back, out of the camera's view
+        return out, None
     flat = axis - (axis @ head_up) * head_up
     out[m] += change * flat / (flat @ axis)
     return out, round(change, 6)

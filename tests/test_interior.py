@@ -117,6 +117,25 @@ def test_upper_row_takes_the_depth_scanned_under_the_upper_lip(open_face):
     assert np.allclose(d[:, 1], 0.0) and np.allclose(d[:, 2], change, atol=1e-5)
 
 
+def test_upper_row_stays_when_the_band_under_the_lip_is_the_back_of_the_mouth(open_face):
+    """Under the upper lip the scanner saw only a wall 15 mm behind the row's front (rounded
+    lips hide the incisors from it): that is no crown, and the row keeps its depth (the demo's
+    ou had its row sent 15 mm back, where the camera could no longer see the teeth it shows)."""
+    t, _ = open_face
+    part = t["part"]
+    base, _ = place_interior(t, open_face[1], t.get("mouth_loop"))
+    lip = int(t["landmarks"][62])
+    row_front = base[part == UPPER_TEETH, 2].max()
+    x, y = np.meshgrid(np.linspace(-0.006, 0.006, 9), np.linspace(-0.004, -0.0005, 6))
+    wall = np.c_[x.ravel(), base[lip, 1] + y.ravel(), np.full(x.size, row_front - 0.015)]
+    view = (np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0]),
+            np.zeros(3), 0.52)
+    kept, change = align_upper_row(base, part, wall, lip, *view)
+    assert change is None and np.array_equal(kept, base)
+    moved, change = align_upper_row(base, part, wall + [0.0, 0.0, 0.008], lip, *view)
+    assert change is not None and abs(change + 0.007) < 0.0005      # a crown 7 mm back: taken
+
+
 def _plate(y, z0, z1, half_x=0.01):
     """A horizontal square (two triangles) at height y from depth z0 to z1, metres."""
     v = np.array([[-half_x, y, z0], [half_x, y, z0], [half_x, y, z1], [-half_x, y, z1]])
