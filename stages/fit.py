@@ -66,7 +66,7 @@ from pipeline import InputError, Stage, StageContext
 from .formats import Faces, Points, read_ply, write_json
 from .generic_face import SKIN
 
-VERSION = 53  # (34-36, 38, 40, 46, 47, 49 and 51 were experiments; their cache entries may remain)
+VERSION = 54  # (34-36, 38, 40, 46, 47, 49 and 51 were experiments; their cache entries may remain)
 
 # iBUG-68 groups used by the fit
 STABLE_LANDMARKS = tuple(range(17, 48))          # brows, nose, eyes: do not move with the mouth
@@ -670,10 +670,11 @@ def lip_edges_in_view(scan: Points, scanner: np.ndarray, axes: tuple[np.ndarray,
     stretch of BEYOND_M, where no sample of it follows for GAP_M, or where the window holds no
     more of it (then the edge is its last sample in the vertex's own column, one spacing each
     side: the wide column's last one stands a millimetre or more into the opening where the
-    edge curves toward a corner). Something nearer in front of the lip (two samples more than
+    edge slopes toward a corner). Something nearer in front of the lip (two samples more than
     `jump` nearer) ends the walk with no edge, and so does a lip that runs on to the window's
     end (a closed mouth's lips meet).
-    Units as the caller's. Returns (indices into rim with an edge, their edge points (t, 3)).
+    Lengths in the caller's units, `unit` metres each (the module's constants are in metres).
+    Returns (indices into rim with an edge, their edge points (t, 3)).
     """
     fwd, up = axes
     lateral = np.cross(up, fwd)
@@ -691,8 +692,8 @@ def lip_edges_in_view(scan: Points, scanner: np.ndarray, axes: tuple[np.ndarray,
     half_width = max(COLUMN_HALF_WIDTH_M / unit, 1.5 * spacing)
     gap = max(GAP_M / unit, 2.5 * spacing)
     narrow, beyond = spacing, max(BEYOND_M / unit, spacing)
-    near = np.flatnonzero((np.abs(a - ra.mean()) < np.ptp(ra) / 2 + window)
-                          & (np.abs(b - rb.mean()) < np.ptp(rb) / 2 + 2 * window))
+    near = np.flatnonzero((a > ra.min() - window) & (a < ra.max() + window)
+                          & (b > rb.min() - window) & (b < rb.max() + window))
     a, b, dist = a[near], b[near], dist[near]
     found, points = [], []
     for j in np.flatnonzero(side != 0):
