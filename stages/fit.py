@@ -66,7 +66,7 @@ from pipeline import InputError, Stage, StageContext
 from .formats import Faces, Points, read_ply, write_json
 from .generic_face import SKIN
 
-VERSION = 54  # (34-36, 38, 40, 46, 47, 49 and 51 were experiments; their cache entries may remain)
+VERSION = 54  # (34-36, 38, 40, 46, 47, 49, 51, 55 were experiments; their cache entries may remain)
 
 # iBUG-68 groups used by the fit
 STABLE_LANDMARKS = tuple(range(17, 48))          # brows, nose, eyes: do not move with the mouth
