@@ -25,11 +25,18 @@ Method
 4. Grey-ramp linearisation (on by default): the six neutral patches give each channel's tone
    curve (piecewise power law), undone before the colour fit, since a matrix cannot undo a
    camera response that is not the declared encoding.
+   A patch channel the camera clipped (its median at the photo's ceiling in that channel: half
+   its samples are the image's maximum) says only that the colour is at least that bright; it
+   takes no part in the ramp or the fit. Kept in, the demo's white patch, clipped in red under
+   the warm light, made the ramp's top segment map red 0.96-1.0 onto 0.59-0.88, and the teeth
+   (albedo 0.62, 0.58, 0.48) came out (0.80, 0.53, 0.48), dE2000 15; 0.04 without it.
 5. The reference colours (the chart's xyY under its illuminant, D50) are adapted to D65
    (Bradford) and expressed in linear Rec.709; a correction is fitted from measured to reference
    with colour-science (Cheung et al. 2004 least squares 3 x 3; Finlayson, Mackiewicz and Hurlbert
    2015 root-polynomial; Vandermonde polynomial) and applied to the whole image.
-6. dE2000 (CIE 2000) per patch between measurement and reference, both as CIE Lab under D65.
+6. dE2000 (CIE 2000) per patch between measurement and reference, both as CIE Lab under D65;
+   the report's mean and max after correction are over the patches not clipped (`de2000_after`;
+   over all 24 in `de2000_after_all`), as a clipped patch's colour is not in the photo.
 
 Cheung, V., Westland, S., Connah, D., Ripamonti, C. (2004). A comparative study of the
 characterisation of colour cameras by means of neural networks and polynomial transforms.
@@ -49,7 +56,7 @@ from pipeline import InputError, Stage, StageContext
 from stages.formats import Image, write_json
 from stages.images import LINEAR_SPACE, srgb_encode, write_exr
 
-VERSION = 2  # 2: previews through stages.images (float64 sRGB encoding)
+VERSION = 3  # 2: previews through stages.images (float64 sRGB encoding); 3: clipped patches out
 
 WORKING_SPACE = LINEAR_SPACE
 # Patch grid on the upright chart: 6 columns x 4 rows, patch k (1-based) at column (k-1) % 6,
@@ -100,6 +107,17 @@ def fit_correction(measured: np.ndarray, reference: np.ndarray, method: str = "C
         measured, reference, method=method, **_colour_kwargs(method, degree)), np.float64)
 
 
+def polynomial_terms(method: str, degree: int) -> int:
+    """How many terms the method's expansion has: the fewest patches a fit can use."""
+    import colour
+
+    if method not in CORRECTION_METHODS:
+        raise InputError(f"colour method {method!r} is unknown; choose one of "
+                         f"{sorted(CORRECTION_METHODS)}")
+    return int(colour.characterisation.polynomial_expansion(
+        np.ones(3), method=method, **_colour_kwargs(method, degree)).shape[-1])
+
+
 def apply_correction(rgb: np.ndarray, matrix: np.ndarray, method: str = "Cheung 2004",
                      degree: int = 2) -> np.ndarray:
     """Apply a correction from `fit_correction` to (..., 3) linear RGB; same shape, float32."""
@@ -115,19 +133,31 @@ def apply_correction(rgb: np.ndarray, matrix: np.ndarray, method: str = "Cheung 
 NEUTRAL_PATCHES = slice(18, 24)      # patches 19..24: white to black
 
 
-def fit_grey_ramp(measured: np.ndarray, reference: np.ndarray) -> list[tuple[list, list]]:
+def clipped_patches(image: Image, measured: np.ndarray) -> np.ndarray:
+    """(24, 3) bool: the patch channels the camera clipped, their median at the photo's
+    ceiling in that channel (within 0.1 %): at least half of the patch's samples are the
+    image's brightest value there, which an unclipped patch's are not."""
+    ceiling = np.asarray(image, np.float64).reshape(-1, 3).max(axis=0)
+    return np.asarray(measured) >= ceiling * (1.0 - 1e-3)
+
+
+def fit_grey_ramp(measured: np.ndarray, reference: np.ndarray,
+                  clipped: np.ndarray | None = None) -> list[tuple[list, list]]:
     """Per-channel tone curve taking the measured grey ramp onto the reference one.
 
     A camera's response is rarely the encoding it claims (a gamma off, a soft shoulder); a
     matrix cannot undo a curve. The six neutral patches give six points of the curve per
     channel; it is interpolated piecewise linearly in log-log space (a local power law) and
-    extended with the end slopes. Returns per channel (log measured knots, log reference
-    knots), strictly increasing, for `apply_grey_ramp`.
+    extended with the end slopes. clipped (24, 3) bool (`clipped_patches`), given: those patch
+    channels are left out. Returns per channel (log measured knots, log reference knots),
+    strictly increasing, for `apply_grey_ramp`.
     """
     curves = []
+    neutral = np.arange(24)[NEUTRAL_PATCHES]
     for c in range(3):
-        m = np.log(np.maximum(measured[NEUTRAL_PATCHES, c], 1e-6))
-        r = np.log(np.maximum(reference[NEUTRAL_PATCHES, c], 1e-6))
+        rows = neutral if clipped is None else neutral[~np.asarray(clipped)[neutral, c]]
+        m = np.log(np.maximum(measured[rows, c], 1e-6))
+        r = np.log(np.maximum(reference[rows, c], 1e-6))
         order = np.argsort(m)
         m, r = m[order], r[order]
         # Clipped or noisy patches can tie or invert: keep a strictly increasing subset.
@@ -388,13 +418,21 @@ def correct_photo(image: Image, chart: str, method: str, degree: int,
         found_by = "session chart_corners_px"
     measured = sample_patches(image, corners)
     before = delta_e2000(measured, reference)
-    curves = fit_grey_ramp(measured, reference) if linearise else None
+    clipped = clipped_patches(image, measured)
+    usable = ~clipped.any(axis=1)
+    terms = polynomial_terms(method, degree)
+    if usable.sum() < terms:
+        raise InputError(f"{name}: {int((~usable).sum())} of the chart's 24 patches are clipped "
+                         f"(patches {[int(k) + 1 for k in np.flatnonzero(~usable)]}), too many for "
+                         f"colour method {method!r} with {terms} terms; expose the photo less or "
+                         f"choose a lower params colour.degree")
+    curves = fit_grey_ramp(measured, reference, clipped) if linearise else None
     if curves is not None:
         ramped = apply_grey_ramp(measured, curves).astype(np.float64)
         image = apply_grey_ramp(image, curves)
     else:
         ramped = measured
-    matrix = fit_correction(ramped, reference, method, degree)
+    matrix = fit_correction(ramped[usable], reference[usable], method, degree)
     corrected_patches = apply_correction(ramped, matrix, method, degree).astype(np.float64)
     after = delta_e2000(corrected_patches, reference)
     corrected = apply_correction(image, matrix, method, degree)
@@ -414,11 +452,16 @@ def correct_photo(image: Image, chart: str, method: str, degree: int,
                      "measured_rgb": np.round(measured[k], 6).tolist(),
                      "reference_rgb": np.round(reference[k], 6).tolist(),
                      "de2000_before": round(float(before[k]), 4),
-                     "de2000_after": round(float(after[k]), 4)} for k in range(24)],
+                     "de2000_after": round(float(after[k]), 4),
+                     "clipped_channels": [int(c) for c in np.flatnonzero(clipped[k])]}
+                    for k in range(24)],
+        "clipped_patches": [int(k) + 1 for k in np.flatnonzero(~usable)],
         "de2000_before": {"mean": round(float(before.mean()), 4),
                           "max": round(float(before.max()), 4)},
-        "de2000_after": {"mean": round(float(after.mean()), 4),
-                         "max": round(float(after.max()), 4)},
+        "de2000_after": {"mean": round(float(after[usable].mean()), 4),
+                         "max": round(float(after[usable].max()), 4)},
+        "de2000_after_all": {"mean": round(float(after.mean()), 4),
+                             "max": round(float(after.max()), 4)},
     }
     return corrected, report
 

@@ -106,6 +106,25 @@ def test_grey_ramp_undoes_a_tone_curve_a_matrix_cannot():
     assert ramp["de2000_after"]["mean"] < 1.5
 
 
+def test_patches_the_camera_clipped_take_no_part_in_the_fit():
+    """A warm cast bright enough that the red channel clips on the white patch and the
+    brightest warm ones: those are reported, left out of the ramp and the fit, and a bright
+    near-neutral colour that did not clip (teeth, albedo 0.62 0.58 0.48) comes out right.
+    Fitted with the clipped patches in, the ramp's top segment mapped red 0.96-1.0 onto
+    0.59-0.88 (the demo's teeth came out dE2000 15 off)."""
+    cast = CAST * [[2.3], [1.3], [1.0]]
+    img, corners = chart_photo(cast=cast)
+    teeth = np.array([0.62, 0.58, 0.48])
+    img[5:25, 5:25] = np.clip(teeth @ cast.T, 0, 1)              # a patch outside the chart
+    assert img[..., 0].max() == 1.0                              # the camera clipped red
+    out, rep = C.correct_photo(img, CHART, "Finlayson 2015", 3, corners, linearise=True)
+    assert 19 in rep["clipped_patches"] and 4 > len(rep["clipped_patches"]) > 0
+    assert rep["patches"][18]["clipped_channels"] == [0]
+    assert rep["de2000_after"]["mean"] < 1.0
+    got = np.median(out[8:22, 8:22].reshape(-1, 3), axis=0)
+    assert C.delta_e2000(got[None].astype(np.float64), teeth[None])[0] < 1.5
+
+
 def test_median_sampling_ignores_specks():
     img, corners = chart_photo()
     speckled = img.copy()
