@@ -4,7 +4,8 @@ Run: .venv/bin/python bench/texture.py [--quick]
 
 Run: .venv/bin/python bench/texture.py --workspace workspace --pipeline-only   (real outputs)
 
-Targets (issue 5): mean dE2000 <= 1.5 after correction from >= 8 before on every demo photo;
+Targets (issue 5): mean dE2000 <= 1.5 after correction from >= 8 before on every demo photo
+(after: over the patches the camera did not clip; over all 24 printed beside it);
 PSNR >= 30 dB over covered texels against the ground-truth texture; bake <= 0.5 s at 512 and
 <= 3 s at 2048 per viseme on 2 cores; the chart found and corrected on ../shared/data/colour.
 Sections: a synthetic subject made here (a curved face-like surface with a bump in front, for
@@ -146,8 +147,10 @@ def bench_studio(visemes: tuple[str, ...], size: int) -> None:
             skin = seen.copy()
             skin[int(size * (1 - subject.SKIN_V0)):] = False
             print(f"  {viseme:4s} dE2000 mean {rep['de2000_before']['mean']:5.2f} -> "
-                  f"{rep['de2000_after']['mean']:4.2f} (max {rep['de2000_after']['max']:.2f}, "
-                  f"chart by {rep['chart_found_by']}); seen {seen.mean():.1%}; PSNR "
+                  f"{rep['de2000_after']['mean']:4.2f} (max {rep['de2000_after']['max']:.2f}; "
+                  f"clipped patches {rep['clipped_patches']}, all 24: "
+                  f"{rep['de2000_after_all']['mean']:.2f}; chart by {rep['chart_found_by']}); "
+                  f"seen {seen.mean():.1%}; PSNR "
                   f"{psnr(tex[seen], truth[seen]):.1f} dB (skin {psnr(tex[skin], truth[skin]):.1f})"
                   f"; colour {t_colour:.2f} s, bake {t_bake:.2f} s")
 
@@ -231,7 +234,9 @@ def bench_real_charts() -> None:
                                          degree, corners, stem, linearise)
                 print(f"  {stem:12s} {method:15s} deg {degree} ramp {int(linearise)}: dE2000 "
                       f"mean {rep['de2000_before']['mean']:5.2f} -> "
-                      f"{rep['de2000_after']['mean']:5.2f} (max {rep['de2000_after']['max']:.2f})")
+                      f"{rep['de2000_after']['mean']:5.2f} (max {rep['de2000_after']['max']:.2f}; "
+                      f"clipped {rep['clipped_patches']}, all 24: "
+                      f"{rep['de2000_after_all']['mean']:.2f})")
 
 
 def main() -> None:
