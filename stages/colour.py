@@ -56,7 +56,7 @@ from pipeline import InputError, Stage, StageContext
 from stages.formats import Image, write_json
 from stages.images import LINEAR_SPACE, srgb_encode, write_exr
 
-VERSION = 3  # 2: previews through stages.images (float64 sRGB encoding); 3: clipped patches out
+VERSION = 4  # 2: previews through stages.images (float64 sRGB encoding); 3, 4: clipped patches out
 
 WORKING_SPACE = LINEAR_SPACE
 # Patch grid on the upright chart: 6 columns x 4 rows, patch k (1-based) at column (k-1) % 6,
@@ -131,14 +131,19 @@ def apply_correction(rgb: np.ndarray, matrix: np.ndarray, method: str = "Cheung 
 # --- Grey-ramp linearisation ---------------------------------------------------------------
 
 NEUTRAL_PATCHES = slice(18, 24)      # patches 19..24: white to black
+CLIP_LEVEL = 0.98                    # a channel whose brightest pixel reaches this (linear, of
+                                     # 1.0) may be clipped there
 
 
 def clipped_patches(image: Image, measured: np.ndarray) -> np.ndarray:
     """(24, 3) bool: the patch channels the camera clipped, their median at the photo's
-    ceiling in that channel (within 0.1 %): at least half of the patch's samples are the
-    image's brightest value there, which an unclipped patch's are not."""
+    ceiling in that channel (within 0.1 %: at least half of the patch's samples are the
+    image's brightest value there, which an unclipped patch's are not) where that ceiling is
+    the top of a display encoding (linear 1.0; CLIP_LEVEL). A dim photo's brightest patch is
+    not clipped, nor can clipping be told in scene-linear float photos brighter than 1."""
     ceiling = np.asarray(image, np.float64).reshape(-1, 3).max(axis=0)
-    return np.asarray(measured) >= ceiling * (1.0 - 1e-3)
+    at_top = (ceiling >= CLIP_LEVEL) & (ceiling <= 1.0 + 1e-3)
+    return (np.asarray(measured) >= ceiling * (1.0 - 1e-3)) & at_top
 
 
 def fit_grey_ramp(measured: np.ndarray, reference: np.ndarray,

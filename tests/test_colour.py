@@ -123,6 +123,11 @@ def test_patches_the_camera_clipped_take_no_part_in_the_fit():
     assert rep["de2000_after"]["mean"] < 1.0
     got = np.median(out[8:22, 8:22].reshape(-1, 3), axis=0)
     assert C.delta_e2000(got[None].astype(np.float64), teeth[None])[0] < 1.5
+    # A noiseless dim chart: its white patch is the photo's brightest value, not clipped.
+    dim, corners = chart_photo()
+    dim = np.round(dim, 2)
+    _, rep = C.correct_photo(dim, CHART, "Finlayson 2015", 3, corners, linearise=True)
+    assert rep["clipped_patches"] == []
 
 
 def test_median_sampling_ignores_specks():
