@@ -68,7 +68,7 @@ VERSION = 14  # 2: texture.png encoded in float64 (stages.images); 3: coverage.p
 #              (depth_edges); the mouth's parts never do; 8-11: part boundaries are edges,
 #              a part seen only near edges takes the median of those samples; 12, 14: a
 #              texel is seen only where its own part is nearest in its pixel; 13: an
-#              experiment (mouth colours pooled over the visemes; dropped), 15-19 others
+#              experiment (mouth colours pooled over the visemes; dropped), 15-20 others
 #              (mouth parts' colours by edge clearance, kept near edges, by mode: dropped)
 
 CALIBRATION_FIELDS = ("width", "height", "fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3",
