@@ -68,6 +68,8 @@ from .generic_face import SKIN
 
 VERSION = 54  # (34-36, 38, 40, 46, 47, 49, 51, 55 were experiments; their cache entries may remain)
 
+# the template's own frame: it faces +z with +y up (head_axes carries these to each fit)
+TEMPLATE_AXES = (np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0]))
 # iBUG-68 groups used by the fit
 STABLE_LANDMARKS = tuple(range(17, 48))          # brows, nose, eyes: do not move with the mouth
 LIP_LANDMARKS = tuple(range(48, 68))
@@ -318,7 +320,7 @@ def head_axes(template_skin: Points, fitted_skin: Points, upper: np.ndarray
     """(forward, up) unit (3,): the template's +z and +y carried by the rotation that takes its
     upper face (`upper` (n,) bool) onto the fitted one."""
     _, rot, _ = umeyama(template_skin[upper], fitted_skin[upper], True)
-    return rot @ np.array([0.0, 0.0, 1.0]), rot @ np.array([0.0, 1.0, 0.0])
+    return rot @ TEMPLATE_AXES[0], rot @ TEMPLATE_AXES[1]
 
 
 # --------------------------------------------------------------------------- template regions
@@ -1093,6 +1095,7 @@ def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
         report["lip_landmark_prior_mean_mm"] = round(
             float(np.linalg.norm(prior - lm_pos[rows], axis=1).mean() * 1e3), 3)
         lm_pos[rows] = prior
+
     def opening(i: int) -> float:
         """How far apart the given inner-lip landmark i and its partner across the mouth are
         (0 for a landmark with no partner given)."""
@@ -1126,9 +1129,8 @@ def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
                                  scanner_m=None if neutral is None else scanner_m,
                                  # which lip each rim vertex is on: the template's rest pose
                                  # has its lips apart (a fitted closed mouth may not)
-                                 rim_side=None if loop is None else loop_sides(
-                                     tmpl[loop], (np.array([0.0, 0.0, 1.0]),
-                                                  np.array([0.0, 1.0, 0.0]))))
+                                 rim_side=None if loop is None
+                                 else loop_sides(tmpl[loop], TEMPLATE_AXES))
     t2 = time.perf_counter()
     report["steps"] = steps
     report["timing_s"] = {"align": round(t1 - t0, 3), "nonrigid": round(t2 - t1, 3)}

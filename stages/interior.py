@@ -23,9 +23,10 @@ model". Here:
   is compared with the front-most teeth/tongue surface over it; each teeth row and the tongue
   moves rigidly along the axis by the median depth difference of the points it covers (a few
   rounds, capped; not a lower row or tongue seen nowhere, whose nearest points are the back of
-  the mouth: it keeps the rays' place), and the cavity's vertices behind the opening take the depth of the points
-  that no tooth or tongue explains (the back of the mouth), so what the photo shows through the
-  opening lands on a surface at the right depth when bake projects it. Cavity vertices are kept
+  the mouth: it keeps the rays' place), and the cavity's vertices behind the opening take the
+  depth of the points that no tooth or tongue explains (the back of the mouth), so what the
+  photo shows through the opening lands on a surface at the right depth when bake projects
+  it. Cavity vertices are kept
   behind the teeth and tongue, so that the pouch's roof does not hide the upper teeth;
 * the upper row's depth comes from what the scanner saw first just under the upper inner lip
   (`align_upper_row`): the incisors' fronts, compared along the scanner's rays; matching the
@@ -255,7 +256,8 @@ def fit_to_scan(vertices: Points, faces: np.ndarray, part: np.ndarray, loop: np.
         if vis and vis["seen"] < MIN_SEEN_POINTS and code != UPPER_TEETH:
             # Out of the rays' way and seen nowhere: the nearest points below are the back of
             # the mouth, and they pulled the demo E's lower teeth back up into the opening
-            # (9 mm down by the rays, 2.6 after), where the camera then saw them.
+            # (9 mm down by the rays, 2.6 after), where the camera then saw them. The upper
+            # row, placed with the head, keeps its matching (without it CH lost 2 dB, RR 1).
             unseen.add(code)
     # Samples on the rigid parts' triangles (corners, centre and three inner points): their
     # vertices alone are centimetres apart along the dental arch.
