@@ -65,6 +65,7 @@ from pipeline import InputError, Stage, StageContext
 
 from .formats import Faces, Points, read_ply, write_json
 from .generic_face import SKIN
+from .plots import figure, inside_polygon, save_png
 
 VERSION = 54  # (34-36, 38, 40, 46, 47, 49, 51, 55 were experiments; their cache entries may remain)
 
@@ -296,14 +297,13 @@ def mouth_interior_points(scan: Points, loop_xyz: Points, forward: np.ndarray,
     that places the interior on these points, so skin and interior split the scan one way).
     The depth test alone misses teeth that stand level with the lips' inner edge.
     """
-    from matplotlib.path import Path as PolyPath
     from .interior import mouth_points
     scan = np.asarray(scan, np.float64)
     loop_xyz = np.asarray(loop_xyz, np.float64)
     forward, up = np.asarray(forward, np.float64), np.asarray(up, np.float64)
     to2 = np.stack([np.cross(up, forward), up], axis=1)
     poly, q = loop_xyz @ to2, scan @ to2
-    inside = PolyPath(poly).contains_points(q)
+    inside = inside_polygon(poly, q)
     out = mouth_points(scan, loop_xyz, forward, up)
     if inside.any():
         a, ab = poly, np.roll(poly, -1, axis=0) - poly
@@ -1205,10 +1205,8 @@ def collapsed_fraction(start: Points, fitted: Points, faces: Faces) -> float:
 def error_png(path: Path, vertices: Points, faces: Faces, vertex_error_mm: np.ndarray,
               title: str) -> None:
     """Front view of the mesh coloured by error (mm), deterministic bytes (no metadata)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(4, 4.6), dpi=100)
+    fig = figure(4, 4.6)
+    ax = fig.subplots()
     tpc = ax.tripcolor(vertices[:, 0] * 1e3, vertices[:, 1] * 1e3, faces,
                        np.clip(vertex_error_mm, 0, 3), shading="gouraud", cmap="magma",
                        vmin=0, vmax=3)
@@ -1216,8 +1214,7 @@ def error_png(path: Path, vertices: Points, faces: Faces, vertex_error_mm: np.nd
     ax.set_title(title, fontsize=9)
     ax.set_xlabel("x mm")
     fig.colorbar(tpc, ax=ax, label="scan distance, mm (clipped at 3)")
-    fig.savefig(path, metadata={"Software": None})
-    plt.close(fig)
+    save_png(fig, path)
 
 
 def fit_viseme(template: dict, scan: Points, scan_normals: np.ndarray,

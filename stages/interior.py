@@ -44,6 +44,7 @@ import numpy as np
 from .fit import mesh_query, skin_submesh, umeyama
 from .formats import Points
 from .generic_face import CAVITY, LOWER_TEETH, SKIN, TONGUE, UPPER_TEETH
+from .plots import inside_polygon
 
 # Scan fitting of the interior (`fit_to_scan`), metres.
 LIP_MARGIN_M = 0.0008     # scan points this close to the inner-lip loop (in 2D) are lip, not mouth
@@ -186,10 +187,9 @@ def mouth_points(scan: Points, loop_xyz: Points, axis: np.ndarray, up: np.ndarra
     BEHIND_LIPS_M behind the nearest loop vertices (not the lips' own inner surface).
     """
     from scipy.spatial import cKDTree
-    from matplotlib.path import Path as PolyPath
     poly = opening_polygon(view_coords(loop_xyz, axis, up, centre, scale_m))
     q = view_coords(scan, axis, up, centre, scale_m)
-    inside = PolyPath(poly).contains_points(q)
+    inside = inside_polygon(poly, q)
     if not inside.any():
         return inside
     # Distance from each candidate to the loop's edges, in the image plane.
@@ -310,9 +310,7 @@ def fit_to_scan(vertices: Points, faces: np.ndarray, part: np.ndarray, loop: np.
         target = (w * bd[nn]).sum(1) / w.sum(1)
         # Full weight over the seen back of the mouth, fading out 4 mm beyond it (the pouch's
         # hidden walls keep their shape).
-        from matplotlib.path import Path as PolyPath
-        in_open = PolyPath(opening_polygon(view_coords(out[loop], axis, up, **view))
-                           ).contains_points(c2)
+        in_open = inside_polygon(opening_polygon(view_coords(out[loop], axis, up, **view)), c2)
         fade = np.clip(1.0 - (dist[:, 0] - 0.001) / 0.004, 0.0, 1.0) * in_open
         new = cd + fade * (target - cd)
     # Keep the cavity behind the teeth and tongue over it: its roof must not hide them.

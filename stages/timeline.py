@@ -42,6 +42,7 @@ from pipeline import InputError, Stage, StageContext
 from .formats import write_json
 from .labels import write_textgrid
 from .phonemes import PHONES, TABLES
+from .plots import figure, save_png
 from .visemes import check_coverage, inventory_table
 
 VERSION = 1
@@ -222,10 +223,8 @@ def cue_tiers(segments: list[dict], phones: list[dict]) -> list[tuple[str, list[
 def plot(path: Path, weights: np.ndarray, fps: float, visemes: list[str],
          audio: tuple[np.ndarray, int] | None) -> None:
     """The weights over the waveform, one line per viseme that is ever used."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    figure, axis = plt.subplots(figsize=(12, 4), dpi=100)
+    fig = figure(12, 4)
+    axis = fig.subplots()
     t = np.arange(len(weights)) / fps
     if audio is not None:
         samples, rate = audio
@@ -239,9 +238,8 @@ def plot(path: Path, weights: np.ndarray, fps: float, visemes: list[str],
     axis.set_ylabel("blend weight")
     axis.set_ylim(-0.02, 1.02)
     axis.legend(loc="upper right", ncol=8, fontsize=7)
-    figure.tight_layout()
-    figure.savefig(path, metadata={"Software": None})
-    plt.close(figure)
+    fig.tight_layout()
+    save_png(fig, path)
 
 
 # --- the stage -------------------------------------------------------------------------------
