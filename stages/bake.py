@@ -29,9 +29,10 @@ that is exactly what baking does:
    pixel space with depth interpolated as 1/z), and not seen too obliquely.
 5. Bilinear sample of the photo. Skin texels not seen, or seen only within edge_margin_m of
    an occlusion edge of the photo or of a boundary between parts in it (`depth_edges`: where
-   a millimetre of fitting error gives them the other side's colour, the lips' rim against
-   the cavity included), are taken from bake[neutral] where the neutral photo saw them; the
-   mouth's parts never are (the neutral's mouth is closed). What is left is filled from known
+   fitting error gives them the other side's colour, the lips' rim against the cavity
+   included), are taken from bake[neutral] where the neutral photo saw them; the mouth's
+   parts never are (the neutral's mouth is closed), and theirs is the wider
+   mouth_edge_margin_m (the teeth's colour bleeds into the cavity's texels beside them). What is left is filled from known
    texels of the same part: skin by pull-push interpolation (Gortler et al. 1996), teeth,
    tongue and cavity by their median colour (a part seen clear of edges on fewer than
    MIN_PART_SEEN of its texels, as the upper teeth in a band between lip and cavity are, by
@@ -59,7 +60,7 @@ from stages.images import read_exr, read_png, srgb_encode, write_exr, write_png
 from stages.formats import Faces, Image, Points, write_json
 from stages.generic_face import PART_NAMES, SKIN
 
-VERSION = 14  # 2: texture.png encoded in float64 (stages.images); 3: coverage.png written as
+VERSION = 21  # 2: texture.png encoded in float64 (stages.images); 3: coverage.png written as
 #              (h, w, 1): OpenImageIO 3.2 mis-reads a 2-D array (scrambled rows, heap damage);
 #              unseen texels: neutral only where its photo saw them, inpainting per part;
 #              4: a face's part is its highest corner code (the cavity's rim ring is cavity);
@@ -69,7 +70,9 @@ VERSION = 14  # 2: texture.png encoded in float64 (stages.images); 3: coverage.p
 #              a part seen only near edges takes the median of those samples; 12, 14: a
 #              texel is seen only where its own part is nearest in its pixel; 13: an
 #              experiment (mouth colours pooled over the visemes; dropped), 15-20 others
-#              (mouth parts' colours by edge clearance, kept near edges, by mode: dropped)
+#              (mouth parts' colours by edge clearance, kept near edges, by mode: dropped);
+#              21: skin's edge margin 2 -> 0.5 mm (the lips' rim is now fitted to the lips'
+#              edges; fidelity mean +0.1 dB, SSIM +0.0025), the mouth parts' kept at 2 mm
 
 CALIBRATION_FIELDS = ("width", "height", "fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3",
                       "rotation", "translation")
@@ -86,8 +89,9 @@ class Params:
     depth_tolerance_m: float = 0.002     # a texel within this of the depth buffer is visible
     depth_buffer_px: int = 1024          # longest side of the depth buffer (coarser = faster)
     min_cos: float = 0.15                # texels seen more obliquely than ~81 deg are not used
-    edge_margin_m: float = 0.002         # texels this near (on the surface) to where the photo's
-    edge_jump_m: float = 0.004           # depth jumps by this much come from the neutral's texture
+    edge_margin_m: float = 0.0005        # skin texels this near (on the surface) to where the
+    edge_jump_m: float = 0.004           # photo's depth jumps by this much come from the neutral
+    mouth_edge_margin_m: float = 0.002   # teeth, tongue, cavity texels this near: their part's fill
 
 
 @dataclass(frozen=True)
@@ -450,8 +454,11 @@ def bake_texture(photo: Image, vertices: Points, faces: Faces, uv: np.ndarray, f
     zbuf, scale, labels = depth_buffer(v, faces, cam, params.depth_buffer_px, face_part)
     # The margin in depth-buffer pixels at the mesh's median depth (faces vary little in depth).
     depth = float(np.median(zbuf[np.isfinite(zbuf)])) if np.isfinite(zbuf).any() else 1.0
-    edges = depth_edges(zbuf, params.edge_jump_m,
-                        params.edge_margin_m * cam.fx * scale / max(depth, 1e-6), labels)
+    px_per_m = cam.fx * scale / max(depth, 1e-6)
+    # One map, two margins: bit 1 near an edge for skin texels, bit 2 for the mouth's parts.
+    edges = (depth_edges(zbuf, params.edge_jump_m, params.edge_margin_m * px_per_m, labels)
+             | 2 * depth_edges(zbuf, params.edge_jump_m, params.mouth_edge_margin_m * px_per_m,
+                               labels)).astype(np.uint8)
     # Obliquity per triangle (they are small): its normal against the direction to the camera,
     # either side, since the depth test already rejects the far side of the head.
     tri_v = v[faces]
@@ -576,7 +583,8 @@ def _bake_span(raster: AtlasRaster, span: tuple[int, int], faces: np.ndarray,
     visible &= z <= np.take(zbuf.reshape(-1), at) + tolerance_m
     if labels is not None:
         visible &= np.take(labels.reshape(-1), at) == np.take(face_part, tri)
-    near_edge = np.take(edges.reshape(-1), at) & visible
+    bit = 1 if face_part is None else np.where(np.take(face_part, tri) == SKIN, 1, 2)
+    near_edge = ((np.take(edges.reshape(-1), at) & bit) > 0) & visible
     return visible, near_edge, bilinear(photo, pu[visible], pv[visible])
 
 

@@ -371,3 +371,29 @@ def test_teeth_just_behind_closed_lips_are_not_seen():
     _, depth_only = B.bake_texture(photo, v, f, uv, f, cam, 128)
     assert (with_parts.reshape(-1)[teeth] == B.SEEN).sum() == 0
     assert (depth_only.reshape(-1)[teeth] == B.SEEN).mean() > 0.5
+
+
+def test_skin_keeps_its_own_photo_closer_to_an_edge_than_the_mouth_parts_do():
+    """A sheet whose right half is cavity: the part boundary is an edge. Skin texels between
+    the skin margin (0.5 mm) and the mouth's (2 mm) from it are this photo's, not the
+    neutral's (the lips' rim is fitted to the lips' edges, so their colour is theirs); cavity
+    texels as near are left to the cavity's fill, as the teeth's colour bleeds there."""
+    v, f, uv, part = surface(grid=96, occluder=False)
+    part = np.where(v[:, 0] > 1e-9, 4, 0).astype(np.uint8)
+    cam = look_camera(size=640)
+    photo = np.full((cam.height, cam.width, 3), 0.5, np.float32)
+    size = 256
+    neutral = np.full((size, size, 3), 0.2, np.float32)
+    tex, cov = B.bake_texture(photo, v, f, uv, f, cam, size, neutral,
+                              neutral_seen=np.ones((size, size), bool), part=part)
+    raster = B.rasterise_atlas(uv, f, size)
+    x = (v[f[raster.tri]][..., 0] * raster.bary).sum(axis=1)       # each texel's x on the sheet
+    codes = B.texel_parts(raster, f, part)
+    cov = cov.reshape(-1)[raster.texel]
+    from_edge = np.abs(x - x[codes == 0].max())
+    band = (from_edge > 0.001) & (from_edge < 0.0017)
+    skin_band, cavity_band = band & (codes == 0), band & (codes == 4)
+    assert skin_band.sum() > 20 and cavity_band.sum() > 20
+    assert np.mean(cov[skin_band] == B.SEEN) > 0.9
+    assert np.all(cov[cavity_band] != B.SEEN)
+    assert np.all(cov[from_edge > 0.004] == B.SEEN)
