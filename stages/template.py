@@ -27,7 +27,11 @@ from pipeline import InputError, Stage, StageContext
 from .formats import read_obj, read_ply, write_json, write_npz
 from .generic_face import PART_NAMES, SKIN, generic_face
 
-VERSION = 3  # 3: the generic face's upper incisors 2 mm below its lip line (1 mm above)
+VERSION = 3  # 3: the generic face's upper incisors 2 mm below its lip line (1 mm above);
+#              4, 5 were experiments: wider, flatter dental arches (demo fidelity +0.04 and
+#              +0.22 dB), flatter 25 mm out than ICT-FaceKit's teeth (15 mm behind the
+#              incisors against its 22), which this arch follows within 1.1 mm out to 20 mm:
+#              the gain was the demo subject's own flat arch; dropped
 BUILTIN = "builtin:generic-face"
 REQUIRED_LANDMARKS = (8, 27, 30, 33, 36, 39, 42, 45, 48, 51, 54, 57, 62, 66)
 

@@ -10,6 +10,7 @@ from pipeline import InputError, StageContext
 from stages.formats import write_ply
 from stages.generic_face import generic_face
 from stages.template import STAGE, Params, boundary_loops, load_user_template
+from tests.conftest import shared_data
 
 
 @pytest.fixture(scope="module")
@@ -109,3 +110,39 @@ def test_user_template_non_manifold(tmp_path, face):
 def test_user_template_without_lip_opening(tmp_path, face):
     with pytest.raises(InputError, match="no lip opening"):
         load_user_template(*_user(tmp_path, face, cut=False))
+
+
+def _surface_samples(v, f, n=200000):
+    rng = np.random.default_rng(0)
+    t = v[f[rng.integers(0, len(f), n)]]
+    a, b = rng.random((2, n, 1))
+    flip = (a + b > 1)[:, 0]
+    a[flip], b[flip] = 1 - a[flip], 1 - b[flip]
+    return t[:, 0] + a * (t[:, 1] - t[:, 0]) + b * (t[:, 2] - t[:, 0])
+
+
+def _arch_back_mm(points_mm, out_mm):
+    """How far behind the row's midline front its front surface lies at |x| = out_mm."""
+    front = points_mm[np.abs(points_mm[:, 0]) < 1.0, 2].max()
+    return np.array([front - points_mm[np.abs(np.abs(points_mm[:, 0]) - x) < 0.5, 2].max()
+                     for x in out_mm])
+
+
+def test_builtin_upper_arch_follows_a_real_heads(face):
+    """The upper row's front curves back as ICT-FaceKit's teeth do (a model of real heads):
+    within 1.5 mm out to 20 mm from the midline and 3 mm at 25 mm. A flatter arch fitted the
+    demo subject's teeth better (+0.2 dB) and is 7.7 mm off ICT's at 25 mm."""
+    from stages.generic_face import UPPER_TEETH
+    z = np.load(shared_data("ict-facekit", "ict_mouth.npz"))
+    regions = json.loads(str(z["regions"]))
+    lo, hi = regions["teeth"]
+    v, f, lm = z["vertices"].astype(np.float64) * 1e3, z["faces"], z["landmarks68"]
+    teeth = f[np.all((f >= lo) & (f <= hi), axis=1)]
+    p = _surface_samples(v, teeth)
+    line = (v[lm[62], 1] + v[lm[66], 1]) / 2
+    out = (5.0, 10.0, 15.0, 20.0, 25.0)
+    theirs = _arch_back_mm(p[p[:, 1] > line - 1.0], out)
+    ours_f = face["faces"][np.all(face["part"][face["faces"]] == UPPER_TEETH, axis=1)]
+    ours = _arch_back_mm(_surface_samples(face["vertices"] * 1e3, ours_f), out)
+    assert np.all(np.abs(ours - theirs)[:4] <= 1.5), (ours, theirs)
+    assert abs(ours[4] - theirs[4]) <= 3.0, (ours, theirs)
