@@ -72,7 +72,10 @@ VERSION = 21  # 2: texture.png encoded in float64 (stages.images); 3: coverage.p
 #              experiment (mouth colours pooled over the visemes; dropped), 15-20 others
 #              (mouth parts' colours by edge clearance, kept near edges, by mode: dropped);
 #              21: skin's edge margin 2 -> 0.5 mm (the lips' rim is now fitted to the lips'
-#              edges; fidelity mean +0.1 dB, SSIM +0.0025), the mouth parts' kept at 2 mm
+#              edges; fidelity mean +0.1 dB, SSIM +0.0025), the mouth parts' kept at 2 mm;
+#              22 an experiment: a mouth part's fill from its colour pooled over all visemes'
+#              clean pixels (right to 0.004 on the demo, but mean -0.75 dB: where the fit's
+#              interior shows through a closed or tucked mouth, the photo's colour hides it)
 
 CALIBRATION_FIELDS = ("width", "height", "fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3",
                       "rotation", "translation")
