@@ -67,7 +67,7 @@ from .formats import Faces, Points, read_ply, write_json
 from .generic_face import SKIN
 from .plots import figure, inside_polygon, save_png
 
-VERSION = 54  # (34-36, 38, 40, 46, 47, 49, 51, 55-57 were experiments; their cache entries may remain)
+VERSION = 54  # (34-36, 38, 40, 46, 47, 49, 51, 55-58 were experiments; their cache entries may remain)
 
 # the template's own frame: it faces +z with +y up (head_axes carries these to each fit)
 TEMPLATE_AXES = (np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0]))
