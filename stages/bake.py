@@ -26,7 +26,9 @@ that is exactly what baking does:
    p1 p2 distortion (OpenCV / Brown-Conrady), pixel (0, 0) the centre of the top-left pixel.
 4. Visible if it lies in the photo, in front of the camera, within tolerance of the camera's
    depth buffer (every triangle of the fitted mesh, interior included, rasterised in distorted
-   pixel space with depth interpolated as 1/z), and not seen too obliquely.
+   pixel space with depth interpolated as 1/z), not seen too obliquely, and not within
+   outline_margin_m of the mesh's outline in the photo (a fit reaching a millimetre past the
+   person's own outline there bakes the backdrop: the demo's chin).
 5. Bilinear sample of the photo. Skin texels not seen, or seen only within edge_margin_m of
    an occlusion edge of the photo or of a boundary between parts in it (`depth_edges`: where
    fitting error gives them the other side's colour, the lips' rim against the cavity
@@ -60,7 +62,7 @@ from stages.images import read_exr, read_png, srgb_encode, write_exr, write_png
 from stages.formats import Faces, Image, Points, write_json
 from stages.generic_face import PART_NAMES, SKIN
 
-VERSION = 21  # 2: texture.png encoded in float64 (stages.images); 3: coverage.png written as
+VERSION = 24  # 2: texture.png encoded in float64 (stages.images); 3: coverage.png written as
 #              (h, w, 1): OpenImageIO 3.2 mis-reads a 2-D array (scrambled rows, heap damage);
 #              unseen texels: neutral only where its photo saw them, inpainting per part;
 #              4: a face's part is its highest corner code (the cavity's rim ring is cavity);
@@ -75,7 +77,9 @@ VERSION = 21  # 2: texture.png encoded in float64 (stages.images); 3: coverage.p
 #              edges; fidelity mean +0.1 dB, SSIM +0.0025), the mouth parts' kept at 2 mm;
 #              22 an experiment: a mouth part's fill from its colour pooled over all visemes'
 #              clean pixels (right to 0.004 on the demo, but mean -0.75 dB: where the fit's
-#              interior shows through a closed or tucked mouth, the photo's colour hides it)
+#              interior shows through a closed or tucked mouth, the photo's colour hides it);
+#              24: texels within 1 mm of the mesh's outline in the photo are unseen (the
+#              backdrop baked at the chin; 23, the same with the eyes' holes as outline)
 
 CALIBRATION_FIELDS = ("width", "height", "fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3",
                       "rotation", "translation")
@@ -95,6 +99,7 @@ class Params:
     edge_margin_m: float = 0.0005        # skin texels this near (on the surface) to where the
     edge_jump_m: float = 0.004           # photo's depth jumps by this much come from the neutral
     mouth_edge_margin_m: float = 0.002   # teeth, tongue, cavity texels this near: their part's fill
+    outline_margin_m: float = 0.001      # texels this near the mesh's outline in view: unseen
 
 
 @dataclass(frozen=True)
@@ -334,6 +339,20 @@ def depth_buffer(vertices: Points, faces: Faces, cam: Camera, max_px: int,
     return zbuf.reshape(hd, wd), scale, labels
 
 
+def outline_pixels(zbuf: np.ndarray, margin_px: float) -> np.ndarray:
+    """Pixels of a depth buffer (h, w) that the mesh covers within `margin_px` of where it
+    ends against the nothing around it (its outline in this view), (h, w) bool."""
+    from scipy import ndimage
+    covered = np.isfinite(zbuf)
+    # only the nothing around the mesh: holes in it (the eyes) are not its outline
+    parts, _ = ndimage.label(~covered)
+    edge_labels = np.unique(np.r_[parts[0], parts[-1], parts[:, 0], parts[:, -1]])
+    around = np.isin(parts, edge_labels[edge_labels > 0])
+    rim = covered & ndimage.binary_dilation(around, border_value=1)
+    size = 2 * int(np.ceil(margin_px)) + 1
+    return (ndimage.maximum_filter(rim, size=size) if size > 1 else rim) & covered
+
+
 def depth_edges(zbuf: np.ndarray, jump_m: float, margin_px: float,
                 labels: np.ndarray | None = None) -> np.ndarray:
     """Pixels of a depth buffer (h, w) within `margin_px` of an occlusion edge, (h, w) bool.
@@ -342,8 +361,9 @@ def depth_edges(zbuf: np.ndarray, jump_m: float, margin_px: float,
     finite: the lips over the mouth, the nose over the cheek). A fitted mesh is off by a
     millimetre or two at such edges, so texels close to them take the colour of the other side
     (the teeth on the lip's rim, the lip on the cavity); they are taken from the neutral's
-    texture where its photo saw them, and from this photo only where it did not. The outline against the background is not an edge here: the
-    texels there are seen obliquely and are already rejected by `min_cos` where they matter.
+    texture where its photo saw them, and from this photo only where it did not. The outline
+    against the background is not an edge here (`outline_pixels` is: texels there are not seen
+    at all, since the neutral's photo shows the same backdrop past them).
 
     labels (h, w) int, given: where neighbouring pixels show different parts (the lips' rim
     against the cavity, which the fit joins to the lips without a jump in depth) is an edge too,
@@ -458,10 +478,13 @@ def bake_texture(photo: Image, vertices: Points, faces: Faces, uv: np.ndarray, f
     # The margin in depth-buffer pixels at the mesh's median depth (faces vary little in depth).
     depth = float(np.median(zbuf[np.isfinite(zbuf)])) if np.isfinite(zbuf).any() else 1.0
     px_per_m = cam.fx * scale / max(depth, 1e-6)
-    # One map, two margins: bit 1 near an edge for skin texels, bit 2 for the mouth's parts.
+    # One map, two margins: bit 1 near an edge for skin texels, bit 2 for the mouth's parts;
+    # bit 4 near the mesh's outline in this view, where a millimetre's reach past the person's
+    # own outline bakes the backdrop (the demo's chin): not seen at all.
     edges = (depth_edges(zbuf, params.edge_jump_m, params.edge_margin_m * px_per_m, labels)
              | 2 * depth_edges(zbuf, params.edge_jump_m, params.mouth_edge_margin_m * px_per_m,
-                               labels)).astype(np.uint8)
+                               labels)
+             | 4 * outline_pixels(zbuf, params.outline_margin_m * px_per_m)).astype(np.uint8)
     # Obliquity per triangle (they are small): its normal against the direction to the camera,
     # either side, since the depth test already rejects the far side of the head.
     tri_v = v[faces]
@@ -586,8 +609,10 @@ def _bake_span(raster: AtlasRaster, span: tuple[int, int], faces: np.ndarray,
     visible &= z <= np.take(zbuf.reshape(-1), at) + tolerance_m
     if labels is not None:
         visible &= np.take(labels.reshape(-1), at) == np.take(face_part, tri)
+    flags = np.take(edges.reshape(-1), at)
+    visible &= (flags & 4) == 0
     bit = 1 if face_part is None else np.where(np.take(face_part, tri) == SKIN, 1, 2)
-    near_edge = ((np.take(edges.reshape(-1), at) & bit) > 0) & visible
+    near_edge = ((flags & bit) > 0) & visible
     return visible, near_edge, bilinear(photo, pu[visible], pv[visible])
 
 

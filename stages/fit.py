@@ -28,7 +28,9 @@ Method
    crease), and the given lip landmarks' independent errors are reduced by priors on how they
    moved (`lip_landmark_prior`: contour neighbours, mirror partners, paired corners); the scan
    cannot correct a landmark's error along the surface, but for an open mouth's midline inner
-   lip (62, 66) it shows the lip's edge (`lip_edge_height`). With no lip landmarks given,
+   lip (62, 66) it shows the lip's edge (`lip_edge_height`); the jaw line's landmarks, on the
+   template's outline, each carry the outline about them (`landmark_patches`: one vertex
+   pulled alone drew a spike). With no lip landmarks given,
    landmarks come from the scan's geometry (stages/lip_features.py: the lips' profiles, the
    meeting line or opening, the mouth's corners), and a viseme's start has its jaw turned to
    the opening found (`open_jaw`). The data target is point-to-plane on the mean of the
@@ -67,11 +69,13 @@ from .formats import Faces, Points, read_ply, write_json
 from .generic_face import SKIN
 from .plots import figure, inside_polygon, save_png
 
-VERSION = 54  # (34-36, 38, 40, 46, 47, 49, 51, 55-58 were experiments; their cache entries may remain)
+VERSION = 63  # 63: jaw-line landmarks carry the outline about them (55-62 were experiments; so
+#              were 34-36, 38, 40, 46, 47, 49, 51; their cache entries may remain)
 
 # the template's own frame: it faces +z with +y up (head_axes carries these to each fit)
 TEMPLATE_AXES = (np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0]))
 # iBUG-68 groups used by the fit
+JAW_LANDMARKS = tuple(range(0, 17))    # the jaw line: on the template's outline
 STABLE_LANDMARKS = tuple(range(17, 48))          # brows, nose, eyes: do not move with the mouth
 LIP_LANDMARKS = tuple(range(48, 68))
 INNER_LIP = tuple(range(60, 68))
@@ -96,6 +100,8 @@ class Params:
     lip_stiffness_scale: float = 0.35       # edges within lip_radius_mm of the lips
     lip_radius_mm: float = 12.0
     landmark_weight: float = 10.0           # per landmark, relative to one vertex's data term
+    jaw_patch_share: float = 0.9            # of a jaw-line landmark's weight, spread over the
+    jaw_patch_sigma_mm: float = 5.0         # ... outline about it (Gaussian; 0: its vertex alone)
     reverse_weight: float = 1.5            # the scan -> template term, per scan point
     reverse_points: int = 12000             # scan points used for the reverse term
     reverse_lips_only: bool = True          # reverse term only for vertices near the lips
@@ -547,6 +553,37 @@ class FreeSpace:
         ids, pick = ids[close], pick[close]
         reach = np.maximum(dist[ids], self.dist[pick])
         return ids, self.scanner + self.dirs[pick] * reach[:, None]
+
+
+def landmark_patches(template: Points, start: Points, ids: np.ndarray, targets: Points,
+                     weights: np.ndarray, rows: list[int], share: float, sigma_m: float,
+                     among: np.ndarray | None = None
+                     ) -> tuple[np.ndarray, Points, np.ndarray]:
+    """Landmark terms `rows` of (ids (k,), targets (k, 3), weights (k,)) spread over the
+    vertices about their own: `share` of each one's weight goes to the vertices `among` (n,)
+    bool (None: all) within 2.5 sigma_m of it on the template (Gaussian weights), each to the
+    landmark's target offset by where it lies from the landmark's vertex in `start`, so that
+    they move as one piece. Returns the terms with the patches' rows appended.
+
+    The fit spreads the jaw line's landmarks (iBUG 0-16, on the template's outline) over the
+    outline about them: alone each pulled one vertex of the membrane's free edge, a cusp (up
+    to 9.5 mm out of line on the demo, spikes along the chin in every frame). Spread over the
+    skin as well, the demo's fidelity rose 0.6 dB but ICT's whole-mesh error 0.79 -> 1.08 mm
+    (each landmark's 1.5 mm noise carried over a patch the scan saw).
+    """
+    add_ids, add_pos, add_w = [ids], [targets], [np.asarray(weights, np.float64).copy()]
+    for r in rows:
+        centre = ids[r]
+        d = np.linalg.norm(template - template[centre], axis=1)
+        near = np.flatnonzero((d < 2.5 * sigma_m) & (d > 0) & (True if among is None else among))
+        if not len(near):
+            continue
+        w = np.exp(-0.5 * (d[near] / sigma_m) ** 2)
+        add_ids.append(near)
+        add_pos.append(targets[r] + start[near] - start[centre])
+        add_w.append(add_w[0][r] * share * w / w.sum())
+        add_w[0][r] *= 1.0 - share
+    return np.concatenate(add_ids), np.concatenate(add_pos), np.concatenate(add_w)
 
 
 def lip_landmark_prior(given: Points, reference: Points, lateral: np.ndarray,
@@ -1086,6 +1123,12 @@ def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
     lm_ids = np.r_[np.array([lm_skin[i] for i in known], np.int64), found_ids]
     lm_pos = np.r_[np.array([scan_landmarks[i] for i in known]).reshape(-1, 3), found_pos]
     lm_w = np.r_[np.ones(len(known)), np.full(len(found_ids), params.profile_weight)]
+    jaw_rows = [r for r, i in enumerate(known) if i in JAW_LANDMARKS]
+    if jaw_rows and params.jaw_patch_share > 0 and params.jaw_patch_sigma_mm > 0:
+        lm_ids, lm_pos, lm_w = landmark_patches(tmpl, start, lm_ids, lm_pos, lm_w, jaw_rows,
+                                                params.jaw_patch_share,
+                                                params.jaw_patch_sigma_mm * 1e-3,
+                                                boundary_vertices(faces, len(tmpl)))
     border = scan_border(scan, params.border_neighbours, scan_normals)
     if all(i in known for i in LIP_LANDMARKS):
         rows = [known.index(i) for i in LIP_LANDMARKS]

@@ -396,4 +396,36 @@ def test_skin_keeps_its_own_photo_closer_to_an_edge_than_the_mouth_parts_do():
     assert skin_band.sum() > 20 and cavity_band.sum() > 20
     assert np.mean(cov[skin_band] == B.SEEN) > 0.9
     assert np.all(cov[cavity_band] != B.SEEN)
-    assert np.all(cov[from_edge > 0.004] == B.SEEN)
+    sheet_y = (v[f[raster.tri]][..., 1] * raster.bary).sum(axis=1)
+    inside = (np.abs(x) < 0.07) & (np.abs(sheet_y) < 0.07)     # clear of the sheet's outline
+    assert np.all(cov[(from_edge > 0.004) & inside] == B.SEEN)
+
+
+def test_outline_pixels_ring_the_mesh_but_not_its_holes():
+    """A disc of depth with a hole in it: the pixels within the margin of the disc's outer edge
+    are its outline, the hole's rim (the eyes' openings) is not."""
+    yy, xx = np.mgrid[:64, :64]
+    r = np.hypot(yy - 31.5, xx - 31.5)
+    zbuf = np.where(r < 25, 0.5, np.inf).astype(np.float32)
+    zbuf[(np.abs(yy - 31.5) < 3) & (np.abs(xx - 31.5) < 3)] = np.inf
+    ring = B.outline_pixels(zbuf, 2)
+    assert ring[r < 25].any() and not ring[r >= 25].any()
+    assert ring[(r > 22.5) & (r < 24.5)].all()
+    assert not ring[(r > 5) & (r < 21)].any()
+
+
+def test_texels_at_the_mesh_outline_are_not_seen():
+    """The sheet's texels within outline_margin_m of its edge in the photo are left unseen (the
+    backdrop past a fit's edge), the rest seen as before."""
+    v, f, uv, part = surface(occluder=False)
+    cam = look_camera()
+    photo = np.full((cam.height, cam.width, 3), 0.5, np.float32)
+    _, cov = B.bake_texture(photo, v, f, uv, f, cam, 128, params=B.Params(outline_margin_m=0.0))
+    _, cov_m = B.bake_texture(photo, v, f, uv, f, cam, 128, params=B.Params(outline_margin_m=0.004))
+    raster = B.rasterise_atlas(uv, f, 128)
+    xy = (v[f[raster.tri]][..., :2] * raster.bary[..., None]).sum(axis=1)
+    to_edge = 0.08 - np.abs(xy).max(axis=1)                 # the sheet spans +-8 cm
+    seen, seen_m = (c.reshape(-1)[raster.texel] == B.SEEN for c in (cov, cov_m))
+    assert seen[to_edge < 0.002].mean() > 0.9
+    assert not seen_m[to_edge < 0.002].any()
+    assert seen_m[to_edge > 0.008].all()

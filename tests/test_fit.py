@@ -518,3 +518,43 @@ def test_demo_lower_lip_does_not_ride_up_onto_the_upper_teeth(template):
         & (np.abs(tv[:, 2] - tv[lm[66], 2]) < 0.01)
     assert lower_middle.sum() > 20
     assert full[lower_middle, 1].max() < landmarks("E")[66][1] + 0.005
+
+
+def _kinks_mm(skin, rest, faces, vertex_ids):
+    """How far each of vertex_ids has moved off the mean of its neighbours, mm: the change of
+    its umbrella vector from the rest shape's (a fit's cusp)."""
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    e = np.unique(np.sort(e, axis=1), axis=0)
+    out = []
+    for v in vertex_ids:
+        nb = np.r_[e[e[:, 0] == v, 1], e[e[:, 1] == v, 0]]
+        umbrella = lambda x: x[v] - x[nb].mean(axis=0)
+        out.append(np.linalg.norm(umbrella(skin) - umbrella(rest)) * 1e3)
+    return np.array(out)
+
+
+def test_a_jaw_landmark_off_the_outline_moves_a_patch_not_a_spike(template):
+    """Jaw-line landmarks 3 mm out and down from the template's outline (as the demo's true
+    jaw lies beyond it): each pulls the skin about it, and the outline stays a smooth curve;
+    pulling its vertex alone draws a cusp there (the chin's spikes in the demo's frames)."""
+    pts, nrm, truth = _synthetic_scan(template)
+    lm = template["landmarks"]
+    ids, _ = skin_submesh(template)
+    where = {int(v): k for k, v in enumerate(ids)}
+    centre = truth[lm[30]]
+    lms = {i: truth[lm[i]] for i in range(17, 68)}
+    for i in range(3, 14):
+        out = truth[lm[i]] - centre
+        out[2] = 0.0
+        lms[i] = truth[lm[i]] + 0.003 * out / np.linalg.norm(out)
+    jaw = [where[int(lm[i])] for i in range(3, 14)]
+    kinks = {}
+    for share in (0.0, Params().jaw_patch_share):
+        _, _, _, faces, skin = fit_viseme(template, pts, nrm, lms, np.zeros(3), None,
+                                          Params(stiffness=FAST.stiffness,
+                                                 iterations_per_step=2, icp_iterations=10,
+                                                 jaw_patch_share=share))
+        kinks[share] = _kinks_mm(skin, truth[ids], faces, jaw)
+    alone, patch = kinks[0.0], kinks[Params().jaw_patch_share]
+    assert alone.max() > 4.0 * patch.max(), (alone, patch)      # 1.1 mm against 0.12
+    assert patch.max() < 0.5, patch
