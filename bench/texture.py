@@ -137,8 +137,10 @@ def bench_studio(visemes: tuple[str, ...], size: int) -> None:
             t_colour = time.perf_counter() - t0
             g = subject.mesh(viseme)
             t0 = time.perf_counter()
+            # with the parts, as the pipeline bakes (a texel is seen only where its own part
+            # is nearest in its pixel: FF's lip tucked 1-2 mm behind the teeth is not)
             tex, cov = B.bake_texture(corrected, g.vertices, g.faces, g.uv, g.faces, cam, size,
-                                      neutral)
+                                      neutral, part=g.part)
             t_bake = time.perf_counter() - t0
             if neutral is None:
                 neutral = tex
