@@ -69,7 +69,7 @@ from .formats import Faces, Points, read_ply, write_json
 from .generic_face import SKIN
 from .plots import figure, inside_polygon, save_png
 
-VERSION = 63  # 63: jaw-line landmarks carry the outline about them (55-62 were experiments; so
+VERSION = 63  # 63: jaw-line landmarks carry the outline about them (55-62 and 64 were experiments; so
 #              were 34-36, 38, 40, 46, 47, 49, 51; their cache entries may remain)
 
 # the template's own frame: it faces +z with +y up (head_axes carries these to each fit)
