@@ -69,8 +69,8 @@ from .formats import Faces, Points, read_ply, write_json
 from .generic_face import SKIN
 from .plots import figure, inside_polygon, save_png
 
-VERSION = 63  # 63: jaw-line landmarks carry the outline about them (55-62 and 64 were experiments; so
-#              were 34-36, 38, 40, 46, 47, 49, 51; their cache entries may remain)
+VERSION = 63  # 63: jaw-line landmarks carry the outline about them; 34-36, 38, 40, 46, 47,
+#              49, 51, 55-62 and 64 were experiments (their cache entries may remain)
 
 # the template's own frame: it faces +z with +y up (head_axes carries these to each fit)
 TEMPLATE_AXES = (np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0]))
