@@ -34,13 +34,13 @@ that is exactly what baking does:
    fitting error gives them the other side's colour, the lips' rim against the cavity
    included), are taken from bake[neutral] where the neutral photo saw them; the mouth's
    parts never are (the neutral's mouth is closed), and theirs is the wider
-   mouth_edge_margin_m (the teeth's colour bleeds into the cavity's texels beside them). What is left is filled from known
-   texels of the same part: skin by pull-push interpolation (Gortler et al. 1996), teeth,
-   tongue and cavity by their median colour (a part seen clear of edges on fewer than
-   MIN_PART_SEEN of its texels, as the upper teeth in a band between lip and cavity are, by
-   the median of its samples near edges too); then the empty atlas space around the
-   charts (so that mipmaps and bilinear lookups across seams do not bleed black) from
-   everything.
+   mouth_edge_margin_m (the teeth's colour bleeds into the cavity's texels beside them).
+   What is left is filled from known texels of the same part: skin by pull-push
+   interpolation (Gortler et al. 1996), teeth, tongue and cavity by their median colour (a
+   part seen clear of edges on fewer than MIN_PART_SEEN of its texels, as the upper teeth in
+   a band between lip and cavity are, by the median of its samples near edges too); then the
+   empty atlas space around the charts (so that mipmaps and bilinear lookups across seams do
+   not bleed black) from everything.
 
 Gortler, S. J., Grzeszczuk, R., Szeliski, R., Cohen, M. F. (1996). The Lumigraph. SIGGRAPH.
 """
