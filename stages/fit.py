@@ -36,9 +36,9 @@ Method
    the opening found (`open_jaw`). The data target is point-to-plane on the mean of the
    4 nearest scan points (no tangential pull: point-to-point pulls crumpled the mesh, 3-8 % of
    triangles collapsed), and data weights fade in over 6 mm from the scan's border (not at the
-   lips) so that the template's rim where it overhangs the scan stays smooth. Besides template->scan matches, scan points pull their
-   closest template vertex (the symmetric term), which lets an open mouth's lips follow the scan
-   instead of sliding under it; matches whose template end lies on the template's border are
+   lips) so that the template's rim where it overhangs the scan stays smooth. Besides
+   template->scan matches, scan points pull their closest template vertex (the symmetric
+   term), which lets an open mouth's lips follow the scan instead of sliding under it; matches whose template end lies on the template's border are
    dropped, as Amberg drops matches on the target's border. Scan points seen through the
    current mouth opening (the person's teeth, tongue and cavity: `mouth_interior_points`), and
    inside the given inner-lip landmarks' contour, are left out of the skin's data terms, and
