@@ -38,8 +38,9 @@ Method
    triangles collapsed), and data weights fade in over 6 mm from the scan's border (not at the
    lips) so that the template's rim where it overhangs the scan stays smooth. Besides
    template->scan matches, scan points pull their closest template vertex (the symmetric
-   term), which lets an open mouth's lips follow the scan instead of sliding under it; matches whose template end lies on the template's border are
-   dropped, as Amberg drops matches on the target's border. Scan points seen through the
+   term), which lets an open mouth's lips follow the scan instead of sliding under it;
+   matches whose template end lies on the template's border are dropped, as Amberg drops
+   matches on the target's border. Scan points seen through the
    current mouth opening (the person's teeth, tongue and cavity: `mouth_interior_points`), and
    inside the given inner-lip landmarks' contour, are left out of the skin's data terms, and
    fit.json measures them apart, against the placed interior, instead of counting them as lip
@@ -571,11 +572,12 @@ def landmark_patches(template: Points, start: Points, ids: np.ndarray, targets: 
     skin as well, the demo's fidelity rose 0.6 dB but ICT's whole-mesh error 0.79 -> 1.08 mm
     (each landmark's 1.5 mm noise carried over a patch the scan saw).
     """
+    eligible = np.ones(len(template), bool) if among is None else np.asarray(among, bool)
     add_ids, add_pos, add_w = [ids], [targets], [np.asarray(weights, np.float64).copy()]
     for r in rows:
         centre = ids[r]
         d = np.linalg.norm(template - template[centre], axis=1)
-        near = np.flatnonzero((d < 2.5 * sigma_m) & (d > 0) & (True if among is None else among))
+        near = np.flatnonzero((d < 2.5 * sigma_m) & (d > 0) & eligible)
         if not len(near):
             continue
         w = np.exp(-0.5 * (d[near] / sigma_m) ** 2)

@@ -5,8 +5,8 @@ two threads at once comes out half-initialised in one of them ("partially initia
 'matplotlib' has no attribute 'rcParams'": fit[sil] failed that way while timeline plotted).
 So every stage reaches matplotlib through here: the first import happens under one lock, and
 figures are `matplotlib.figure.Figure` objects of their own rather than pyplot's shared state.
-It is imported on first use, not with the stage modules, because it costs a CLI start
-about 0.2 s that most commands never need.
+It is imported on first use, not with the stage modules: `import matplotlib.figure` takes
+0.6-1 s on the 2-core development machine, which most commands never need.
 """
 from __future__ import annotations
 
