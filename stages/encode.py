@@ -30,8 +30,13 @@ from .audio import read_audio as decode_audio
 from .formats import write_json
 from .images import read_png
 
-VERSION = 2  # 2: audio read by stages/audio.py; more than two channels mixed to mono
+VERSION = 3  # 2: audio read by stages/audio.py; more than two channels mixed to mono; 3: x264
+#              on ENCODER_THREADS threads (the same bytes here; other core counts differ)
 
+# libx264's threads, fixed: left to FFmpeg's automatic count, one encode in 60 on a loaded
+# 2-core machine gave other bytes (CI caught it), never at 1, 2 or 3 in 420; and a count that
+# followed the machine's cores would change the bytes from one machine to the next.
+ENCODER_THREADS = 2
 AAC_RATES = (96000, 88200, 64000, 48000, 44100, 32000, 24000, 22050, 16000, 12000, 11025, 8000)
 
 
@@ -99,6 +104,7 @@ def encode_video(out_path: Path, frames: list[np.ndarray] | Any, fps: int,
         video.time_base = Fraction(1, fps)
         cc = video.codec_context
         cc.options = {"crf": str(params.crf), "preset": params.preset}
+        cc.thread_count = ENCODER_THREADS
         cc.colorspace, cc.color_primaries, cc.color_trc, cc.color_range = 1, 1, 13, 1
         astream = None
         if audio is not None:
