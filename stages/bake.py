@@ -79,7 +79,9 @@ VERSION = 24  # 2: texture.png encoded in float64 (stages.images); 3: coverage.p
 #              clean pixels (right to 0.004 on the demo, but mean -0.75 dB: where the fit's
 #              interior shows through a closed or tucked mouth, the photo's colour hides it);
 #              24: texels within 1 mm of the mesh's outline in the photo are unseen (the
-#              backdrop baked at the chin; 23, the same with the eyes' holes as outline)
+#              backdrop baked at the chin; 23, the same with the eyes' holes as outline);
+#              25, 26 experiments: skin texels whose colour is 1.6x, 2x the neutral's in a
+#              channel taken from the neutral (meant for FF's teeth on its chin; -1.1, -0.9 dB)
 
 CALIBRATION_FIELDS = ("width", "height", "fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3",
                       "rotation", "translation")
