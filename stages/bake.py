@@ -341,6 +341,13 @@ def depth_buffer(vertices: Points, faces: Faces, cam: Camera, max_px: int,
     return zbuf.reshape(hd, wd), scale, labels
 
 
+def widen(mask: np.ndarray, margin_px: float) -> np.ndarray:
+    """(h, w) bool: the pixels within `margin_px` (a square's half side) of one of mask's."""
+    from scipy import ndimage
+    size = 2 * int(np.ceil(margin_px)) + 1
+    return ndimage.maximum_filter(mask, size=size) if size > 1 else mask
+
+
 def outline_pixels(zbuf: np.ndarray, margin_px: float) -> np.ndarray:
     """Pixels of a depth buffer (h, w) that the mesh covers within `margin_px` of where it
     ends against the nothing around it (its outline in this view), (h, w) bool."""
@@ -351,8 +358,25 @@ def outline_pixels(zbuf: np.ndarray, margin_px: float) -> np.ndarray:
     edge_labels = np.unique(np.r_[parts[0], parts[-1], parts[:, 0], parts[:, -1]])
     around = np.isin(parts, edge_labels[edge_labels > 0])
     rim = covered & ndimage.binary_dilation(around, border_value=1)
-    size = 2 * int(np.ceil(margin_px)) + 1
-    return (ndimage.maximum_filter(rim, size=size) if size > 1 else rim) & covered
+    return widen(rim, margin_px) & covered
+
+
+def edge_pixels(zbuf: np.ndarray, jump_m: float, labels: np.ndarray | None = None
+                ) -> np.ndarray:
+    """The pixels on either side of an occlusion edge of a depth buffer (h, w), (h, w) bool:
+    `depth_edges` before its margin."""
+    edge = np.zeros(zbuf.shape, bool)
+    for axis in (0, 1):
+        a = np.moveaxis(zbuf, axis, 0)
+        with np.errstate(invalid="ignore"):            # inf - inf where both are empty
+            jump = np.isfinite(a[1:]) & np.isfinite(a[:-1]) & (np.abs(a[1:] - a[:-1]) > jump_m)
+        if labels is not None:
+            lab = np.moveaxis(labels, axis, 0)
+            jump |= (lab[1:] >= 0) & (lab[:-1] >= 0) & (lab[1:] != lab[:-1])
+        e = np.moveaxis(edge, axis, 0)
+        e[1:] |= jump
+        e[:-1] |= jump
+    return edge
 
 
 def depth_edges(zbuf: np.ndarray, jump_m: float, margin_px: float,
@@ -371,20 +395,7 @@ def depth_edges(zbuf: np.ndarray, jump_m: float, margin_px: float,
     against the cavity, which the fit joins to the lips without a jump in depth) is an edge too,
     for the same reason: a millimetre off, the lip takes the cavity's colour.
     """
-    from scipy import ndimage
-    edge = np.zeros(zbuf.shape, bool)
-    for axis in (0, 1):
-        a = np.moveaxis(zbuf, axis, 0)
-        with np.errstate(invalid="ignore"):            # inf - inf where both are empty
-            jump = np.isfinite(a[1:]) & np.isfinite(a[:-1]) & (np.abs(a[1:] - a[:-1]) > jump_m)
-        if labels is not None:
-            lab = np.moveaxis(labels, axis, 0)
-            jump |= (lab[1:] >= 0) & (lab[:-1] >= 0) & (lab[1:] != lab[:-1])
-        e = np.moveaxis(edge, axis, 0)
-        e[1:] |= jump
-        e[:-1] |= jump
-    size = 2 * int(np.ceil(margin_px)) + 1
-    return ndimage.maximum_filter(edge, size=size) if size > 1 else edge
+    return widen(edge_pixels(zbuf, jump_m, labels), margin_px)
 
 
 def bilinear(image: Image, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -483,9 +494,9 @@ def bake_texture(photo: Image, vertices: Points, faces: Faces, uv: np.ndarray, f
     # One map, two margins: bit 1 near an edge for skin texels, bit 2 for the mouth's parts;
     # bit 4 near the mesh's outline in this view, where a millimetre's reach past the person's
     # own outline bakes the backdrop (the demo's chin): not seen at all.
-    edges = (depth_edges(zbuf, params.edge_jump_m, params.edge_margin_m * px_per_m, labels)
-             | 2 * depth_edges(zbuf, params.edge_jump_m, params.mouth_edge_margin_m * px_per_m,
-                               labels)
+    jumps = edge_pixels(zbuf, params.edge_jump_m, labels)
+    edges = (widen(jumps, params.edge_margin_m * px_per_m)
+             | 2 * widen(jumps, params.mouth_edge_margin_m * px_per_m)
              | 4 * outline_pixels(zbuf, params.outline_margin_m * px_per_m)).astype(np.uint8)
     # Obliquity per triangle (they are small): its normal against the direction to the camera,
     # either side, since the depth test already rejects the far side of the head.

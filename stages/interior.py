@@ -26,8 +26,8 @@ model". Here:
   the mouth: it keeps the rays' place), and the cavity's vertices behind the opening take the
   depth of the points that no tooth or tongue explains (the back of the mouth), so what the
   photo shows through the opening lands on a surface at the right depth when bake projects
-  it. Cavity vertices are kept
-  behind the teeth and tongue, so that the pouch's roof does not hide the upper teeth;
+  it. Cavity vertices are kept behind the teeth and tongue, so that the pouch's roof does not
+  hide the upper teeth;
 * the upper row's depth comes from what the scanner saw first just under the upper inner lip
   (`align_upper_row`): the incisors' fronts, compared along the scanner's rays; matching the
   nearest surface does not move a row that starts a centimetre in front of them;
