@@ -33,7 +33,8 @@ Method
    pulled alone drew a spike). With no lip landmarks given,
    landmarks come from the scan's geometry (stages/lip_features.py: the lips' profiles, the
    meeting line or opening, the mouth's corners), and a viseme's start has its jaw turned to
-   the opening found (`open_jaw`). The data target is point-to-plane on the mean of the
+   the opening found (`open_jaw`) and its lips stretched sideways to the corners found
+   (`stretch_to_corners`). The data target is point-to-plane on the mean of the
    4 nearest scan points (no tangential pull: point-to-point pulls crumpled the mesh, 3-8 % of
    triangles collapsed), and data weights fade in over 6 mm from the scan's border (not at the
    lips) so that the template's rim where it overhangs the scan stays smooth. Besides
@@ -70,7 +71,9 @@ from .formats import Faces, Points, read_ply, write_json
 from .generic_face import SKIN
 from .plots import figure, inside_polygon, save_png
 
-VERSION = 80  # 80: cavity vertices in front of the skin pushed back behind it (81: the
+VERSION = 85  # 85: with no landmarks, a viseme's lips stretched sideways to the corners
+#              found, its side profiles read that much wider where the mouth widened;
+#              80: cavity vertices in front of the skin pushed back behind it (81: the
 #              neutral's lower row also taking the upper's depth change, -0.3 dB, DD -2.2;
 #              82: the lower row pushed by its crown, its roots folded, -0.05 dB, aa +0.2,
 #              oh -0.4; 83: the lower row placed in occlusion with the upper one, -0.17 dB,
@@ -138,6 +141,10 @@ class Params:
     profile_landmarks: bool = True          # none given: lip landmarks from the scan (lip_features)
     profile_window_mm: float = 8.0          # ... each searched this far from its prediction
     profile_weight: float = 1.0             # ... weight of each, relative to a given landmark
+    corner_stretch: bool = True             # ... a viseme's lips start stretched sideways to
+                                            # the corners found (`stretch_to_corners`), and
+                                            # the profiles off the midline are read that much
+                                            # wider where the mouth widened
     free_space_weight: float = 1.0          # a lip vertex where the scanner saw past it is
                                             # pulled behind the lip edge that it saw (0: off)
     free_space_mm: float = 2.0              # ... seen this much further than the vertex
@@ -1042,6 +1049,35 @@ def open_jaw(start: Points, tmpl: Points, faces: Faces, lm_skin: np.ndarray,
     return start + w[:, None] * (moved - start), float(np.degrees(theta))
 
 
+def stretch_to_corners(start: Points, lm_skin: np.ndarray, regions: Regions,
+                       right: np.ndarray, left: np.ndarray,
+                       axes: tuple[np.ndarray, np.ndarray]) -> tuple[Points, float]:
+    """The start `start` (n, 3) with the mouth stretched sideways so that its corners (iBUG 48,
+    54: skin vertices lm_skin[48], lm_skin[54]) reach those found on the scan, `right` (48) and
+    `left` (54) (3,) each; axes (forward, up) of the head.
+
+    The lips are a band between their corners and stretch along it as a band does: on ICT's
+    spread "E" every lip landmark's distance from the midline grew by the corners' own factor
+    (1.20-1.33 against 1.21), and on the rounded "oh" and "ou" the corners and the inner lip came
+    in together. The corners alone, pulled by the landmark term, moved only the vertices about
+    them (a membrane's pull at a point stays local), and the lips between stayed where the
+    neutral had them, 4-6 mm in toward the midline on E. So distances from the corners' midpoint
+    are scaled by the found corners' distance apart over the start's (the midpoint moves to the
+    found one), fully on the lips and fading to nothing lip_radius_mm from them
+    (`Regions.lips`, smoothed). Returns (vertices, the factor)."""
+    fwd, up = axes
+    lateral = np.cross(up, fwd)
+    lateral /= np.linalg.norm(lateral)
+    u = start @ lateral
+    start_right, start_left = u[lm_skin[48]], u[lm_skin[54]]
+    found_right, found_left = float(right @ lateral), float(left @ lateral)
+    factor = (found_left - found_right) / (start_left - start_right)
+    stretched = (0.5 * (found_right + found_left)
+                 + (u - 0.5 * (start_right + start_left)) * factor)
+    w = regions.lips * regions.lips * (3 - 2 * regions.lips)
+    return start + (w * (stretched - u))[:, None] * lateral, round(float(factor), 4)
+
+
 # --------------------------------------------------------------------------- one viseme
 
 
@@ -1117,7 +1153,11 @@ def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
         window = params.profile_window_mm * 1e-3
         lm0 = np.maximum(lm_skin, 0)
         feats = template_features(tmpl, faces, lm0, window)
-        found_ids, found_pos, found = scan_lip_landmarks(scan, start, lm0, feats, *axes, window)
+        # (not on the neutral: the template's corners are not the person's, and the rest of
+        # the visemes start from the neutral's)
+        found_ids, found_pos, found = scan_lip_landmarks(
+            scan, start, lm0, feats, *axes, window,
+            stretch_columns=neutral is not None and params.corner_stretch)
         report["profile_landmarks"] = {k: [round(float(c), 6) for c in p]
                                        for k, p in found.items()}
     loop = skin_mouth_loop(template, ids)
@@ -1133,6 +1173,11 @@ def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
                                                   regions, scan, scan_normals, target)
         how += (f", jaw turned {report['jaw_start_deg']:.1f} deg to the scan's "
                 f"{'lower inner lip' if target is not None else 'chin'}")
+    if neutral is not None and params.corner_stretch and "ibug_48" in found \
+            and "ibug_54" in found:
+        start, report["corner_stretch"] = stretch_to_corners(
+            start, lm_skin, regions, found["ibug_48"], found["ibug_54"], axes)
+        how += ", lips stretched sideways to the corners found"
     report["alignment"] = {"method": how, "scale": s, "rotation": rot.tolist(),
                            "translation_m": t.tolist()}
     t1 = time.perf_counter()

@@ -16,7 +16,9 @@ bulge). Profiles are read on the midline and on a line either side through iBUG 
 * the mouth's corners (48, 54) are where the lips' line, followed sideways from the midline on
   a front depth image, ends (`mouth_corners`): a closed mouth's crease where it is less than
   CREASE_FRACTION as deep as near the midline (the cheek's shallow fold beyond the corner goes
-  on); 60 and 64 keep their offset from them.
+  on); 60 and 64 keep their offset from them. Found before the side lines are read: where the mouth
+  widened, those lines are read as much further out (the lips stretch evenly between their
+  corners).
 
 Each feature is searched near where the current start puts it (within `window_m`), as the
 extremum of the profile after removing a linear trend, so that a head pitched differently
@@ -500,7 +502,8 @@ def _column_predictions(vertices: Points, lm: np.ndarray, column: tuple, frame: 
 
 
 def scan_lip_landmarks(scan: Points, start: Points, lm: np.ndarray, features: TemplateFeatures,
-                       forward: np.ndarray, up: np.ndarray, window_m: float
+                       forward: np.ndarray, up: np.ndarray, window_m: float,
+                       stretch_columns: bool = False
                        ) -> tuple[np.ndarray, Points, dict[str, np.ndarray]]:
     """Landmarks for the fit from the scan's profiles along COLUMNS and the lips' line.
 
@@ -509,8 +512,13 @@ def scan_lip_landmarks(scan: Points, start: Points, lm: np.ndarray, features: Te
     Predictions are where `start` puts each feature. On each column the opening's edges (or the
     meeting line) give the inner lip's landmarks, the outer ones sit at the template's share of
     the way between the features about them (OUTER_BETWEEN), and each surface feature pulls the
-    template vertex at the template's own. Returns (vertex ids (k,), target points (k, 3),
-    {name: (3,) point found}).
+    template vertex at the template's own. The mouth's corners (`found_corners`) are found
+    after the midline; with `stretch_columns`, a side whose corner lies further out than the
+    start's has its line read that much further out too (the lips stretch evenly between their
+    corners: on ICT's "E" by 1.20-1.33 where its corners went 1.21). Not where the corners came
+    in: a rounded mouth's lips push forward, and beside the midline they stay where they were
+    (ICT's "oh": its corners in by 0.87, 50 and 58 by 0.97-1.03). Returns (vertex ids (k,),
+    target points (k, 3), {name: (3,) point found}).
     """
     nose = HeadFrame(np.asarray(start[lm[30]], np.float64), np.cross(up, forward), up, forward)
     heights = predicted_heights(start, lm, nose)
@@ -524,8 +532,13 @@ def scan_lip_landmarks(scan: Points, start: Points, lm: np.ndarray, features: Te
         pos.append(point)
 
     midline_heights = None
+    corners, stretch = None, (1.0, 1.0)
     for k, column in enumerate(COLUMNS):
-        frame = _column_frame(nose, features.offset[k])
+        offset = features.offset[k]
+        if k > 0 and corners is not None and stretch_columns:
+            on_right = offset * float((start[lm[48]] - nose.origin) @ nose.side) > 0
+            offset *= max(stretch[0] if on_right else stretch[1], 1.0)
+        frame = _column_frame(nose, offset)
         predicted = predicted_heights(start, lm, frame)
         predicted.update(_column_predictions(start, lm, column, frame))
         predicted.update({name: float((start[i] - frame.origin) @ up)
@@ -564,7 +577,29 @@ def scan_lip_landmarks(scan: Points, start: Points, lm: np.ndarray, features: Te
             if i in features.share[k] and a in height and b in height:
                 h = height[a] + features.share[k][i] * (height[b] - height[a])
                 pull(f"ibug_{i}", lm[i], frame.from_profile(h, float(np.interp(-h, -v, filled))))
-    height = midline_heights or {}
+        if k == 0:
+            corners = found_corners(scan, nose, midline_heights)
+            if corners is not None:
+                right_is_minus = float((start[lm[48]] - nose.origin) @ nose.side) < 0
+                right, left = corners if right_is_minus else corners[::-1]
+                # each side's corner found over the start's, from the midline
+                stretch = tuple(float((c - nose.origin) @ nose.side)
+                                / float((start[lm[i]] - nose.origin) @ nose.side)
+                                for c, i in ((right, 48), (left, 54)))
+    if corners is not None:
+        pull("ibug_48", lm[48], right)
+        pull("ibug_54", lm[54], left)
+        # the inner corners keep their offset from the outer ones in the start
+        pull("ibug_60", lm[60], right + start[lm[60]] - start[lm[48]])
+        pull("ibug_64", lm[64], left + start[lm[64]] - start[lm[54]])
+    return np.array(ids, np.int64), np.array(pos, np.float64).reshape(-1, 3), found
+
+
+def found_corners(scan: Points, nose: HeadFrame, height: dict[str, float]
+                  ) -> tuple[np.ndarray, np.ndarray] | None:
+    """The mouth's corners on the scan (`mouth_corners`) from the lips' line or opening that the
+    midline profile found (`height`: its features' heights), or None: none found, or one nearer
+    the midline than MIN_CORNER_M or than half the other's distance (a failure, not a mouth)."""
     if "opening_top" in height and "opening_bottom" in height:
         corners = mouth_corners(scan, nose, 0.5 * (height["opening_top"] + height["opening_bottom"]),
                                 height["opening_top"] - height["opening_bottom"])
@@ -575,12 +610,5 @@ def scan_lip_landmarks(scan: Points, start: Points, lm: np.ndarray, features: Te
     if corners is not None:
         side = [float((c - nose.origin) @ nose.side) for c in corners]
         if min(abs(side[0]), abs(side[1])) >= max(MIN_CORNER_M, 0.5 * max(map(abs, side))):
-            # the outer corners (iBUG 48, 54), each on its own side of the midline
-            right_is_minus = float((start[lm[48]] - nose.origin) @ nose.side) < 0
-            right, left = corners if right_is_minus else corners[::-1]
-            pull("ibug_48", lm[48], right)
-            pull("ibug_54", lm[54], left)
-            # the inner corners keep their offset from the outer ones in the start
-            pull("ibug_60", lm[60], right + start[lm[60]] - start[lm[48]])
-            pull("ibug_64", lm[64], left + start[lm[64]] - start[lm[54]])
-    return np.array(ids, np.int64), np.array(pos, np.float64).reshape(-1, 3), found
+            return corners
+    return None

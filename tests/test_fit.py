@@ -173,29 +173,82 @@ def test_ict_open_mouth_with_landmarks(template):
 
 
 @pytest.mark.shared_data
+def _ict_fit_without_landmarks(template, vis, neutral):
+    from stages.cleanup import Params as CleanParams, clean
+    case = gd.ict_case(vis)
+    pts, nrm, _ = clean(case["scan"]["points"], np.zeros(3), CleanParams())
+    full, report, *_ = fit_viseme(template, pts, nrm.astype(float), {}, np.zeros(3), neutral,
+                                  Params())
+    return full, report, case["true_landmarks"]
+
+
+@pytest.fixture(scope="module")
+def ict_neutral_without_landmarks(template):
+    return _ict_fit_without_landmarks(template, "sil", None)
+
+
 @pytest.mark.skipif(not gd.have_ict() and not gd.IN_CI,
                     reason="../shared/data/ict-facekit is absent")
-def test_ict_open_mouth_without_landmarks_finds_the_lips(template):
+def test_ict_open_mouth_without_landmarks_finds_the_lips(template, ict_neutral_without_landmarks):
     """No landmarks: the lips come from the scan's profile (lip_features) and the jaw opens to
     the opening found. Before, the fit kept aa's jaw closed (lower inner lip 19 mm too high)
     and left the neutral's lip landmarks up to 10 mm off; the issue's target (3 mm) is not met
     yet, so this checks the gain: within 6 mm, the opening within 2 mm."""
-    from stages.cleanup import Params as CleanParams, clean
     lm = template["landmarks"]
-    neutral = None
-    for vis in ("sil", "aa"):
-        case = gd.ict_case(vis)
-        pts, nrm, _ = clean(case["scan"]["points"], np.zeros(3), CleanParams())
-        full, report, *_ = fit_viseme(template, pts, nrm.astype(float), {}, np.zeros(3),
-                                      neutral, Params())
-        if neutral is None:
-            neutral = full
-        true = case["true_landmarks"]
+    neutral = ict_neutral_without_landmarks[0]
+    for full, report, true in (ict_neutral_without_landmarks,
+                               _ict_fit_without_landmarks(template, "aa", neutral)):
         assert {"ibug_62", "ibug_66"} <= set(report["profile_landmarks"])
         assert np.linalg.norm(full[lm[48:68]] - true[48:68], axis=1).max() < 0.006
         gap = np.linalg.norm(full[lm[62]] - full[lm[66]]) - np.linalg.norm(true[62] - true[66])
         assert abs(gap) < 0.002
     assert report["jaw_start_deg"] > 8.0
+
+
+@pytest.mark.skipif(not gd.have_ict() and not gd.IN_CI,
+                    reason="../shared/data/ict-facekit is absent")
+def test_ict_spread_lips_without_landmarks_stretch_between_their_corners(
+        template, ict_neutral_without_landmarks):
+    """ICT's "E" spreads the mouth 21 % wider. Its corners were found, but the lips between
+    them kept the neutral's distance from the midline: the side lips' landmarks 4-6 mm in toward
+    it (49, 53, 55, 61, 63, 65, 67) and the worst 7.3 mm off. The start is now stretched to the
+    corners found and the side profiles read as much wider."""
+    lm = template["landmarks"]
+    full, report, true = _ict_fit_without_landmarks(template, "E",
+                                                    ict_neutral_without_landmarks[0])
+    assert report["corner_stretch"] > 1.15
+    error = np.linalg.norm(full[lm[48:68]] - true[48:68], axis=1)
+    assert error.max() < 0.0055 and error.mean() < 0.003
+    # sideways, from the corners' midpoint: each lip landmark off the midline
+    side = [i for i in range(48, 68) if i not in (51, 57, 62, 66)]
+    centre, true_centre = full[lm[[48, 54]]].mean(0), true[[48, 54]].mean(0)
+    sideways = np.abs((full[lm[side]] - centre)[:, 0] - (true[side] - true_centre)[:, 0])
+    assert sideways.max() < 0.0045
+
+
+def test_stretch_to_corners_scales_the_lips_sideways_and_leaves_the_face(template):
+    """Corners found 20 % further apart about a midpoint 1 mm to the left: the lips' distances
+    from the mouth's centre grow by 1.2 about the new centre, the nose and the chin stay."""
+    from stages.fit import stretch_to_corners, template_regions
+    ids, _ = skin_submesh(template)
+    remap = -np.ones(len(template["part"]), np.int64)
+    remap[ids] = np.arange(len(ids))
+    lm = remap[template["landmarks"]]
+    skin = template["vertices"][ids].astype(np.float64)
+    regions = template_regions(skin, lm, 0.012)
+    axes = (np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0]))
+    centre = 0.5 * (skin[lm[48], 0] + skin[lm[54], 0])
+    moved = centre + 0.001
+    right, left = skin[lm[48]].copy(), skin[lm[54]].copy()
+    right[0] = moved + 1.2 * (right[0] - centre)
+    left[0] = moved + 1.2 * (left[0] - centre)
+    out, factor = stretch_to_corners(skin, lm, regions, right, left, axes)
+    assert factor == pytest.approx(1.2, abs=1e-4)
+    assert np.allclose(out[lm[[48, 54]]], [right, left], atol=1e-9)
+    for i in (49, 59, 61, 67, 53, 55, 63, 65):            # both sides of the lips
+        assert out[lm[i], 0] - moved == pytest.approx(1.2 * (skin[lm[i], 0] - centre), abs=2e-4)
+    assert np.allclose(out[:, 1:], skin[:, 1:])          # sideways only
+    assert np.allclose(out[lm[[30, 8, 0, 16]]], skin[lm[[30, 8, 0, 16]]])
 
 
 def test_mouth_interior_points_are_those_seen_through_the_opening():
