@@ -71,7 +71,9 @@ from .formats import Faces, Points, read_ply, write_json
 from .generic_face import SKIN
 from .plots import figure, inside_polygon, save_png
 
-VERSION = 85  # 85: with no landmarks, a viseme's lips stretched sideways to the corners
+VERSION = 86  # 86: with no landmarks, a lip border no profile shows placed the start's lip
+#              height from the opening's edge, and the midline's surface ends at a step
+#              one bin's worth behind it; 85: with no landmarks, a viseme's lips stretched sideways to the corners
 #              found, its side profiles read that much wider where the mouth widened;
 #              80: cavity vertices in front of the skin pushed back behind it (81: the
 #              neutral's lower row also taking the upper's depth change, -0.3 dB, DD -2.2;

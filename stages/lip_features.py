@@ -123,9 +123,11 @@ def _extremum(v, d, sign, v_hi, v_lo, line=None):
     return int(sel[i])
 
 
-def surface_runs(depth: np.ndarray, max_missing: int = 3) -> list[tuple[int, int]]:
+def surface_runs(depth: np.ndarray, max_missing: int = 3, jump_bins: int = 2
+                 ) -> list[tuple[int, int]]:
     """[(first bin, last bin)] of the profile's pieces of continuous surface, top to bottom: a
-    piece ends at a step deeper than JUMP_M per bin between valid bins (2 JUMP_M at most) or
+    piece ends at a step deeper than JUMP_M per bin between valid bins (jump_bins JUMP_M at
+    most, `_jump_bins`) or
     after more than max_missing empty bins in a row (the mouth's opening, a part the scanner
     could not see)."""
     ok = np.flatnonzero(np.isfinite(depth))
@@ -134,16 +136,16 @@ def surface_runs(depth: np.ndarray, max_missing: int = 3) -> list[tuple[int, int
     gap = np.diff(ok)
     step = np.abs(np.diff(depth[ok]))
     # The allowed step grows with the empty bins between (a steep slope sampled sparsely), but
-    # not past two bins' worth: the demo's aa, thinned to ~1 mm, had its upper lip's edge and
+    # not past jump_bins bins' worth: the demo's aa, thinned to ~1 mm, had its upper lip's edge and
     # the incisors 7.5 mm behind it four bins apart, one "surface" that put 62 on the teeth.
-    cut = np.flatnonzero((gap > max_missing + 1) | (step > JUMP_M * np.minimum(gap, 2)))
+    cut = np.flatnonzero((gap > max_missing + 1) | (step > JUMP_M * np.minimum(gap, jump_bins)))
     starts = np.r_[ok[0], ok[cut + 1]]
     ends = np.r_[ok[cut], ok[-1]]
     return list(zip(starts.tolist(), ends.tolist()))
 
 
 def find_features(v: np.ndarray, depth: np.ndarray, predicted: dict[str, float],
-                  window_m: float) -> dict[str, tuple[float, float]]:
+                  window_m: float, jump_bins: int = 2) -> dict[str, tuple[float, float]]:
     """{feature: (v, depth)} down the midline profile (v (m,) heights, decreasing; depth (m,)
     toward the viewer, NaN where empty), near the predicted heights.
 
@@ -174,7 +176,7 @@ def find_features(v: np.ndarray, depth: np.ndarray, predicted: dict[str, float],
     if ul is None:
         return out
     keep("subnasale", _extremum(v, filled, -1, predicted["subnasale"] + window_m, v[ul]))
-    runs = surface_runs(d)
+    runs = surface_runs(d, jump_bins=jump_bins)
     if not runs:
         return out
     # the upper lip's piece (its bulge may sit in an empty bin the smoothing filled)
@@ -238,18 +240,19 @@ def predicted_heights(vertices: Points, lm: np.ndarray, frame: HeadFrame) -> dic
             "chin": h[57] + 0.75 * (h[8] - h[57])}
 
 
-def _profile(points: Points, frame: HeadFrame, predicted: dict[str, float], window_m: float):
+def _profile(points: Points, frame: HeadFrame, predicted: dict[str, float], window_m: float,
+             jump_bins: int = 2):
     top = predicted["subnasale"] + 2 * window_m
     bottom = predicted["chin"] - 4 * window_m
     v, depth = midline_profile(points, frame, top, bottom)
-    return v, depth, find_features(v, depth, predicted, window_m)
+    return v, depth, find_features(v, depth, predicted, window_m, jump_bins)
 
 
 def profile_features(points: Points, frame: HeadFrame, predicted: dict[str, float],
-                     window_m: float) -> dict[str, np.ndarray]:
+                     window_m: float, jump_bins: int = 2) -> dict[str, np.ndarray]:
     """{feature: (3,) point} found on a point set's midline profile (`find_features`)."""
-    return {k: frame.from_profile(*vd) for k, vd in _profile(points, frame, predicted,
-                                                             window_m)[2].items()}
+    return {k: frame.from_profile(*vd)
+            for k, vd in _profile(points, frame, predicted, window_m, jump_bins)[2].items()}
 
 
 # --------------------------------------------------------------------------- the mouth's corners
@@ -465,6 +468,15 @@ def _column_frame(frame: HeadFrame, offset: float) -> HeadFrame:
     return HeadFrame(frame.origin + offset * frame.side, frame.side, frame.up, frame.forward)
 
 
+def _jump_bins(column: tuple) -> int:
+    """How many bins' worth of JUMP_M a step across empty bins may take and stay one surface
+    (`surface_runs`) on this line: one on the midline, where the incisors show through an open
+    mouth a step behind the upper lip's edge (ICT's "E": 3.4 mm behind it, one empty bin
+    between, and 62 went onto the teeth), two off it, where a rounded mouth's lips meet in a
+    steep crease beyond the opening's corner (ICT's "ou": its walls 2.6 mm deep across one)."""
+    return 1 if column == COLUMNS[0] else 2
+
+
 def template_features(vertices: Points, faces: Faces, lm: np.ndarray, window_m: float
                       ) -> TemplateFeatures:
     """The features `profile_features` finds on a template's sampled surface along each of
@@ -479,7 +491,7 @@ def template_features(vertices: Points, faces: Faces, lm: np.ndarray, window_m: 
         frame = _column_frame(nose, offset)
         predicted = predicted_heights(vertices, lm, frame)
         predicted.update(_column_predictions(vertices, lm, column, frame))
-        found = profile_features(surface, frame, predicted, window_m)
+        found = profile_features(surface, frame, predicted, window_m, _jump_bins(column))
         height = {k: float((p - frame.origin) @ frame.up) for k, p in found.items()}
         shares = {}
         for i, (a, b) in zip(column[:2], OUTER_BETWEEN):
@@ -533,6 +545,8 @@ def scan_lip_landmarks(scan: Points, start: Points, lm: np.ndarray, features: Te
 
     midline_heights = None
     corners, stretch = None, (1.0, 1.0)
+    from_lip_height = set()       # which of the midline's borders (0 upper, 1 lower) came from
+                                  # the lip's height over the opening's edge
     for k, column in enumerate(COLUMNS):
         offset = features.offset[k]
         if k > 0 and corners is not None and stretch_columns:
@@ -543,7 +557,7 @@ def scan_lip_landmarks(scan: Points, start: Points, lm: np.ndarray, features: Te
         predicted.update(_column_predictions(start, lm, column, frame))
         predicted.update({name: float((start[i] - frame.origin) @ up)
                           for name, i in features.vertex[k].items()})
-        v, depth, found_vd = _profile(scan, frame, predicted, window_m)
+        v, depth, found_vd = _profile(scan, frame, predicted, window_m, _jump_bins(column))
         height = {name: vd[0] for name, vd in found_vd.items()}
         if k == 0:
             midline_heights = height
@@ -571,12 +585,34 @@ def scan_lip_landmarks(scan: Points, start: Points, lm: np.ndarray, features: Te
                 pull(f"ibug_{column[2]}", lm[column[2]], point)
                 pull(f"ibug_{column[3]}", lm[column[3]], point)
         filled = _fill(v, drop_hidden(depth)) if height else None
-        for i, (a, b) in zip(column[:2], OUTER_BETWEEN):
+
+        def on_profile(name: str, i: int, h: float) -> bool:
+            """Pull iBUG i to the profile's surface at height h, if the profile reaches it."""
+            if filled is None or not v[-1] <= h <= v[0]:
+                return False
+            pull(name, lm[i], frame.from_profile(h, float(np.interp(-h, -v, filled))))
+            return True
+
+        for i, (a, b), edge in zip(column[:2], OUTER_BETWEEN, ("opening_top", "opening_bottom")):
             if k > 0 and a == "subnasale":
                 continue     # off the midline the hollow above the upper lip is the nostril's
+            inner = column[2] if edge == "opening_top" else column[3]
             if i in features.share[k] and a in height and b in height:
-                h = height[a] + features.share[k][i] * (height[b] - height[a])
-                pull(f"ibug_{i}", lm[i], frame.from_profile(h, float(np.interp(-h, -v, filled))))
+                on_profile(f"ibug_{i}", i, height[a] + features.share[k][i] * (height[b] - height[a]))
+            elif edge in found_vd and f"ibug_{inner}" in found:     # (kept: near the midline's)
+                # No bulge and hollow about the border (a lip rolled in, as FF's lower lip under
+                # the upper teeth), but the opening's edge is this lip's inner edge: the border
+                # lies the start's lip height from it. The lips' red keeps its height across
+                # visemes (ICT's inner-to-outer lip 9.2-11.8 mm below, 9.3-10.8 above, but for
+                # a pucker's 14), while the profile's lower lip on FF ran 17 mm down.
+                lip_height = float((start[lm[i]] - start[lm[inner]]) @ up)
+                if on_profile(f"ibug_{i}", i, height[edge] + lip_height) and k == 0:
+                    from_lip_height.add(COLUMNS[0].index(i))
+            elif k > 0 and column.index(i) in from_lip_height:
+                # nothing on this line either: it moves as the midline's border moved
+                m = COLUMNS[0][column.index(i)]
+                on_profile(f"ibug_{i}", i, float((start[lm[i]] - frame.origin) @ up)
+                           + float((found[f"ibug_{m}"] - start[lm[m]]) @ up))
         if k == 0:
             corners = found_corners(scan, nose, midline_heights)
             if corners is not None:
@@ -593,6 +629,8 @@ def scan_lip_landmarks(scan: Points, start: Points, lm: np.ndarray, features: Te
         pull("ibug_60", lm[60], right + start[lm[60]] - start[lm[48]])
         pull("ibug_64", lm[64], left + start[lm[64]] - start[lm[54]])
     return np.array(ids, np.int64), np.array(pos, np.float64).reshape(-1, 3), found
+
+
 
 
 def found_corners(scan: Points, nose: HeadFrame, height: dict[str, float]

@@ -157,3 +157,69 @@ def test_a_step_behind_the_lip_edge_ends_the_surface_even_across_empty_bins():
     steep = -0.49 - np.arange(12) * 0.001
     steep[1::2] = np.nan
     assert surface_runs(steep) == [(0, 10)]
+
+
+def _template_skin():
+    from stages.fit import skin_submesh
+    from stages.generic_face import generic_face
+    t = generic_face()
+    ids, faces = skin_submesh(t)
+    remap = -np.ones(len(t["part"]), np.int64)
+    remap[ids] = np.arange(len(ids))
+    return t["vertices"][ids].astype(np.float64), faces, remap[t["landmarks"]]
+
+
+def test_teeth_one_empty_bin_behind_the_upper_lip_are_not_its_surface_on_the_midline():
+    """ICT's "E": the upper lip's edge, one empty bin, then the incisors 3.4 mm behind it. Two
+    bins' worth of slope let the teeth join the lip (62 went onto the teeth's end, 4 mm too deep
+    and 2 mm low); on the midline one bin's worth ends the lip at its edge. Off the midline two
+    bins' worth still hold a steep crease's walls together."""
+    from stages.lip_features import COLUMNS, _jump_bins
+    v = np.arange(-0.020, -0.060, -0.0005)
+    depth = np.where(v > -0.0325, -0.0005 * ((v + 0.020) / 0.004) ** 2, np.nan)   # the upper lip
+    depth[(v < -0.0327) & (v > -0.035)] = -0.0045 - 0.0034                        # the teeth
+    depth[v < -0.041] = -0.012 + 0.2 * (v[v < -0.041] + 0.041)                    # the lower lip
+    edge = int(np.flatnonzero(v > -0.0325)[-1])
+    assert _jump_bins(COLUMNS[0]) == 1 and _jump_bins(COLUMNS[1]) == _jump_bins(COLUMNS[2]) == 2
+    assert surface_runs(depth, jump_bins=1)[0] == (0, edge)
+    assert surface_runs(depth, jump_bins=2)[0][1] > edge + 2         # the teeth joined the lip
+    predicted = {"subnasale": -0.012, "upper_lip": -0.024, "chin": -0.060}
+    found = find_features(v, depth, predicted, 0.008, jump_bins=1)
+    assert found["opening_top"][0] == pytest.approx(v[edge])
+
+
+@pytest.mark.parametrize("open_mouth", [True, False])
+def test_a_lip_with_no_border_to_see_takes_its_height_from_the_openings_edge(open_mouth):
+    """The lower lip rolled in (ICT's FF: no bulge and hollow below the opening, and its outer
+    landmarks went 6-7.5 mm down with the face below): 57 is placed the start's lip height
+    below the opening's bottom edge, on the scan. A closed mouth's meeting line is not the
+    inner lip's edge (PP's lies 4.7 mm behind it): there no border is placed."""
+    from stages.lip_features import scan_lip_landmarks, surface_points, template_features
+    skin, faces, lm = _template_skin()
+    feats = template_features(skin, faces, lm, 0.008)
+    pts = surface_points(skin, faces, per_m2=6e6, seed=1)
+    # the face below the upper lip's edge (-29 mm) a plane sloping back, the template's own
+    # opening filled: no lower lip's bulge, no sulcus
+    rng = np.random.default_rng(2)
+    pts = np.r_[pts[pts[:, 1] > -0.029], np.c_[rng.uniform(-0.04, 0.04, (40000, 1)),
+                                               rng.uniform(-0.080, -0.029, (40000, 1)),
+                                               np.zeros((40000, 1))]]
+    lower = pts[:, 1] <= -0.029
+    pts[lower, 2] = 0.0056 + 0.25 * (pts[lower, 1] + 0.029)
+    if open_mouth:           # an opening below the upper lip, 35 mm wide
+        pts = pts[~((pts[:, 1] < -0.031) & (pts[:, 1] > -0.035) & (np.abs(pts[:, 0]) < 0.0175))]
+    else:                    # the lips meet in a crease 1 mm deep
+        pts[lower, 2] -= 0.001 * np.exp(-0.5 * ((pts[lower, 1] + 0.0305) / 0.0005) ** 2)
+    ids, pos, found = scan_lip_landmarks(pts, skin, lm, feats, np.array([0.0, 0, 1]),
+                                         np.array([0.0, 1, 0]), 0.008)
+    assert "lower_lip_0" not in found
+    if not open_mouth:
+        assert found["ibug_66"][1] == pytest.approx(-0.0305, abs=0.001)      # the meeting line
+        assert "ibug_57" not in found
+        return
+    bottom = found["ibug_66"]
+    assert bottom[1] == pytest.approx(-0.035, abs=0.001)
+    lip_height = skin[lm[57], 1] - skin[lm[66], 1]
+    assert found["ibug_57"][1] == pytest.approx(bottom[1] + lip_height, abs=1e-6)
+    assert found["ibug_57"][2] == pytest.approx(0.0056 + 0.25 * (found["ibug_57"][1] + 0.029),
+                                                abs=0.0005)
