@@ -71,7 +71,9 @@ from .formats import Faces, Points, read_ply, write_json
 from .generic_face import SKIN
 from .plots import figure, inside_polygon, save_png
 
-VERSION = 86  # 86: with no landmarks, a lip border no profile shows placed the start's lip
+VERSION = 87  # 87: with no landmarks, a lone profile bin in front dropped, the opening
+#              followed across a shallow stretch, a flat opening followed as a crease;
+#              86: with no landmarks, a lip border no profile shows placed the start's lip
 #              height from the opening's edge, and the midline's surface ends at a step
 #              one bin's worth behind it; 85: with no landmarks, a viseme's lips stretched sideways to the corners
 #              found, its side profiles read that much wider where the mouth widened;

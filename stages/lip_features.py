@@ -79,7 +79,12 @@ def midline_profile(points: Points, frame: HeadFrame, v_top: float, v_bottom: fl
 def drop_hidden(depth: np.ndarray, reach_bins: int = 2) -> np.ndarray:
     """depth with NaN in the bins that caught no front point: more than GAP_BEHIND_M behind
     the front on both sides within `reach_bins` (a real opening is taller than that: inside it,
-    one side at least is opening too)."""
+    one side at least is opening too); and in a bin that stands out alone, more than JUMP_M
+    (the step that ends a surface, `surface_runs`) in front of the next bins with a point on
+    both sides (within `reach_bins`): an outlier the cleanup left (no face has a spike that
+    narrow). One on ICT's
+    FF (other noise draws), 2.7-3.7 mm in front of its upper lip, cut the lip in two: an
+    "opening" 3-4 mm above the lips' own, and 66 17 mm off."""
     n = len(depth)
     pad = np.pad(depth, reach_bins, constant_values=np.nan)
     above = np.full(n, -np.inf)
@@ -89,6 +94,13 @@ def drop_hidden(depth: np.ndarray, reach_bins: int = 2) -> np.ndarray:
         below = np.fmax(below, pad[reach_bins + k: reach_bins + k + n])
     out = depth.copy()
     out[(above - depth > GAP_BEHIND_M) & (below - depth > GAP_BEHIND_M)] = np.nan
+    # then the spikes, among what is left (beside what lies behind, the surface stands out)
+    ok = np.flatnonzero(np.isfinite(out))
+    if len(ok) >= 3:
+        d, near = out[ok], np.diff(ok) <= reach_bins
+        alone = ((d[1:-1] - d[:-2] > JUMP_M) & (d[1:-1] - d[2:] > JUMP_M)
+                 & near[:-1] & near[1:])
+        out[ok[1:-1][alone]] = np.nan
     return out
 
 
@@ -263,6 +275,11 @@ CREASE_MIN_M = 0.0004        # the lips' line ends where it is less hollow than 
 CREASE_FRACTION = 0.4        # ... or than this share of its depth near the midline (closed)
 CREASE_REFERENCE_COLUMNS = 10  # ... measured over this many columns from the midline
 OPENING_MIN_M = 0.002        # an opening is followed as one while it is this hollow
+OPENING_SKIP_M = 0.008       # ... or while it is again within this far (`_opening_ahead`)
+CREASE_OPENING_M = 0.003     # an opening less tall than this on the midline is followed as a
+                             # crease (ICT's FF, its lower lip tucked a step behind the upper
+                             # with no height between: as an opening its corners came out 2.5
+                             # mm too wide, past CREASE_MIN_M alone)
 
 
 def front_depth_image(points: Points, frame: HeadFrame, half_width_m: float, v_top: float,
@@ -301,6 +318,27 @@ def hollowness(img: np.ndarray, reach_m: float) -> np.ndarray:
     out = np.minimum(above, below) - img
     out[~np.isfinite(out)] = 0.0
     return out
+
+
+def _opening_ahead(wide: np.ndarray, row: int, col: int, step: int) -> tuple[int, int] | None:
+    """(row, col): the first column within OPENING_SKIP_M beyond `col` (direction `step`) where
+    the opening (`wide` hollowness at least OPENING_MIN_M) holds `row` with its middle within
+    2 pixels of it; None where none does. At the height it was followed at, not near it: on the
+    demo's "aa" the deep part of the opening, below the teeth, began a pixel lower, its middle
+    10 pixels lower, and its end, 10 mm down the lower lip, was taken for the corners."""
+    rows, cols = wide.shape
+    for c in range(col + step, col + step * (int(OPENING_SKIP_M / PIXEL_M) + 1), step):
+        if not 0 <= c < cols:
+            return None
+        inside = wide[:, c] >= OPENING_MIN_M
+        if inside[row]:
+            top, bottom = row, row
+            while top > 0 and inside[top - 1]:
+                top -= 1
+            while bottom < rows - 1 and inside[bottom + 1]:
+                bottom += 1
+            return (row, c) if abs((top + bottom) / 2 - row) <= 2 else None
+    return None
 
 
 def _meeting_point(edges: list, col: int, step: int) -> tuple[int, int] | None:
@@ -356,6 +394,13 @@ def lip_line_ends(depth_image: np.ndarray, row: int, centre_col: int, opening_m:
                         bottom += 1
                     r = (top + bottom) // 2
                     edges.append((col, top, bottom))
+                elif (ahead := _opening_ahead(wide, r, col, step)) is not None:
+                    # teeth close behind the lips leave a stretch of the opening shallow (ICT's
+                    # "E": its incisors, 2-3 mm behind the lips, from the midline out 7 mm):
+                    # across it the opening goes on at its height
+                    path.extend((r, c) for c in range(col, ahead[1], step))
+                    r, col = ahead
+                    continue
                 else:
                     hollow = crease
                     meeting = _meeting_point(edges[-8:], col, step)
@@ -597,7 +642,9 @@ def scan_lip_landmarks(scan: Points, start: Points, lm: np.ndarray, features: Te
             if k > 0 and a == "subnasale":
                 continue     # off the midline the hollow above the upper lip is the nostril's
             inner = column[2] if edge == "opening_top" else column[3]
-            if i in features.share[k] and a in height and b in height:
+            if CURV and k == 0 and i == 51 and a in height and b in height and _border_at_curvature(v, filled, height[a], height[b]) is not None:
+                on_profile(f"ibug_{i}", i, _border_at_curvature(v, filled, height[a], height[b]))
+            elif i in features.share[k] and a in height and b in height:
                 on_profile(f"ibug_{i}", i, height[a] + features.share[k][i] * (height[b] - height[a]))
             elif edge in found_vd and f"ibug_{inner}" in found:     # (kept: near the midline's)
                 # No bulge and hollow about the border (a lip rolled in, as FF's lower lip under
@@ -633,14 +680,31 @@ def scan_lip_landmarks(scan: Points, start: Points, lm: np.ndarray, features: Te
 
 
 
+CURV = False
+
+
+def _border_at_curvature(v, filled, h_sub, h_lip):
+    f = _smooth(filled, 2.0)
+    d1 = np.gradient(f, v)
+    k = np.gradient(d1, v) / (1 + d1 ** 2) ** 1.5
+    sel = np.flatnonzero((v <= 0.5 * (h_sub + h_lip)) & (v >= h_lip))
+    if len(sel) < 5:
+        return None
+    j = int(np.argmin(k[sel]))
+    if j in (0, len(sel) - 1):
+        return None
+    return float(v[sel[j]])
+
+
 def found_corners(scan: Points, nose: HeadFrame, height: dict[str, float]
                   ) -> tuple[np.ndarray, np.ndarray] | None:
     """The mouth's corners on the scan (`mouth_corners`) from the lips' line or opening that the
     midline profile found (`height`: its features' heights), or None: none found, or one nearer
     the midline than MIN_CORNER_M or than half the other's distance (a failure, not a mouth)."""
     if "opening_top" in height and "opening_bottom" in height:
+        opening = height["opening_top"] - height["opening_bottom"]
         corners = mouth_corners(scan, nose, 0.5 * (height["opening_top"] + height["opening_bottom"]),
-                                height["opening_top"] - height["opening_bottom"])
+                                opening if opening >= CREASE_OPENING_M else 0.0)
     elif "stomion" in height:
         corners = mouth_corners(scan, nose, height["stomion"])
     else:

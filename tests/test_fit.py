@@ -173,9 +173,9 @@ def test_ict_open_mouth_with_landmarks(template):
 
 
 @pytest.mark.shared_data
-def _ict_fit_without_landmarks(template, vis, neutral):
+def _ict_fit_without_landmarks(template, vis, neutral, seed=0):
     from stages.cleanup import Params as CleanParams, clean
-    case = gd.ict_case(vis)
+    case = gd.ict_case(vis, seed=seed)
     pts, nrm, _ = clean(case["scan"]["points"], np.zeros(3), CleanParams())
     full, report, *_ = fit_viseme(template, pts, nrm.astype(float), {}, np.zeros(3), neutral,
                                   Params())
@@ -224,6 +224,26 @@ def test_ict_spread_lips_without_landmarks_stretch_between_their_corners(
     centre, true_centre = full[lm[[48, 54]]].mean(0), true[[48, 54]].mean(0)
     sideways = np.abs((full[lm[side]] - centre)[:, 0] - (true[side] - true_centre)[:, 0])
     assert sideways.max() < 0.0045
+
+
+@pytest.mark.skipif(not gd.have_ict() and not gd.IN_CI,
+                    reason="../shared/data/ict-facekit is absent")
+def test_ict_spread_lips_corners_found_past_teeth_close_behind_the_opening(template):
+    """Another noise draw of ICT's "E": about the midline its incisors, 2-3 mm behind the lips,
+    left the opening too shallow to follow, the lips' line stopped 8 mm out on one side and no
+    corner was kept (lip landmarks 9.3 mm off). The opening is now followed on at its height
+    where it is deep again (`_opening_ahead`). Its right corner still comes out 6 mm off (the
+    line runs on 4 mm too wide and low), the left one within 2 mm: the mouth's width, which
+    the lips' stretch takes, within 3 mm."""
+    neutral = _ict_fit_without_landmarks(template, "sil", None, seed=1)[0]
+    full, report, true = _ict_fit_without_landmarks(template, "E", neutral, seed=1)
+    found = report["profile_landmarks"]
+    assert {"ibug_48", "ibug_54"} <= set(found)
+    width = np.linalg.norm(np.array(found["ibug_48"]) - np.array(found["ibug_54"]))
+    assert abs(width - np.linalg.norm(true[48] - true[54])) < 0.003
+    assert np.linalg.norm(np.array(found["ibug_54"]) - true[54]) < 0.0025
+    lm = template["landmarks"]
+    assert np.linalg.norm(full[lm[48:68]] - true[48:68], axis=1).max() < 0.007
 
 
 def test_stretch_to_corners_scales_the_lips_sideways_and_leaves_the_face(template):

@@ -223,3 +223,36 @@ def test_a_lip_with_no_border_to_see_takes_its_height_from_the_openings_edge(ope
     assert found["ibug_57"][1] == pytest.approx(bottom[1] + lip_height, abs=1e-6)
     assert found["ibug_57"][2] == pytest.approx(0.0056 + 0.25 * (found["ibug_57"][1] + 0.029),
                                                 abs=0.0005)
+
+
+def test_a_lone_bin_in_front_of_the_surface_is_dropped_and_the_surface_kept():
+    """An outlier the cleanup left, 2.7 mm in front of the upper lip (ICT's FF, another noise
+    draw), cut the lip in two and made an "opening" 3 mm above the lips' own (66 went 17 mm
+    off). A bin between two that lie far behind (seen through a gap) is surface, not a spike."""
+    v = np.arange(0.0, -0.020, -0.0005)
+    lip = -0.002 * np.sin(np.linspace(0, np.pi, len(v)))
+    spiked = lip.copy()
+    spiked[15] += 0.0027
+    out = drop_hidden(spiked)
+    assert np.isnan(out[15]) and np.isfinite(np.delete(out, 15)).all()
+    assert surface_runs(out) == [(0, len(v) - 1)]
+    assert len(surface_runs(spiked)) == 3                  # what the spike did
+    between = lip.copy()
+    between[[14, 16]] -= 0.02                               # behind: dropped, the bin between kept
+    out = drop_hidden(between)
+    assert np.isnan(out[[14, 16]]).all() and np.isfinite(out[15])
+
+
+def test_an_opening_with_no_height_is_followed_as_a_crease():
+    """ICT's FF: the lower lip tucked a step behind the upper one, 1 mm apart on the midline.
+    As an opening, its line ran on past the corners along a cheek's shallow fold (2.5 mm too
+    wide each side); as a crease it ends where the lips' crease does."""
+    from stages.lip_features import found_corners
+    pts, stomion = face_sheet(None, n=150000, half_width=0.04, mouth_half_width=0.022)
+    ax = np.abs(pts[:, 0])
+    fold_y = -0.030 - 0.5 * (ax - 0.021)
+    fold = (ax > 0.021) & (ax < 0.036)
+    pts[:, 2] -= fold * 0.0008 * np.exp(-0.5 * ((pts[:, 1] - fold_y) / 0.0006) ** 2)
+    right, left = found_corners(pts, FRAME, {"opening_top": stomion + 0.0005,
+                                             "opening_bottom": stomion - 0.0005})
+    assert abs(right[0] + 0.022) < 0.002 and abs(left[0] - 0.022) < 0.002
