@@ -75,11 +75,12 @@ VERSION = 87  # 87: with no landmarks, a lone profile bin in front dropped, the 
 #              followed across a shallow stretch, a flat opening followed as a crease;
 #              86: with no landmarks, a lip border no profile shows placed the start's lip
 #              height from the opening's edge, and the midline's surface ends at a step
-#              one bin's worth behind it; 85: with no landmarks, a viseme's lips stretched sideways to the corners
-#              found, its side profiles read that much wider where the mouth widened;
-#              80: cavity vertices in front of the skin pushed back behind it (81: the
-#              neutral's lower row also taking the upper's depth change, -0.3 dB, DD -2.2;
-#              82: the lower row pushed by its crown, its roots folded, -0.05 dB, aa +0.2,
+#              one bin's worth behind it; 85: with no landmarks, a viseme's lips stretched
+#              sideways to the corners found, its side profiles read that much wider where
+#              the mouth widened; 80: cavity vertices in front of the skin pushed back
+#              behind it (81: the neutral's lower row also taking the upper's depth
+#              change, -0.3 dB, DD -2.2; 82: the lower row pushed by its crown, its roots
+#              folded, -0.05 dB, aa +0.2,
 #              oh -0.4; 83: the lower row placed in occlusion with the upper one, -0.17 dB,
 #              aa -1.5, nn -1.2, oh +0.4, ou +0.7; 84: 83 and 82 together, the same:
 #              experiments); 77: the upper row's height costs 3x its depth in the

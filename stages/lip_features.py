@@ -16,9 +16,9 @@ bulge). Profiles are read on the midline and on a line either side through iBUG 
 * the mouth's corners (48, 54) are where the lips' line, followed sideways from the midline on
   a front depth image, ends (`mouth_corners`): a closed mouth's crease where it is less than
   CREASE_FRACTION as deep as near the midline (the cheek's shallow fold beyond the corner goes
-  on); 60 and 64 keep their offset from them. Found before the side lines are read: where the mouth
-  widened, those lines are read as much further out (the lips stretch evenly between their
-  corners).
+  on); 60 and 64 keep their offset from them. They are found before the side lines are read:
+  where the mouth widened, those lines are read as much further out (the lips stretch evenly
+  between their corners).
 
 Each feature is searched near where the current start puts it (within `window_m`), as the
 extremum of the profile after removing a linear trend, so that a head pitched differently
@@ -82,9 +82,8 @@ def drop_hidden(depth: np.ndarray, reach_bins: int = 2) -> np.ndarray:
     one side at least is opening too); and in a bin that stands out alone, more than JUMP_M
     (the step that ends a surface, `surface_runs`) in front of the next bins with a point on
     both sides (within `reach_bins`): an outlier the cleanup left (no face has a spike that
-    narrow). One on ICT's
-    FF (other noise draws), 2.7-3.7 mm in front of its upper lip, cut the lip in two: an
-    "opening" 3-4 mm above the lips' own, and 66 17 mm off."""
+    narrow). One on ICT's FF (other noise draws), 2.7-3.7 mm in front of its upper lip, cut the
+    lip in two: an "opening" 3-4 mm above the lips' own, and 66 17 mm off."""
     n = len(depth)
     pad = np.pad(depth, reach_bins, constant_values=np.nan)
     above = np.full(n, -np.inf)
@@ -139,17 +138,16 @@ def surface_runs(depth: np.ndarray, max_missing: int = 3, jump_bins: int = 2
                  ) -> list[tuple[int, int]]:
     """[(first bin, last bin)] of the profile's pieces of continuous surface, top to bottom: a
     piece ends at a step deeper than JUMP_M per bin between valid bins (jump_bins JUMP_M at
-    most, `_jump_bins`) or
-    after more than max_missing empty bins in a row (the mouth's opening, a part the scanner
-    could not see)."""
+    most, `_jump_bins`) or after more than max_missing empty bins in a row (the mouth's
+    opening, a part the scanner could not see)."""
     ok = np.flatnonzero(np.isfinite(depth))
     if len(ok) == 0:
         return []
     gap = np.diff(ok)
     step = np.abs(np.diff(depth[ok]))
     # The allowed step grows with the empty bins between (a steep slope sampled sparsely), but
-    # not past jump_bins bins' worth: the demo's aa, thinned to ~1 mm, had its upper lip's edge and
-    # the incisors 7.5 mm behind it four bins apart, one "surface" that put 62 on the teeth.
+    # not past jump_bins bins' worth: the demo's aa, thinned to ~1 mm, had its upper lip's edge
+    # and the incisors 7.5 mm behind it four bins apart, one "surface" that put 62 on the teeth.
     cut = np.flatnonzero((gap > max_missing + 1) | (step > JUMP_M * np.minimum(gap, jump_bins)))
     starts = np.r_[ok[0], ok[cut + 1]]
     ends = np.r_[ok[cut], ok[-1]]
@@ -326,19 +324,27 @@ def _opening_ahead(wide: np.ndarray, row: int, col: int, step: int) -> tuple[int
     2 pixels of it; None where none does. At the height it was followed at, not near it: on the
     demo's "aa" the deep part of the opening, below the teeth, began a pixel lower, its middle
     10 pixels lower, and its end, 10 mm down the lower lip, was taken for the corners."""
-    rows, cols = wide.shape
     for c in range(col + step, col + step * (int(OPENING_SKIP_M / PIXEL_M) + 1), step):
-        if not 0 <= c < cols:
+        if not 0 <= c < wide.shape[1]:
             return None
-        inside = wide[:, c] >= OPENING_MIN_M
-        if inside[row]:
-            top, bottom = row, row
-            while top > 0 and inside[top - 1]:
-                top -= 1
-            while bottom < rows - 1 and inside[bottom + 1]:
-                bottom += 1
-            return (row, c) if abs((top + bottom) / 2 - row) <= 2 else None
+        extent = _opening_extent(wide, row, c)
+        if extent is not None:
+            return (row, c) if abs(sum(extent) / 2 - row) <= 2 else None
     return None
+
+
+def _opening_extent(wide: np.ndarray, row: int, col: int) -> tuple[int, int] | None:
+    """(top row, bottom row) of the opening (`wide` hollowness at least OPENING_MIN_M) in
+    column `col` through `row`, or None where `row` is not in it."""
+    inside = wide[:, col] >= OPENING_MIN_M
+    if not inside[row]:
+        return None
+    top, bottom = row, row
+    while top > 0 and inside[top - 1]:
+        top -= 1
+    while bottom < len(inside) - 1 and inside[bottom + 1]:
+        bottom += 1
+    return top, bottom
 
 
 def _meeting_point(edges: list, col: int, step: int) -> tuple[int, int] | None:
@@ -385,15 +391,10 @@ def lip_line_ends(depth_image: np.ndarray, row: int, centre_col: int, opening_m:
             if hollow is wide:
                 # inside the opening: its middle, which rises or falls with the lips' line (the
                 # deepest point inside need not)
-                inside = wide[:, col] >= OPENING_MIN_M
-                if inside[r]:
-                    top, bottom = r, r
-                    while top > 0 and inside[top - 1]:
-                        top -= 1
-                    while bottom < rows - 1 and inside[bottom + 1]:
-                        bottom += 1
-                    r = (top + bottom) // 2
-                    edges.append((col, top, bottom))
+                extent = _opening_extent(wide, r, col)
+                if extent is not None:
+                    r = sum(extent) // 2
+                    edges.append((col, *extent))
                 elif (ahead := _opening_ahead(wide, r, col, step)) is not None:
                     # teeth close behind the lips leave a stretch of the opening shallow (ICT's
                     # "E": its incisors, 2-3 mm behind the lips, from the midline out 7 mm):
@@ -590,8 +591,8 @@ def scan_lip_landmarks(scan: Points, start: Points, lm: np.ndarray, features: Te
 
     midline_heights = None
     corners, stretch = None, (1.0, 1.0)
-    from_lip_height = set()       # which of the midline's borders (0 upper, 1 lower) came from
-                                  # the lip's height over the opening's edge
+    from_lip_height = set()    # the midline's borders (0 upper, 1 lower) placed by the lip's
+                               # height from the opening's edge
     for k, column in enumerate(COLUMNS):
         offset = features.offset[k]
         if k > 0 and corners is not None and stretch_columns:
@@ -642,10 +643,9 @@ def scan_lip_landmarks(scan: Points, start: Points, lm: np.ndarray, features: Te
             if k > 0 and a == "subnasale":
                 continue     # off the midline the hollow above the upper lip is the nostril's
             inner = column[2] if edge == "opening_top" else column[3]
-            if CURV and k == 0 and i == 51 and a in height and b in height and _border_at_curvature(v, filled, height[a], height[b]) is not None:
-                on_profile(f"ibug_{i}", i, _border_at_curvature(v, filled, height[a], height[b]))
-            elif i in features.share[k] and a in height and b in height:
-                on_profile(f"ibug_{i}", i, height[a] + features.share[k][i] * (height[b] - height[a]))
+            if i in features.share[k] and a in height and b in height:
+                on_profile(f"ibug_{i}", i,
+                           height[a] + features.share[k][i] * (height[b] - height[a]))
             elif edge in found_vd and f"ibug_{inner}" in found:     # (kept: near the midline's)
                 # No bulge and hollow about the border (a lip rolled in, as FF's lower lip under
                 # the upper teeth), but the opening's edge is this lip's inner edge: the border
@@ -679,23 +679,6 @@ def scan_lip_landmarks(scan: Points, start: Points, lm: np.ndarray, features: Te
 
 
 
-
-CURV = False
-
-
-def _border_at_curvature(v, filled, h_sub, h_lip):
-    f = _smooth(filled, 2.0)
-    d1 = np.gradient(f, v)
-    k = np.gradient(d1, v) / (1 + d1 ** 2) ** 1.5
-    sel = np.flatnonzero((v <= 0.5 * (h_sub + h_lip)) & (v >= h_lip))
-    if len(sel) < 5:
-        return None
-    j = int(np.argmin(k[sel]))
-    if j in (0, len(sel) - 1):
-        return None
-    return float(v[sel[j]])
-
-
 def found_corners(scan: Points, nose: HeadFrame, height: dict[str, float]
                   ) -> tuple[np.ndarray, np.ndarray] | None:
     """The mouth's corners on the scan (`mouth_corners`) from the lips' line or opening that the
@@ -703,7 +686,8 @@ def found_corners(scan: Points, nose: HeadFrame, height: dict[str, float]
     the midline than MIN_CORNER_M or than half the other's distance (a failure, not a mouth)."""
     if "opening_top" in height and "opening_bottom" in height:
         opening = height["opening_top"] - height["opening_bottom"]
-        corners = mouth_corners(scan, nose, 0.5 * (height["opening_top"] + height["opening_bottom"]),
+        corners = mouth_corners(scan, nose,
+                                0.5 * (height["opening_top"] + height["opening_bottom"]),
                                 opening if opening >= CREASE_OPENING_M else 0.0)
     elif "stomion" in height:
         corners = mouth_corners(scan, nose, height["stomion"])
