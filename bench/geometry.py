@@ -17,6 +17,9 @@ ict: scans sampled from ICT-FaceKit shapes (../shared/data/ict-facekit), figures
     step's share without editing the code.
 --noise-mm, --turn-deg (ict): robustness beyond the issue's scans: range noise, and the head
     turned by yaw,pitch degrees before it is scanned.
+--seeds (ict): noise draws to fit (scan sampling, range and landmark noise; the issue's is 0),
+    with a summary over them: the fit without landmarks changes with small changes to its
+    neutral, and one draw's figures moved by millimetres where three draws' did not.
 Ratios are figure / target (<= 1 meets the target).
 """
 from __future__ import annotations
@@ -105,22 +108,42 @@ def bench_demo(visemes: list[str], lm_given: bool, atlas: bool, params: Params =
 
 
 def bench_ict(visemes: list[str] | None, lm_given: bool, noise_m: float = 0.0002,
-              turn_deg: tuple[float, float] = (0.0, 0.0), params: Params = Params()) -> bool:
+              turn_deg: tuple[float, float] = (0.0, 0.0), params: Params = Params(),
+              seeds: tuple[int, ...] = (0,)) -> bool:
     import geometry_data as gd
     if not gd.have_ict():
         print("ict-facekit data absent (../shared/data/ict-facekit)")
         return False
     t_mean, t_p95, t_lm = (0.6, 2.0, 2.0) if lm_given else (1.0, 3.0, 3.0)
-    tmpl = generic_face()
-    lm = tmpl["landmarks"]
-    neutral = None
     print(f"ICT-FaceKit, landmarks given: {lm_given}; targets lips mean <= {t_mean} mm, p95 <= "
           f"{t_p95} mm, lip landmarks and opening <= {t_lm} mm, whole mesh <= 1 mm, cleanup <= "
           f"1 s, fit <= 5 s; range noise {noise_m * 1e3:.2f} mm, head turned {turn_deg} deg "
           f"(yaw, pitch)")
     ok = True
+    worst = []          # per seed and viseme: the lip landmarks' largest error (mm)
+    for seed in seeds:
+        if len(seeds) > 1:
+            print(f"noise draw {seed}")
+        ok &= _ict_draw(visemes, lm_given, noise_m, turn_deg, params, seed, worst)
+    if len(seeds) > 1:
+        print(f"over {len(seeds)} draws: lip landmarks max, mean over fits {np.mean(worst):.2f} "
+              f"mm, worst {np.max(worst):.2f} mm, {int(np.sum(np.array(worst) <= t_lm))} of "
+              f"{len(worst)} fits within {t_lm} mm")
+    return ok
+
+
+def _ict_draw(visemes, lm_given, noise_m, turn_deg, params, seed, worst) -> bool:
+    """One noise draw of the ICT cases (scan sampling, range noise, landmark noise): each viseme
+    fitted from the neutral's fit, a line of figures each; appends the lip landmarks' largest
+    error per viseme to `worst`. True when every target is met."""
+    import geometry_data as gd
+    t_mean, t_p95, t_lm = (0.6, 2.0, 2.0) if lm_given else (1.0, 3.0, 3.0)
+    tmpl = generic_face()
+    lm = tmpl["landmarks"]
+    neutral = None
+    ok = True
     for vis in visemes or list(gd.VISEME_SHAPES):
-        case = gd.ict_case(vis, noise_m=noise_m, turn_deg=turn_deg)
+        case = gd.ict_case(vis, seed=seed, noise_m=noise_m, turn_deg=turn_deg)
         sc = case["scan"]
         t0 = time.perf_counter()
         pts, nrm, crep = clean(sc["points"], np.zeros(3), CleanParams())
@@ -143,6 +166,7 @@ def bench_ict(visemes: list[str] | None, lm_given: bool, noise_m: float = 0.0002
         met = (mean <= t_mean and p95 <= t_p95 and lip_lm <= t_lm and gap <= t_lm
                and dv.mean() <= 0.001 and rep["collapsed_triangles"] < 0.01)
         ok &= met
+        worst.append(lip_lm)
         print(f"{vis:4s} cleanup {t1 - t0:4.2f}s fit {t2 - t1:4.2f}s | lips mean {mean:.2f} "
               f"({mean / t_mean:.2f}x) p95 {p95:.2f} ({p95 / t_p95:.2f}x) | mesh->true "
               f"{dv.mean() * 1e3:.2f} | lip lm max {lip_lm:.2f} ({lip_lm / t_lm:.2f}x) | "
@@ -159,6 +183,8 @@ def main() -> int:
     ap.add_argument("--atlas", action="store_true")
     ap.add_argument("--noise-mm", type=float, default=0.2, help="ict: range noise (issue: 0.2)")
     ap.add_argument("--turn-deg", default="0,0", help="ict: head turned by yaw,pitch degrees")
+    ap.add_argument("--seeds", default="0",
+                    help="ict: noise draws, e.g. 0,1,2 (a summary over them is printed)")
     ap.add_argument("--set", action="append", default=[], dest="overrides",
                     help="fit.param=value, as visemesh --set")
     args = ap.parse_args()
@@ -174,7 +200,8 @@ def main() -> int:
         met.append(bench_demo(demo_visemes, lm_given, args.atlas, params))
     if args.data in ("ict", "all"):
         turn = tuple(float(x) for x in args.turn_deg.split(","))
-        met.append(bench_ict(chosen or None, lm_given, args.noise_mm * 1e-3, turn, params))
+        seeds = tuple(int(x) for x in args.seeds.split(","))
+        met.append(bench_ict(chosen or None, lm_given, args.noise_mm * 1e-3, turn, params, seeds))
     # Figures, not a gate: `make bench` runs every bench whatever it measures.
     print("every target met" if all(met) else "some targets missed (MISS above)")
     return 0
