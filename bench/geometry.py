@@ -121,10 +121,14 @@ def bench_ict(visemes: list[str] | None, lm_given: bool, noise_m: float = 0.0002
           f"(yaw, pitch)")
     ok = True
     worst = []          # per seed and viseme: the lip landmarks' largest error (mm)
+    tmpl = generic_face()
     for seed in seeds:
         if len(seeds) > 1:
             print(f"noise draw {seed}")
-        ok &= _ict_draw(visemes, lm_given, noise_m, turn_deg, params, seed, worst)
+        met, maxima = _ict_draw(tmpl, visemes, lm_given, (t_mean, t_p95, t_lm), noise_m,
+                                turn_deg, params, seed)
+        ok &= met
+        worst += maxima
     if len(seeds) > 1:
         print(f"over {len(seeds)} draws: lip landmarks max, mean over fits {np.mean(worst):.2f} "
               f"mm, worst {np.max(worst):.2f} mm, {int(np.sum(np.array(worst) <= t_lm))} of "
@@ -132,16 +136,18 @@ def bench_ict(visemes: list[str] | None, lm_given: bool, noise_m: float = 0.0002
     return ok
 
 
-def _ict_draw(visemes, lm_given, noise_m, turn_deg, params, seed, worst) -> bool:
+def _ict_draw(tmpl, visemes, lm_given, targets, noise_m, turn_deg, params, seed
+              ) -> tuple[bool, list[float]]:
     """One noise draw of the ICT cases (scan sampling, range noise, landmark noise): each viseme
-    fitted from the neutral's fit, a line of figures each; appends the lip landmarks' largest
-    error per viseme to `worst`. True when every target is met."""
+    fitted from the neutral's fit, a line of figures each against `targets` (lips mean, p95,
+    lip landmarks; mm). Returns (every target met, the lip landmarks' largest error per
+    viseme, mm)."""
     import geometry_data as gd
-    t_mean, t_p95, t_lm = (0.6, 2.0, 2.0) if lm_given else (1.0, 3.0, 3.0)
-    tmpl = generic_face()
+    t_mean, t_p95, t_lm = targets
     lm = tmpl["landmarks"]
     neutral = None
     ok = True
+    maxima = []
     for vis in visemes or list(gd.VISEME_SHAPES):
         case = gd.ict_case(vis, seed=seed, noise_m=noise_m, turn_deg=turn_deg)
         sc = case["scan"]
@@ -166,13 +172,13 @@ def _ict_draw(visemes, lm_given, noise_m, turn_deg, params, seed, worst) -> bool
         met = (mean <= t_mean and p95 <= t_p95 and lip_lm <= t_lm and gap <= t_lm
                and dv.mean() <= 0.001 and rep["collapsed_triangles"] < 0.01)
         ok &= met
-        worst.append(lip_lm)
+        maxima.append(lip_lm)
         print(f"{vis:4s} cleanup {t1 - t0:4.2f}s fit {t2 - t1:4.2f}s | lips mean {mean:.2f} "
               f"({mean / t_mean:.2f}x) p95 {p95:.2f} ({p95 / t_p95:.2f}x) | mesh->true "
               f"{dv.mean() * 1e3:.2f} | lip lm max {lip_lm:.2f} ({lip_lm / t_lm:.2f}x) | "
               f"opening err {gap:.2f} | collapsed {rep['collapsed_triangles']:.4f} | "
               f"poking {rep['interior']['poking_vertices']} {'ok' if met else 'MISS'}")
-    return ok
+    return ok, maxima
 
 
 def main() -> int:

@@ -814,6 +814,15 @@ def read_camera(path: Path | None) -> Camera:
     return parse_camera(data, Path(path).name)
 
 
+def read_texture(path: Path, size: int, fix: str = "re-run bake") -> Image:
+    """A texture.exr in the shared atlas as (size, size, 3) float32 linear; InputError names
+    the file, its size and `fix` where it is not size px."""
+    texture = read_exr(Path(path), fix=fix)
+    if texture.shape[:2] != (size, size):
+        raise InputError(f"{Path(path).name}: {texture.shape[1]} px, expected {size}; {fix}")
+    return texture
+
+
 def read_coverage(path: Path | None, size: int) -> np.ndarray:
     """coverage.png as (size, size) uint8 codes; InputError names the file."""
     if path is None:
@@ -839,10 +848,7 @@ def run(ctx: StageContext, params: Params) -> None:
     neutral_path = ctx.input("neutral")
     neutral = neutral_seen = None
     if neutral_path is not None:
-        neutral = read_exr(neutral_path)
-        if neutral.shape[:2] != (size, size):
-            raise InputError(f"{Path(neutral_path).name}: neutral texture is "
-                             f"{neutral.shape[1]} px, expected {size}; re-run bake")
+        neutral = read_texture(neutral_path, size, "re-run bake for the neutral")
         neutral_seen = read_coverage(ctx.input("neutral_coverage"), size) == SEEN
     raster = rasterise_atlas(atlas["uv"], atlas["faces_uv"], size)
     parts = texel_parts(raster, fitted["faces"], fitted["part"])

@@ -590,7 +590,7 @@ def scan_lip_landmarks(scan: Points, start: Points, lm: np.ndarray, features: Te
         pos.append(point)
 
     midline_heights = None
-    corners, stretch = None, (1.0, 1.0)
+    corners = None
     from_lip_height = set()    # the midline's borders (0 upper, 1 lower) placed by the lip's
                                # height from the opening's edge
     for k, column in enumerate(COLUMNS):

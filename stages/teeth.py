@@ -30,10 +30,10 @@ import numpy as np
 
 from pipeline import InputError, Stage, StageContext
 
-from .bake import load_npz, rasterise_atlas, texel_parts
+from .bake import load_npz, rasterise_atlas, read_texture, texel_parts
 from .formats import write_json
 from .generic_face import UPPER_TEETH
-from .images import read_exr, write_exr, write_png
+from .images import write_exr, write_png
 
 VERSION = 1
 OPEN_MIN_M = 0.002    # inner lips further apart than this: the mouth is open
@@ -68,13 +68,7 @@ def run(ctx: StageContext, params: Params) -> None:
                          f"and fit for them")
     opened = [v for v in visemes if mouth_opening_m(load_npz(
         Path(fitted_in[v]), ("vertices", "landmarks"), "fitted mesh")) >= OPEN_MIN_M]
-    textures = []
-    for v in opened:
-        texture = read_exr(Path(textures_in[v]), fix="re-run bake")
-        if texture.shape[:2] != (size, size):
-            raise InputError(f"{Path(textures_in[v]).name} ({v}): {texture.shape[1]} px, "
-                             f"expected {size}; re-run bake")
-        textures.append(texture)
+    textures = [read_texture(Path(textures_in[v]), size, f"re-run bake[{v}]") for v in opened]
     atlas = load_npz(ctx.input("atlas"), ("uv", "faces_uv"), "atlas")
     raster = rasterise_atlas(atlas["uv"], atlas["faces_uv"], size)
     first = load_npz(Path(fitted_in[visemes[0]]), ("faces", "part"), "fitted mesh")   # one topology

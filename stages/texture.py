@@ -25,9 +25,9 @@ import numpy as np
 
 from pipeline import InputError, Stage, StageContext
 
-from .bake import OUTSIDE, load_npz, pull_push, read_coverage
+from .bake import OUTSIDE, load_npz, pull_push, read_coverage, read_texture
 from .formats import write_json
-from .images import read_exr, read_png, srgb_encode, write_exr, write_png
+from .images import read_png, srgb_encode, write_exr, write_png
 from .teeth import OPEN_MIN_M, mouth_opening_m
 
 VERSION = 1
@@ -55,19 +55,15 @@ def with_pooled_teeth(texture: np.ndarray, teeth: np.ndarray, known: np.ndarray,
 
 def run(ctx: StageContext, params: Params) -> None:
     size = int(ctx.setting("render.texture_px"))
-    baked_path = Path(ctx.input("baked"))
-    texture = read_exr(baked_path, fix="re-run bake")
-    if texture.shape[:2] != (size, size):
-        raise InputError(f"{baked_path.name} ({ctx.item}): {texture.shape[1]} px, expected "
-                         f"{size}; re-run bake")
+    texture = read_texture(ctx.input("baked"), size, f"re-run bake[{ctx.item}]")
     fitted = load_npz(ctx.input("fitted"), ("vertices", "landmarks"), "fitted mesh")
     opening = mouth_opening_m(fitted)
     taken = 0
     if opening >= OPEN_MIN_M:
-        teeth = read_exr(Path(ctx.input("teeth")), fix="re-run teeth")
+        teeth = read_texture(ctx.input("teeth"), size, "re-run teeth")
         known = read_png(Path(ctx.input("teeth_known")), fix="re-run teeth")[..., 0] > 127
-        if teeth.shape[:2] != (size, size) or known.shape != (size, size):
-            raise InputError(f"teeth.exr: not {size} px; re-run teeth")
+        if known.shape != (size, size):
+            raise InputError(f"teeth_known.png: not {size} px; re-run teeth")
         in_atlas = read_coverage(Path(ctx.input("coverage")), size) != OUTSIDE
         texture, taken = with_pooled_teeth(texture, teeth, known, in_atlas)
     write_exr(ctx.output("texture"), texture, half=True)
