@@ -174,12 +174,45 @@ def expand(pipeline: Pipeline, session: Session, items: Mapping[str, tuple[str, 
                 todo.extend(nodes[label].upstream)
         order = [label for label in order if label in keep]
     selected = [nodes[label] for label in order]
-    for node in selected:
+
+    def resolve(node: Node) -> None:
         for name, value in node.inputs.items():
             if isinstance(value, tuple) and value and value[0] == "session":
                 placeholder = placeholders.get(node.stage.over) if node.stage.over else None
                 node.inputs[name] = session.file(value[1], placeholder, node.item)
+
+    for node in selected:
+        try:
+            resolve(node)
+        except InputError as exc:
+            if wanted:
+                raise
+            # a whole run of a partial session (just scans, say): say what its files allow
+            runnable = runnable_stages(nodes, order, resolve)
+            hint = " ".join(f"--only {name}" for name in runnable)
+            raise InputError(f"{exc}; or run what the session's files allow: {hint}"
+                             if hint else str(exc)) from None
     return selected
+
+
+def runnable_stages(nodes: Mapping[str, Node], order: list[str], resolve: Any) -> list[str]:
+    """The stages a session's files allow in full (every item's session files present, and
+    everything upstream runnable), keeping only the last ones: those no other runnable stage
+    reads. In pipeline order."""
+    ok: set[str] = set()
+    for label in order:
+        node = nodes[label]
+        try:
+            resolve(node)
+        except InputError:
+            continue
+        if all(up in ok for up in node.upstream):
+            ok.add(label)
+    whole = [name for name in dict.fromkeys(nodes[label].stage.name for label in order)
+             if all(label in ok for label, n in nodes.items() if n.stage.name == name)]
+    read = {nodes[up].stage.name for label in ok for up in nodes[label].upstream
+            if nodes[up].stage.name != nodes[label].stage.name}
+    return [name for name in whole if name not in read]
 
 
 def link(stage: Stage, item: str | None, ref: Any, stages: Mapping[str, Stage],

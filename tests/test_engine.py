@@ -134,7 +134,11 @@ def test_a_session_needs_only_the_files_of_the_stages_that_run(visemesh, toy_ses
     code, out, err = visemesh("run", str(toy_session))
     assert code == 2
     assert "[text] words = 'words.txt': file 'words.txt' not found" in err
+    # what the files it has allow: fit and all it needs (summary reads fit and the words)
+    assert err.strip().endswith("or run what the session's files allow: --only fit")
     assert len(err.strip().splitlines()) == 1
+    code, out, err = visemesh("run", str(toy_session), "--only", "summary")
+    assert code == 2 and "not found" in err and "--only fit" not in err
 
 
 def test_source_runs_once_unless_recaptured(visemesh, toy_session):
