@@ -17,6 +17,8 @@ ict: scans sampled from ICT-FaceKit shapes (../shared/data/ict-facekit), figures
     step's share without editing the code.
 --noise-mm, --turn-deg (ict): robustness beyond the issue's scans: range noise, and the head
     turned by yaw,pitch degrees before it is scanned.
+--points (ict): scan points sampled (the issue's 60000); a denser scan is thinned to cleanup's
+    point budget (80000), so its cleanup and fit cost about what a scan that size costs.
 --seeds (ict): noise draws to fit (scan sampling, range and landmark noise; the issue's is 0),
     with a summary over them: the fit without landmarks changes with small changes to its
     neutral, and one draw's figures moved by millimetres where three draws' did not.
@@ -109,7 +111,7 @@ def bench_demo(visemes: list[str], lm_given: bool, atlas: bool, params: Params =
 
 def bench_ict(visemes: list[str] | None, lm_given: bool, noise_m: float = 0.0002,
               turn_deg: tuple[float, float] = (0.0, 0.0), params: Params = Params(),
-              seeds: tuple[int, ...] = (0,)) -> bool:
+              seeds: tuple[int, ...] = (0,), points: int = 60000) -> bool:
     import geometry_data as gd
     if not gd.have_ict():
         print("ict-facekit data absent (../shared/data/ict-facekit)")
@@ -118,7 +120,7 @@ def bench_ict(visemes: list[str] | None, lm_given: bool, noise_m: float = 0.0002
     print(f"ICT-FaceKit, landmarks given: {lm_given}; targets lips mean <= {t_mean} mm, p95 <= "
           f"{t_p95} mm, lip landmarks and opening <= {t_lm} mm, whole mesh <= 1 mm, cleanup <= "
           f"1 s, fit <= 5 s; range noise {noise_m * 1e3:.2f} mm, head turned {turn_deg} deg "
-          f"(yaw, pitch)")
+          f"(yaw, pitch), {points} scan points")
     ok = True
     worst = []          # per seed and viseme: the lip landmarks' largest error (mm)
     tmpl = generic_face()
@@ -126,7 +128,7 @@ def bench_ict(visemes: list[str] | None, lm_given: bool, noise_m: float = 0.0002
         if len(seeds) > 1:
             print(f"noise draw {seed}")
         met, maxima = _ict_draw(tmpl, visemes, lm_given, (t_mean, t_p95, t_lm), noise_m,
-                                turn_deg, params, seed)
+                                turn_deg, params, seed, points)
         ok &= met
         worst += maxima
     if len(seeds) > 1:
@@ -136,7 +138,7 @@ def bench_ict(visemes: list[str] | None, lm_given: bool, noise_m: float = 0.0002
     return ok
 
 
-def _ict_draw(tmpl, visemes, lm_given, targets, noise_m, turn_deg, params, seed
+def _ict_draw(tmpl, visemes, lm_given, targets, noise_m, turn_deg, params, seed, points
               ) -> tuple[bool, list[float]]:
     """One noise draw of the ICT cases (scan sampling, range noise, landmark noise): each viseme
     fitted from the neutral's fit, a line of figures each against `targets` (lips mean, p95,
@@ -149,7 +151,7 @@ def _ict_draw(tmpl, visemes, lm_given, targets, noise_m, turn_deg, params, seed
     ok = True
     maxima = []
     for vis in visemes or list(gd.VISEME_SHAPES):
-        case = gd.ict_case(vis, seed=seed, noise_m=noise_m, turn_deg=turn_deg)
+        case = gd.ict_case(vis, seed=seed, noise_m=noise_m, turn_deg=turn_deg, n_points=points)
         sc = case["scan"]
         t0 = time.perf_counter()
         pts, nrm, crep = clean(sc["points"], np.zeros(3), CleanParams())
@@ -173,7 +175,8 @@ def _ict_draw(tmpl, visemes, lm_given, targets, noise_m, turn_deg, params, seed
                and dv.mean() <= 0.001 and rep["collapsed_triangles"] < 0.01)
         ok &= met
         maxima.append(lip_lm)
-        print(f"{vis:4s} cleanup {t1 - t0:4.2f}s fit {t2 - t1:4.2f}s | lips mean {mean:.2f} "
+        print(f"{vis:4s} cleanup {t1 - t0:4.2f}s ({crep['kept']} kept) fit {t2 - t1:4.2f}s | "
+              f"lips mean {mean:.2f} "
               f"({mean / t_mean:.2f}x) p95 {p95:.2f} ({p95 / t_p95:.2f}x) | mesh->true "
               f"{dv.mean() * 1e3:.2f} | lip lm max {lip_lm:.2f} ({lip_lm / t_lm:.2f}x) | "
               f"opening err {gap:.2f} | collapsed {rep['collapsed_triangles']:.4f} | "
@@ -189,6 +192,8 @@ def main() -> int:
     ap.add_argument("--atlas", action="store_true")
     ap.add_argument("--noise-mm", type=float, default=0.2, help="ict: range noise (issue: 0.2)")
     ap.add_argument("--turn-deg", default="0,0", help="ict: head turned by yaw,pitch degrees")
+    ap.add_argument("--points", type=int, default=60000,
+                    help="ict: scan points sampled (issue: 60000; cleanup thins past 80000)")
     ap.add_argument("--seeds", default="0",
                     help="ict: noise draws, e.g. 0,1,2 (a summary over them is printed)")
     ap.add_argument("--set", action="append", default=[], dest="overrides",
@@ -207,7 +212,8 @@ def main() -> int:
     if args.data in ("ict", "all"):
         turn = tuple(float(x) for x in args.turn_deg.split(","))
         seeds = tuple(int(x) for x in args.seeds.split(","))
-        met.append(bench_ict(chosen or None, lm_given, args.noise_mm * 1e-3, turn, params, seeds))
+        met.append(bench_ict(chosen or None, lm_given, args.noise_mm * 1e-3, turn, params, seeds,
+                             args.points))
     # Figures, not a gate: `make bench` runs every bench whatever it measures.
     print("every target met" if all(met) else "some targets missed (MISS above)")
     return 0

@@ -12,8 +12,14 @@ Outliers are the union of two tests: a statistical k-nearest-neighbour test (a p
 distance to its k neighbours exceeds the cloud's mean by `std_ratio` standard deviations; this
 catches the isolated flecks a range finder throws) and MeshLab's local outlier probability
 (`compute_selection_point_cloud_outliers`, Kriegel et al. 2009 LoOP), which alone misses many
-isolated points but catches small dense clumps. Thinning keeps at most one point per
-`spacing_m` (MeshLab's Poisson-disk `generate_simplified_point_cloud`), skipped when 0. Normals
+isolated points but catches small dense clumps. Thinning keeps one scan point per cell of a
+grid `spacing_m` on a side, the one nearest the cell's centre (clustered sampling, in numpy:
+`thin` says why not MeshLab's). With spacing_m 0 a scan keeps every inlier up to
+`max_points`; a denser one (structured-light scanners give 0.3-1M points) is thinned first, at
+the spacing that leaves about max_points, so that cleanup and fit cost what a scan that size
+costs: ICT sampled at 300k points, cleanup 5.1 s and fit 13 s unthinned, 1.5-2.0 s and 4.2-5.1
+s thinned to about 77k (a 0.9 mm grid), the lip landmarks as close (sil 1.22 -> 1.21 mm, aa
+1.19 -> 1.13). Normals
 are MeshLab's PCA normals (`compute_normal_for_point_clouds`) oriented toward the scanner
 position (`viewpos`), then made consistent with it in numpy so the sign never depends on the
 library's heuristics.
@@ -38,7 +44,7 @@ from .scan_import import orient_normals
 
 T = TypeVar("T")
 
-VERSION = 1
+VERSION = 2  # 2: thinning by clustered sampling (deterministic), a point budget
 
 
 @dataclass(frozen=True)
@@ -47,7 +53,8 @@ class Params:
     std_ratio: float = 2.5
     loop_probability: float = 0.95      # MeshLab outlier probability threshold
     loop_neighbours: int = 24
-    spacing_m: float = 0.0              # thinning; 0 keeps every inlier
+    spacing_m: float = 0.0              # thinning grid; 0: none below max_points
+    max_points: int = 80000             # a denser scan thinned to about this many (0: never)
     normal_neighbours: int = 12
     min_points: int = 1000
 
@@ -105,20 +112,44 @@ def loop_outliers(points: Points, probability: float, neighbours: int) -> np.nda
     return np.asarray(ms.current_mesh().vertex_selection_array(), bool)
 
 
-@on_meshlab_thread
+def grid_cells(points: Points, spacing_m: float) -> np.ndarray:
+    """(n,) int64: which cell of a grid `spacing_m` on a side (from the points' minimum) each
+    point falls in."""
+    ijk = np.floor((points - points.min(axis=0)) / spacing_m).astype(np.int64)
+    dims = ijk.max(axis=0) + 1
+    return (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
+
+
 def thin(points: Points, spacing_m: float) -> np.ndarray:
-    """Indices (sorted) of a Poisson-disk subset with at least `spacing_m` between points."""
-    from scipy.spatial import cKDTree
+    """Indices (sorted) of one point per grid cell `spacing_m` on a side: the one nearest the
+    cell's centre (all of them when spacing_m <= 0). A surface crosses some cells near a
+    corner, so neighbours can be closer than the spacing (on a sphere a median 0.64 of it).
+
+    Our own, in numpy: MeshLab's Poisson-disk simplification (`generate_simplified_point_cloud`)
+    keeps a different subset on every call, and its clustered vertex sampling
+    (`generate_sampling_clustered_vertex`, the same rule) left the heap corrupt (the process
+    aborted at exit, "malloc_consolidate(): unaligned fastbin chunk") and took 2.3 s at 300k
+    points where this takes a tenth of that.
+    """
     if spacing_m <= 0:
         return np.arange(len(points))
-    import pymeshlab
-    ms = pymeshlab.MeshSet()
-    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.ascontiguousarray(points, np.float64)))
-    ms.generate_simplified_point_cloud(samplenum=len(points),
-                                       radius=pymeshlab.PureValue(spacing_m))
-    kept = ms.current_mesh().vertex_matrix()
-    _, idx = cKDTree(points).query(kept)
-    return np.unique(idx)
+    cell = grid_cells(points, spacing_m)
+    offset = (points - points.min(axis=0)) / spacing_m
+    off_centre = np.linalg.norm(offset - np.floor(offset) - 0.5, axis=1)
+    order = np.lexsort((np.arange(len(points)), off_centre, cell))   # ties: the first point
+    _, first = np.unique(cell[order], return_index=True)
+    return np.sort(order[first])
+
+
+def spacing_for(points: Points, max_points: int) -> float:
+    """The grid spacing (metres) that leaves at most, and about, `max_points` of `points` one
+    per cell. A surface's occupied cells go as 1 / spacing^2, so a few rescalings converge."""
+    spacing = 0.001
+    for _ in range(4):
+        spacing *= np.sqrt(len(np.unique(grid_cells(points, spacing))) / max_points)
+    while len(np.unique(grid_cells(points, spacing))) > max_points:
+        spacing *= 1.02
+    return float(spacing)
 
 
 @on_meshlab_thread
@@ -138,20 +169,25 @@ def clean(points: Points, viewpoint_m: np.ndarray, params: Params, name: str = "
     """The whole cleanup on arrays. Returns (points (k, 3), normals (k, 3), report dict)."""
     points = np.asarray(points, np.float64)
     check_scan(points, name, params.min_points)
+    n_in, spacing, first = len(points), params.spacing_m, 0
+    if spacing <= 0 and 0 < params.max_points < len(points):
+        # thinned before the outlier tests, which then cost what a scan of max_points costs
+        spacing = spacing_for(points, params.max_points)
+        points = points[thin(points, spacing)]
+        first = n_in - len(points)
     stat = statistical_outliers(points, params.neighbours, params.std_ratio)
     loop = loop_outliers(points, params.loop_probability, params.loop_neighbours)
     bad = stat | loop
     inliers = points[~bad]
     if len(inliers) < params.min_points:
-        raise InputError(f"{name}: only {len(inliers)} of {len(points)} points survive outlier "
+        raise InputError(f"{name}: only {len(inliers)} of {n_in} points survive outlier "
                          f"removal; check the scan or raise cleanup.std_ratio")
-    keep = thin(inliers, params.spacing_m)
-    kept = inliers[keep]
+    kept = inliers if first else inliers[thin(inliers, spacing)]
     normals = oriented_normals(kept, viewpoint_m, params.normal_neighbours)
-    report = {"points_in": int(len(points)), "outliers_statistical": int(stat.sum()),
+    report = {"points_in": int(n_in), "outliers_statistical": int(stat.sum()),
               "outliers_loop": int(loop.sum()), "outliers_removed": int(bad.sum()),
-              "thinned_away": int(len(inliers) - len(kept)), "kept": int(len(kept)),
-              "viewpoint_m": [float(v) for v in viewpoint_m]}
+              "thinned_away": int(first or len(inliers) - len(kept)), "kept": int(len(kept)),
+              "spacing_m": round(spacing, 7), "viewpoint_m": [float(v) for v in viewpoint_m]}
     return kept, normals, report
 
 

@@ -47,12 +47,30 @@ def test_statistical_test_flags_isolated_points():
     assert flags[-1] and flags[:-1].sum() == 0
 
 
-def test_thinning_keeps_spacing(sphere_cap):
+def test_thinning_keeps_one_point_per_cell_and_covers_the_scan(sphere_cap):
     pts, _ = sphere_cap
     kept, _, report = clean(pts, np.zeros(3), Params(spacing_m=0.004))
     from scipy.spatial import cKDTree
+    assert report["thinned_away"] > 0 and report["spacing_m"] == 0.004
+    # the cap (0.0314 m^2) crosses 1960-3900 cells of 4 mm; a point per cell, the one nearest
+    # its centre, lies a few mm from the next and within a cell's diagonal of every point
+    assert 1900 < len(kept) < 4000
     d, _ = cKDTree(kept).query(kept, k=2)
-    assert report["thinned_away"] > 0 and np.median(d[:, 1]) >= 0.0035
+    assert 0.002 < np.median(d[:, 1]) < 0.005
+    inliers, _, _ = clean(pts, np.zeros(3), Params())
+    assert cKDTree(kept).query(inliers)[0].max() < 0.004 * np.sqrt(3)
+    again, _, _ = clean(pts, np.zeros(3), Params(spacing_m=0.004))
+    assert np.array_equal(kept, again)                  # the same subset on every call
+
+
+def test_a_scan_over_the_point_budget_is_thinned_to_it(sphere_cap):
+    pts, n = sphere_cap
+    kept, _, report = clean(pts, np.zeros(3), Params())
+    assert report["thinned_away"] == 0 and report["spacing_m"] == 0.0   # under the budget
+    kept, _, report = clean(pts, np.zeros(3), Params(max_points=3000))
+    assert 2700 <= len(kept) <= 3000 and report["spacing_m"] > 0.002
+    assert report["thinned_away"] == len(pts) - len(kept) - report["outliers_removed"]
+    assert report["outliers_removed"] > 0               # the outlier tests still ran
 
 
 def test_stage_deterministic_and_reports(tmp_path, sphere_cap):
