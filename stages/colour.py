@@ -2,6 +2,7 @@
 
 Inputs:  photo         the viseme's photo (session [camera] photos): anything OpenImageIO reads,
                        8/16-bit integer or float, RGB or RGBA, encoded as [camera] encoding says
+         neutral       colour[neutral] colour.json; None for the neutral itself
 Settings: camera.encoding       OCIO colour space of the files (OpenImageIO's built-in config)
           camera.chart          colour-science chart name (reference values of the 24 patches)
           camera.chart_corners_px  optional [[x, y] x 4]: centres of patches 1 (dark skin),
@@ -37,6 +38,10 @@ Method
 6. dE2000 (CIE 2000) per patch between measurement and reference, both as CIE Lab under D65;
    the report's mean and max after correction are over the patches not clipped (`de2000_after`;
    over all 24 in `de2000_after_all`), as a clipped patch's colour is not in the photo.
+7. A viseme's photo in which no chart is found takes the neutral's correction (one session, one
+   studio light; the chart need be in the neutral's photo only): its report says so
+   (`correction_from`, the figures those of the neutral's chart). The neutral's photo must
+   show the chart.
 
 Cheung, V., Westland, S., Connah, D., Ripamonti, C. (2004). A comparative study of the
 characterisation of colour cameras by means of neural networks and polynomial transforms.
@@ -46,6 +51,7 @@ Regression. IEEE Transactions on Image Processing 24(5), 1460-1470.
 """
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -378,8 +384,12 @@ def detect_chart(display_rgb: Image) -> list[np.ndarray]:
     return candidates
 
 
+class NoChartFound(InputError):
+    """No chart in a photo (an InputError: a viseme's photo may then take the neutral's)."""
+
+
 def find_chart(image: Image, reference: np.ndarray, name: str) -> np.ndarray:
-    """Corners (4, 2) of the chart in a linear image, found automatically; InputError if none.
+    """Corners (4, 2) of the chart in a linear image, found automatically; NoChartFound if none.
 
     The orientation is the one whose 3 x 3 (Cheung 2004) fit leaves the least mean dE2000.
     """
@@ -395,7 +405,7 @@ def find_chart(image: Image, reference: np.ndarray, name: str) -> np.ndarray:
         if err < best_err:
             best, best_err = corners, err
     if best is None:
-        raise InputError(f"{name}: no 24-patch colour chart found; make sure the whole chart is "
+        raise NoChartFound(f"{name}: no 24-patch colour chart found; make sure the whole chart is "
                          f"in the photo, or give its corners in session [camera] "
                          f"chart_corners_px = [[x, y] of patch 1, 6, 24, 19 centres]")
     return best
@@ -471,6 +481,25 @@ def correct_photo(image: Image, chart: str, method: str, degree: int,
     return corrected, report
 
 
+def apply_report(image: Image, report: dict) -> Image:
+    """A correction fitted on another photo (its colour.json `report`) applied to `image`
+    (h, w, 3) linear: its grey ramp, then its matrix."""
+    curves = report.get("grey_ramp")
+    if curves:
+        image = apply_grey_ramp(image, [(c["log_measured"], c["log_reference"]) for c in curves])
+    return apply_correction(image, np.asarray(report["matrix"], np.float64), report["method"],
+                            report["degree"] or 1)
+
+
+def borrowed_report(report: dict, source: str) -> dict:
+    """The report of a photo corrected with `report`'s correction, fitted on photo `source`:
+    the correction and its fit on that chart, and where it came from."""
+    keep = ("method", "degree", "chart", "matrix", "grey_ramp", "colour_space",
+            "de2000_before", "de2000_after", "de2000_after_all", "clipped_patches")
+    return {**{k: report[k] for k in keep if k in report},
+            "chart_found_by": None, "correction_from": source}
+
+
 def _patch_names(chart: str) -> list[str]:
     import colour
 
@@ -486,9 +515,22 @@ def run(ctx: StageContext, params: Params) -> None:
     name = f"{Path(path).name} ({ctx.item})" if ctx.item else Path(path).name
     corners = ctx.setting("camera.chart_corners_px")
     image = read_photo(Path(path), ctx.setting("camera.encoding"), name)
-    corrected, report = correct_photo(image, ctx.setting("camera.chart"), params.method,
-                                      params.degree, np.asarray(corners) if len(corners) else None,
-                                      name, params.linearise)
+    neutral = ctx.input("neutral")
+    try:
+        corrected, report = correct_photo(image, ctx.setting("camera.chart"), params.method,
+                                          params.degree,
+                                          np.asarray(corners) if len(corners) else None,
+                                          name, params.linearise)
+    except NoChartFound as exc:
+        if neutral is None:
+            raise NoChartFound(f"{exc}; or show the chart in the neutral viseme's photo, whose "
+                               f"correction the photos without one then take") from None
+        # One session, one studio light: the neutral's correction holds for this photo too.
+        source = json.loads(Path(neutral).read_text(encoding="utf-8"))
+        corrected = apply_report(image, source)
+        report = borrowed_report(source, f"{source['photo']} (the neutral's photo: no chart "
+                                         f"found in this one)")
+        ctx.log.warning("%s: no chart found; corrected as the neutral's photo", name)
     report["photo"] = Path(path).name
     report["size_wh"] = [int(image.shape[1]), int(image.shape[0])]
     ctx.log.info("dE2000 mean %.2f -> %.2f (%s)", report["de2000_before"]["mean"],
@@ -498,7 +540,7 @@ def run(ctx: StageContext, params: Params) -> None:
 
 
 STAGE = Stage(name="colour", version=VERSION, params=Params, over="visemes",
-              inputs={"photo": "session:camera.photos"},
+              inputs={"photo": "session:camera.photos", "neutral": "colour[neutral].report"},
               outputs={"photo_linear": "photo_linear.exr", "report": "colour.json"},
               settings=("camera.encoding", "camera.chart", "camera.chart_corners_px"),
               publish={"report": "reports/colour/{viseme}.json"},

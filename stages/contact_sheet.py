@@ -79,8 +79,10 @@ def run(ctx: StageContext, params: Params) -> None:
     for viseme in ctx.items("visemes"):
         colour = json.loads(Path(reports[viseme]).read_text(encoding="utf-8"))
         bake = json.loads(Path(bakes[viseme]).read_text(encoding="utf-8"))
-        caption = (f"dE00 {colour['de2000_before']['mean']:.1f} -> "
-                   f"{colour['de2000_after']['mean']:.2f}  seen {100 * bake['seen_fraction']:.0f}%")
+        chart = ("neutral's chart" if colour.get("correction_from") else
+                 f"dE00 {colour['de2000_before']['mean']:.1f} -> "
+                 f"{colour['de2000_after']['mean']:.2f}")
+        caption = f"{chart}  seen {100 * bake['seen_fraction']:.0f}%"
         tiles.append((viseme, read_png(textures[viseme], fix="re-run bake")[..., :3], caption))
     write_png(ctx.output("sheet"), compose(tiles, params.tile_px, params.columns))
 

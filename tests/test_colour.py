@@ -198,13 +198,38 @@ def test_unreadable_photo_is_rejected(tmp_path):
         C.read_photo(tmp_path / "x.tif", "srgb_display", "x.tif")
 
 
-def _run(tmp_path, photo, corners=()):
+def _run(tmp_path, photo, corners=(), neutral=None, item="aa"):
     out = tmp_path / "out"
-    ctx = StageContext.for_test(C.STAGE, out, inputs={"photo": photo}, item="aa",
+    ctx = StageContext.for_test(C.STAGE, out, inputs={"photo": photo, "neutral": neutral},
+                                item=item,
                                 settings={"camera.encoding": "srgb_display", "camera.chart": CHART,
                                           "camera.chart_corners_px": corners})
     C.STAGE.run(ctx, C.Params())
     return out
+
+
+def test_a_photo_without_a_chart_takes_the_neutral_photos_correction(tmp_path):
+    img, _ = chart_photo(width=640, height=480)
+    write_image(tmp_path / "sil.tif", img)
+    neutral = _run(tmp_path / "sil", tmp_path / "sil.tif", item="sil")
+    # the same light, no chart: a backdrop and three of the chart's colours, cast alike
+    ref = C.reference_rgb(CHART)
+    bare = np.full((480, 640, 3), 0.18, np.float32)
+    for k, (y, x) in zip((1, 13, 15), ((60, 60), (200, 300), (330, 450))):
+        bare[y:y + 60, x:x + 60] = ref[k]
+    write_image(tmp_path / "aa.tif", np.clip(bare @ CAST.T, 0, 1).astype(np.float32))
+    out = _run(tmp_path / "aa", tmp_path / "aa.tif", neutral=neutral / "colour.json")
+    rep = json.loads((out / "colour.json").read_text())
+    own = json.loads((neutral / "colour.json").read_text())
+    assert rep["correction_from"].startswith("sil.tif (the neutral's photo")
+    assert rep["chart_found_by"] is None and rep["matrix"] == own["matrix"]
+    lin = images.read_exr(out / "photo_linear.exr")
+    for k, (y, x) in zip((1, 13, 15), ((60, 60), (200, 300), (330, 450))):
+        got = np.median(lin[y + 10:y + 50, x + 10:x + 50].reshape(-1, 3), axis=0)
+        assert C.delta_e2000(got[None], ref[k][None])[0] < 2.0, k     # the cast is gone
+    # the neutral's own photo must show the chart
+    with pytest.raises(InputError, match="no 24-patch colour chart found.*neutral viseme's photo"):
+        _run(tmp_path / "n2", tmp_path / "aa.tif", item="sil")
 
 
 def test_run_writes_exr_and_report_deterministically(tmp_path):
