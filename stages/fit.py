@@ -16,7 +16,9 @@ Method
 ------
 1. Rigid alignment with scale (Umeyama 1991) from the landmarks that do not move with the mouth
    (brows, eyes, nose) when at least four are known; otherwise from the scanner's viewing
-   direction and the nose tip, refined by trimmed similarity ICP over the upper face. A viseme
+   direction and the nose tip (or that start tipped back or forward by 10 or 20 degrees where
+   the skin then fits the scan clearly closer: `tilted_start`), refined by trimmed similarity
+   ICP over the upper face. A viseme
    other than the neutral starts from the neutral fit, aligned rigidly (no scale: same person)
    on the upper face.
 2. Non-rigid ICP in the manner of Amberg, Romdhani & Vetter 2007, "Optimal step nonrigid ICP
@@ -71,7 +73,8 @@ from .formats import Faces, Points, read_ply, write_json
 from .generic_face import SKIN
 from .plots import figure, inside_polygon, save_png
 
-VERSION = 87  # 87: with no landmarks, a lone profile bin in front dropped, the opening
+VERSION = 88  # 88: without landmarks, the neutral's start tilted where it fits closer;
+#              87: with no landmarks, a lone profile bin in front dropped, the opening
 #              followed across a shallow stretch, a flat opening followed as a crease;
 #              86: with no landmarks, a lip border no profile shows placed the start's lip
 #              height from the opening's edge, and the midline's surface ends at a step
@@ -393,22 +396,53 @@ def _apply(s: float, rot: np.ndarray, t: np.ndarray, x: Points) -> Points:
 
 def similarity_icp(src: Points, target: Points, with_scale: bool, iterations: int,
                    s: float = 1.0, rot: np.ndarray | None = None,
-                   t: np.ndarray | None = None, trim: float = 0.8):
+                   t: np.ndarray | None = None, trim: float = 0.8, tree=None):
     """Trimmed ICP for a similarity transform: src (k, 3) onto target points (n, 3).
 
     Each iteration keeps the `trim` fraction of closest pairs (robust to the parts of the scan
-    the template does not cover and to outliers). Returns (s, R, t).
+    the template does not cover and to outliers). tree: target's cKDTree, if one is built.
+    Returns (s, R, t).
     """
     from scipy.spatial import cKDTree
     rot = np.eye(3) if rot is None else rot
     t = np.zeros(3) if t is None else t
-    tree = cKDTree(target)
+    tree = cKDTree(target) if tree is None else tree
     for _ in range(iterations):
         moved = _apply(s, rot, t, src)
         d, idx = tree.query(moved)
         keep = d <= np.quantile(d, trim)
         s, rot, t = umeyama(src[keep], target[idx[keep]], with_scale)
     return s, rot, t
+
+
+def pitch(degrees: float) -> np.ndarray:
+    """(3, 3) rotation about +x (the template's left-right axis): the head tipped back (+)."""
+    a = np.radians(degrees)
+    return np.array([[1.0, 0.0, 0.0], [0.0, np.cos(a), -np.sin(a)], [0.0, np.sin(a), np.cos(a)]])
+
+
+# Head tilts tried as the start of a fit without landmarks (degrees): from the frontal start
+# alone ICP lost a head tipped 10 degrees back (ICT's neutral: its nose 20 mm off, lip
+# landmarks 22 mm) and 20 forward (69 mm). A head turned sideways it follows to 25 degrees;
+# starts turned sideways lost it instead (the trimmed distance preferred a face half on the
+# cheek), so they are not tried.
+START_PITCHES_DEG = (-20.0, -10.0, 0.0, 10.0, 20.0)
+START_ICP_ITERATIONS = 15      # each start's rigid ICP, scored
+START_VERTICES = 600           # ... on about this many of the skin's vertices
+START_MARGIN = 0.05            # a tilted start is taken where it fits this much closer (ICT's
+                               # frontal neutral: +10 deg 1.3 % closer, and 1 mm worse)
+
+
+def nose_tip_along(scan: Points, forward: np.ndarray) -> np.ndarray:
+    """Where a face looking along `forward` (3,) unit has its nose tip on the scan: the mean of
+    the points furthest along it among those within 40 mm of the line through the cloud's
+    middle along it."""
+    centre = np.median(scan, axis=0)
+    near = np.linalg.norm(np.cross(scan - centre, forward), axis=1) < 0.04
+    if not near.any():
+        near[:] = True
+    depth = (scan - centre) @ forward
+    return scan[near][np.argsort(depth[near])[-max(5, near.sum() // 500):]].mean(axis=0)
 
 
 def initial_alignment(template_skin: Points, tmpl_landmarks: np.ndarray, scan: Points,
@@ -418,6 +452,8 @@ def initial_alignment(template_skin: Points, tmpl_landmarks: np.ndarray, scan: P
 
     Returns (s, R, t, how) with how naming the method used.
     """
+    from scipy.spatial import cKDTree
+    tree = cKDTree(scan)
     stable = [i for i in STABLE_LANDMARKS if i in scan_landmarks and tmpl_landmarks[i] >= 0]
     if len(stable) >= 4:
         src = template_skin[tmpl_landmarks[stable]]
@@ -426,24 +462,42 @@ def initial_alignment(template_skin: Points, tmpl_landmarks: np.ndarray, scan: P
         how = f"landmarks ({len(stable)} stable)"
     else:
         # Face toward the scanner: the template looks along +z with +y up; turn +z toward the
-        # scanner and keep the scan's up close to +y. The nose tip is the scan point nearest to
-        # the scanner among those near the cloud's axis.
+        # scanner and keep the scan's up close to +y; the nose tip on the scan's.
         centre = np.median(scan, axis=0)
         view = scanner_m - centre
         view /= np.linalg.norm(view)
         y = np.array([0.0, 1.0, 0.0]) - view[1] * view
         y /= np.linalg.norm(y)
-        x = np.cross(y, view)
-        rot = np.column_stack([x, y, view])
-        lateral = np.linalg.norm(np.cross(scan - centre, view), axis=1)
-        near = lateral < 0.04
-        depth = (scan - centre) @ view
-        tip = scan[near][np.argsort(depth[near])[-max(5, near.sum() // 500):]].mean(axis=0)
+        rot, tilt = tilted_start(template_skin, tmpl_landmarks[30], scan, tree,
+                                 np.column_stack([np.cross(y, view), y, view]))
         s = 1.0
-        t = tip - rot @ template_skin[tmpl_landmarks[30]]
-        how = "scanner direction + nose tip"
-    s, rot, t = similarity_icp(template_skin[upper], scan, True, icp_iterations, s, rot, t)
+        t = nose_tip_along(scan, rot[:, 2]) - rot @ template_skin[tmpl_landmarks[30]]
+        how = "scanner direction + nose tip" + (f", tilted {tilt:+.0f} deg" if tilt else "")
+    s, rot, t = similarity_icp(template_skin[upper], scan, True, icp_iterations, s, rot, t,
+                               tree=tree)
     return s, rot, t, how + " + ICP"
+
+
+def tilted_start(template_skin: Points, tip_vertex: int, scan: Points, tree,
+                 facing: np.ndarray) -> tuple[np.ndarray, float]:
+    """The start's rotation and its tilt (degrees): `facing` (the template turned toward the
+    scanner), or that tipped back or forward by one of START_PITCHES_DEG where the skin, its
+    nose tip on the scan's as the tilt would show it, then fits the scan closer by START_MARGIN
+    after a short rigid ICP (trimmed mean distance; rigid, as with scale a wrong start shrank
+    onto a patch and matched closer)."""
+    some = np.arange(0, len(template_skin), max(1, len(template_skin) // START_VERTICES))
+    scores = {}
+    for degrees in START_PITCHES_DEG:
+        rot = facing @ pitch(degrees)
+        t = nose_tip_along(scan, rot[:, 2]) - rot @ template_skin[tip_vertex]
+        fit = similarity_icp(template_skin[some], scan, False, START_ICP_ITERATIONS, 1.0, rot,
+                             t, tree=tree)
+        d, _ = tree.query(_apply(*fit, template_skin[some]))
+        scores[degrees] = float(d[d <= np.quantile(d, 0.8)].mean())
+    tilt = min(scores, key=scores.get)
+    if scores[tilt] > (1 - START_MARGIN) * scores[0.0]:
+        return facing, 0.0
+    return facing @ pitch(tilt), tilt
 
 
 # --------------------------------------------------------------------------- non-rigid ICP

@@ -173,9 +173,9 @@ def test_ict_open_mouth_with_landmarks(template):
 
 
 @pytest.mark.shared_data
-def _ict_fit_without_landmarks(template, vis, neutral, seed=0):
+def _ict_fit_without_landmarks(template, vis, neutral, seed=0, turn_deg=(0.0, 0.0)):
     from stages.cleanup import Params as CleanParams, clean
-    case = gd.ict_case(vis, seed=seed)
+    case = gd.ict_case(vis, seed=seed, turn_deg=turn_deg)
     pts, nrm, _ = clean(case["scan"]["points"], np.zeros(3), CleanParams())
     full, report, *_ = fit_viseme(template, pts, nrm.astype(float), {}, np.zeros(3), neutral,
                                   Params())
@@ -244,6 +244,20 @@ def test_ict_spread_lips_corners_found_past_teeth_close_behind_the_opening(templ
     assert np.linalg.norm(np.array(found["ibug_54"]) - true[54]) < 0.0025
     lm = template["landmarks"]
     assert np.linalg.norm(full[lm[48:68]] - true[48:68], axis=1).max() < 0.007
+
+
+@pytest.mark.skipif(not gd.have_ict() and not gd.IN_CI,
+                    reason="../shared/data/ict-facekit is absent")
+@pytest.mark.parametrize("tilt_deg", [10.0, -20.0])
+def test_ict_head_tipped_back_or_forward_is_found_without_landmarks(template, tilt_deg):
+    """From the frontal start alone ICP lost ICT's neutral tipped back 10 degrees (subnasale
+    17 mm off, lip landmarks 22 mm) and forward 20 (58 and 69 mm); tilted starts are tried."""
+    full, report, true = _ict_fit_without_landmarks(template, "sil", None,
+                                                    turn_deg=(0.0, tilt_deg))
+    assert "tilted" in report["alignment"]["method"]
+    lm = template["landmarks"]
+    assert np.linalg.norm(full[lm[33]] - true[33]) < 0.004
+    assert np.linalg.norm(full[lm[48:68]] - true[48:68], axis=1).max() < 0.0065
 
 
 def test_stretch_to_corners_scales_the_lips_sideways_and_leaves_the_face(template):
