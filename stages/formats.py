@@ -2,7 +2,9 @@
 
 PLY is written binary little-endian (DESIGN.md) with float32 coordinates; read accepts binary
 little/big-endian and ASCII, vertex properties x y z [nx ny nz] [red green blue] [u v / s t] and
-faces as a list property. Array aliases used across stages live here.
+faces as a list property, whatever else the elements carry (a face's colour or texture
+coordinates, as MeshLab and scanner software write them); polygons become triangle fans. Array
+aliases used across stages live here.
 """
 from __future__ import annotations
 
@@ -139,25 +141,41 @@ def read_ply(path: Path) -> Ply:
                faces=arrays.get("face"))
 
 
+FACE_LISTS = ("vertex_indices", "vertex_index")    # the face element's list of corners
+
+
+def _fan(polygons: list[np.ndarray] | np.ndarray) -> np.ndarray:
+    """(m, 3) int32 triangles of polygons (each a sequence of vertex indices), as fans from
+    each polygon's first corner; polygons with fewer than 3 corners are dropped."""
+    if isinstance(polygons, np.ndarray) and polygons.ndim == 2:
+        k = polygons.shape[1]
+        if k < 3:
+            return np.zeros((0, 3), np.int32)
+        tris = [polygons[:, [0, i, i + 1]] for i in range(1, k - 1)]
+        return np.stack(tris, axis=1).reshape(-1, 3).astype(np.int32)
+    out = [[poly[0], poly[i], poly[i + 1]] for poly in polygons for i in range(1, len(poly) - 1)]
+    return np.asarray(out, np.int32).reshape(-1, 3)
+
+
+def _face_array(path: Path, name: str, lists: dict) -> np.ndarray | None:
+    """The face element's corners as triangles; None for another element's lists."""
+    if name != "face":
+        return None
+    key = next((k for k in FACE_LISTS if k in lists), None)
+    if key is None:
+        raise InputError(f"{path}: face element has no vertex_indices list")
+    return _fan(lists[key])
+
+
 def _read_binary(path: Path, body: bytes, elements: list, arrays: dict, order: str) -> None:
     offset = 0
     for name, count, props in elements:
         if any(p[0] == "list" for p in props):
-            if len(props) != 1:
-                raise InputError(f"{path}: element {name!r} mixes list and scalar properties")
-            _, count_type, index_type, _ = props[0]
-            ct, it = np.dtype(order + PLY_TYPES[count_type]), np.dtype(order + PLY_TYPES[index_type])
-            # Triangles are the common case: read them in one go when every count is 3.
-            tri = np.dtype([("n", ct), ("i", it, (3,))])
-            need = count * tri.itemsize
-            if len(body) - offset >= need:
-                faces = np.frombuffer(body, tri, count, offset)
-                if count == 0 or np.all(faces["n"] == 3):
-                    arrays[name] = faces["i"].astype(np.int32)
-                    offset += need
-                    continue
-            raise InputError(f"{path}: {name} element is truncated or not all triangles; "
-                             f"triangulate the mesh before import")
+            lists, offset = _binary_lists(path, body, offset, name, count, props, order)
+            faces = _face_array(path, name, lists)
+            if faces is not None:
+                arrays[name] = faces
+            continue
         dtype = np.dtype([(p[1], order + PLY_TYPES[p[0]]) for p in props])
         need = count * dtype.itemsize
         if len(body) - offset < need:
@@ -165,6 +183,56 @@ def _read_binary(path: Path, body: bytes, elements: list, arrays: dict, order: s
                              f"{len(body) - offset}; re-export or re-transfer the file")
         arrays[name] = np.frombuffer(body, dtype, count, offset).copy()
         offset += need
+
+
+def _binary_lists(path: Path, body: bytes, offset: int, name: str, count: int, props: list,
+                  order: str) -> tuple[dict, int]:
+    """An element with list properties (a face's corners, and maybe its colour or texture
+    coordinates beside them). Returns ({list property: (count, k) array or list of arrays},
+    the offset past the element).
+
+    Read in one go where every record's lists are as long as the first's (a triangle mesh);
+    otherwise record by record (polygons of mixed sizes)."""
+    def truncated() -> InputError:
+        return InputError(f"{path}: truncated: the {name} element runs past the end of the "
+                          f"file; re-export or re-transfer the file")
+
+    types = [(p, np.dtype(order + PLY_TYPES[p[1]]), np.dtype(order + PLY_TYPES[p[2]]))
+             if p[0] == "list" else (p, np.dtype(order + PLY_TYPES[p[0]]), None) for p in props]
+    fields, pos = [], offset
+    for p, dt, item in types:
+        if item is None:
+            fields.append((p[1], dt))
+            pos += dt.itemsize
+            continue
+        if pos + dt.itemsize > len(body):
+            raise truncated()
+        n = int(np.frombuffer(body, dt, 1, pos)[0])
+        fields += [(p[3] + " count", dt), (p[3], item, (n,))]
+        pos += dt.itemsize + n * item.itemsize
+    record = np.dtype(fields)
+    list_names = [p[3] for p, _, item in types if item is not None]
+    if count == 0 or len(body) - offset >= count * record.itemsize:
+        table = np.frombuffer(body, record, count, offset)
+        if all(np.all(table[k + " count"] == table[k + " count"][0]) for k in list_names):
+            return ({k: np.asarray(table[k]).astype(np.int64) for k in list_names},
+                    offset + count * record.itemsize)
+    lists: dict = {k: [] for k in list_names}
+    pos = offset
+    for _ in range(count):
+        for p, dt, item in types:
+            if pos + dt.itemsize > len(body):
+                raise truncated()
+            if item is None:
+                pos += dt.itemsize
+                continue
+            n = int(np.frombuffer(body, dt, 1, pos)[0])
+            pos += dt.itemsize
+            if pos + n * item.itemsize > len(body):
+                raise truncated()
+            lists[p[3]].append(np.frombuffer(body, item, n, pos).astype(np.int64))
+            pos += n * item.itemsize
+    return lists, pos
 
 
 def _read_ascii(path: Path, body: bytes, elements: list, arrays: dict) -> None:
@@ -176,11 +244,9 @@ def _read_ascii(path: Path, body: bytes, elements: list, arrays: dict) -> None:
             raise InputError(f"{path}: truncated: {name} has {count} rows declared, "
                              f"{len(chunk)} present")
         if any(p[0] == "list" for p in props):
-            faces = [r.split() for r in chunk]
-            if any(len(f) != 4 or f[0] != "3" for f in faces):
-                raise InputError(f"{path}: {name} element is not all triangles; "
-                                 f"triangulate the mesh before import")
-            arrays[name] = np.array([f[1:] for f in faces], dtype=np.int32).reshape(-1, 3)
+            faces = _face_array(path, name, _ascii_lists(path, name, chunk, props))
+            if faces is not None:
+                arrays[name] = faces
         else:
             try:
                 table = np.array([r.split() for r in chunk], dtype=np.float64)
@@ -199,6 +265,25 @@ def _read_ascii(path: Path, body: bytes, elements: list, arrays: dict) -> None:
         line += count
 
 
+def _ascii_lists(path: Path, name: str, rows: list[str], props: list) -> dict:
+    """The list properties of an ASCII element's rows: {name: [array per row]}."""
+    lists: dict = {p[3]: [] for p in props if p[0] == "list"}
+    for number, row in enumerate(rows, 1):
+        words, at = row.split(), 0
+        try:
+            for p in props:
+                if p[0] != "list":
+                    at += 1
+                    continue
+                n = int(words[at])
+                lists[p[3]].append(np.array(words[at + 1:at + 1 + n], np.int64))
+                if len(lists[p[3]][-1]) != n:
+                    raise ValueError
+                at += 1 + n
+        except (ValueError, IndexError):
+            raise InputError(f"{path}: {name} row {number} does not match the header's "
+                             f"properties; re-export the file") from None
+    return lists
 
 
 def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
