@@ -16,7 +16,7 @@ ict: scans sampled from ICT-FaceKit shapes (../shared/data/ict-facekit), figures
 --set: fit parameters as `visemesh --set` takes them (fit.rim_edge_weight=0), to measure a
     step's share without editing the code.
 --noise-mm, --turn-deg (ict): robustness beyond the issue's scans: range noise, and the head
-    turned by yaw,pitch degrees before it is scanned.
+    turned by yaw,pitch[,roll] degrees before it is scanned.
 --points (ict): scan points sampled (the issue's 60000); a denser scan is thinned to cleanup's
     point budget (80000), so its cleanup and fit cost about what a scan that size costs.
 --seeds (ict): noise draws to fit (scan sampling, range and landmark noise; the issue's is 0),
@@ -110,7 +110,7 @@ def bench_demo(visemes: list[str], lm_given: bool, atlas: bool, params: Params =
 
 
 def bench_ict(visemes: list[str] | None, lm_given: bool, noise_m: float = 0.0002,
-              turn_deg: tuple[float, float] = (0.0, 0.0), params: Params = Params(),
+              turn_deg: tuple[float, ...] = (0.0, 0.0), params: Params = Params(),
               seeds: tuple[int, ...] = (0,), points: int = 60000) -> bool:
     import geometry_data as gd
     if not gd.have_ict():
@@ -120,7 +120,7 @@ def bench_ict(visemes: list[str] | None, lm_given: bool, noise_m: float = 0.0002
     print(f"ICT-FaceKit, landmarks given: {lm_given}; targets lips mean <= {t_mean} mm, p95 <= "
           f"{t_p95} mm, lip landmarks and opening <= {t_lm} mm, whole mesh <= 1 mm, cleanup <= "
           f"1 s, fit <= 5 s; range noise {noise_m * 1e3:.2f} mm, head turned {turn_deg} deg "
-          f"(yaw, pitch), {points} scan points")
+          f"(yaw, pitch[, roll]), {points} scan points")
     ok = True
     worst = []          # per seed and viseme: the lip landmarks' largest error (mm)
     tmpl = generic_face()
@@ -191,7 +191,7 @@ def main() -> int:
     ap.add_argument("--visemes", default="")
     ap.add_argument("--atlas", action="store_true")
     ap.add_argument("--noise-mm", type=float, default=0.2, help="ict: range noise (issue: 0.2)")
-    ap.add_argument("--turn-deg", default="0,0", help="ict: head turned by yaw,pitch degrees")
+    ap.add_argument("--turn-deg", default="0,0", help="ict: head turned by yaw,pitch[,roll] degrees")
     ap.add_argument("--points", type=int, default=60000,
                     help="ict: scan points sampled (issue: 60000; cleanup thins past 80000)")
     ap.add_argument("--seeds", default="0",

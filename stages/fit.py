@@ -16,8 +16,9 @@ Method
 ------
 1. Rigid alignment with scale (Umeyama 1991) from the landmarks that do not move with the mouth
    (brows, eyes, nose) when at least four are known; otherwise from the scanner's viewing
-   direction and the nose tip (or that start tipped back or forward by 10 or 20 degrees where
-   the skin then fits the scan clearly closer: `tilted_start`), refined by trimmed similarity
+   direction and the nose tip (or that start tipped back or forward by 10 or 20 degrees, or
+   leaned 10 to a shoulder, where the skin then fits the scan clearly closer:
+   `tilted_start`), refined by trimmed similarity
    ICP over the upper face. A viseme
    other than the neutral starts from the neutral fit, aligned rigidly (no scale: same person)
    on the upper face.
@@ -73,7 +74,8 @@ from .formats import Faces, Points, read_ply, write_json
 from .generic_face import SKIN
 from .plots import figure, inside_polygon, save_png
 
-VERSION = 88  # 88: without landmarks, the neutral's start tilted where it fits closer;
+VERSION = 89  # 89: without landmarks, the neutral's start tipped or leaned where it fits
+#              closer (88: tipped only);
 #              87: with no landmarks, a lone profile bin in front dropped, the opening
 #              followed across a shallow stretch, a flat opening followed as a crease;
 #              86: with no landmarks, a lip border no profile shows placed the start's lip
@@ -415,18 +417,24 @@ def similarity_icp(src: Points, target: Points, with_scale: bool, iterations: in
     return s, rot, t
 
 
-def pitch(degrees: float) -> np.ndarray:
-    """(3, 3) rotation about +x (the template's left-right axis): the head tipped back (+)."""
-    a = np.radians(degrees)
-    return np.array([[1.0, 0.0, 0.0], [0.0, np.cos(a), -np.sin(a)], [0.0, np.sin(a), np.cos(a)]])
+def tilt(pitch_deg: float, roll_deg: float) -> np.ndarray:
+    """(3, 3) rotation in the template's frame: the head tipped back (+ pitch, about +x), then
+    leaned toward its left shoulder (+ roll, about +z, the way it looks), degrees."""
+    p, r = np.radians(pitch_deg), np.radians(roll_deg)
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(p), -np.sin(p)], [0.0, np.sin(p), np.cos(p)]])
+    rz = np.array([[np.cos(r), -np.sin(r), 0.0], [np.sin(r), np.cos(r), 0.0], [0.0, 0.0, 1.0]])
+    return rz @ rx
 
 
-# Head tilts tried as the start of a fit without landmarks (degrees): from the frontal start
-# alone ICP lost a head tipped 10 degrees back (ICT's neutral: its nose 20 mm off, lip
-# landmarks 22 mm) and 20 forward (69 mm). A head turned sideways it follows to 25 degrees;
-# starts turned sideways lost it instead (the trimmed distance preferred a face half on the
-# cheek), so they are not tried.
-START_PITCHES_DEG = (-20.0, -10.0, 0.0, 10.0, 20.0)
+# Head tilts (pitch, roll; degrees) tried as the start of a fit without landmarks: from the
+# frontal start alone ICP lost a head tipped 10 degrees back (ICT's neutral: its nose 20 mm
+# off, lip landmarks 22 mm) and 20 forward (69 mm), and left one leaned 10-15 degrees to a
+# shoulder turned part of the way (subnasale 7-8 mm off, lips 7-10 mm). A head turned sideways
+# it follows to 25 degrees; starts turned sideways lost it instead (the trimmed distance
+# preferred a face half on the cheek), and so did starts leaned 20 degrees (a head turned 25
+# degrees diverged from them), so neither is tried.
+START_TILTS_DEG = ((0.0, 0.0), (-20.0, 0.0), (-10.0, 0.0), (10.0, 0.0), (20.0, 0.0),
+                   (0.0, -10.0), (0.0, 10.0))
 START_ICP_ITERATIONS = 15      # each start's rigid ICP, scored
 START_VERTICES = 600           # ... on about this many of the skin's vertices
 START_MARGIN = 0.05            # a tilted start is taken where it fits this much closer (ICT's
@@ -468,36 +476,37 @@ def initial_alignment(template_skin: Points, tmpl_landmarks: np.ndarray, scan: P
         view /= np.linalg.norm(view)
         y = np.array([0.0, 1.0, 0.0]) - view[1] * view
         y /= np.linalg.norm(y)
-        rot, tilt = tilted_start(template_skin, tmpl_landmarks[30], scan, tree,
-                                 np.column_stack([np.cross(y, view), y, view]))
+        rot, angles = tilted_start(template_skin, tmpl_landmarks[30], scan, tree,
+                                   np.column_stack([np.cross(y, view), y, view]))
         s = 1.0
         t = nose_tip_along(scan, rot[:, 2]) - rot @ template_skin[tmpl_landmarks[30]]
-        how = "scanner direction + nose tip" + (f", tilted {tilt:+.0f} deg" if tilt else "")
+        how = "scanner direction + nose tip" + (
+            f", tilted {angles[0]:+.0f} deg back, {angles[1]:+.0f} sideways" if any(angles) else "")
     s, rot, t = similarity_icp(template_skin[upper], scan, True, icp_iterations, s, rot, t,
                                tree=tree)
     return s, rot, t, how + " + ICP"
 
 
 def tilted_start(template_skin: Points, tip_vertex: int, scan: Points, tree,
-                 facing: np.ndarray) -> tuple[np.ndarray, float]:
-    """The start's rotation and its tilt (degrees): `facing` (the template turned toward the
-    scanner), or that tipped back or forward by one of START_PITCHES_DEG where the skin, its
-    nose tip on the scan's as the tilt would show it, then fits the scan closer by START_MARGIN
-    after a short rigid ICP (trimmed mean distance; rigid, as with scale a wrong start shrank
-    onto a patch and matched closer)."""
+                 facing: np.ndarray) -> tuple[np.ndarray, tuple[float, float]]:
+    """The start's rotation and its tilt (pitch, roll; degrees): `facing` (the template turned
+    toward the scanner), or that tilted by one of START_TILTS_DEG where the skin, its nose tip
+    on the scan's as the tilt would show it, then fits the scan closer by START_MARGIN after a
+    short rigid ICP (trimmed mean distance; rigid, as with scale a wrong start shrank onto a
+    patch and matched closer)."""
     some = np.arange(0, len(template_skin), max(1, len(template_skin) // START_VERTICES))
     scores = {}
-    for degrees in START_PITCHES_DEG:
-        rot = facing @ pitch(degrees)
+    for angles in START_TILTS_DEG:
+        rot = facing @ tilt(*angles)
         t = nose_tip_along(scan, rot[:, 2]) - rot @ template_skin[tip_vertex]
         fit = similarity_icp(template_skin[some], scan, False, START_ICP_ITERATIONS, 1.0, rot,
                              t, tree=tree)
         d, _ = tree.query(_apply(*fit, template_skin[some]))
-        scores[degrees] = float(d[d <= np.quantile(d, 0.8)].mean())
-    tilt = min(scores, key=scores.get)
-    if scores[tilt] > (1 - START_MARGIN) * scores[0.0]:
-        return facing, 0.0
-    return facing @ pitch(tilt), tilt
+        scores[angles] = float(d[d <= np.quantile(d, 0.8)].mean())
+    best = min(scores, key=scores.get)
+    if scores[best] > (1 - START_MARGIN) * scores[(0.0, 0.0)]:
+        return facing, (0.0, 0.0)
+    return facing @ tilt(*best), best
 
 
 # --------------------------------------------------------------------------- non-rigid ICP

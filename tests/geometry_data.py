@@ -100,18 +100,21 @@ def sample_scan(vertices: np.ndarray, faces: np.ndarray, seed: int, n_points: in
             "normals": np.vstack([fn[pick[idx]], np.zeros((n_out, 3))])}
 
 
-def head_turn(yaw_deg: float, pitch_deg: float) -> np.ndarray:
-    """(3, 3) rotation turning a head by yaw (about +y) then pitch (about +x), degrees."""
-    y, p = np.radians(yaw_deg), np.radians(pitch_deg)
+def head_turn(yaw_deg: float, pitch_deg: float, roll_deg: float = 0.0) -> np.ndarray:
+    """(3, 3) rotation turning a head by yaw (about +y), then pitch (about +x), then roll
+    (about +z, toward the scanner), degrees."""
+    y, p, r = np.radians(yaw_deg), np.radians(pitch_deg), np.radians(roll_deg)
     ry = np.array([[np.cos(y), 0, np.sin(y)], [0, 1, 0], [-np.sin(y), 0, np.cos(y)]])
     rx = np.array([[1, 0, 0], [0, np.cos(p), -np.sin(p)], [0, np.sin(p), np.cos(p)]])
-    return ry @ rx
+    rz = np.array([[np.cos(r), -np.sin(r), 0], [np.sin(r), np.cos(r), 0], [0, 0, 1]])
+    return rz @ ry @ rx
 
 
 def ict_case(viseme: str, seed: int = 0, n_points: int = 60000, landmark_noise_m: float = 0.0015,
-             noise_m: float = 0.0002, turn_deg: tuple[float, float] = (0.0, 0.0)):
+             noise_m: float = 0.0002, turn_deg: tuple[float, ...] = (0.0, 0.0)):
     """One ICT viseme: scan, true landmarks, perturbed landmarks, true mesh. noise_m is the
-    scan's range noise; turn_deg (yaw, pitch) turns the head about its placement first."""
+    scan's range noise; turn_deg (yaw, pitch[, roll]) turns the head about its placement
+    first."""
     z = load_ict()
     v = ict_shape(z, viseme)
     if any(turn_deg):
