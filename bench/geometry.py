@@ -191,7 +191,8 @@ def main() -> int:
     ap.add_argument("--visemes", default="")
     ap.add_argument("--atlas", action="store_true")
     ap.add_argument("--noise-mm", type=float, default=0.2, help="ict: range noise (issue: 0.2)")
-    ap.add_argument("--turn-deg", default="0,0", help="ict: head turned by yaw,pitch[,roll] degrees")
+    ap.add_argument("--turn-deg", default="0,0",
+                    help="ict: head turned by yaw,pitch[,roll] degrees")
     ap.add_argument("--points", type=int, default=60000,
                     help="ict: scan points sampled (issue: 60000; cleanup thins past 80000)")
     ap.add_argument("--seeds", default="0",

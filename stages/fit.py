@@ -18,10 +18,9 @@ Method
    (brows, eyes, nose) when at least four are known; otherwise from the scanner's viewing
    direction and the nose tip (or that start tipped back or forward by 10 or 20 degrees, or
    leaned 10 to a shoulder, where the skin then fits the scan clearly closer:
-   `tilted_start`), refined by trimmed similarity
-   ICP over the upper face. A viseme
-   other than the neutral starts from the neutral fit, aligned rigidly (no scale: same person)
-   on the upper face.
+   `tilted_start`), refined by trimmed similarity ICP over the upper face. A viseme other than
+   the neutral starts from the neutral fit, aligned rigidly (no scale: same person) on the
+   upper face.
 2. Non-rigid ICP in the manner of Amberg, Romdhani & Vetter 2007, "Optimal step nonrigid ICP
    algorithms for surface registration" (CVPR): for a decreasing stiffness schedule, repeat
    {closest points, reject matches that are far, on the scan's border or with inconsistent
