@@ -15,7 +15,10 @@ Outputs: fitted      fitted.npz: vertices (n, 3) float32 metres, faces, part, la
 Method
 ------
 1. Rigid alignment with scale (Umeyama 1991) from the landmarks that do not move with the mouth
-   (brows, eyes, nose) when at least four are known; otherwise from the scanner's viewing
+   (brows, eyes, nose) when at least four are known and so are the 20 lip landmarks (with
+   fewer, the lips come from the scan's profiles, which need the geometry's start: the
+   landmarks' is taken only where the geometry's puts them over STABLE_APART_M off, and the
+   profiles give the lip landmarks not given); otherwise from the scanner's viewing
    direction and the nose tip (or that start tipped back or forward by 10 or 20 degrees, or
    leaned 10 to a shoulder, where the skin then fits the scan clearly closer:
    `tilted_start`), refined by trimmed similarity ICP over the upper face. A viseme other than
@@ -73,7 +76,8 @@ from .formats import Faces, Points, read_ply, write_json
 from .generic_face import SKIN
 from .plots import figure, inside_polygon, save_png
 
-VERSION = 89  # 89: without landmarks, the neutral's start tipped or leaned where it fits
+VERSION = 90  # 90: with some landmarks but not all the lips', the geometry's start and the
+#              profiles for the lip landmarks not given; 89: without landmarks, the neutral's start tipped or leaned where it fits
 #              closer (88: tipped only);
 #              87: with no landmarks, a lone profile bin in front dropped, the opening
 #              followed across a shallow stretch, a flat opening followed as a crease;
@@ -112,6 +116,8 @@ COLUMN_HALF_WIDTH_M = 0.0015   # `lip_edges_in_view`: its image columns at least
 GAP_M = 0.002                  # ... an empty stretch this long in one ends the lip
 BEYOND_M = 0.001               # ... and so does one this long seen past it
 EDGE_REACH_M = 0.0025      # an open lip's edge found further from a given 62 or 66 is not its own
+STABLE_APART_M = 0.02      # the scan's geometry lost the head where its start puts the given
+                           # brow, eye and nose landmarks this far off (rms; ICT's: 9 mm)
 # each inner-lip landmark's partner across the mouth's opening (upper <-> lower lip)
 ACROSS_OPENING = {61: 67, 62: 66, 63: 65, 65: 63, 66: 62, 67: 61}
 _MIRROR_PAIRS = ((48, 54), (49, 53), (50, 52), (59, 55), (58, 56), (60, 64), (61, 63), (67, 65),
@@ -1194,9 +1200,27 @@ def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
     tmpl = np.asarray(template["vertices"], np.float64)[ids]
     regions = template_regions(tmpl, np.maximum(lm_skin, 0), params.lip_radius_mm * 1e-3)
     report: dict = {}
+    lips_complete = all(i in scan_landmarks for i in LIP_LANDMARKS)
     if neutral is None:
-        s, rot, t, how = initial_alignment(tmpl, lm_skin, scan, scan_landmarks, scanner_m,
+        # Without the 20 lip landmarks the scan's profiles place the lips, and they need the
+        # start the scan's own geometry gives: from ICT's eye and nose landmarks alone the
+        # start sat 10 mm low (ICT's nose tip is not the template's), no profile found the
+        # lips, and they ended 14 mm off (4.6 from the geometry's start; 3.8 with no
+        # landmarks at all). The landmarks' start is kept where the geometry's is far from
+        # them: that is the geometry losing the head.
+        s, rot, t, how = initial_alignment(tmpl, lm_skin, scan,
+                                           scan_landmarks if lips_complete else {}, scanner_m,
                                            regions.upper, params.icp_iterations)
+        stable = [i for i in STABLE_LANDMARKS if i in scan_landmarks and lm_skin[i] >= 0]
+        if not lips_complete and len(stable) >= 4:
+            given = np.array([scan_landmarks[i] for i in stable])
+            apart = np.sqrt(np.mean(np.sum(
+                (_apply(s, rot, t, tmpl[lm_skin[stable]]) - given) ** 2, axis=1)))
+            if apart > STABLE_APART_M:
+                s, rot, t, how = initial_alignment(tmpl, lm_skin, scan, scan_landmarks,
+                                                   scanner_m, regions.upper,
+                                                   params.icp_iterations)
+                how += f" (the scan's geometry put them {apart * 1e3:.0f} mm off)"
         start = _apply(s, rot, t, tmpl)
     else:
         base = np.asarray(neutral, np.float64)[ids]
@@ -1211,11 +1235,10 @@ def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
                                    s, rot, t)
         how += " + rigid ICP on the upper face"
         start = _apply(s, rot, t, base)
-    lip_given = any(i in scan_landmarks for i in LIP_LANDMARKS)
     found_ids, found_pos, found = np.zeros(0, np.int64), np.zeros((0, 3)), {}
     # the head's axes from the upper face, which the jaw's turn below leaves where it is
     axes = head_axes(tmpl, start, regions.upper)
-    if params.profile_landmarks and not lip_given:
+    if params.profile_landmarks and not lips_complete:
         from .lip_features import scan_lip_landmarks, template_features
         window = params.profile_window_mm * 1e-3
         lm0 = np.maximum(lm_skin, 0)
@@ -1225,17 +1248,22 @@ def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
         found_ids, found_pos, found = scan_lip_landmarks(
             scan, start, lm0, feats, *axes, window,
             stretch_columns=neutral is not None and params.corner_stretch)
+        # a lip landmark given wins over the profile's (a sparse set: corners and midpoints)
+        given_lips = [i for i in LIP_LANDMARKS if i in scan_landmarks]
+        keep = ~np.isin(found_ids, lm0[given_lips])
+        found_ids, found_pos = found_ids[keep], found_pos[keep]
+        found = {k: p for k, p in found.items() if k not in {f"ibug_{i}" for i in given_lips}}
         report["profile_landmarks"] = {k: [round(float(c), 6) for c in p]
                                        for k, p in found.items()}
     loop = skin_mouth_loop(template, ids)
     if neutral is not None and params.jaw_start and loop is not None \
-            and (params.jaw_start_with_landmarks or not lip_given):
+            and (params.jaw_start_with_landmarks or not lips_complete):
         # Started closed, the lower lip's rows next to the opening can find the upper teeth
         # nearer than their own lip (the demo's E: 3.7 mm up on them, 0.5 with this turn).
         # The turn goes to the lower inner-lip midpoint the profile found (the opening's
         # bottom or the meeting line), else, and always when lip landmarks are given (they
         # pull the lips open themselves), to the chin's surface.
-        target = None if lip_given else found.get("ibug_66")
+        target = None if 66 in scan_landmarks or lips_complete else found.get("ibug_66")
         start, report["jaw_start_deg"] = open_jaw(start, tmpl, faces, lm_skin, loop,
                                                   regions, scan, scan_normals, target)
         how += (f", jaw turned {report['jaw_start_deg']:.1f} deg to the scan's "

@@ -260,6 +260,51 @@ def test_ict_head_tipped_or_leaned_is_found_without_landmarks(template, turn_deg
     assert np.linalg.norm(full[lm[48:68]] - true[48:68], axis=1).max() < 0.0065
 
 
+@pytest.mark.skipif(not gd.have_ict() and not gd.IN_CI,
+                    reason="../shared/data/ict-facekit is absent")
+@pytest.mark.parametrize("given", [tuple(range(27, 48)), (30, 36, 39, 42, 45, 48, 51, 54, 57,
+                                                          62, 66)])
+def test_ict_some_landmarks_fit_no_worse_than_none(template, given):
+    """Eye and nose landmarks alone, or those and a sparse set on the lips: the start came from
+    the landmarks (10 mm low: ICT's nose tip is not the template's), no profile found the lips
+    and they ended up to 14 mm off (9 with the sparse lips), worse than with no landmarks at
+    all (3.8). Now the scan's geometry gives the start and the profiles the lip landmarks not
+    given."""
+    from stages.cleanup import Params as CleanParams, clean
+    lm = template["landmarks"]
+    neutral = None
+    for vis in ("sil", "aa"):
+        case = gd.ict_case(vis)
+        pts, nrm, _ = clean(case["scan"]["points"], np.zeros(3), CleanParams())
+        lms = {i: case["landmarks"][i] for i in given}
+        full, report, *_ = fit_viseme(template, pts, nrm.astype(float), lms, np.zeros(3),
+                                      neutral, Params())
+        neutral = full if neutral is None else neutral
+        found = set(report["profile_landmarks"])
+        assert "ibug_62" in found or 62 in given
+        assert not {f"ibug_{i}" for i in given} & found        # a given one wins
+        error = np.linalg.norm(full[lm[48:68]] - case["true_landmarks"][48:68], axis=1)
+        assert error.max() < 0.005, vis
+
+
+@pytest.mark.skipif(not gd.have_ict() and not gd.IN_CI,
+                    reason="../shared/data/ict-facekit is absent")
+def test_ict_head_the_geometry_loses_is_started_from_the_landmarks_given(template):
+    """Turned 35 degrees, the scan's geometry loses ICT's head (lip landmarks 59 mm off with no
+    landmarks); its eye and nose landmarks, 56 mm from where that start puts them, give the
+    start instead."""
+    from stages.cleanup import Params as CleanParams, clean
+    case = gd.ict_case("sil", turn_deg=(35.0, 0.0))
+    pts, nrm, _ = clean(case["scan"]["points"], np.zeros(3), CleanParams())
+    full, report, *_ = fit_viseme(template, pts, nrm.astype(float),
+                                  {i: case["landmarks"][i] for i in range(27, 48)},
+                                  np.zeros(3), None, Params())
+    assert "the scan's geometry put them" in report["alignment"]["method"]
+    lm = template["landmarks"]
+    assert np.linalg.norm(full[lm[27:48]] - case["true_landmarks"][27:48], axis=1).max() < 0.004
+    assert np.linalg.norm(full[lm[48:68]] - case["true_landmarks"][48:68], axis=1).max() < 0.02
+
+
 def test_stretch_to_corners_scales_the_lips_sideways_and_leaves_the_face(template):
     """Corners found 20 % further apart about a midpoint 1 mm to the left: the lips' distances
     from the mouth's centre grow by 1.2 about the new centre, the nose and the chin stay."""
