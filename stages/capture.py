@@ -36,7 +36,7 @@ from pipeline import DeviceError, InputError, Stage, StageContext
 
 from .formats import write_json, write_ply
 from .rangefinder import RangeFinder, Scan, grid_normals, range_to_points
-from .scan_import import UNITS_M, orient_normals, read_scan
+from .scan_import import UNITS_M, check_scanner_outside, orient_normals, read_scan
 
 VERSION = 1
 
@@ -171,6 +171,7 @@ def run(ctx: StageContext, params: Params) -> None:
             raise InputError(f"[capture] scanner_position_m must be [x, y, z] in metres, got "
                              f"{ctx.setting('capture.scanner_position_m')!r}")
         points = imported.points
+        check_scanner_outside(points, imported.normals, position, path)
         normals = (None if imported.normals is None
                    else orient_normals(points, imported.normals, position))
         scanner = {"position_m": [float(c) for c in position], "source": "files",

@@ -97,6 +97,28 @@ def read_scan(path: Path, units: str = "m") -> ImportedScan:
     return ImportedScan(*validate(points, normals, path, units), format=kind)
 
 
+def check_scanner_outside(points: Points, normals: Normals | None, position: np.ndarray,
+                          path: Path | str) -> None:
+    """InputError when the scanner position lies inside the scan's bounding box: a scanner sees
+    a face from outside it, and from inside every normal turns inward (a scan exported about
+    its own centre, the session's position left at its default, failed as "the fit
+    diverged"). The fix names a position in front of the face: along the file's mean normal,
+    or +z (the scanner frame's face looks toward +z)."""
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    if not np.all((lo < position) & (position < hi)):
+        return
+    centre = np.median(points, axis=0)
+    facing = np.array([0.0, 0.0, 1.0])
+    if normals is not None and np.linalg.norm(normals.mean(axis=0)) > 0.3:
+        facing = normals.mean(axis=0) / np.linalg.norm(normals.mean(axis=0))
+    guess = centre + 0.6 * facing
+    box = ", ".join(f"{a} {l:.3f}..{h:.3f}" for a, l, h in zip("xyz", lo, hi))
+    raise InputError(f"{path}: the scanner position {[round(float(c), 3) for c in position]} "
+                     f"lies inside the scan ({box} m); set [capture] scanner_position_m to "
+                     f"where the scanner stood, e.g. "
+                     f"{[round(float(c), 2) for c in guess]} (0.6 m in front of the face)")
+
+
 def validate(points: np.ndarray, normals: np.ndarray | None, path: Path | str,
              units: str = "m") -> tuple[Points, Normals | None]:
     """Check a cloud and scale it to metres: (points (n, 3) float64, normals or None)."""

@@ -97,6 +97,26 @@ def test_files_source_keeps_the_frame_and_orients_normals(tmp_path):
     assert json.loads((out / "scanner.json").read_text())["source"] == "files"
 
 
+def test_scanner_position_inside_the_scan_is_bad_input(tmp_path):
+    """A scan exported about its own centre with the session's scanner position left at the
+    origin: every normal would turn inward, and the fit failed as "diverged"."""
+    rng = np.random.default_rng(1)
+    pts = rng.normal([0, 0, 0], [0.05, 0.06, 0.02], (500, 3))
+    write_ply(tmp_path / "aa.ply", pts, normals=np.tile([0, 0, 1.0], (500, 1)))
+    ctx = ctx_for(tmp_path, **{"capture.source": "files", "capture.units": "m",
+                               "capture.scanner_position_m": (0.0, 0.0, 0.0),
+                               "inputs": {"scans": tmp_path / "aa.ply", "landmarks": None}})
+    with pytest.raises(InputError, match=r"aa.ply: the scanner position \[0.0, 0.0, 0.0\] "
+                       r"lies inside the scan .*scanner_position_m .*\[0.0, 0.0, 0.6\]"):
+        capture.run(ctx, PARAMS)
+    assert not (tmp_path / "out" / "raw_scan.ply").exists()          # nothing half-written
+    ctx = ctx_for(tmp_path, **{"capture.source": "files", "capture.units": "m",
+                               "capture.scanner_position_m": (0.0, 0.0, 0.6),
+                               "inputs": {"scans": tmp_path / "aa.ply", "landmarks": None}})
+    capture.run(ctx, PARAMS)
+    assert read_ply(tmp_path / "out" / "raw_scan.ply").normals[:, 2].min() > 0
+
+
 def test_files_source_without_scans_and_bad_source(tmp_path):
     with pytest.raises(InputError, match="needs \\[capture\\] scans"):
         capture.run(ctx_for(tmp_path, **{"capture.source": "files"}), PARAMS)
