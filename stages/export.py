@@ -35,8 +35,9 @@ import numpy as np
 from pipeline import InputError, Stage, StageContext
 
 from .formats import Faces, Points, UV
+from .meshes import head_frame
 
-VERSION = 1
+VERSION = 2  # 2: a head not in the convention's frame turned upright by the root node
 
 FLOAT, UINT16, UINT32 = 5126, 5123, 5125
 ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER = 34962, 34963
@@ -61,12 +62,15 @@ def vertex_normals(vertices: Points, faces: Faces) -> np.ndarray:
 def build_gltf(vertices: np.ndarray, neutral_index: int, uv: UV, faces_uv: Faces,
                vertex_of_uv: np.ndarray, weights: np.ndarray, fps: float,
                visemes: tuple[str, ...], texture_png: bytes | None,
-               params: Params = Params()) -> tuple[dict[str, Any], bytes]:
+               params: Params = Params(), axes: np.ndarray | None = None
+               ) -> tuple[dict[str, Any], bytes]:
     """The glTF JSON and its binary buffer.
 
     vertices : (n_visemes, n, 3) float32 metres.  uv : (k, 2) in [0, 1], v up.
     faces_uv : (m, 3) indices into uv.  vertex_of_uv : (k,) mesh vertex of each uv vertex.
     weights : (n_frames, n_visemes).  texture_png : the neutral texture's PNG bytes, or None.
+    axes : (3, 3) the head's right, up, forward (`meshes.head_frame`) for a scan whose frame is
+    not the convention's: the root node turns the head to glTF's +y up, facing +z.
     """
     vertices = np.asarray(vertices, dtype=np.float32)
     vou = np.asarray(vertex_of_uv, dtype=np.int64)
@@ -129,7 +133,12 @@ def build_gltf(vertices: np.ndarray, neutral_index: int, uv: UV, faces_uv: Faces
     mesh = {"name": "face", "primitives": [primitive], "weights": [0.0] * len(visemes),
             "extras": {"targetNames": list(visemes)}}
     node: dict[str, Any] = {"name": "face", "mesh": 0}
-    if np.any(centre != 0):
+    if axes is not None:
+        from scipy.spatial.transform import Rotation
+        turn = np.asarray(axes, np.float64)
+        node["rotation"] = [round(float(q), 9) for q in Rotation.from_matrix(turn).as_quat()]
+        node["translation"] = [float(c) for c in -turn @ centre]
+    elif np.any(centre != 0):
         node["translation"] = [float(-c) for c in centre]
     gltf.update(scene=0, scenes=[{"nodes": [0]}], nodes=[node], meshes=[mesh], materials=[material])
     w = np.asarray(weights, dtype="<f4")
@@ -187,6 +196,7 @@ def run(ctx: StageContext, params: Params) -> None:
                          f"{sorted({m.shape[0] for m in meshes})}; fit every viseme to one template")
     with np.load(ctx.input("neutral"), allow_pickle=False) as z:
         neutral = np.asarray(z["vertices"], dtype=np.float32)
+        axes = head_frame(neutral, z["landmarks"] if "landmarks" in z.files else None)
     matches = [i for i, m in enumerate(meshes) if np.array_equal(m, neutral)]
     if not matches:
         raise InputError(f"{ctx.input('neutral')}: the neutral mesh is none of the fitted visemes; re-run fit")
@@ -200,7 +210,7 @@ def run(ctx: StageContext, params: Params) -> None:
     texture = ctx.input("texture")
     png = Path(texture).read_bytes() if texture is not None else None
     gltf, blob = build_gltf(np.stack(meshes), matches[0], uv, faces_uv, vertex_of_uv, weights,
-                            float(ctx.setting("render.fps")), visemes, png, params)
+                            float(ctx.setting("render.fps")), visemes, png, params, axes)
     ctx.output("animation").write_bytes(glb_bytes(gltf, blob))
     ctx.log.info("exported %d morph targets, %d frames", len(visemes), len(weights))
 

@@ -47,8 +47,10 @@ from pipeline import InputError, Stage, StageContext
 from . import gl
 from .formats import Faces, Image, Points, UV, write_json
 from .images import read_exr, srgb_decode, srgb_encode, write_image
+from .meshes import head_frame
 
-VERSION = 3                # 2: PNG frames written with the "up" filter (other bytes);
+VERSION = 4                # 4: a head not in the convention's frame filmed in its own;
+#                            2: PNG frames written with the "up" filter (other bytes);
 #                            3: EXR frames without a time stamp (they differed run to run)
 
 MAX_ACTIVE = 16            # textures one frame may blend (sampler units in the shader)
@@ -124,15 +126,20 @@ def blend_textures(textures: np.ndarray, indices: np.ndarray, weights: np.ndarra
 # -- camera -----------------------------------------------------------------------------------
 
 def framing_camera(vertices: Points, part: np.ndarray | None, size: tuple[int, int],
-                   fov_y_deg: float, margin: float) -> dict[str, Any]:
+                   fov_y_deg: float, margin: float, axes: np.ndarray | None = None
+                   ) -> dict[str, Any]:
     """A pinhole camera on the scanner's side (+z) looking down -z at the face's skin.
 
     vertices : (n, 3) metres, the neutral mesh.  part : (n,) uint8 codes (0 = skin) or None.
-    size : (width, height) pixels.  Returns a camera dict in camera.json's convention (OpenCV
-    intrinsics, x_cam = R @ X + t), without distortion.
+    size : (width, height) pixels.  axes : (3, 3) rows the head's right, up and forward
+    (`head_frame`) for a scan whose frame is not the scanner's convention: the camera is then
+    in front of the face along its forward, upright along its up.  Returns a camera dict in
+    camera.json's convention (OpenCV intrinsics, x_cam = R @ X + t), without distortion.
     """
     width, height = size
     skin = vertices if part is None or not np.any(part == 0) else vertices[part == 0]
+    if axes is not None:
+        skin = skin @ np.asarray(axes, np.float64).T      # in the head's frame
     lo, hi = skin.min(axis=0), skin.max(axis=0)
     centre = (lo + hi) / 2
     f = (height / 2) / math.tan(math.radians(fov_y_deg) / 2)
@@ -141,6 +148,9 @@ def framing_camera(vertices: Points, part: np.ndarray | None, size: tuple[int, i
     distance = half * f / (height / 2) + (hi[2] - centre[2])
     eye = np.array([centre[0], centre[1], hi[2] + distance - (hi[2] - centre[2])])
     rotation = np.diag([1.0, -1.0, -1.0])       # camera x = X, y down = -Y, forward = -Z
+    if axes is not None:
+        eye = np.asarray(axes, np.float64).T @ eye
+        rotation = rotation @ np.asarray(axes, np.float64)
     translation = -rotation @ eye
     return {"width": int(width), "height": int(height), "fx": f, "fy": f,
             "cx": (width - 1) / 2, "cy": (height - 1) / 2,
@@ -500,10 +510,11 @@ def render_encode_chunk(work: dict[str, Any]) -> dict[str, Any]:
 # -- reading inputs -----------------------------------------------------------------------------
 
 def read_fitted(path: Path) -> dict[str, np.ndarray]:
-    """fitted.npz -> {"vertices" (n, 3) float32, "faces", "part"}; InputError names the file."""
+    """fitted.npz -> {"vertices" (n, 3) float32, "faces", "part", "landmarks"}; InputError names
+    the file."""
     try:
         with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in ("vertices", "faces", "part") if k in z}
+            data = {k: z[k] for k in ("vertices", "faces", "part", "landmarks") if k in z}
     except (OSError, ValueError) as exc:
         raise InputError(f"{path}: cannot read the fitted mesh ({exc}); re-run fit") from None
     v = data.get("vertices")
@@ -579,7 +590,8 @@ def run(ctx: StageContext, params: Params) -> None:
     part = fitted[0].get("part")
     camera = framing_camera(np.concatenate([f["vertices"] for f in fitted]).astype(np.float64),
                             None if part is None else np.tile(part, len(fitted)),
-                            (width, height), params.fov_y_deg, params.margin)
+                            (width, height), params.fov_y_deg, params.margin,
+                            head_frame(fitted[0]["vertices"], fitted[0].get("landmarks")))
     scene = make_scene(np.stack([f["vertices"] for f in fitted]), uv, faces_uv, vertex_of_uv,
                        prepare_textures(textures, params.texture_format), camera,
                        (width, height), params)

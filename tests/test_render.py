@@ -97,6 +97,31 @@ def test_framing_camera_centres_the_skin():
     assert cam["fx"] * xc[0] / xc[2] + cam["cx"] == pytest.approx(49.5, abs=2)
 
 
+def test_a_head_in_a_depth_cameras_frame_is_filmed_from_in_front_upright():
+    """+y down and the face toward -z (a depth camera's frame): the camera on the scanner
+    convention's +z side saw the back of the head upside down. It now films the head in its
+    own frame: the same picture as the head in the convention's frame."""
+    from stages.bake import parse_camera, project
+    from stages.generic_face import generic_face
+    from stages.meshes import head_frame
+    t = generic_face()
+    v, lm, part = t["vertices"].astype(np.float64), t["landmarks"], t["part"]
+    assert head_frame(v, lm) is None                        # the convention: as it always was
+    flip = np.diag([1.0, -1.0, -1.0])
+    turned = v @ flip.T
+    axes = head_frame(turned, lm)
+    assert axes is not None and axes[1] @ [0, -1, 0] > 0.9 and axes[2] @ [0, 0, -1] > 0.9
+    pixels = []
+    for verts, frame in ((turned, axes), (v, axes @ flip)):
+        cam = parse_camera(render.framing_camera(verts, part, (200, 200), 20.0, 1.2, frame))
+        uv, depth = project(verts[lm[[8, 30, 36, 45]]], cam)
+        assert (depth > 0).all()
+        pixels.append(uv)
+    np.testing.assert_allclose(pixels[0], pixels[1], atol=1e-6)
+    chin, nose, right_eye, left_eye = pixels[0]
+    assert right_eye[1] < chin[1] and right_eye[0] < nose[0] < left_eye[0]   # upright, facing
+
+
 def test_check_weights_names_the_mismatch():
     with pytest.raises(InputError, match=r"do not match the 3 fitted visemes \['sil', 'PP', 'aa'\]"):
         render.check_weights(np.full((4, 2), 0.5), VISEMES, "weights.npy")
