@@ -405,9 +405,9 @@ def find_chart(image: Image, reference: np.ndarray, name: str) -> np.ndarray:
         if err < best_err:
             best, best_err = corners, err
     if best is None:
-        raise NoChartFound(f"{name}: no 24-patch colour chart found; make sure the whole chart is "
-                         f"in the photo, or give its corners in session [camera] "
-                         f"chart_corners_px = [[x, y] of patch 1, 6, 24, 19 centres]")
+        raise NoChartFound(f"{name}: no 24-patch colour chart found; make sure the whole chart "
+                           f"is in the photo, or give its corners in session [camera] "
+                           f"chart_corners_px = [[x, y] of patch 1, 6, 24, 19 centres]")
     return best
 
 
