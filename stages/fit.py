@@ -76,7 +76,8 @@ from .formats import Faces, Points, read_ply, write_json
 from .generic_face import SKIN
 from .plots import figure, inside_polygon, save_png
 
-VERSION = 91  # 91: an upside-down start (a depth camera's frame);
+VERSION = 92  # 92: quarter-turn starts, up +z where the scanner looks along y; 91: an
+#              upside-down start (a depth camera's frame);
 #              90: with some landmarks but not all the lips', the geometry's start and the
 #              profiles for the lip landmarks not given; 89: without landmarks, the
 #              neutral's start tipped or leaned where it fits closer (88: tipped only);
@@ -438,10 +439,11 @@ def tilt(pitch_deg: float, roll_deg: float) -> np.ndarray:
 # shoulder turned part of the way (subnasale 7-8 mm off, lips 7-10 mm). A head turned sideways
 # it follows to 25 degrees; starts turned sideways lost it instead (the trimmed distance
 # preferred a face half on the cheek), and so did starts leaned 20 degrees (a head turned 25
-# degrees diverged from them), so neither is tried. Upside down (180): a depth camera's frame,
-# +y down and the face at +z, which diverged.
+# degrees diverged from them), so neither is tried. A quarter and a half turn: a scan whose up
+# is not +y (a depth camera's frame, +y down and the face at +z; one with +x up), which
+# diverged.
 START_TILTS_DEG = ((0.0, 0.0), (-20.0, 0.0), (-10.0, 0.0), (10.0, 0.0), (20.0, 0.0),
-                   (0.0, -10.0), (0.0, 10.0), (0.0, 180.0))
+                   (0.0, -10.0), (0.0, 10.0), (0.0, 90.0), (0.0, -90.0), (0.0, 180.0))
 START_ICP_ITERATIONS = 15      # each start's rigid ICP, scored
 START_VERTICES = 600           # ... on about this many of the skin's vertices
 START_MARGIN = 0.05            # a tilted start is taken where it fits this much closer (ICT's
@@ -481,16 +483,18 @@ def initial_alignment(template_skin: Points, tmpl_landmarks: np.ndarray, scan: P
         centre = np.median(scan, axis=0)
         view = scanner_m - centre
         view /= np.linalg.norm(view)
-        y = np.array([0.0, 1.0, 0.0]) - view[1] * view
+        # up: the scan's +y (+z where the scanner looks along y), square to the view
+        guess = np.array([0.0, 1.0, 0.0] if abs(view[1]) < 0.9 else [0.0, 0.0, 1.0])
+        y = guess - (guess @ view) * view
         y /= np.linalg.norm(y)
         rot, angles = tilted_start(template_skin, tmpl_landmarks[30], scan, tree,
                                    np.column_stack([np.cross(y, view), y, view]))
         s = 1.0
         t = nose_tip_along(scan, rot[:, 2]) - rot @ template_skin[tmpl_landmarks[30]]
         how = "scanner direction + nose tip" + (
-            "" if not any(angles) else ", upside down (the scan's +y points down)"
-            if angles[1] == 180 else f", tilted {angles[0]:+.0f} deg back, {angles[1]:+.0f} "
-            f"sideways")
+            "" if not any(angles) else f", turned {angles[1]:+.0f} deg about the view (the "
+            f"scan's up is not its +y)" if abs(angles[1]) >= 90 else
+            f", tilted {angles[0]:+.0f} deg back, {angles[1]:+.0f} sideways")
     s, rot, t = similarity_icp(template_skin[upper], scan, True, icp_iterations, s, rot, t,
                                tree=tree)
     return s, rot, t, how + " + ICP"

@@ -249,15 +249,15 @@ def test_ict_spread_lips_corners_found_past_teeth_close_behind_the_opening(templ
 @pytest.mark.skipif(not gd.have_ict() and not gd.IN_CI,
                     reason="../shared/data/ict-facekit is absent")
 @pytest.mark.parametrize("turn_deg", [(0.0, 10.0), (0.0, -20.0), (0.0, 0.0, 10.0),
-                                      (0.0, 0.0, 180.0)])
+                                      (0.0, 0.0, 90.0), (0.0, 0.0, 180.0)])
 def test_ict_head_tipped_or_leaned_is_found_without_landmarks(template, turn_deg):
     """From the frontal start alone ICP lost ICT's neutral tipped back 10 degrees (subnasale
     17 mm off, lip landmarks 22 mm) and forward 20 (58 and 69 mm), leaned 10 degrees to a
-    shoulder turned part of the way (7.1 and 7.3 mm), and upside down (a depth camera's
-    frame: diverged); tilted starts are tried."""
+    shoulder turned part of the way (7.1 and 7.3 mm), and diverged on a scan whose up is +x
+    or -y (a depth camera's frame); tilted and turned starts are tried."""
     full, report, true = _ict_fit_without_landmarks(template, "sil", None, turn_deg=turn_deg)
     method = report["alignment"]["method"]
-    assert ("upside down" if turn_deg[-1] == 180 else "tilted") in method
+    assert ("about the view" if turn_deg[-1] >= 90 else "tilted") in method
     lm = template["landmarks"]
     assert np.linalg.norm(full[lm[33]] - true[33]) < 0.004
     assert np.linalg.norm(full[lm[48:68]] - true[48:68], axis=1).max() < 0.0065
