@@ -491,10 +491,11 @@ def initial_alignment(template_skin: Points, tmpl_landmarks: np.ndarray, scan: P
                                    np.column_stack([np.cross(y, view), y, view]))
         s = 1.0
         t = nose_tip_along(scan, rot[:, 2]) - rot @ template_skin[tmpl_landmarks[30]]
-        how = "scanner direction + nose tip" + (
-            "" if not any(angles) else f", turned {angles[1]:+.0f} deg about the view (the "
-            f"scan's up is not its +y)" if abs(angles[1]) >= 90 else
-            f", tilted {angles[0]:+.0f} deg back, {angles[1]:+.0f} sideways")
+        how = "scanner direction + nose tip"
+        if abs(angles[1]) >= 90:
+            how += f", turned {angles[1]:+.0f} deg about the view (the scan's up is not its +y)"
+        elif any(angles):
+            how += f", tilted {angles[0]:+.0f} deg back, {angles[1]:+.0f} sideways"
     s, rot, t = similarity_icp(template_skin[upper], scan, True, icp_iterations, s, rot, t,
                                tree=tree)
     return s, rot, t, how + " + ICP"
@@ -1271,7 +1272,7 @@ def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
         # The turn goes to the lower inner-lip midpoint the profile found (the opening's
         # bottom or the meeting line), else, and always when lip landmarks are given (they
         # pull the lips open themselves), to the chin's surface.
-        target = None if 66 in scan_landmarks or lips_complete else found.get("ibug_66")
+        target = None if 66 in scan_landmarks else found.get("ibug_66")
         start, report["jaw_start_deg"] = open_jaw(start, tmpl, faces, lm_skin, loop,
                                                   regions, scan, scan_normals, target)
         how += (f", jaw turned {report['jaw_start_deg']:.1f} deg to the scan's "
