@@ -6,9 +6,9 @@ It knows nothing about faces, meshes or audio: a `Pipeline` of `Stage`s comes in
 from __future__ import annotations
 
 from .errors import (DefinitionError, DeviceError, InputError, ParamsError, PipelineError,
-                     StageFailed, WorkspaceBusy)
+                     StageFailed, WorkspaceBusy, WorkspaceFault)
 from .stage import Over, Pipeline, Stage, StageContext, session_file, setting
 
 __all__ = ["DefinitionError", "DeviceError", "InputError", "ParamsError", "PipelineError",
-           "StageFailed", "WorkspaceBusy", "Over", "Pipeline", "Stage", "StageContext",
+           "StageFailed", "WorkspaceBusy", "WorkspaceFault", "Over", "Pipeline", "Stage", "StageContext",
            "session_file", "setting"]

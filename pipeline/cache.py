@@ -68,6 +68,8 @@ class Entry:
     key: str
     material: Mapping[str, Any]
     outputs: Mapping[str, Mapping[str, Any]]     # name -> {"file", "sha256", "bytes"}
+    warnings: tuple[str, ...] = ()               # what the stage fell back to (ctx.warn)
+    replaced: bool = False                       # commit found other bytes under the key
 
     def output_path(self, name: str) -> Path:
         return self.path / self.outputs[name]["file"].rstrip("/")
@@ -122,30 +124,49 @@ class Cache:
                 raise Corrupt(f"output {name!r} is {size} bytes, the manifest says {record['bytes']}")
             if digest != record["sha256"]:
                 raise Corrupt(f"output {name!r} does not match its digest")
-        return Entry(path, key, material, outputs)
+        warnings = manifest.get("warnings", [])
+        return Entry(path, key, material, outputs, tuple(warnings))
 
     def commit(self, tmp: Path, stage: str, key: str, material: Mapping[str, Any],
-               outputs: Mapping[str, str]) -> Entry:
-        """Hash the outputs in ``tmp``, write the manifest, rename ``tmp`` into place."""
+               outputs: Mapping[str, str], warnings: list[str] | tuple[str, ...] = ()) -> Entry:
+        """Hash the outputs in ``tmp``, write the manifest, rename ``tmp`` into place.
+
+        An entry already under the key (forced re-runs, a recapture, two items with the same
+        key material at once) is kept when it verifies and holds the same bytes; otherwise it
+        is moved to quarantine/ and replaced, and the returned entry says so (``replaced``).
+        Either way the digests returned are those of the files under the key."""
         records = {}
         for name, rel in outputs.items():
             digest, size = digest_output(tmp / rel.rstrip("/"))
             records[name] = {"file": rel, "sha256": digest, "bytes": size}
         manifest = {"key": key, "material": material, "outputs": records}
+        if warnings:
+            manifest["warnings"] = list(warnings)
         (tmp / MANIFEST).write_text(json.dumps(manifest, sort_keys=True, indent=2) + "\n",
                                     encoding="utf-8")
         final = self.entry_path(stage, key)
         final.parent.mkdir(parents=True, exist_ok=True)
         fsync_tree(tmp)
-        try:
-            os.rename(tmp, final)
-        except OSError:
-            # Two items with identical key material produced the same entry at once; the bytes
-            # are the same by construction, keep the first.
-            if not final.exists():
-                raise
-            shutil.rmtree(tmp, ignore_errors=True)
-        return Entry(final, key, material, records)
+        replaced = False
+        for _ in range(3):
+            try:
+                os.rename(tmp, final)
+                break
+            except OSError:
+                if not final.exists():
+                    raise
+            try:
+                existing = self.verify(final, key)
+            except Corrupt:
+                existing = None
+            if existing is not None and same_outputs(existing.outputs, records):
+                shutil.rmtree(tmp, ignore_errors=True)
+                return existing
+            self.quarantine(final)
+            replaced = True
+        else:
+            raise OSError(f"{final}: cannot replace the cache entry")
+        return Entry(final, key, material, records, tuple(warnings), replaced)
 
     def quarantine(self, path: Path) -> None:
         self.quarantine_root.mkdir(parents=True, exist_ok=True)
@@ -155,6 +176,11 @@ class Cache:
             n += 1
             target = self.quarantine_root / f"{path.parent.name}-{path.name}.{n}"
         os.rename(path, target)
+
+
+def same_outputs(a: Mapping[str, Mapping[str, Any]], b: Mapping[str, Mapping[str, Any]]) -> bool:
+    return ({n: (r["file"], r["sha256"], r["bytes"]) for n, r in a.items()}
+            == {n: (r["file"], r["sha256"], r["bytes"]) for n, r in b.items()})
 
 
 def fsync_tree(path: Path) -> None:

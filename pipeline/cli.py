@@ -50,18 +50,49 @@ def configure_logging(verbose: int) -> None:
                         format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse with the house's error form: one line, exit 2 (argparse prints the usage
+    first, two lines and more)."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        # "visemesh: error:" whatever the subcommand, as every other refusal starts.
+        self.exit(2, f"visemesh: error: {message}; see {self.prog} --help\n")
+
+
+def count(text: str) -> int:
+    """-j N: a whole number of at least 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value}: must be 1 or more")
+    return value
+
+
+def seconds(text: str) -> float:
+    """--wait S: a finite number of seconds, 0 or more."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+    if not 0 <= value < float("inf"):
+        raise argparse.ArgumentTypeError(f"{text}: must be 0 or more seconds")
+    return value
+
+
 def build_parser(argv: list[str]) -> argparse.ArgumentParser:
-    common = argparse.ArgumentParser(add_help=False)
+    common = Parser(add_help=False)
     common.add_argument("--workspace", type=Path, default=argparse.SUPPRESS, metavar="DIR",
                         help="workspace folder (cache, runs, out); default ./workspace")
     common.add_argument("-v", "--verbose", action="count", default=argparse.SUPPRESS,
                         help="log more, and show tracebacks")
     common.add_argument("--pipeline", default=argparse.SUPPRESS, metavar="MODULE:ATTR",
                         help="the Pipeline to run (default: the visemesh.stages entry point)")
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="visemesh", parents=[common],
         description="Lip-synced, textured 3D talking faces from per-viseme scans, photos and speech.")
-    sub = parser.add_subparsers(title="commands", metavar="COMMAND")
+    sub = parser.add_subparsers(title="commands", metavar="COMMAND", parser_class=Parser)
 
     def session_command(name: str, help_text: str) -> argparse.ArgumentParser:
         p = sub.add_parser(name, parents=[common], help=help_text, description=help_text)
@@ -73,14 +104,19 @@ def build_parser(argv: list[str]) -> argparse.ArgumentParser:
                    help="run STAGE and what it needs (repeatable)")
     p.add_argument("--force", action="append", default=[], metavar="STAGE",
                    help="re-run STAGE (or STAGE[item]) even if cached (repeatable)")
-    p.add_argument("--recapture", action="store_true", help="re-run source stages (capture)")
+    p.add_argument("--recapture", action="store_true",
+                   help="take every scan again from the device; earlier takes are kept "
+                        "under scans/takes/")
+    p.add_argument("--strict", action="store_true",
+                   help="a stage that falls back (phones spread evenly, say) fails instead "
+                        "of warning")
     p.add_argument("--set", action="append", default=[], dest="overrides",
                    metavar="STAGE.PARAM=VALUE", help="override a stage parameter (repeatable)")
-    p.add_argument("-j", "--jobs", type=int, default=None, metavar="N",
+    p.add_argument("-j", "--jobs", type=count, default=None, metavar="N",
                    help="parallel tasks (default: the CPU count)")
     p.add_argument("--scheduler", default="threads",
                    help="sync | threads | processes | local-cluster | tcp://host:port")
-    p.add_argument("--wait", type=float, default=0.0, metavar="SECONDS",
+    p.add_argument("--wait", type=seconds, default=0.0, metavar="SECONDS",
                    help="wait this long for another run's workspace lock")
     p.set_defaults(handler=cmd_run)
     p = session_command("status", "per stage: cached, stale (why) or missing")
@@ -95,6 +131,9 @@ def build_parser(argv: list[str]) -> argparse.ArgumentParser:
     p = session_command("clean", "remove this session's cache entries and published outputs")
     p.add_argument("--keep-latest", action="store_true",
                    help="keep the entries of the latest run and out/")
+    p.add_argument("--discard-captures", action="store_true",
+                   help="also remove cache entries that hold captures found nowhere else "
+                        "(made before scans were kept in the session folder)")
     p.set_defaults(handler=cmd_clean)
     add_plugin_commands(sub, common, argv)
     return parser
@@ -147,17 +186,39 @@ def cmd_run(args: argparse.Namespace) -> int:
                         only=args.only, force=args.force, recapture=args.recapture,
                         overrides=overrides, scheduler=args.scheduler, jobs=args.jobs,
                         wait_s=args.wait, on_record=display.record, on_start=display.start,
-                        command=" ".join(["visemesh", *sys.argv[1:]]))
+                        command=" ".join(["visemesh", *sys.argv[1:]]), strict=args.strict)
     display.stop()
-    for record in report.failed:
-        print(f"visemesh: error: {record['error']}", file=sys.stderr)
-        if args.verbose and record.get("traceback"):
-            print(record["traceback"], file=sys.stderr)
+    for labels, message, traceback in distinct_errors(report.failed):
+        print(f"visemesh: error: {labels}: {message}", file=sys.stderr)
+        if args.verbose and traceback:
+            print(traceback, file=sys.stderr)
+    warnings = [(r["label"], w) for r in report.records for w in r.get("warnings", ())
+                if r["status"] != "failed"]
+    for label, warning in warnings:
+        print(f"visemesh: warning: {label}: {warning}", file=sys.stderr)
     counts = report.counts
+    warned = f", {len(warnings)} warning{'s' * (len(warnings) != 1)}" if warnings else ""
     print(f"{counts['ran']} ran, {counts['cached']} cached, {counts['failed']} failed, "
-          f"{counts['skipped']} skipped in {report.seconds:.1f}s; outputs in {rel(report.out)}; "
-          f"record {rel(report.run_file)}")
+          f"{counts['skipped']} skipped{warned} in {report.seconds:.1f}s; outputs in "
+          f"{rel(report.out)}; record {rel(report.run_file)}")
     return report.exit_code
+
+
+def distinct_errors(failed: list[dict]) -> list[tuple[str, str, str | None]]:
+    """(the nodes, the message, a traceback) once per distinct message: one full disk or one
+    silent range finder fails every node that needs it, and is one problem to fix."""
+    grouped: dict[str, list[dict]] = {}
+    for record in failed:
+        label = record["label"]
+        error = record["error"]
+        message = error[len(label) + 2:] if error.startswith(label + ": ") else error
+        grouped.setdefault(message, []).append(record)
+    out = []
+    for message, records in grouped.items():
+        labels = [r["label"] for r in records]
+        named = ", ".join(labels[:3]) + (f" and {len(labels) - 3} more" if len(labels) > 3 else "")
+        out.append((named, message, records[0].get("traceback")))
+    return out
 
 
 def rel(path: Path) -> str:
@@ -205,6 +266,8 @@ def format_record(record: dict[str, Any]) -> str:
         parts.append(record["reason"])
     if record["status"] == "failed":
         parts.append(record["error"] or "")
+    elif record.get("warnings"):
+        parts.append(f"warning: {'; '.join(record['warnings'])}")
     return "  ".join(parts)
 
 
@@ -226,10 +289,16 @@ def cmd_status(args: argparse.Namespace) -> int:
     for node in plan.nodes:
         label = node.label
         if label in known:
-            print(f"{label:<16}  cached   {known[label]['key'][:8]}")
+            warnings = known[label].get("warnings") or []
+            note = f"  warning: {'; '.join(warnings)}" if warnings else ""
+            print(f"{label:<16}  cached   {known[label]['key'][:8]}{note}")
             continue
         spec = to_run[label]
-        if "planned_material" in spec:
+        if spec.get("acquire"):
+            where = rel(Path(next(iter(spec["acquire"].values()))))
+            how = "recovered from the cache" if spec.get("recover") else "taken from the device"
+            print(f"{label:<16}  missing  -         {where} is to be {how}")
+        elif "planned_material" in spec:
             why = spec.get("note") or "; ".join(engine.changes(spec["previous"],
                                                                spec["planned_material"]))
             status = "missing" if spec["previous"] is None else "stale"
@@ -257,11 +326,17 @@ def cmd_explain(args: argparse.Namespace) -> int:
         previous = state["nodes"].get(label, {}).get("material")
         if material is None:
             waits = [u for u in node.upstream if u not in known]
-            print(f"{label}: key not known until {', '.join(waits)} run")
+            if spec.get("acquire"):
+                print(f"{label}: key not known until its take is written to "
+                      f"{rel(Path(next(iter(spec['acquire'].values()))))}")
+            else:
+                print(f"{label}: key not known until {', '.join(waits)} run")
             continue
         key = record["key"] if record else spec["planned_key"]
         print(f"{label}: key {key} ({'cached' if record else 'not in the cache'})")
         print(json.dumps(material, sort_keys=True, indent=2))
+        for warning in (record or {}).get("warnings") or []:
+            print(f"  warning: {warning}")
         if previous is None:
             print("  since last run: never run for this session")
         elif previous == material:
@@ -273,8 +348,9 @@ def cmd_explain(args: argparse.Namespace) -> int:
 
 
 def cmd_clean(args: argparse.Namespace) -> int:
+    import json
     import shutil
-    from .cache import entry_id
+    from .cache import MANIFEST, entry_id
     from .session import load_session
     from . import engine
     workspace = workspace_of(args)
@@ -291,20 +367,37 @@ def cmd_clean(args: argparse.Namespace) -> int:
                 others |= {entry_id(n["material"]["stage"], n["key"])
                            for n in other.get("nodes", {}).values()}
         doomed = mine - others - (latest if args.keep_latest else set())
+        captures = []
         for entry in sorted(doomed):
             path = workspace.cache.root / entry
+            try:
+                material = json.loads((path / MANIFEST).read_text(encoding="utf-8"))["material"]
+            except (OSError, ValueError, KeyError, TypeError):
+                material = {}
+            # An entry keyed by its session rather than by input files holds what a source
+            # read from the world: the only copy of it.
+            if material.get("session") and not args.discard_captures:
+                captures.append(entry)
+                continue
             if path.is_dir():
                 freed += sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
                 shutil.rmtree(path)
                 removed += 1
-        if args.keep_latest:
+        doomed -= set(captures)
+        if args.keep_latest or captures:
             state["history"] = {k: v for k, v in state.get("history", {}).items() if k not in doomed}
             workspace.save_state(session.folder, state)
         else:
             workspace.state_path(session.folder).unlink(missing_ok=True)
-            shutil.rmtree(workspace.out(session.name), ignore_errors=True)
-        shutil.rmtree(workspace.cache.quarantine_root, ignore_errors=True)
-    kept = len(mine) - removed
+        if not args.keep_latest:
+            workspace.unpublish(session.name)
+    kept = len(mine) - removed - len(captures)
     print(f"removed {removed} cache entries ({freed / 1e6:.1f} MB); kept {kept} "
           f"({'latest run or ' if args.keep_latest else ''}shared with other sessions)")
+    if captures:
+        labels = ", ".join(state["history"].get(e, e) for e in captures[:4])
+        more = f" and {len(captures) - 4} more" if len(captures) > 4 else ""
+        print(f"visemesh: warning: kept {len(captures)} cache entries that hold captures found "
+              f"nowhere else ({labels}{more}); pass --discard-captures to remove them too",
+              file=sys.stderr)
     return 0

@@ -24,11 +24,11 @@ from typing import Any
 
 from . import graph
 from .cache import CACHE_SCHEMA, Cache, Corrupt, Entry, digest_file, entry_id, key_of
-from .errors import DefinitionError, InputError, PipelineError, StageFailed
+from .errors import (DefinitionError, InputError, PipelineError, StageFailed, WorkspaceFault)
 from .params import make_params, params_json
-from .session import Session, load_session
+from .session import Session, load_session, name_problem
 from .stage import Pipeline, StageContext
-from .workspace import Workspace
+from .workspace import Workspace, fault_message, files_equal, space_problem
 
 log = logging.getLogger(__name__)
 SCHEDULERS = ("sync", "threads", "processes", "local-cluster")
@@ -101,6 +101,12 @@ def make_plan(ref: str, session_path: Path, only: Iterable[str] = (),
     aliases: dict[str, dict[str, str]] = {}
     for mapping in pipeline.mappings:
         found, alias = mapping.resolve(session.setting)
+        for item in found:
+            problem = name_problem(item)
+            if problem:
+                raise InputError(f"{session.toml}: {mapping.placeholder} {item!r} {problem}; it "
+                                 f"names files and folders (scans/{{{mapping.placeholder}}}.ply, "
+                                 f"cache entries): rename it in the inventory")
         items[mapping.name], aliases[mapping.name] = tuple(found), dict(alias)
     nodes = graph.expand(pipeline, session, items, aliases, only)
     tools = {}
@@ -123,7 +129,8 @@ def tool_version(dist: str) -> str:
 
 
 def node_spec(plan: Plan, node: graph.Node, workspace: Workspace, force: bool,
-              previous: Mapping[str, Any] | None, scheduler: str, jobs: int) -> dict[str, Any]:
+              previous: Mapping[str, Any] | None, scheduler: str, jobs: int,
+              strict: bool = False) -> dict[str, Any]:
     """Everything a task needs, as plain JSON, so that it can run in another process."""
     stage = node.stage
     inputs: dict[str, Any] = {}
@@ -150,6 +157,7 @@ def node_spec(plan: Plan, node: graph.Node, workspace: Workspace, force: bool,
         "session": str(plan.session.folder) if stage.source else None,
         "workspace": str(workspace.root), "force": force, "previous": previous,
         "scheduler": scheduler, "jobs": jobs, "publish": dict(stage.publish),
+        "strict": strict, "acquire": None,
         "upstream": node.upstream,   # for wiring the dask graph; not key material
     }
 
@@ -172,8 +180,9 @@ def key_material(spec: Mapping[str, Any], upstream: Mapping[str, Mapping[str, An
                 "item": spec["item"], "params": spec["params"], "settings": spec["settings"],
                 "inputs": {name: digest(v) for name, v in sorted(spec["inputs"].items())},
                 "tools": spec["tools"]}
-    if spec["session"] is not None:
-        # A source reads the world, not files: its entry belongs to its session.
+    if spec["session"] is not None and not stage.acquires:
+        # A source that reads the world and keeps no file of it: its entry belongs to its
+        # session. One that acquires files is keyed by their bytes, like any other input.
         material["session"] = spec["session"]
     return material
 
@@ -218,7 +227,7 @@ def new_record(label: str, stage: str, item: str | None, **fields: Any) -> dict[
     unless ``fields`` say otherwise."""
     record = {"label": label, "stage": stage, "item": item, "status": "skipped", "key": None,
               "reason": "", "seconds": 0.0, "outputs": {}, "material": None, "error": None,
-              "exit_code": 0, "traceback": None}
+              "exit_code": 0, "traceback": None, "warnings": [], "fault": False}
     record.update(fields)
     return record
 
@@ -234,11 +243,12 @@ def execute_node(spec_json: str, *upstream: Any) -> dict[str, Any]:
         record["reason"] = f"upstream {', '.join(blocked)} did not complete"
         return record
     started = time.perf_counter()
+    workspace = Workspace(Path(spec["workspace"]))
     try:
+        taken = acquire_files(spec) if spec.get("acquire") else None
         material = key_material(spec, by_label)
         key = key_of(material)
         record.update(key=key, material=material)
-        workspace = Workspace(Path(spec["workspace"]))
         cache = workspace.cache
         reason = spec.get("note")
         if not spec["force"]:
@@ -247,24 +257,158 @@ def execute_node(spec_json: str, *upstream: Any) -> dict[str, Any]:
             except Corrupt as exc:
                 entry, reason = None, f"cache entry was corrupt ({exc}); recomputed"
             if entry is not None:
-                record.update(status="cached", reason="upstream re-ran with the same bytes",
-                              outputs=outputs_of(entry))
-                return record
+                record.update(status="cached", outputs=outputs_of(entry),
+                              warnings=list(entry.warnings),
+                              reason=taken or "upstream re-ran with the same bytes")
+                return strictly(spec, record)
         else:
             reason = "forced"
-        record["reason"] = reason or "; ".join(changes(spec["previous"], material))
+        record["reason"] = "; ".join(r for r in (taken, reason or "; ".join(
+            changes(spec["previous"], material))) if r)
         entry = run_stage(spec, by_label, cache, workspace.tmp, key, material)
-        record.update(status="ran", outputs=outputs_of(entry))
-    except PipelineError as exc:
-        record.update(status="failed", error=f"{spec['label']}: {exc}", exit_code=exc.exit_code,
-                      traceback=traceback.format_exc())
-    except Exception as exc:  # a bug in a stage: report it, keep the rest of the run going
-        record.update(status="failed", exit_code=StageFailed.exit_code,
-                      error=f"{spec['label']}: {type(exc).__name__}: {exc}",
-                      traceback=traceback.format_exc())
+        if entry.replaced:
+            record["reason"] += ("; the entry under this key held other bytes: replaced "
+                                 "(the old one is in quarantine/)")
+        record.update(status="ran", outputs=outputs_of(entry), warnings=list(entry.warnings))
+        strictly(spec, record)
+    except Exception as exc:  # noqa: BLE001 - a record, never a raise (see the docstring)
+        fail(record, spec["label"], exc, workspace.root)
     finally:
         record["seconds"] = round(time.perf_counter() - started, 3)
     return record
+
+
+def fail(record: dict[str, Any], label: str, exc: BaseException, root: Path) -> None:
+    """Mark ``record`` failed by ``exc``. A full disk, a read-only or forbidden workspace is
+    said as such, with the path and the free space, whatever the stage made of it (a library
+    that cannot write says "cannot write x.exr" and nothing of why)."""
+    fault = fault_message(exc) if isinstance(exc, OSError) else None
+    if fault is None and not isinstance(exc, (InputError, WorkspaceFault)):
+        fault = space_problem(root)
+    if fault is not None:
+        record.update(status="failed", error=f"{label}: {fault}", fault=True,
+                      exit_code=WorkspaceFault.exit_code, traceback=traceback.format_exc())
+    elif isinstance(exc, PipelineError):
+        record.update(status="failed", error=f"{label}: {exc}", exit_code=exc.exit_code,
+                      fault=isinstance(exc, WorkspaceFault), traceback=traceback.format_exc())
+    else:   # a bug in a stage: report it, keep the rest of the run going
+        record.update(status="failed", exit_code=StageFailed.exit_code,
+                      error=f"{label}: {type(exc).__name__}: {exc}",
+                      traceback=traceback.format_exc())
+
+
+def strictly(spec: Mapping[str, Any], record: dict[str, Any]) -> dict[str, Any]:
+    """Under --strict a node that fell back (its warnings) fails, as bad input would."""
+    if spec.get("strict") and record["warnings"] and record["status"] in ("ran", "cached"):
+        record.update(status="failed", exit_code=InputError.exit_code,
+                      error=f"{spec['label']}: {record['warnings'][0]} (--strict: a fallback "
+                            f"is an error; fix the input or run without --strict)")
+    return record
+
+
+def acquire_files(spec: dict[str, Any]) -> str:
+    """Take a source's files from the world into the session folder, then key them like any
+    session file: written under temporary names beside their targets, flushed, and renamed
+    into place, the scan itself last, so that a kill leaves the session as it was or with the
+    new take whole. An earlier take that differs is kept (`keep_earlier`). Updates the spec's
+    inputs with the files' digests; returns what happened, in words."""
+    stage = load_pipeline(spec["pipeline"]).stage(spec["stage"])
+    params = make_params(stage.name, stage.params, spec["params"])
+    targets = {name: Path(path) for name, path in spec["acquire"].items()}
+    tag = f"{os.getpid()}-{time.monotonic_ns()}"
+    temps = {name: path.with_name(f".{path.name}.{tag}.tmp") for name, path in targets.items()}
+    values = {**spec["settings"], **spec["unkeyed"]}
+    try:
+        for path in targets.values():
+            path.parent.mkdir(parents=True, exist_ok=True)
+            remove_stale_temps(path)
+        if spec.get("recover"):
+            summary = stage.recover({n: Path(p) for n, p in spec["recover"].items()}, temps)
+        else:
+            summary = stage.acquire(temps, values.__getitem__, params, spec["item"])
+        primary = stage.acquires[0]
+        for name, temp in temps.items():
+            if not temp.is_file():
+                raise StageFailed(f"acquire wrote no {name!r} ({targets[name].name})")
+            fsync_file(temp)
+        kept = keep_earlier(targets, temps, primary)
+        for name in sorted(temps, key=lambda n: n == primary):
+            os.replace(temps[name], targets[name])
+        for folder in {path.parent for path in targets.values()}:
+            fsync_file(folder)
+    finally:
+        for temp in temps.values():
+            temp.unlink(missing_ok=True)
+    for name, path in targets.items():
+        spec["inputs"][name] = {"file": str(path), "sha256": digest_file(path)}
+    where = os.path.relpath(targets[primary], spec["session"]) if spec["session"] else targets[primary].name
+    return f"{summary}; written to {where}" + (f"; {kept}" if kept else "")
+
+
+def remove_stale_temps(target: Path) -> None:
+    """Remove the temporary files an acquisition killed before its rename left beside
+    ``target`` (their writer, named in the file name, is gone)."""
+    for temp in target.parent.glob(f".{glob_escape(target.name)}.*-*.tmp"):
+        pid = temp.name[len(target.name) + 2:].split("-", 1)[0]
+        if pid.isdigit() and not process_alive(int(pid)):
+            temp.unlink(missing_ok=True)
+
+
+def glob_escape(name: str) -> str:
+    import glob
+    return glob.escape(name)
+
+
+def process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+TAKES = "takes"
+
+
+def keep_earlier(targets: Mapping[str, Path], temps: Mapping[str, Path], primary: str) -> str:
+    """Before a new take replaces an earlier one, hard-link the earlier files into takes/
+    beside them as <name>.take<n>.<ext> (the first n free for all of them); an identical
+    take keeps nothing. Returns what was kept, in words, or ""."""
+    earlier = targets[primary]
+    if not earlier.is_file():
+        return ""
+    if files_equal(earlier, temps[primary]):
+        return "the device gave the same scan as the earlier take"
+    folder = earlier.parent / TAKES
+
+    def kept_name(path: Path, n: int) -> Path:
+        stem, dot, rest = path.name.partition(".")
+        return folder / f"{stem}.take{n}{dot}{rest}"
+
+    n = 1
+    while any(kept_name(p, n).exists() for p in targets.values()):
+        n += 1
+    folder.mkdir(exist_ok=True)
+    for path in targets.values():
+        if path.is_file():
+            try:
+                os.link(path, kept_name(path, n))
+            except OSError:     # a file system without hard links: a copy, flushed
+                import shutil
+                shutil.copy2(path, kept_name(path, n))
+                fsync_file(kept_name(path, n))
+    fsync_file(folder)
+    return f"earlier take kept as {os.path.relpath(kept_name(earlier, n), earlier.parent.parent)}"
+
+
+def fsync_file(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def outputs_of(entry: Entry) -> dict[str, dict[str, str]]:
@@ -300,7 +444,13 @@ def run_stage(spec: Mapping[str, Any], upstream: Mapping[str, Mapping[str, Any]]
         for name, rel in stage.outputs.items():
             if not (tmp / rel.rstrip("/")).exists():
                 raise StageFailed(f"did not write its output {name!r} ({rel})")
-        return cache.commit(tmp, stage.name, key, material, stage.outputs)
+        return cache.commit(tmp, stage.name, key, material, stage.outputs, ctx.warnings)
+    except Exception as exc:
+        # Judged before tmp/ is cleared: the stage's half-written files still hold the space.
+        fault = (fault_message(exc) if isinstance(exc, OSError) else None) or space_problem(tmp_root)
+        if fault is not None:
+            raise WorkspaceFault(fault) from exc
+        raise
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
@@ -317,10 +467,8 @@ def mapper_for(scheduler: str, jobs: int) -> Callable[[Callable, list], list] | 
         def process_map(func: Callable, work: list) -> list:
             if len(work) <= 1:
                 return [func(w) for w in work]
-            import multiprocessing
-            from concurrent.futures import ProcessPoolExecutor
-            context = multiprocessing.get_context("spawn")   # no fork of a threaded process
-            with ProcessPoolExecutor(max_workers=min(jobs, len(work)), mp_context=context) as pool:
+            from .children import process_pool
+            with process_pool(min(jobs, len(work))) as pool:
                 return list(pool.map(func, work))
         return process_map
 
@@ -369,17 +517,26 @@ class RunReport:
 
 def survey(plan: Plan, workspace: Workspace, state: Mapping[str, Any], force: set[str],
            recapture: bool, scheduler: str, jobs: int, quarantine: bool = True,
+           strict: bool = False,
            ) -> tuple[dict[str, dict[str, Any]], dict[str, dict[str, Any]]]:
     """Decide in this process which nodes are cached. Returns (records of cached nodes and of
     nodes whose status is already known, specs of the nodes to run)."""
     known: dict[str, dict[str, Any]] = {}
     to_run: dict[str, dict[str, Any]] = {}
     for node in plan.nodes:
-        forced = (node.stage.name in force or node.label in force
-                  or (recapture and node.stage.source))
+        forced = node.stage.name in force or node.label in force
+        if recapture and node.stage.source and not node.acquire:
+            forced = True       # a source that keeps no files: re-run it
         previous = state["nodes"].get(node.label, {}).get("material")
-        spec = node_spec(plan, node, workspace, forced, previous, scheduler, jobs)
-        if forced or any(up not in known for up in node.upstream):
+        spec = node_spec(plan, node, workspace, forced, previous, scheduler, jobs, strict)
+        if node.acquire and (recapture or node.inputs[node.stage.acquires[0]] is None):
+            spec["acquire"] = {name: str(path) for name, path in node.acquire.items()}
+            if not recapture:
+                spec["recover"] = cache_only_take(node, workspace, state)
+            to_run[node.label] = spec
+            continue
+        if forced or any(up not in known or known[up]["status"] != "cached"
+                         for up in node.upstream):
             to_run[node.label] = spec
             continue
         material = key_material(spec, known)
@@ -394,9 +551,55 @@ def survey(plan: Plan, workspace: Workspace, state: Mapping[str, Any], force: se
         if entry is None:
             to_run[node.label] = spec
             continue
-        known[node.label] = new_record(node.label, node.stage.name, node.item, status="cached",
-                                       key=key, outputs=outputs_of(entry), material=material)
+        known[node.label] = strictly(spec, new_record(
+            node.label, node.stage.name, node.item, status="cached", key=key,
+            outputs=outputs_of(entry), material=material, warnings=list(entry.warnings)))
     return known, to_run
+
+
+def cache_only_take(node: graph.Node, workspace: Workspace,
+                    state: Mapping[str, Any]) -> dict[str, str] | None:
+    """The outputs of this session's last entry of a source that kept its takes only in the
+    cache (keyed by the session, not by files), when the stage can recover its files from
+    them; else None."""
+    last = state["nodes"].get(node.label, {})
+    material = last.get("material") or {}
+    if node.stage.recover is None or not material.get("session") or not last.get("key"):
+        return None
+    try:
+        entry = workspace.cache.peek(node.stage.name, last["key"])
+    except Corrupt:
+        return None
+    if entry is None:
+        return None
+    return {name: str(entry.output_path(name)) for name in entry.outputs}
+
+
+def preflight(plan: Plan, to_run: Mapping[str, Mapping[str, Any]]) -> None:
+    """Each node about to run reads its session files through its stage's ``check`` first, so
+    that a bad file is refused (InputError) before anything is cached or published. A file
+    checked once is not checked again for another node of the same stage."""
+    done: set[tuple] = set()
+    for node in plan.nodes:
+        check = node.stage.check
+        if check is None or node.label not in to_run:
+            continue
+        acquiring = bool(to_run[node.label].get("acquire"))
+        inputs = {name: None if acquiring and name in node.acquire else node.inputs[name]
+                  for name, ref in node.stage.refs.items() if ref.setting is not None}
+        allowed = set(node.stage.settings) | set(node.stage.unkeyed)
+
+        def setting(key: str, stage: str = node.stage.name) -> Any:
+            if key not in allowed:
+                raise DefinitionError(f"{stage}: check reads setting {key!r}, which the stage "
+                                      f"does not declare")
+            return plan.session.values[key]
+
+        seen = (node.stage.name, tuple(sorted((n, str(v)) for n, v in inputs.items())))
+        if seen in done:
+            continue
+        done.add(seen)
+        check(inputs, setting, plan.params[node.stage.name])
 
 
 def run(session_path: Path, workspace: Workspace, ref: str | None = None,
@@ -404,9 +607,15 @@ def run(session_path: Path, workspace: Workspace, ref: str | None = None,
         overrides: Mapping[str, Mapping[str, Any]] | None = None, scheduler: str = "threads",
         jobs: int | None = None, wait_s: float = 0.0,
         on_record: Callable[[dict[str, Any]], None] | None = None,
-        on_start: Callable[[int, int], None] | None = None, command: str = "") -> RunReport:
-    """Run a session. Bad input raises before anything runs; stage failures are in the report."""
+        on_start: Callable[[int, int], None] | None = None, command: str = "",
+        strict: bool = False) -> RunReport:
+    """Run a session. Bad input raises before anything runs; stage failures are in the report;
+    a workspace that cannot be written raises WorkspaceFault after the run record is written."""
     ref = pipeline_ref(ref)
+    if jobs is not None and (isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1):
+        raise InputError(f"-j {jobs}: the number of parallel tasks must be 1 or more")
+    if not (isinstance(wait_s, (int, float)) and 0 <= wait_s < float("inf")):
+        raise InputError(f"--wait {wait_s}: seconds to wait must be 0 or more")
     jobs = jobs or os.cpu_count() or 1
     check_scheduler(scheduler)
     plan = make_plan(ref, session_path, only, overrides)
@@ -415,10 +624,18 @@ def run(session_path: Path, workspace: Workspace, ref: str | None = None,
     for name in sorted(force - valid):
         raise InputError(f"--force {name}: not a stage of this run; stages are "
                          f"{', '.join(dict.fromkeys(n.stage.name for n in plan.nodes))}")
+    if recapture and not any(n.acquire or n.stage.source for n in plan.nodes):
+        raise InputError("--recapture: this run captures nothing (no source stage in it)")
+    if recapture and not any(n.acquire for n in plan.nodes) and any(
+            n.stage.acquires for n in plan.nodes):
+        raise InputError(f"--recapture: {plan.session.toml} takes its scans from files, not "
+                         f"from a device; replace the files to take new scans")
     started_wall, started = time.time(), time.perf_counter()
     with workspace.locked(wait_s):
         state = workspace.load_state(plan.session.folder)
-        known, to_run = survey(plan, workspace, state, force, recapture, scheduler, jobs)
+        known, to_run = survey(plan, workspace, state, force, recapture, scheduler, jobs,
+                               strict=strict)
+        preflight(plan, to_run)
         if on_start:
             on_start(len(plan.nodes), len(known))
         records = dict(known)
@@ -428,18 +645,32 @@ def run(session_path: Path, workspace: Workspace, ref: str | None = None,
         if to_run:
             records.update(dispatch(to_run, known, scheduler, jobs, on_record))
         ordered = [records[n.label] for n in plan.nodes]
-        publish(plan, workspace, ordered)
-        remember(plan, workspace, state, ordered)
+        fault = None
+        for step in (lambda: publish(plan, workspace, ordered),
+                     lambda: remember(plan, workspace, state, ordered)):
+            try:
+                step()
+            except OSError as exc:
+                fault = fault or fault_message(exc) or f"{exc.filename}: {exc.strerror}"
         seconds = time.perf_counter() - started
         run_id = new_run_id(workspace, started_wall)
-        run_file = workspace.write_run(run_id, {
+        run_record = {
             "run_id": run_id, "command": command, "session": str(plan.session.folder),
             "session_name": plan.session.name, "scheduler": scheduler, "jobs": jobs,
-            "started_unix": round(started_wall, 3), "seconds": round(seconds, 3),
+            "strict": strict, "started_unix": round(started_wall, 3),
+            "seconds": round(seconds, 3),
             "nodes": [{k: r[k] for k in ("label", "status", "key", "reason", "seconds", "error",
-                                         "outputs")}
+                                         "outputs", "warnings")}
                       for r in ordered],
-            "counts": status_counts(ordered)})
+            "counts": status_counts(ordered), "fault": fault}
+        try:
+            run_file = workspace.write_run(run_id, run_record)
+        except OSError as exc:
+            fault = fault or fault_message(exc) or str(exc)
+            raise WorkspaceFault(f"{fault}; no run record could be written") from None
+        if fault:
+            raise WorkspaceFault(f"{fault}; outputs in out/ may be out of date (run record "
+                                 f"{run_file})")
     return RunReport(run_id, ordered, seconds, run_file, workspace.out(plan.session.name))
 
 
@@ -486,6 +717,9 @@ def run_local(dsk: Mapping[Any, Any], keys: list, scheduler: str, jobs: int,
     get = {"sync": dask.get, "threads": dask.threaded.get,
            "processes": dask.multiprocessing.get}[scheduler]
     kwargs = {} if scheduler == "sync" else {"num_workers": jobs}
+    if scheduler == "processes":
+        from .children import die_with_parent
+        kwargs["initializer"] = die_with_parent
     with Callback(posttask=posttask):
         results = get(dsk, keys, **kwargs)
     return {r["label"]: r for r in results}

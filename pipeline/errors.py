@@ -43,6 +43,13 @@ class WorkspaceBusy(PipelineError):
     exit_code = 1
 
 
+class WorkspaceFault(PipelineError):
+    """The workspace cannot be written: the disk is full, it is read-only, permission denied.
+    The message names the path and the free space."""
+
+    exit_code = 1
+
+
 class StageFailed(PipelineError):
     """A stage raised something unexpected; the message names the stage and item."""
 

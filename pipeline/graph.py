@@ -35,6 +35,9 @@ class Node:
     stage: Stage
     item: str | None
     inputs: dict[str, Any] = field(default_factory=dict)
+    # A source that takes its files from a device this session: input name -> where the
+    # session keeps that file (written by the source when absent, or on --recapture).
+    acquire: dict[str, Any] = field(default_factory=dict)
 
     @property
     def label(self) -> str:
@@ -176,10 +179,17 @@ def expand(pipeline: Pipeline, session: Session, items: Mapping[str, tuple[str, 
     selected = [nodes[label] for label in order]
 
     def resolve(node: Node) -> None:
+        acquiring = (node.stage.acquire is not None and node.stage.acquiring is not None
+                     and node.stage.acquiring(session.setting))
         for name, value in node.inputs.items():
             if isinstance(value, tuple) and value and value[0] == "session":
                 placeholder = placeholders.get(node.stage.over) if node.stage.over else None
-                node.inputs[name] = session.file(value[1], placeholder, node.item)
+                if acquiring and name in node.stage.acquires:
+                    path = session.path(value[1], placeholder, node.item)
+                    node.acquire[name] = path
+                    node.inputs[name] = path if path.is_file() else None
+                else:
+                    node.inputs[name] = session.file(value[1], placeholder, node.item)
 
     for node in selected:
         try:

@@ -47,7 +47,12 @@ def make_params(stage_name: str, params_type: type, overrides: Mapping[str, Any]
             values[key] = coerce(value, hints[key], f"{stage_name}.{key}")
         except InputError as exc:
             raise ParamsError(str(exc)) from None
-    return params_type(**values)
+    try:
+        return params_type(**values)
+    except (ValueError, TypeError) as exc:
+        # A Params' __post_init__ checks ranges and names (ValueError with the reason).
+        raise ParamsError(f"{stage_name}: {exc}; fix --set {stage_name}.<param> or "
+                          f"[params.{stage_name}] in session.toml") from None
 
 
 def params_json(params: Any) -> dict[str, Any]:

@@ -2,13 +2,18 @@
 
 A session is a folder holding session.toml and the files it names, paths relative to the folder.
 Every key has a default in the schema (the one place defaults live); an unknown section or key,
-or a value of the wrong type, is an `InputError` naming the key and what is valid. A file is
-checked only when a stage that runs needs it, so a session with just ``[speech]`` can segment.
+a value of the wrong type or out of its range (a field's ``check``) is an `InputError` naming the
+key and what is valid. A file is checked only when a stage that runs needs it, so a session with
+just ``[speech]`` can segment; a file path must stay inside the session folder once resolved
+(``..``, absolute paths and symlinks out of it are refused), so a session reads nothing else.
+The session's name and the items of a mapping become folder and file names: each must be one
+safe path component (`name_problem`).
 ``[params.<stage>]`` tables override stage parameters, exactly like ``--set stage.key=value``.
 """
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import typing
 from collections.abc import Mapping
@@ -30,6 +35,7 @@ class Session:
     values : "section.key" -> value, every key of the schema (defaults filled in).
     files  : the "section.key"s that hold file paths -> their builtin names.
     params : stage name -> {field: value} from ``[params.<stage>]``.
+    optional : the file keys whose file may be absent (then not given).
     """
 
     folder: Path
@@ -37,16 +43,18 @@ class Session:
     values: Mapping[str, Any]
     files: Mapping[str, tuple[str, ...]]
     params: Mapping[str, Mapping[str, Any]]
+    optional: frozenset[str] = frozenset()
 
     @property
     def toml(self) -> Path:
         return self.folder / SESSION_FILE
 
     def setting(self, key: str) -> Any:
-        """A session value; a file key that names a file gives its absolute Path."""
+        """A session value; a file key that names a file gives its absolute Path (inside the
+        session folder, else InputError)."""
         value = self.values[key]
         if key in self.files and isinstance(value, str) and value and not self.is_builtin(key, value):
-            return self.folder / value
+            return self.inside(key, value, value)
         return value
 
     def is_builtin(self, key: str, value: str) -> bool:
@@ -60,13 +68,38 @@ class Session:
             return None
         if self.is_builtin(key, written):
             return written
-        relative = written.replace("{" + placeholder + "}", item) if placeholder and item else written
-        path = self.folder / relative
+        path = self.path(key, placeholder, item)
         section, name = key.split(".")
+        if not path.is_file() and key in self.optional and not path.exists():
+            return None
         if not path.is_file():
+            relative = self.relative(written, placeholder, item)
             raise InputError(f"{self.toml}: [{section}] {name} = {written!r}: file {relative!r} "
                              f"not found in the session folder; add the file or fix the path")
         return path
+
+    def path(self, key: str, placeholder: str | None = None, item: str | None = None) -> Path:
+        """Where a file key points for one item, whether or not the file exists yet (a source
+        writes it there); inside the session folder, else InputError."""
+        written = self.values[key]
+        return self.inside(key, written, self.relative(written, placeholder, item))
+
+    @staticmethod
+    def relative(written: str, placeholder: str | None, item: str | None) -> str:
+        return written.replace("{" + placeholder + "}", item) if placeholder and item else written
+
+    def inside(self, key: str, written: str, relative: str) -> Path:
+        """The resolved path of ``relative``, refused unless it lies in the session folder."""
+        section, name = key.split(".")
+        where = f"{self.toml}: [{section}] {name} = {written!r}"
+        if Path(relative).is_absolute():
+            raise InputError(f"{where}: an absolute path; session paths are relative to the "
+                             f"session folder: copy the file into it and name it from there")
+        resolved = (self.folder / relative).resolve()
+        if not resolved.is_relative_to(self.folder):
+            raise InputError(f"{where}: {relative!r} lies outside the session folder "
+                             f"(resolves to {resolved}); copy the file into the session folder")
+        return resolved
 
 
 def load_session(path: Path, schema: Mapping[str, type]) -> Session:
@@ -89,6 +122,7 @@ def load_session(path: Path, schema: Mapping[str, type]) -> Session:
                          f"{', '.join(sorted(schema))} and params.<stage>")
     values: dict[str, Any] = {}
     files: dict[str, tuple[str, ...]] = {}
+    optional: set[str] = set()
     for section, cls in schema.items():
         given = data.get(section, {})
         if not isinstance(given, dict):
@@ -102,13 +136,25 @@ def load_session(path: Path, schema: Mapping[str, type]) -> Session:
         for key, f in fields.items():
             where = f"{toml_path}: [{section}] {key}"
             value = coerce(given[key], hints[key], where) if key in given else default_of(f)
+            check = f.metadata.get("check")
+            problem = check(value) if check is not None and key in given else None
+            if problem:
+                raise InputError(f"{where} = {toml_value(value)}: {problem}")
             values[f"{section}.{key}"] = value
             if f.metadata.get("file"):
                 files[f"{section}.{key}"] = f.metadata.get("builtins", ())
+                if f.metadata.get("optional"):
+                    optional.add(f"{section}.{key}")
     folder = toml_path.parent.resolve()
     name = values.get("session.name") or folder.name
+    problem = name_problem(name)
+    if problem:
+        given = "[session] name" if values.get("session.name") else "the session folder's name"
+        raise InputError(f"{toml_path}: {given} {name!r} {problem}; it names the session's "
+                         f"folder under out/: set [session] name to a plain name such as \"demo\"")
     return Session(folder=folder, name=name, values=values, files=files,
-                   params={stage: dict(table) for stage, table in params.items()})
+                   params={stage: dict(table) for stage, table in params.items()},
+                   optional=frozenset(optional))
 
 
 def default_of(f: dataclasses.Field) -> Any:
@@ -139,3 +185,79 @@ def coerce(value: Any, annotation: Any, where: str) -> Any:
         raise InputError(f"{where}: expected {TYPE_NAMES[annotation]}, got {value!r} "
                          f"({type(value).__name__})")
     return value
+
+
+def toml_value(value: Any) -> str:
+    """A value as session.toml spells it, for messages."""
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(toml_value(v) for v in value) + "]"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return json_string(value)
+    return repr(value)
+
+
+def json_string(text: str) -> str:
+    import json
+    return json.dumps(text, ensure_ascii=False)
+
+
+NAME_MAX = 100
+
+
+def name_problem(name: Any) -> str | None:
+    """Why ``name`` cannot be one folder or file name of its own, or None when it can: not
+    empty, no path separators or control characters, not "." or "..", not hidden (a leading
+    ".", where the workspace keeps its own records), no leading "-" (read as an option), no
+    trailing space or dot, at most NAME_MAX characters."""
+    if not isinstance(name, str) or not name:
+        return "is empty"
+    if len(name) > NAME_MAX:
+        return f"is longer than {NAME_MAX} characters"
+    if "/" in name or "\\" in name:
+        return "holds a path separator"
+    if not name.isprintable():
+        return "holds a control character"
+    if name.startswith("."):
+        return "starts with a dot"
+    if name.startswith("-"):
+        return "starts with a dash"
+    if name != name.rstrip(" .") or name != name.lstrip(" "):
+        return "starts or ends with a space or ends with a dot"
+    return None
+
+
+# -- value checks for schema fields (``setting(..., check=...)``): each returns the problem in
+# words, or None.
+
+def one_of(*choices: str):
+    def check(value: Any) -> str | None:
+        return None if value in choices else f"use one of {', '.join(choices)}"
+    return check
+
+
+def in_range(low: float, high: float):
+    def check(value: Any) -> str | None:
+        ok = isinstance(value, (int, float)) and math.isfinite(value) and low <= value <= high
+        return None if ok else f"must lie in {low:g}..{high:g}"
+    return check
+
+
+def numbers(count: int, low: float = -math.inf, high: float = math.inf, even: bool = False):
+    """A list of ``count`` finite numbers within [low, high] (and even, for frame sizes)."""
+    def check(value: Any) -> str | None:
+        want = f"{count} numbers" + (f" in {low:g}..{high:g}" if math.isfinite(low) else "")
+        if not isinstance(value, (list, tuple)) or len(value) != count:
+            return f"expected a list of {want}"
+        for v in value:
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and low <= v <= high):
+                return f"expected a list of {want}"
+            if even and v % 2:
+                return f"{want}, each even (video encoders need even sizes)"
+        return None
+    return check
+
+
+def not_empty(value: Any) -> str | None:
+    return None if isinstance(value, str) and value.strip() else "must not be empty"

@@ -74,6 +74,20 @@ class Stage:
                scan files). Default: every input.
     publish  : output name -> path under out/<session>/, "{viseme}" for the item.
     tools    : distributions whose installed versions go into the key ("pymeshlab").
+    check    : ``check(inputs, setting, params) -> None``, run before anything runs for each
+               node that is not cached: ``inputs`` maps the stage's session-file inputs to a
+               Path, a builtin name or None (upstream inputs are left out); it reads them
+               cheaply and raises InputError for bad input, so that a bad file is refused
+               before any stage caches or publishes anything.
+    acquire  : for a source stage, ``acquire(targets, setting, params, item) -> str`` writes
+               the session files ``targets`` (input name -> Path to write) from the world (a
+               device), returning one line on what was taken; ``acquiring(setting)`` says
+               whether this session acquires at all. The engine writes them atomically into
+               the session folder, keeps an earlier take, and keys the stage by their bytes.
+    acquires : the input names ``acquire`` writes, the scan itself first.
+    recover  : ``recover(outputs, targets) -> str``: write ``acquires``' files from the outputs
+               (name -> Path) of an entry this source made when it kept its takes only in the
+               cache, so that a session from then gets its takes back without the device.
     """
 
     name: str
@@ -89,6 +103,11 @@ class Stage:
     uses: Callable[[Callable[[str], Any]], Collection[str]] | None = None
     publish: Mapping[str, str] = field(default_factory=dict)
     tools: tuple[str, ...] = ()
+    check: Callable[..., None] | None = None
+    acquire: Callable[..., str] | None = None
+    acquiring: Callable[[Callable[[str], Any]], bool] | None = None
+    acquires: tuple[str, ...] = ()
+    recover: Callable[..., str] | None = None
 
     def __post_init__(self) -> None:
         where = f"stage {self.name!r}"
@@ -167,20 +186,25 @@ class Pipeline:
         raise DefinitionError(f"no stage named {name!r}; stages are {[s.name for s in self.stages]}")
 
 
-def session_file(default: str = "", builtins: Collection[str] = (), doc: str = "") -> Any:
-    """A session key holding a file path (relative to the session folder).
+def session_file(default: str = "", builtins: Collection[str] = (), doc: str = "",
+                 optional: bool = False) -> Any:
+    """A session key holding a file path (relative to the session folder, and inside it).
 
     "" means "not given" (the input is None). A value in ``builtins`` or starting with
     "builtin:" names something shipped with visemesh and is passed through as a string.
+    ``optional``: a file that is not there is not given (None), rather than an error.
     """
-    return field(default=default, metadata={"file": True, "builtins": tuple(builtins), "doc": doc})
+    return field(default=default, metadata={"file": True, "builtins": tuple(builtins), "doc": doc,
+                                            "optional": optional})
 
 
-def setting(default: Any, doc: str = "") -> Any:
-    """A plain session key with its default; lists are stored as tuples to stay immutable."""
+def setting(default: Any, doc: str = "", check: Callable[[Any], str | None] | None = None) -> Any:
+    """A plain session key with its default; lists are stored as tuples to stay immutable.
+    ``check(value)`` returns what is wrong with a given value in words, or None
+    (`pipeline.session.one_of`, `in_range`, `numbers`)."""
     if isinstance(default, list):
         default = tuple(default)
-    return field(default=default, metadata={"doc": doc})
+    return field(default=default, metadata={"doc": doc, "check": check})
 
 
 class StageContext:
@@ -202,6 +226,7 @@ class StageContext:
         self.workers = workers if mapper is not None else 1   # how many tasks ctx.map runs at once
         self.log = logging.LoggerAdapter(logging.getLogger(f"stages.{stage.name}"),
                                          {"stage": stage.label(item)})
+        self.warnings: list[str] = []
 
     @classmethod
     def for_test(cls, stage: Stage, out_dir: Path, inputs: Mapping[str, Any] | None = None,
@@ -236,6 +261,15 @@ class StageContext:
             raise DefinitionError(f"{self.stage.label(self.item)}: setting {key!r} is not declared; "
                                   f"declared are {sorted(self._settings)}")
         return self._settings[key]
+
+    def warn(self, message: str) -> None:
+        """Say that the stage fell back to something weaker than asked (phones spread evenly,
+        a photo without a chart): one line, kept with the cache entry and shown by run,
+        status and explain; ``--strict`` makes the node fail instead."""
+        line = " ".join(str(message).split())
+        if line not in self.warnings:
+            self.warnings.append(line)
+        self.log.warning("%s", line)
 
     def items(self, over: str) -> tuple[str, ...]:
         """The items of a mapping, in order (e.g. the visemes, for a stage that blends them)."""

@@ -21,8 +21,21 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from .cache import Cache
-from .errors import InputError, WorkspaceBusy
+from .cache import Cache, digest_output
+from .errors import WorkspaceBusy, WorkspaceFault
+
+# What the kernel says when the workspace cannot be written, and what to do about it.
+FAULTS = {
+    errno.ENOSPC: ("no space left on the device", "free some space or pass --workspace DIR on "
+                   "another disk"),
+    errno.EDQUOT: ("disk quota exceeded", "free some space or pass --workspace DIR elsewhere"),
+    errno.EROFS: ("read-only file system", "pass --workspace DIR with a writable folder"),
+    errno.EACCES: ("permission denied", "make it writable for this user or pass --workspace DIR"),
+    errno.EPERM: ("operation not permitted", "make it writable for this user or pass "
+                  "--workspace DIR"),
+}
+# A stage that fails with less than this free has most likely failed for want of space.
+LOW_SPACE_BYTES = 4 << 20
 
 
 class Workspace:
@@ -46,14 +59,18 @@ class Workspace:
             for sub in ("cache", "tmp", "runs", "state", "out"):
                 (self.root / sub).mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            raise InputError(f"{self.root}: cannot create the workspace ({exc.strerror}); "
-                             f"pass --workspace DIR with a writable folder") from None
+            raise WorkspaceFault(fault_message(exc) or f"{self.root}: cannot create the "
+                                 f"workspace ({exc.strerror}); pass --workspace DIR with a "
+                                 f"writable folder") from None
 
     @contextmanager
     def locked(self, wait_s: float = 0.0) -> Iterator[None]:
         """Hold the workspace lock; clear tmp/ left by runs that died (no one else is running)."""
         self.create()
-        fd = os.open(self.root / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fd = os.open(self.root / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise WorkspaceFault(fault_message(exc) or str(exc)) from None
         deadline = time.monotonic() + wait_s
         try:
             while True:
@@ -69,10 +86,13 @@ class Workspace:
                             f"{self.root}: another visemesh run (pid {holder}) holds the workspace; "
                             f"wait for it, pass --wait SECONDS, or use another --workspace") from None
                     time.sleep(0.1)
-            os.ftruncate(fd, 0)
-            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-            shutil.rmtree(self.tmp, ignore_errors=True)
-            self.tmp.mkdir(parents=True, exist_ok=True)
+            try:
+                os.ftruncate(fd, 0)
+                os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+                shutil.rmtree(self.tmp, ignore_errors=True)
+                self.tmp.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise WorkspaceFault(fault_message(exc) or str(exc)) from None
             yield
         finally:
             os.close(fd)   # closing releases the flock
@@ -123,23 +143,59 @@ class Workspace:
         for rel in withdrawn:
             remove(out / rel.rstrip("/"))
             record.pop(rel, None)
-        for rel, (source, digest) in sorted(files.items()):
+        try:
+            for rel, (source, digest) in sorted(files.items()):
+                target = out / rel.rstrip("/")
+                # The record is what was written, not what is there now: a file deleted or
+                # changed in out/ since is put back.
+                if (record.get(rel) == digest and target.exists()
+                        and digest_output(target)[0] == digest):
+                    continue
+                if source.is_dir():
+                    sync_folder(source, target)
+                else:
+                    copy_atomic(source, target)
+                record[rel] = digest
+        finally:
+            write_atomic(record_path, json.dumps(record, sort_keys=True, indent=1).encode())
+
+    def published(self, session_name: str) -> dict[str, str]:
+        """What out/<session>/.published.json says was published: path -> sha256."""
+        try:
+            record = json.loads((self.out(session_name) / ".published.json").read_text("utf-8"))
+        except (OSError, ValueError):
+            return {}
+        return record if isinstance(record, dict) else {}
+
+    def unpublish(self, session_name: str) -> int:
+        """Remove what out/<session>/.published.json names, the record, and the folders left
+        empty; nothing else there (a file the user put beside them stays). Returns the number
+        of paths removed."""
+        out = self.out(session_name)
+        removed = 0
+        for rel in sorted(self.published(session_name)):
             target = out / rel.rstrip("/")
-            if record.get(rel) == digest and target.exists():
-                continue
-            if source.is_dir():
-                sync_folder(source, target)
-            else:
-                copy_atomic(source, target)
-            record[rel] = digest
-        write_atomic(record_path, json.dumps(record, sort_keys=True, indent=1).encode())
+            if target.resolve().is_relative_to(out.resolve()) and target.exists():
+                remove(target)
+                removed += 1
+        (out / ".published.json").unlink(missing_ok=True)
+        if out.is_dir():
+            for folder in sorted((p for p in out.rglob("*") if p.is_dir()), reverse=True):
+                if not any(folder.iterdir()):
+                    folder.rmdir()
+            if not any(out.iterdir()):
+                out.rmdir()
+        return removed
 
 
 def write_atomic(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+    try:
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def copy_atomic(source: Path, target: Path) -> None:
@@ -147,8 +203,11 @@ def copy_atomic(source: Path, target: Path) -> None:
         shutil.rmtree(target)
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
-    shutil.copyfile(source, tmp)
-    os.replace(tmp, target)
+    try:
+        shutil.copyfile(source, tmp)
+        os.replace(tmp, target)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def sync_folder(source: Path, target: Path) -> None:
@@ -182,3 +241,38 @@ def remove(path: Path) -> None:
         shutil.rmtree(path)
     elif path.exists():
         path.unlink()
+
+
+def fault_message(exc: OSError) -> str | None:
+    """One line for an OSError that means the workspace cannot be written (disk full,
+    read-only, permission denied): the path, the free space there and the fix; None for any
+    other error."""
+    if exc.errno not in FAULTS:
+        return None
+    what, fix = FAULTS[exc.errno]
+    path = exc.filename or ""
+    return f"{path}: {what} ({free_space(Path(path) if path else Path.cwd())}); {fix}"
+
+
+def free_space(path: Path) -> str:
+    """"12.3 MB free" on the file system holding ``path`` (or its nearest existing parent)."""
+    probe = Path(path).absolute()
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    try:
+        return f"{shutil.disk_usage(probe).free / 1e6:.1f} MB free"
+    except OSError:
+        return "free space unknown"
+
+
+def space_problem(root: Path) -> str | None:
+    """The disk-full line for a stage that failed with the workspace's disk all but full (a
+    library that cannot write says only "cannot write x.exr"); None when there is room."""
+    try:
+        free = shutil.disk_usage(root).free
+    except OSError:
+        return None
+    if free >= LOW_SPACE_BYTES:
+        return None
+    what, fix = FAULTS[errno.ENOSPC]
+    return f"{root}: {what} ({free / 1e6:.1f} MB free); {fix}"

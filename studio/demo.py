@@ -21,11 +21,11 @@ import argparse
 import logging
 import re
 import wave
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
+from pipeline.children import process_pool
 from stages.formats import write_json
 from stages.labels import write_textgrid
 from stages.visemes import INVENTORIES
@@ -132,7 +132,7 @@ def build_session(folder: Path, workers: int = 2) -> Path:
     jobs = [(v, str(folder / "photos" / f"{v}.tif")) for v in VISEMES]
     # Speech is synthesised in a worker process too: eSpeak NG's output depends on what the
     # engine said before in the same process, and a fresh process gives the same bytes.
-    with ProcessPoolExecutor(max_workers=max(1, workers)) as pool:
+    with process_pool(workers) as pool:
         voice = pool.submit(_speech)
         list(pool.map(_write_photo, jobs))
         spoken = voice.result()
@@ -152,12 +152,14 @@ def build_session(folder: Path, workers: int = 2) -> Path:
 
 
 def set_port(toml: Path, port: str) -> None:
-    """Rewrite the [capture] port line of a session.toml."""
+    """Rewrite the [capture] port line of a session.toml, atomically: a demo killed meanwhile
+    leaves the file whole, naming one port or the other."""
+    from pipeline.workspace import write_atomic
     text = toml.read_text(encoding="utf-8")
     new, n = re.subn(r'(?m)^port = ".*"$', f'port = "{port}"', text, count=1)
     if n != 1:
         raise ValueError(f"{toml}: no [capture] port line to set")
-    toml.write_text(new, encoding="utf-8")
+    write_atomic(toml, new.encode("utf-8"))
 
 
 def run_demo(args: argparse.Namespace) -> int:

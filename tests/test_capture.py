@@ -30,13 +30,25 @@ def ctx_for(tmp_path, item="aa", **settings):
                                  settings=base, item=item)
 
 
+def serial_capture(tmp_path, port, item="aa", landmarks=None):
+    """Take ``item`` from the device at ``port`` as the engine does (acquire writes the take's
+    files, then run reads them); returns the take's files."""
+    targets = {"scans": tmp_path / "scans" / f"{item}.ply",
+               "takes": tmp_path / "scans" / f"{item}.capture.json"}
+    targets["scans"].parent.mkdir(parents=True, exist_ok=True)
+    ctx = ctx_for(tmp_path, item, **{"capture.port": port,
+                                     "inputs": {**targets, "landmarks": landmarks}})
+    capture.acquire(targets, ctx.setting, PARAMS, item)
+    capture.run(ctx, PARAMS)
+    return targets
+
+
 def test_serial_capture_writes_a_verified_scan(tmp_path):
     lm = tmp_path / "aa.landmarks.json"
     write_json(lm, subject.landmarks_json("aa"))
     with Emulator() as emu:
         port = emu.start_socket()
-        capture.run(ctx_for(tmp_path, **{"capture.port": port, "inputs": {"landmarks": lm}}),
-                    PARAMS)
+        take = serial_capture(tmp_path, port, landmarks=lm)
         counts = emu.counts("aa")
     out = tmp_path / "out"
     ply = read_ply(out / "raw_scan.ply")
@@ -52,14 +64,16 @@ def test_serial_capture_writes_a_verified_scan(tmp_path):
     assert scanner["settings"]["width"] == 96
     landmarks = json.loads((out / "landmarks.json").read_text())
     assert landmarks["scheme"] == "ibug68" and len(landmarks["points"]) == 68
+    # The take itself is what the stage read: the raw scan is its bytes, the record its device.
+    assert (out / "raw_scan.ply").read_bytes() == take["scans"].read_bytes()
+    assert json.loads(take["takes"].read_text()) == scanner
 
 
 def test_serial_capture_is_deterministic(tmp_path):
     digests = []
     for k in range(2):
         with Emulator() as emu:
-            capture.run(ctx_for(tmp_path / str(k), **{"capture.port": emu.start_socket()}),
-                        PARAMS)
+            serial_capture(tmp_path / str(k), emu.start_socket())
         digests.append((tmp_path / str(k) / "out" / "raw_scan.ply").read_bytes())
     assert digests[0] == digests[1]
 
@@ -67,14 +81,14 @@ def test_serial_capture_is_deterministic(tmp_path):
 def test_failed_transfer_writes_nothing(tmp_path):
     with Emulator(faults=[Fault("flip", chunk=1, times=-1)], chunk_bytes=512) as emu:
         with pytest.raises(DeviceError, match="still corrupt"):
-            capture.run(ctx_for(tmp_path, **{"capture.port": emu.start_socket()}), PARAMS)
-    out = tmp_path / "out"
-    assert not out.exists() or not any(out.iterdir())
+            serial_capture(tmp_path, emu.start_socket())
+    for folder in (tmp_path / "out", tmp_path / "scans"):
+        assert not folder.exists() or not any(folder.iterdir())
 
 
 def test_no_device_is_a_device_error(tmp_path):
     with pytest.raises(DeviceError, match="nothing answers"):
-        capture.run(ctx_for(tmp_path, **{"capture.port": str(tmp_path / "ttyUSB7")}), PARAMS)
+        serial_capture(tmp_path, str(tmp_path / "ttyUSB7"))
 
 
 def test_files_source_keeps_the_frame_and_orients_normals(tmp_path):
@@ -131,9 +145,10 @@ def test_bad_landmarks_file(tmp_path):
         capture.read_landmarks(bad)
 
 
-def test_uses_needs_scan_files_only_for_files():
-    assert "scans" in capture.uses({"capture.source": "files"}.get)
-    assert "scans" not in capture.uses({"capture.source": "serial"}.get)
+def test_a_serial_session_acquires_its_scans_a_files_session_reads_them():
+    assert capture.acquiring({"capture.source": "serial"}.get)
+    assert not capture.acquiring({"capture.source": "files"}.get)
+    assert capture.STAGE.acquires == ("scans", "takes")
     assert capture.STAGE.source and capture.STAGE.over == "visemes"
     assert "capture.port" in capture.STAGE.unkeyed and "capture.port" not in capture.STAGE.settings
 

@@ -183,9 +183,13 @@ def test_clean_removes_this_sessions_entries(visemesh, toy_session):
     assert code == 0 and "removed 7 cache entries" in out
     code, out, _ = visemesh("run", str(toy_session), "--set", "clean.repeat=2")
     assert code == 0 and ran(out) == set()
-    code, out, _ = visemesh("clean", str(toy_session))
-    assert "removed 12 cache entries" in out
+    code, out, err = visemesh("clean", str(toy_session))
+    # The toy's capture keeps no file of what it read: its entries are the only copy.
+    assert "removed 9 cache entries" in out
+    assert "kept 3 cache entries that hold captures found nowhere else" in err
     assert not (visemesh.workspace / "out" / "toy").exists()
+    code, out, err = visemesh("clean", str(toy_session), "--discard-captures")
+    assert code == 0 and "removed 3 cache entries" in out and not err
 
 
 def toy_command(workspace: Path, session: Path, *extra: str) -> list[str]:

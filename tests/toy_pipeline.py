@@ -1,6 +1,8 @@
 """A toy pipeline that exercises the engine without faces: tiny text files in, text files out.
 
     capture[l]  (source)  -> raw.txt        one per letter of [session] letters
+                                            (PIPELINE_TAKES: acquired from a "device" file
+                                            into the session's scans/<l>.txt first)
     clean[l]              -> clean.txt      upper-cases capture[l]
     fit[l]                -> fit.txt        clean[l] + fit[neutral] (neutral = first letter)
     words                 -> words.txt      session file [text] words, repeated
@@ -15,7 +17,9 @@ import os
 import time
 from dataclasses import dataclass, replace
 
-from pipeline import Over, Pipeline, Stage, session_file, setting
+from pathlib import Path
+
+from pipeline import DeviceError, Over, Pipeline, Stage, session_file, setting
 
 
 @dataclass(frozen=True)
@@ -28,6 +32,8 @@ class SessionSection:
 class TextSection:
     words: str = session_file("words.txt")
     port: str = setting("nowhere")
+    scans: str = session_file("scans/{letter}.txt")
+    takes: str = session_file("scans/{letter}.take.json", optional=True)
 
 
 @dataclass(frozen=True)
@@ -123,9 +129,42 @@ SHOUT = Stage(name="shout", version=1, params=NoParams, run=run_shout,
               inputs={"words": "words.words"}, outputs={"shout": "shout.txt"},
               publish={"shout": "shout.txt"})
 
+
+
+def acquire_take(targets, setting, params, item) -> str:
+    """The toy's device is a text file at [text] port; a take is its text and the letter."""
+    device = Path(setting("text.port"))
+    if not device.is_file():
+        raise DeviceError(f"{device}: nothing answers; connect the device")
+    text = device.read_text()
+    targets["scan"].write_text(f"{text.strip()} {item}\n")
+    targets["take"].write_text(f'{{"device": "{device.name}"}}\n')
+    return f"took {item} from {device.name}"
+
+
+def recover_take(outputs, targets) -> str:
+    targets["scan"].write_bytes(outputs["raw"].read_bytes())
+    targets["take"].write_text('{"device": "recovered"}\n')
+    return "recovered the take kept only in the cache"
+
+
+def run_capture_take(ctx, params) -> None:
+    ctx.output("raw").write_text(ctx.input("scan").read_text())
+
+
+CAPTURE_TAKES = Stage(name="capture", version=1, params=NoParams, run=run_capture_take,
+                      over="letters", source=True,
+                      inputs={"scan": "session:text.scans", "take": "session:text.takes"},
+                      outputs={"raw": "raw.txt"}, unkeyed=("text.port",),
+                      acquire=acquire_take, acquiring=lambda setting: True,
+                      acquires=("scan", "take"), recover=recover_take)
+
 STAGES = (CAPTURE, CLEAN, FIT, WORDS, SUMMARY, SHOUT)
 PIPELINE = Pipeline(stages=STAGES, session_schema=SCHEMA, mappings=(LETTERS,))
 # clean at VERSION 2 with the very same output: downstream must stay cached (early cutoff).
 PIPELINE_CLEAN_V2 = Pipeline(stages=tuple(replace(s, version=2) if s is CLEAN else s
                                           for s in STAGES),
                              session_schema=SCHEMA, mappings=(LETTERS,))
+# capture takes its scans from a device into the session folder, keyed by their bytes.
+PIPELINE_TAKES = Pipeline(stages=(CAPTURE_TAKES,) + STAGES[1:], session_schema=SCHEMA,
+                          mappings=(LETTERS,))
