@@ -26,6 +26,7 @@ import numpy as np
 
 from pipeline import InputError, Stage, StageContext
 
+from .audio import check_audio
 from .audio import read_audio as decode_audio
 from .formats import write_json
 from .images import read_png
@@ -57,6 +58,13 @@ class Params:
     crf: int = 18                    # x264 constant rate factor: 18 ~ visually lossless
     preset: str = "medium"           # x264 speed/size trade-off
     audio_kbps: int = 128
+
+    def __post_init__(self) -> None:
+        from .params_check import check_params
+        # x264's range for 8-bit video, and its presets (x264 --help)
+        check_params(self, counts=("audio_kbps",), ranges={"crf": (0, 51)},
+                     choices={"preset": ("ultrafast", "superfast", "veryfast", "faster", "fast",
+                                         "medium", "slow", "slower", "veryslow", "placebo")})
 
 
 def read_audio(path: Path) -> tuple[np.ndarray, int, str]:
@@ -206,6 +214,12 @@ def probe(path: Path) -> dict[str, Any]:
     return out
 
 
+def check(inputs: dict[str, Any], setting: Any, params: Params) -> None:
+    """Refuse, before anything renders, a recording the encoder could not read: the same
+    check as segment's (`stages.audio.check_audio`)."""
+    check_audio(inputs.get("audio"))
+
+
 def run(ctx: StageContext, params: Params) -> None:
     fps = int(ctx.setting("render.fps"))
     files = frame_files(Path(ctx.input("frames")))
@@ -229,4 +243,5 @@ STAGE = Stage(name="encode", version=VERSION, params=Params,
               settings=("render.fps",),
               publish={"video": "video.mp4"},
               tools=("av",),
+              check=check,
               run=run)

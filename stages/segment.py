@@ -31,26 +31,42 @@ this stage does both, picking the first that applies (``method="auto"``):
 3. ``recognise``: without a transcript, each stretch between the VAD's pauses (at most
    ``max_chunk_s``) is recognised with the en-us language model and the hypothesis is then
    aligned as in 2; the report's ``recognised`` holds the words.
-If nothing aligns, phones are spread evenly over the speech of the chunk and the report says so:
-the stage never fails on a hard recording.
+If nothing aligns, phones are spread evenly over the speech of the chunk: the stage never fails
+on a hard recording, but it never falls back silently either. Each weaker result is one line in
+the report's ``warnings`` and a `StageContext.warn` (``--strict`` fails the node): a chunk spread
+evenly or aligned only at the widest beam (noise, a damaged recording or another take), a
+transcript word left out, a recording without speech (without a transcript nothing is then
+recognised: the phones are all ``"sil"`` and the face stays at rest) or one in which nothing
+was recognised.
+
+`check` refuses, before anything runs, the input the stage would choke on: a recording that does
+not decode, is empty or damaged (`stages.audio.check_audio`), a transcript that is not UTF-8 or
+has no words, labels that do not parse or do not fit the recording, and a pronunciation table
+with phones that are not ARPAbet.
 """
 from __future__ import annotations
 
+import math
 import re
 from collections import Counter
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from pipeline import InputError, Stage, StageContext
 
-from .audio import read_audio
+from .audio import check_audio, read_audio
 from .formats import write_json
 from .labels import read_labels
-from .phonemes import ARPABET, SILENCE, normalise_word, strip_stress, to_arpabet
+from .params_check import check_params
+from .phonemes import ARPABET, PHONE_SETS, SILENCE, normalise_word, strip_stress, to_arpabet
 
-VERSION = 3  # 3: compressed integer audio scaled by 2 ** (bits - 1), as WAV (stages/audio.py)
+VERSION = 4  # 3: compressed integer audio scaled by 2 ** (bits - 1), as WAV (stages/audio.py);
+#              4: a recording without speech and without a transcript is all silence (it was
+#              recognised as a word); the report lists warnings
 RATE = 16000              # the en-us acoustic model's sample rate
 FRAME_S = 0.01            # pocketsphinx's frame period (frate 100)
 # Beams from pocketsphinx's default (1e-48) outwards: a wider beam keeps more hypotheses alive
@@ -62,6 +78,9 @@ BEAMS = (1e-48, 1e-80, 1e-120, 1e-160)
 WORD_BEAMS = BEAMS[2:]
 # Fillers a transcript may hold that a speaker barely voices (MFA gives some a single frame).
 FILLERS = frozenset({"uh", "um", "er", "ah", "eh", "hmm", "mm", "mhm", "uhm", "erm"})
+VAD_FRAME_S = 0.03        # the voice activity detector's frame, as `speech_frames` is called
+METHODS = ("auto", "labels", "align", "recognise")
+LABEL_PHONE_SETS = ("auto",) + PHONE_SETS
 
 
 @dataclass(frozen=True)
@@ -72,8 +91,10 @@ class Params:
     min_pause_s: float = 0.2          # a pause at least this long may split the recording
     vad_aggressiveness: int = 2       # WebRTC VAD mode 0 (lenient) - 3 (strict)
 
-
-METHODS = ("auto", "labels", "align", "recognise")
+    def __post_init__(self) -> None:
+        check_params(self, positive=("max_chunk_s",), non_negative=("min_pause_s",),
+                     ranges={"vad_aggressiveness": (0, 3)},      # WebRTC VAD's modes
+                     choices={"method": METHODS, "phone_set": LABEL_PHONE_SETS})
 
 
 # --- audio -----------------------------------------------------------------------------------
@@ -169,21 +190,30 @@ def pronounce(words: list[str], lookup, table: dict) -> tuple[dict[str, str], di
         if lookup(word) is not None:
             continue
         if word in table:
-            given = table[word]
-            phones = (given.split() if isinstance(given, str) else list(given))
-            phones = [strip_stress(p.upper()) for p in phones]
-            bad = [p for p in phones if p not in ARPABET]
-            if bad or not phones:
-                raise InputError(f"[speech.pronunciations] {word} = {given!r}: {bad or 'empty'} "
-                                 f"not ARPAbet; use phones from {' '.join(ARPABET)}")
-            source = "session"
+            phones, source = session_pronunciation(word, table[word]), "session"
         else:
             from .espeak import text_to_phonemes
-            phones = text_to_phonemes(word) or ["AH"]
-            source = "espeak-ng"
+            phones, source = text_to_phonemes(word), "espeak-ng"
+            if not phones:
+                # Something to align rather than nothing: a neutral vowel, said in the report.
+                phones, source = ["AH"], "none (AH)"
         added[word] = " ".join(phones)
         report[word] = {"phones": added[word], "source": source}
     return added, report
+
+
+def session_pronunciation(word: str, given: str | list) -> list[str]:
+    """One ``[speech.pronunciations]`` entry as ARPAbet phones without stress.
+
+    given : "Y UW1 N OW" or ["Y", "UW1", "N", "OW"]. InputError when empty or not ARPAbet.
+    """
+    phones = given.split() if isinstance(given, str) else list(given)
+    phones = [strip_stress(str(p).upper()) for p in phones]
+    bad = [p for p in phones if p not in ARPABET]
+    if bad or not phones:
+        raise InputError(f"[speech.pronunciations] {word} = {given!r}: {bad or 'empty'} "
+                         f"not ARPAbet; use phones from {' '.join(ARPABET)}")
+    return phones
 
 
 # --- pocketsphinx ----------------------------------------------------------------------------
@@ -378,6 +408,9 @@ def align(pcm: np.ndarray, words: list[str], params: Params,
     and each chunk is aligned words-then-phones from the narrowest beam that finds a path.
     The phone pass costs about as much per frame as the word pass and grows with the number
     of distinct states, so short chunks make it cheap.
+
+    The report's ``warnings`` say, one line each, where the result is weaker than an alignment
+    (see `chunk_warnings`); the caller passes them on (`StageContext.warn`).
     """
     added = dict(added or {})
     # Guessed pronunciations and fillers may be skipped when the strict alignment fails.
@@ -390,6 +423,7 @@ def align(pcm: np.ndarray, words: list[str], params: Params,
 
     duration = len(pcm) / RATE
     bounds, groups, timed, how_split = [(0.0, duration)], [list(words)], None, "single chunk"
+    warnings: list[str] = []
     if duration > params.max_chunk_s and words:
         for beam in WORD_BEAMS:
             set_beam(decoder, beam)
@@ -411,6 +445,10 @@ def align(pcm: np.ndarray, words: list[str], params: Params,
             weights = [float(speech[int(a / 0.03):int(b / 0.03)].sum()) for a, b in bounds]
             groups = assign_words(words, None, bounds, weights)
             how_split = "proportional split"
+            warnings.append(
+                f"the {duration:.2f} s recording found no word alignment as a whole at any beam, "
+                f"so it was cut at the voice detector's pauses with the words shared out in "
+                f"proportion to the speech in each part; the audio may not match the transcript")
     phones, chunks = [], []
     i = 0
     while i < len(bounds):
@@ -450,10 +488,39 @@ def align(pcm: np.ndarray, words: list[str], params: Params,
         if skipped and how.startswith("aligned"):
             row["skipped"] = sorted(skipped)
         chunks.append(row)
+        warnings += chunk_warnings(row, group, added)
         i = j + 1
     set_beam(decoder, BEAMS[0])
-    report = {"chunks": chunks, "word_pass": how_split}
+    report = {"chunks": chunks, "word_pass": how_split, "warnings": warnings}
     return contiguous(phones, duration), report
+
+
+def chunk_warnings(row: dict, words: list[str], added: Mapping[str, str]) -> list[str]:
+    """What was weaker than an alignment in one chunk of `align`'s report, one line each.
+
+    row   : the chunk's report row (times, result, skipped words).
+    words : the chunk's transcript words.  added : the guessed pronunciations.
+    A filler the grammar let drop out (``uh`` the speaker barely voiced) is no loss and no
+    warning; a guessed word left out is, since its mouth shapes are missing.
+    """
+    where = f"chunk {row['start_s']:.2f}-{row['end_s']:.2f} s"
+    out = []
+    if row["result"] == "spread evenly":
+        shown = " ".join(words[:6]) + (" ..." if len(words) > 6 else "")
+        out.append(f"{where}: its {len(words)} words ({shown!r}) found no alignment at any "
+                   f"beam, so their phones are spread evenly over it; the audio may not match "
+                   f"the transcript (another take, noise, words missing or added)")
+    elif row["result"] == f"aligned (beam {BEAMS[-1]:g})":
+        out.append(f"{where}: aligned only at the widest beam ({BEAMS[-1]:g}): the audio fits "
+                   f"the speech model badly (noise, a damaged recording or words not spoken); "
+                   f"check its phones")
+    lost = [w for w in row.get("skipped", []) if w not in FILLERS]
+    for word in sorted(set(lost)):
+        how = f"pronounced {added[word]!r}" if word in added else "as the dictionary has it"
+        out.append(f"{where}: {word!r} ({how}) did not fit the audio and was left out, so its "
+                   f"mouth shapes are missing; give its pronunciation in "
+                   f"[speech.pronunciations] or check the transcript")
+    return out
 
 
 def contiguous(phones: list[dict], duration_s: float) -> list[dict]:
@@ -481,74 +548,139 @@ def _push(out: list[dict], start: float, end: float, phone: str, word: str | Non
 
 
 def segment_audio(pcm: np.ndarray, params: Params, transcript: str | None = None,
-                  pronunciations: dict | None = None) -> tuple[list[dict], dict]:
+                  pronunciations: dict | None = None,
+                  source: str = "the recording") -> tuple[list[dict], dict]:
     """Automatic segmentation of 16 kHz mono speech: (phones, report).
 
+    pcm        : (n,) int16 at 16 kHz.
     transcript : the words spoken, or None to recognise them first.
+    source     : the recording's name, for the warnings.
+    Without a transcript only the stretches in which the voice activity detector hears speech
+    are recognised: silence and hum give no words (the language model would otherwise find
+    one), so a recording without speech is all ``"sil"``. The report's ``warnings`` (one line
+    each) say where the result is weaker than asked.
     """
-    speech = None                       # VAD frames, only where a split needs them
+    speech = speech_frames(pcm, params.vad_aggressiveness)
+    speech_s = float(speech.sum()) * VAD_FRAME_S
+    warnings: list[str] = []
     if transcript is not None:
-        decoder = make_decoder()
         words = tokenise(transcript)
         method = "align"
+        if not speech.any() and words:
+            warnings.append(f"no speech found in {source}, yet the transcript has {len(words)} "
+                            f"words: where they are placed is a guess; check that the recording "
+                            f"goes with the transcript")
     else:
-        recogniser = make_decoder(with_lm=True)
-        speech = speech_frames(pcm, params.vad_aggressiveness)
         duration = len(pcm) / RATE
-        bounds = chunk_bounds(duration, find_pauses(speech, 0.03, params.min_pause_s),
+        bounds = chunk_bounds(duration, find_pauses(speech, VAD_FRAME_S, params.min_pause_s),
                               params.max_chunk_s)
-        words = [w for a, b in bounds
-                 for w in recognise(recogniser, pcm[int(a * RATE):int(b * RATE)])]
-        decoder = make_decoder()
+        words = []
+        if speech.any():
+            recogniser = make_decoder(with_lm=True)
+            for a, b in bounds:
+                if speech[int(a / VAD_FRAME_S):int(math.ceil(b / VAD_FRAME_S))].any():
+                    words += recognise(recogniser, pcm[int(a * RATE):int(b * RATE)])
         method = "recognise+align"
+        if not speech.any():
+            warnings.append(f"no speech found in {source}; the face stays at rest")
+        elif not words:
+            warnings.append(f"no words recognised in {source}, though {speech_s:.2f} s of it "
+                            f"sounds like speech to the voice detector (noise, music or a "
+                            f"damaged recording?); the face stays at rest; give a transcript of "
+                            f"the words spoken")
+    decoder = make_decoder()
     added, oov = pronounce(words, decoder.lookup_word, pronunciations or {})
+    for word, row in sorted(oov.items()):
+        if row["source"] == "none (AH)":
+            warnings.append(f"{word!r} is in no dictionary and eSpeak NG gives it no phones, so "
+                            f"it is aligned as AH; give its pronunciation in "
+                            f"[speech.pronunciations]")
     phones, report = align(pcm, words, params, speech, added, decoder)
     report.update(method=method, words=len(words), out_of_dictionary=oov,
-                  recognised=" ".join(words) if transcript is None else None)
+                  recognised=" ".join(words) if transcript is None else None,
+                  warnings=warnings + report["warnings"])
     return phones, report
 
 
 # --- the stage -------------------------------------------------------------------------------
 
+def chosen_method(method: str, labels: Any, transcript: Any) -> str:
+    """The method ``auto`` stands for: labels if given, else align with a transcript, else
+    recognise; InputError when the method asked for lacks its file."""
+    if method == "auto":
+        return "labels" if labels else "align" if transcript else "recognise"
+    if method == "labels" and not labels:
+        raise InputError("segment: method = labels, but [speech] labels is not set; name "
+                         "a TextGrid, Audacity, HTK or JSON label file")
+    if method == "align" and not transcript:
+        raise InputError("segment: method = align, but [speech] transcript is not set; "
+                         "name a text file with the words spoken")
+    return method
+
+
+def read_transcript(path: Path) -> str:
+    """A transcript's text; InputError (naming it) unless it is UTF-8 text with words."""
+    try:
+        text = Path(path).read_bytes().decode("utf-8")
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read the transcript ({exc.strerror})") from None
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{path}: the transcript is not UTF-8 text (byte {exc.start}: "
+                         f"{exc.object[exc.start:exc.start + 1]!r}); save it as UTF-8") from None
+    if "\x00" in text:
+        raise InputError(f"{path}: the transcript holds NUL bytes (UTF-16, or no text at "
+                         f"all); save it as UTF-8 text")
+    if not tokenise(text):
+        raise InputError(f"{path}: the transcript has no words; write the words spoken, or "
+                         f"remove the transcript key to recognise them")
+    return text
+
+
+def check(inputs: Mapping[str, Any], setting: Callable[[str], Any], params: Params) -> None:
+    """Refuse, before anything runs, what `run` would choke on (see the module docstring).
+
+    Reads the recording's header (a compressed one's first seconds), the transcript and the
+    labels only where the method uses them, as `run` does.
+    """
+    audio = check_audio(inputs.get("audio"))
+    labels, transcript = inputs.get("labels"), inputs.get("transcript")
+    method = chosen_method(params.method, labels, transcript)
+    if method == "labels":
+        # A compressed file's duration beyond its first seconds is the header's estimate: the
+        # labels are then only parsed here, and run checks them against the decoded length.
+        read_labels(labels, audio.duration_s if audio.exact else None, params.phone_set)
+        return
+    if method == "align":
+        read_transcript(transcript)
+    for word, given in sorted(dict(setting("speech.pronunciations") or {}).items()):
+        session_pronunciation(word, given)
+
+
 def run(ctx: StageContext, params: Params) -> None:
-    if params.method not in METHODS:
-        raise InputError(f"segment: method {params.method!r} is unknown; use one of "
-                         f"{', '.join(METHODS)}")
     audio_path = ctx.input("audio")
     samples, rate = read_audio(audio_path)
-    if len(samples) == 0:
-        raise InputError(f"{audio_path}: the audio is empty; record or export it again")
     duration = len(samples) / rate
     labels, transcript_path = ctx.input("labels"), ctx.input("transcript")
-    method = params.method
-    if method == "auto":
-        method = "labels" if labels else "align" if transcript_path else "recognise"
+    method = chosen_method(params.method, labels, transcript_path)
     report = {"audio": {"duration_s": round(duration, 6), "sample_rate": rate,
                         "channels": int(samples.shape[1])}}
     if method == "labels":
-        if not labels:
-            raise InputError("segment: method = labels, but [speech] labels is not set; name "
-                             "a TextGrid, Audacity, HTK or JSON label file")
         phones = read_labels(labels, duration, params.phone_set)
-        report.update(method="labels", labels=Path(labels).name)
+        report.update(method="labels", labels=Path(labels).name, warnings=[])
     else:
-        transcript = None
-        if method == "align":
-            if not transcript_path:
-                raise InputError("segment: method = align, but [speech] transcript is not set; "
-                                 "name a text file with the words spoken")
-            transcript = Path(transcript_path).read_text(encoding="utf-8")
-            if not tokenise(transcript):
-                raise InputError(f"{transcript_path}: the transcript has no words; write the "
-                                 f"words spoken, or remove the transcript key to recognise")
+        transcript = read_transcript(transcript_path) if method == "align" else None
         pronunciations = dict(ctx.setting("speech.pronunciations") or {})
         pcm = to_pcm16(samples, rate)
-        phones, auto = segment_audio(pcm, params, transcript, pronunciations)
+        # The file's name, not its path: the report is the same wherever the session lies.
+        phones, auto = segment_audio(pcm, params, transcript, pronunciations,
+                                     source=Path(audio_path).name)
         # Times were computed at 16 kHz; rescale the end onto the original duration.
         phones = contiguous(phones, duration)
         report.update(auto)
         for word, row in sorted(auto["out_of_dictionary"].items()):
             ctx.log.info("%r not in the dictionary: %s from %s", word, row["phones"], row["source"])
+    for line in report["warnings"]:
+        ctx.warn(line)
     report["phones"] = len(phones)
     write_json(ctx.output("phones"), phones)
     write_json(ctx.output("report"), report)
@@ -563,4 +695,5 @@ STAGE = Stage(
     settings=("speech.pronunciations",),
     publish={"phones": "phones.json"},
     tools=("pocketsphinx", "soxr", "webrtcvad-wheels", "espeakng-loader", "praatio"),
+    check=check,
 )

@@ -207,3 +207,45 @@ def test_mfa_spontaneous_speech_aligns_within_25_ms(name):
     hyp = np.array([p["start_s"] for p in phones[1:]])
     gaps = np.abs(ref[:, None] - hyp[None, :]).min(axis=1)
     assert (gaps <= 0.025 + 1e-9).mean() >= 0.80 and (gaps <= 0.050 + 1e-9).mean() >= 0.90
+
+
+def run_on(tmp_path, name, pcm, transcript=None):
+    """The stage on 16 kHz ``pcm`` (and a transcript): (phones, report, the context's warnings)."""
+    write_wav(tmp_path / f"{name}.wav", pcm, 16000)
+    inputs = {"audio": tmp_path / f"{name}.wav"}
+    if transcript is not None:
+        (tmp_path / f"{name}.txt").write_text(transcript, encoding="utf-8")
+        inputs["transcript"] = tmp_path / f"{name}.txt"
+    ctx = StageContext.for_test(STAGE, tmp_path / name, inputs=inputs,
+                                settings={"speech.pronunciations": {}})
+    STAGE.run(ctx, Params())
+    phones = json.loads((tmp_path / name / "phones.json").read_text(encoding="utf-8"))
+    report = json.loads((tmp_path / name / "segment.json").read_text(encoding="utf-8"))
+    return phones, report, ctx.warnings
+
+
+def test_silence_without_a_transcript_is_all_rest_and_says_so(tmp_path):
+    phones, report, warnings = run_on(tmp_path, "quiet", np.zeros(24000, np.int16))
+    assert [p["phone"] for p in phones] == ["sil"] and report["recognised"] == ""
+    assert warnings == report["warnings"] and len(warnings) == 1
+    assert "no speech found in quiet.wav" in warnings[0]
+
+
+def test_silence_with_a_transcript_is_a_guess_and_says_so(tmp_path):
+    _, report, warnings = run_on(tmp_path, "quiet", np.zeros(24000, np.int16), "hello world")
+    assert warnings[0].startswith("no speech found in quiet.wav, yet the transcript has 2 words")
+
+
+def test_an_alignment_that_fails_is_spread_evenly_with_a_warning(tmp_path):
+    # 0.2 s holds 20 frames; 20 phones need 3 frames each: no path at any beam.
+    words = "hello world this is a short test"
+    phones, report, warnings = run_on(tmp_path, "short", speak("hello")[:3200], words)
+    assert report["chunks"][0]["result"] == "spread evenly"
+    assert [w for w in dict.fromkeys(p["word"] for p in phones) if w] == words.split()
+    assert any("spread evenly" in w and "its 7 words ('hello world this is a short ...')" in w
+               for w in warnings)
+
+
+def test_a_clean_alignment_warns_of_nothing(tmp_path):
+    _, report, warnings = run_on(tmp_path, "said", speak("hello world"), "hello world")
+    assert report["chunks"][0]["result"].startswith("aligned") and warnings == []
