@@ -65,6 +65,7 @@ from pipeline import InputError, Stage, StageContext
 from stages.images import read_exr, read_png, srgb_encode, write_exr, write_png
 from stages.formats import Faces, Image, Points, write_json
 from stages.generic_face import CAVITY, PART_NAMES, SKIN
+from stages.params_check import check_params
 
 VERSION = 36  # 2: texture.png encoded in float64 (stages.images); 3: coverage.png written as
 #              (h, w, 1): OpenImageIO 3.2 mis-reads a 2-D array (scrambled rows, heap damage);
@@ -127,6 +128,12 @@ class Params:
                                          # where the photo's backdrop is not found
     backdrop_from_border: bool = True    # texels on the photo's backdrop (the border's plain
                                          # colour, reached from the border): unseen
+
+    def __post_init__(self) -> None:
+        check_params(self, counts=("depth_buffer_px",),
+                     non_negative=("depth_tolerance_m", "edge_margin_m", "edge_jump_m",
+                                   "mouth_edge_margin_m", "outline_margin_m"),
+                     ranges={"min_cos": (-1, 1)})
 
 
 @dataclass(frozen=True)
@@ -833,6 +840,11 @@ def read_coverage(path: Path | None, size: int) -> np.ndarray:
     return codes[..., 0]
 
 
+def check(inputs, setting, params: Params) -> None:
+    """Before anything runs: camera.json parses and holds a whole camera."""
+    read_camera(inputs.get("calibration"))
+
+
 def run(ctx: StageContext, params: Params) -> None:
     size = int(ctx.setting("render.texture_px"))
     if not 16 <= size <= MAX_TEXTURE_PX:
@@ -888,4 +900,4 @@ STAGE = Stage(name="bake", version=VERSION, params=Params, over="visemes",
               settings=("render.texture_px",),
               publish={"coverage": "textures/{viseme}.coverage.png"},
               tools=("OpenImageIO",),
-              run=run)
+              run=run, check=check)

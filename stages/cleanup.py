@@ -40,6 +40,7 @@ import numpy as np
 from pipeline import InputError, Stage, StageContext
 
 from .formats import Points, read_ply, write_json, write_ply
+from .params_check import check_params
 from .scan_import import orient_normals
 
 T = TypeVar("T")
@@ -57,6 +58,12 @@ class Params:
     max_points: int = 80000             # a denser scan thinned to about this many (0: never)
     normal_neighbours: int = 12
     min_points: int = 1000
+
+    def __post_init__(self) -> None:
+        check_params(self, counts=("neighbours", "loop_neighbours", "normal_neighbours",
+                                   "min_points"),
+                     non_negative=("spacing_m", "max_points"), positive=("std_ratio",),
+                     fractions=("loop_probability",))
 
 
 def check_scan(points: Points, name: str, min_points: int) -> None:

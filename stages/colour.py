@@ -43,6 +43,11 @@ Method
    (`correction_from`, the figures those of the neutral's chart). The neutral's photo must
    show the chart.
 
+Before anything runs, `check` refuses a photo that does not open, is not RGB(A), is of an
+implausible size or is cut short, an encoding or chart that is not known, and chart corners that
+are not 4 finite [x, y] pairs with every patch inside the photo (whether a chart is found is
+only known when the stage runs: detection takes seconds).
+
 Cheung, V., Westland, S., Connah, D., Ripamonti, C. (2004). A comparative study of the
 characterisation of colour cameras by means of neural networks and polynomial transforms.
 Coloration Technology 120, 19-25.
@@ -51,7 +56,10 @@ Regression. IEEE Transactions on Image Processing 24(5), 1460-1470.
 """
 from __future__ import annotations
 
+import functools
 import json
+import math
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -61,6 +69,7 @@ import numpy as np
 from pipeline import InputError, Stage, StageContext
 from stages.formats import Image, write_json
 from stages.images import LINEAR_SPACE, srgb_encode, write_exr
+from stages.params_check import check_params
 
 VERSION = 4  # 2: previews through stages.images (float64 sRGB encoding); 3, 4: clipped patches out
 
@@ -73,6 +82,13 @@ CORNER_GRID = np.array([[(k - 1) % GRID_COLUMNS, (k - 1) // GRID_COLUMNS]
                         for k in CORNER_PATCHES], np.float64)
 INNER_FRACTION = 0.4      # of the patch pitch: well inside a patch (patches are ~85 % of it)
 SAMPLES_PER_SIDE = 9
+# colour-science's 24-patch charts (a test keeps the list true): `check` knows these names
+# without importing colour-science, which takes seconds; another name is looked up there.
+CHARTS_24 = ("ColorChecker 1976", "ColorChecker 2005", "BabelColor Average",
+             "ColorChecker24 - Before November 2014", "ColorChecker24 - After November 2014",
+             "babel_average", "cc2005", "ccb2014", "cca2014")
+MIN_PHOTO_PX = 64                 # a side shorter than this cannot show a chart to sample
+MAX_PHOTO_PIXELS = 200_000_000    # beyond any camera: decoded as float it fills gigabytes
 
 
 @dataclass(frozen=True)
@@ -80,6 +96,12 @@ class Params:
     method: str = "Finlayson 2015"   # a key of CORRECTION_METHODS
     degree: int = 3                  # polynomial degree, for Finlayson 2015 and Vandermonde
     linearise: bool = True           # undo the camera's tone curve on the grey ramp first
+
+    def __post_init__(self) -> None:
+        check_params(self, counts=("degree",), choices={"method": CORRECTION_METHODS})
+        if self.degree > MAX_DEGREE.get(self.method, self.degree):
+            raise ValueError(f"degree must be at most {MAX_DEGREE[self.method]} for method "
+                             f"{self.method!r}, got {self.degree}")
 
 
 # --- Correction registry ---------------------------------------------------------------------
@@ -95,6 +117,9 @@ CORRECTION_METHODS = {
     "Finlayson 2015": "root-polynomial expansion of the given degree (exposure invariant)",
     "Vandermonde": "Vandermonde polynomial of the given degree",
 }
+# colour-science defines Finlayson 2015 to degree 4 (22 terms); Vandermonde's 3 d + 1 terms
+# must not outnumber the chart's 24 patches. Cheung 2004 takes no degree.
+MAX_DEGREE = {"Finlayson 2015": 4, "Vandermonde": 7}
 
 
 def fit_correction(measured: np.ndarray, reference: np.ndarray, method: str = "Cheung 2004",
@@ -235,33 +260,37 @@ def delta_e2000(rgb_a: np.ndarray, rgb_b: np.ndarray) -> np.ndarray:
 
 def known_colour_spaces() -> list[str]:
     """Names and aliases of OpenImageIO's OCIO colour spaces."""
+    return list(_colour_spaces())
+
+
+@functools.lru_cache(maxsize=1)
+def _colour_spaces() -> tuple[str, ...]:
+    # Loading the config takes ~0.1 s: once per process, not once per photo.
     import OpenImageIO as oiio
 
     cfg = oiio.ColorConfig()
     names = list(cfg.getColorSpaceNames())
     for name in list(names):
         names += list(cfg.getAliases(name))
-    return names
+    return tuple(names)
 
 
-def read_photo(path: Path, encoding: str, name: str | None = None) -> Image:
-    """Read a photo with OpenImageIO and convert it from ``encoding`` to lin_rec709_scene.
-
-    path     : any file OpenImageIO reads; RGB or RGBA (alpha dropped), any bit depth.
-    encoding : an OCIO colour space name or alias of OpenImageIO's config ("srgb_display").
-    name     : how to name the file in messages (default: the path).
-    Returns (h, w, 3) float32, linear Rec.709, row 0 at the top.
-    """
-    import OpenImageIO as oiio
-
-    label = name or str(path)
-    if encoding not in known_colour_spaces():
+def check_encoding(encoding: str) -> None:
+    """InputError unless ``encoding`` is a colour space (or alias) of OpenImageIO's config."""
+    if not isinstance(encoding, str) or encoding not in _colour_spaces():
         raise InputError(f"session [camera] encoding {encoding!r} is not an OCIO colour space "
                          f"of OpenImageIO's config; use e.g. 'srgb_display', 'lin_rec709_scene', "
                          f"'g22_rec709' or 'lin_ap1' (run `oiiotool --colorconfiginfo` for all)")
+
+
+def open_photo(path: Path, label: str) -> Any:
+    """OpenImageIO's ImageInput on a photo, checked to be RGB or RGBA; the caller closes it.
+    InputError names the photo (``label``) when it does not open or is CMYK or grey."""
+    import OpenImageIO as oiio
+
     inp = oiio.ImageInput.open(str(path))
     if inp is None:
-        raise InputError(f"{label}: OpenImageIO cannot read it ({oiio.geterror().strip()}); "
+        raise InputError(f"{label}: OpenImageIO cannot read it ({_one_line(oiio.geterror())}); "
                          f"export the photo as TIFF, PNG, JPEG or EXR")
     try:
         spec = inp.spec()
@@ -277,9 +306,34 @@ def read_photo(path: Path, encoding: str, name: str | None = None) -> Image:
             kind = "greyscale" if spec.nchannels == 1 else "grey + alpha"
             raise InputError(f"{label}: 3 channels expected, got {spec.nchannels} ({kind}); "
                              f"re-export the photo as RGB")
+    except BaseException:
+        inp.close()
+        raise
+    return inp
+
+
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
+def read_photo(path: Path, encoding: str, name: str | None = None) -> Image:
+    """Read a photo with OpenImageIO and convert it from ``encoding`` to lin_rec709_scene.
+
+    path     : any file OpenImageIO reads; RGB or RGBA (alpha dropped), any bit depth.
+    encoding : an OCIO colour space name or alias of OpenImageIO's config ("srgb_display").
+    name     : how to name the file in messages (default: the path).
+    Returns (h, w, 3) float32, linear Rec.709, row 0 at the top.
+    """
+    import OpenImageIO as oiio
+
+    label = name or str(path)
+    check_encoding(encoding)
+    inp = open_photo(path, label)
+    try:
+        spec = inp.spec()
         pixels = inp.read_image(0, 0, 0, 3, "float")
         if pixels is None:
-            raise InputError(f"{label}: cannot decode pixels ({inp.geterror().strip()}); "
+            raise InputError(f"{label}: cannot decode pixels ({_one_line(inp.geterror())}); "
                              f"re-export the photo")
     finally:
         inp.close()
@@ -321,6 +375,31 @@ def _apply_h(h: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return p[:, :2] / p[:, 2:3]
 
 
+def patch_pixels(corners_px: np.ndarray, width: int, height: int
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """The pixels each patch is sampled at: columns and rows (24, 81) int, patch order 1..24.
+
+    corners_px : (4, 2) float, x = column, y = row: centres of patches 1, 6, 24, 19.
+    Raises InputError if a patch leaves a width x height photo.
+    """
+    h = homography(CORNER_GRID, corners_px)
+    offsets = (np.linspace(-0.5, 0.5, SAMPLES_PER_SIDE) * INNER_FRACTION)
+    ox, oy = np.meshgrid(offsets, offsets)
+    lattice = np.c_[ox.ravel(), oy.ravel()]
+    cols, rows = [], []
+    for k in range(24):
+        with np.errstate(all="ignore"):     # corners on one line: no homography, refused below
+            pts = _apply_h(h, lattice + [k % GRID_COLUMNS, k // GRID_COLUMNS])
+        inside = np.isfinite(pts).all() and np.all(np.rint(pts) >= 0) \
+            and np.rint(pts[:, 0]).max() < width and np.rint(pts[:, 1]).max() < height
+        if not inside:
+            raise InputError(f"chart patch {k + 1} lies outside the photo ({width}x{height}); "
+                             f"check session [camera] chart_corners_px")
+        cols.append(np.rint(pts[:, 0]).astype(int))
+        rows.append(np.rint(pts[:, 1]).astype(int))
+    return np.array(cols), np.array(rows)
+
+
 def sample_patches(image: Image, corners_px: np.ndarray) -> np.ndarray:
     """Median colour of the inner part of each patch.
 
@@ -328,19 +407,11 @@ def sample_patches(image: Image, corners_px: np.ndarray) -> np.ndarray:
     corners_px : (4, 2) float, x = column, y = row: centres of patches 1, 6, 24, 19.
     Returns (24, 3) float64 in patch order 1..24. Raises InputError if a patch leaves the image.
     """
-    h = homography(CORNER_GRID, corners_px)
-    offsets = (np.linspace(-0.5, 0.5, SAMPLES_PER_SIDE) * INNER_FRACTION)
-    ox, oy = np.meshgrid(offsets, offsets)
-    lattice = np.c_[ox.ravel(), oy.ravel()]
-    out = np.empty((24, 3))
     height, width = image.shape[:2]
+    cols, rows = patch_pixels(corners_px, width, height)
+    out = np.empty((24, 3))
     for k in range(24):
-        pts = _apply_h(h, lattice + [k % GRID_COLUMNS, k // GRID_COLUMNS])
-        ix, iy = np.rint(pts[:, 0]).astype(int), np.rint(pts[:, 1]).astype(int)
-        if ix.min() < 0 or iy.min() < 0 or ix.max() >= width or iy.max() >= height:
-            raise InputError(f"chart patch {k + 1} lies outside the photo ({width}x{height}); "
-                             f"check session [camera] chart_corners_px")
-        out[k] = np.median(image[iy, ix].astype(np.float64), axis=0)
+        out[k] = np.median(image[rows[k], cols[k]].astype(np.float64), axis=0)
     return out
 
 
@@ -506,6 +577,76 @@ def _patch_names(chart: str) -> list[str]:
     return list(colour.CCS_COLOURCHECKERS[chart].data)
 
 
+# --- Checks before anything runs ---------------------------------------------------------------
+
+def chart_corners(value: Any) -> np.ndarray | None:
+    """session [camera] chart_corners_px as (4, 2) float64 pixels, None when empty (find the
+    chart); InputError for anything but 4 [x, y] pairs of finite numbers."""
+    if isinstance(value, (list, tuple)) and len(value) == 0:
+        return None
+    number = (lambda c: isinstance(c, (int, float)) and not isinstance(c, bool)
+              and math.isfinite(c))
+    if not (isinstance(value, (list, tuple)) and len(value) == 4
+            and all(isinstance(p, (list, tuple)) and len(p) == 2 and all(map(number, p))
+                    for p in value)):
+        raise InputError(f"session [camera] chart_corners_px: 4 [x, y] pairs expected (centres "
+                         f"of patches 1, 6, 24, 19 in the photo's pixels, finite numbers), got "
+                         f"{value!r}; fix them, or write [] to find the chart automatically")
+    return np.asarray(value, np.float64)
+
+
+def check_chart(chart: str) -> None:
+    """InputError unless ``chart`` names a 24-patch chart colour-science knows."""
+    if not isinstance(chart, str):
+        raise InputError(f"session [camera] chart {chart!r} is not a chart name; use e.g. "
+                         f"'ColorChecker24 - After November 2014'")
+    if chart not in CHARTS_24:
+        reference_rgb(chart)
+
+
+def check_photo(path: Path, label: str) -> tuple[int, int]:
+    """Open a photo as `read_photo` does and read its last row, which a file cut short lacks
+    (a full decode would cost ten times more); returns (width, height). InputError names the
+    photo: unreadable, not RGB(A), an implausible size, cut short."""
+    inp = open_photo(path, label)
+    try:
+        spec = inp.spec()
+        width, height = spec.width, spec.height
+        if min(width, height) < MIN_PHOTO_PX or width * height > MAX_PHOTO_PIXELS:
+            raise InputError(f"{label}: {width}x{height} pixels is not a plausible photo (at "
+                             f"least {MIN_PHOTO_PX} a side, at most {MAX_PHOTO_PIXELS // 10**6} "
+                             f"megapixels); export the camera's photo at its own size")
+        last = inp.read_scanlines(0, 0, height - 1, height, 0, 0, 3, "float")
+        error = _one_line(inp.geterror())     # read, so OpenImageIO has none pending at exit
+        if last is None:
+            raise InputError(f"{label}: cannot decode its pixels ({error or 'no data'}); the "
+                             f"file is cut short or damaged: re-export or re-transfer the photo")
+    finally:
+        inp.close()
+    return width, height
+
+
+def check(inputs: Mapping[str, Path | str | None], setting: Callable[[str], Any],
+          params: Params) -> None:
+    """Before anything runs (one viseme's photo): the photo opens, is RGB(A), of a plausible
+    size and complete; [camera] encoding, chart and chart_corners_px are usable, every patch
+    inside the photo. Cheap: no full decode, no chart detection, no colour-science import for
+    the charts it ships."""
+    path = inputs.get("photo")
+    if path is None:
+        raise InputError("session [camera] photos is not set; name the photo files, e.g. "
+                         "photos = \"photos/{viseme}.tif\"")
+    check_encoding(setting("camera.encoding"))
+    check_chart(setting("camera.chart"))
+    corners = chart_corners(setting("camera.chart_corners_px"))
+    width, height = check_photo(Path(path), Path(path).name)
+    if corners is not None:
+        try:
+            patch_pixels(corners, width, height)
+        except InputError as exc:
+            raise InputError(f"{Path(path).name}: {exc}") from None
+
+
 def run(ctx: StageContext, params: Params) -> None:
     path = ctx.input("photo")
     name = f"photo for {ctx.item}" if ctx.item else "photo"
@@ -513,14 +654,12 @@ def run(ctx: StageContext, params: Params) -> None:
         raise InputError(f"{name}: session [camera] photos is not set; name the photo files, "
                          f"e.g. photos = \"photos/{{viseme}}.tif\"")
     name = f"{Path(path).name} ({ctx.item})" if ctx.item else Path(path).name
-    corners = ctx.setting("camera.chart_corners_px")
+    corners = chart_corners(ctx.setting("camera.chart_corners_px"))
     image = read_photo(Path(path), ctx.setting("camera.encoding"), name)
     neutral = ctx.input("neutral")
     try:
         corrected, report = correct_photo(image, ctx.setting("camera.chart"), params.method,
-                                          params.degree,
-                                          np.asarray(corners) if len(corners) else None,
-                                          name, params.linearise)
+                                          params.degree, corners, name, params.linearise)
     except NoChartFound as exc:
         if neutral is None:
             raise NoChartFound(f"{exc}; or show the chart in the neutral viseme's photo, whose "
@@ -545,4 +684,4 @@ STAGE = Stage(name="colour", version=VERSION, params=Params, over="visemes",
               settings=("camera.encoding", "camera.chart", "camera.chart_corners_px"),
               publish={"report": "reports/colour/{viseme}.json"},
               tools=("OpenImageIO", "colour-science", "colour-checker-detection"),
-              run=run)
+              run=run, check=check)

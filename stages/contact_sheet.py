@@ -23,6 +23,8 @@ import numpy as np
 
 from pipeline import Stage, StageContext
 
+from .params_check import check_params
+
 VERSION = 1
 
 
@@ -30,6 +32,9 @@ VERSION = 1
 class Params:
     tile_px: int = 256
     columns: int = 5
+
+    def __post_init__(self) -> None:
+        check_params(self, counts=("tile_px", "columns"))
 
 
 def thumbnail(image: np.ndarray, tile_px: int) -> np.ndarray:

@@ -36,6 +36,7 @@ from pipeline import InputError, Stage, StageContext
 
 from .formats import Faces, Points, UV
 from .meshes import head_frame
+from .params_check import check_params
 
 VERSION = 2  # 2: a head not in the convention's frame turned upright by the root node
 
@@ -47,6 +48,9 @@ ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER = 34962, 34963
 class Params:
     unlit: bool = True               # KHR_materials_unlit: show the texture as photographed
     centre: bool = True              # move the face's centre to the origin
+
+    def __post_init__(self) -> None:
+        check_params(self)
 
 
 def vertex_normals(vertices: Points, faces: Faces) -> np.ndarray:

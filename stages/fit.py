@@ -8,7 +8,8 @@ Inputs:  clean_scan  PLY point cloud with outward normals, metres, scanner frame
 Outputs: fitted      fitted.npz: vertices (n, 3) float32 metres, faces, part, landmarks as the
                      template; the mouth interior placed for this viseme (stages/interior.py)
          report      fit.json: scan-to-surface distances (mean, p95, max) over the face and the
-                     lips, landmark sources, alignment, timings of each step
+                     lips, landmark sources, alignment, each step (timings go to the log: the
+                     same inputs give the same bytes)
          error_map   fit_error.png: the scan-to-surface distance mapped on the mesh
          landmarks_out  landmarks.json: where the template's 68 landmarks ended up
 
@@ -64,6 +65,7 @@ Method
 from __future__ import annotations
 
 import json
+import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -74,7 +76,11 @@ from pipeline import InputError, Stage, StageContext
 
 from .formats import Faces, Points, read_ply, write_json
 from .generic_face import SKIN
+from .params_check import check_params
 from .plots import figure, inside_polygon, save_png
+
+# The logger ctx.log wraps for this stage: `fit_skin` works on arrays and has no ctx.
+log = logging.getLogger(__name__)
 
 VERSION = 92  # 92: quarter-turn starts, up +z where the scanner looks along y; 91: an
 #              upside-down start (a depth camera's frame);
@@ -182,6 +188,23 @@ class Params:
                                             # scanner saw (`lip_edges_in_view`; 0: off)
     rim_edge_window_mm: float = 6.0         # ... each looked for this far from its rim vertex
     rim_edge_jump_mm: float = 3.0           # ... past it the next sample is this much further
+
+    def __post_init__(self) -> None:
+        check_params(
+            self, choices={"method": FIT_METHODS},
+            counts=("iterations_per_step", "reverse_points", "data_neighbours",
+                    "border_neighbours", "min_scan_points"),
+            non_negative=("stiffness", "icp_iterations", "lip_stiffness_scale",
+                          "landmark_weight", "jaw_patch_sigma_mm", "reverse_weight",
+                          "border_fade_mm", "profile_weight", "free_space_weight",
+                          "free_space_mm", "free_space_reach_mm", "lip_edge_opening_mm",
+                          "lips_apart_mm", "landmarks_onto_scan_mm", "rim_edge_weight"),
+            positive=("lip_radius_mm", "max_distance_mm", "final_distance_mm",
+                      "profile_window_mm", "lip_prior_tolerance_mm", "rim_edge_window_mm",
+                      "rim_edge_jump_mm"),
+            fractions=("jaw_patch_share", "point_to_point", "lip_contour_smoothing",
+                       "lip_symmetry", "lip_corner_pairing", "lip_edge_share"),
+            ranges={"max_normal_angle_deg": (0, 180)})
 
 
 def _check_points(points: np.ndarray, name: str) -> None:
@@ -1342,7 +1365,7 @@ def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
                                  else loop_sides(tmpl[loop], TEMPLATE_AXES))
     t2 = time.perf_counter()
     report["steps"] = steps
-    report["timing_s"] = {"align": round(t1 - t0, 3), "nonrigid": round(t2 - t1, 3)}
+    log.info("align %.2f s, non-rigid %.2f s", t1 - t0, t2 - t1)
     report["scan_border_points"] = int(border.sum())
     return fitted, report
 

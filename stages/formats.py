@@ -3,13 +3,15 @@
 PLY is written binary little-endian (DESIGN.md) with float32 coordinates; read accepts binary
 little/big-endian and ASCII, vertex properties x y z [nx ny nz] [red green blue] [u v / s t] and
 faces as a list property, whatever else the elements carry (a face's colour or texture
-coordinates, as MeshLab and scanner software write them); polygons become triangle fans. Array
-aliases used across stages live here.
+coordinates, as MeshLab and scanner software write them); polygons become triangle fans. A file
+the readers cannot use is an InputError of one line naming it, the problem and the fix, never
+another exception. Array aliases used across stages live here.
 """
 from __future__ import annotations
 
 import io
 import json
+import math
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +32,11 @@ PLY_TYPES = {
     "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
     "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
 }
+PLY_FORMATS = ("ascii", "binary_little_endian", "binary_big_endian")
+INTEGER_TYPES = frozenset(k for k, v in PLY_TYPES.items() if v[0] in "iu")
+FACE_LISTS = ("vertex_indices", "vertex_index")    # the face element's list of corners
+REEXPORT = "re-export it as PLY (binary or ASCII)"
+RETRANSFER = "re-export or re-transfer the file"
 
 
 @dataclass(frozen=True)
@@ -89,59 +96,130 @@ def write_ply(path: Path, points: Points, normals: Normals | None = None,
 
 
 def read_ply(path: Path) -> Ply:
-    """Read a PLY point cloud or triangle mesh; InputError names the file and the problem."""
+    """Read a PLY point cloud or triangle mesh.
+
+    Any content the reader cannot use (a malformed header, an unknown type, a body shorter than
+    the header says, NaN or infinite coordinates, a face naming a vertex the file lacks) is an
+    InputError of one line naming the file, the problem and the fix.
+    """
     path = Path(path)
     try:
         data = path.read_bytes()
     except OSError as exc:
-        raise InputError(f"{path}: cannot read ({exc.strerror})") from None
-    end = data.find(b"end_header")
-    if not data.startswith(b"ply") or end < 0:
-        raise InputError(f"{path}: not a PLY file (no 'ply' magic or no end_header)")
-    body_start = data.index(b"\n", end) + 1
-    lines = data[:end].decode("ascii", "replace").splitlines()
-    fmt, elements = None, []
-    for line in lines[1:]:
-        words = line.split()
-        if not words or words[0] in ("comment", "obj_info"):
-            continue
-        if words[0] == "format":
-            fmt = words[1]
-        elif words[0] == "element":
-            elements.append((words[1], int(words[2]), []))
-        elif words[0] == "property" and elements:
-            elements[-1][2].append(words[1:])
-    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
-        raise InputError(f"{path}: unsupported PLY format {fmt!r}")
-    order = "<" if fmt == "binary_little_endian" else ">"
+        raise InputError(f"{path}: cannot read ({exc.strerror}); check the path") from None
+    fmt, elements, body_start = _ply_header(path, data)
     arrays: dict[str, np.ndarray] = {}
     if fmt == "ascii":
         _read_ascii(path, data[body_start:], elements, arrays)
     else:
+        order = "<" if fmt == "binary_little_endian" else ">"
         _read_binary(path, data[body_start:], elements, arrays, order)
     vertex = arrays.get("vertex")
     if vertex is None or not {"x", "y", "z"} <= set(vertex.dtype.names or ()):
-        raise InputError(f"{path}: no vertex element with x, y, z")
+        raise InputError(f"{path}: no vertex element with x, y, z; {REEXPORT} with the "
+                         f"vertex positions as properties x, y, z")
 
     def columns(*names: str) -> np.ndarray | None:
         if all(n in vertex.dtype.names for n in names):
             return np.stack([vertex[n] for n in names], axis=1)
         return None
 
-    points = columns("x", "y", "z").astype(np.float64)
+    with np.errstate(all="ignore"):     # a signalling NaN warns in the cast; refused below
+        points = columns("x", "y", "z").astype(np.float64)
+    bad = ~np.isfinite(points).all(axis=1)
+    if bad.any():
+        raise InputError(f"{path}: {int(bad.sum())} vertices have NaN or infinite coordinates "
+                         f"(first: vertex {int(np.flatnonzero(bad)[0])}); remove them or "
+                         f"re-export the file")
+    faces = arrays.get("face")
+    if faces is not None and faces.dtype.names:     # a face element without a list
+        raise InputError(f"{path}: face element has no vertex_indices list; {REEXPORT}")
+    if faces is not None and len(faces) and faces.max() >= len(points):
+        raise InputError(f"{path}: a face names vertex {int(faces.max())}, the file has "
+                         f"{len(points)} vertices; {REEXPORT}")
     uv = columns("u", "v")
     if uv is None:
         uv = columns("s", "t")
     colors = columns("red", "green", "blue")
     normals = columns("nx", "ny", "nz")
-    return Ply(points=points,
-               normals=None if normals is None else normals.astype(np.float32),
-               colors=None if colors is None else colors.astype(np.uint8),
-               uv=None if uv is None else uv.astype(np.float32),
-               faces=arrays.get("face"))
+    with np.errstate(all="ignore"):     # NaN normals are dropped by their readers
+        return Ply(points=points,
+                   normals=None if normals is None else normals.astype(np.float32),
+                   colors=None if colors is None else colors.astype(np.uint8),
+                   uv=None if uv is None else uv.astype(np.float32),
+                   faces=faces)
 
 
-FACE_LISTS = ("vertex_indices", "vertex_index")    # the face element's list of corners
+def _ply_header(path: Path, data: bytes) -> tuple[str, list, int]:
+    """A PLY header, checked: (format, [(element, count, [property words])], body offset).
+
+    Property words are ``[type, name]`` or ``["list", count type, item type, name]``.
+    """
+    end = data.find(b"end_header")
+    if not data.startswith(b"ply") or end < 0:
+        raise InputError(f"{path}: not a PLY file (no 'ply' magic or no end_header); {REEXPORT}")
+    newline = data.find(b"\n", end)
+    body_start = len(data) if newline < 0 else newline + 1
+    fmt, elements = None, []
+
+    def bad(number: int, problem: str) -> InputError:
+        return InputError(f"{path}: header line {number}: {problem}; {REEXPORT}")
+
+    for number, line in enumerate(data[:end].decode("ascii", "replace").splitlines()[1:], 2):
+        words = line.split()
+        if not words or words[0] in ("comment", "obj_info"):
+            continue    # free text, in any encoding
+        if "\ufffd" in line or not all(c.isprintable() or c.isspace() for c in line):
+            raise bad(number, "not text (binary or non-ASCII bytes); the file is damaged or "
+                              "not a PLY")
+        if words[0] == "format":
+            if len(words) < 2 or words[1] not in PLY_FORMATS:
+                raise bad(number, f"unsupported PLY format {' '.join(words[1:2])!r}, expected "
+                                  f"one of {', '.join(PLY_FORMATS)}")
+            if fmt is not None:
+                raise bad(number, "a second format line")
+            fmt = words[1]
+        elif words[0] == "element":
+            if len(words) != 3 or not words[2].isdecimal():
+                raise bad(number, f"{line.strip()!r} is not 'element <name> <count>' with a "
+                                  f"whole number count")
+            if any(e[0] == words[1] for e in elements):
+                raise bad(number, f"a second element {words[1]!r}")
+            elements.append((words[1], int(words[2]), []))
+        elif words[0] == "property":
+            if not elements:
+                raise bad(number, "a property before any element")
+            element, props = elements[-1][0], elements[-1][2]
+            if len(words) == 3 and words[1] != "list":
+                types = words[1:2]
+            elif len(words) == 5 and words[1] == "list":
+                types = words[2:4]
+            else:
+                raise bad(number, f"{line.strip()!r} is not 'property <type> <name>' or "
+                                  f"'property list <count type> <item type> <name>'")
+            unknown = [t for t in types if t not in PLY_TYPES]
+            if unknown:
+                raise bad(number, f"unknown property type {unknown[0]!r}; PLY types are char, "
+                                  f"uchar, short, ushort, int, uint, float, double (or int8 "
+                                  f"... float64)")
+            if words[1] == "list" and (words[2] not in INTEGER_TYPES or (
+                    element == "face" and words[4] in FACE_LISTS
+                    and words[3] not in INTEGER_TYPES)):
+                raise bad(number, f"list {words[4]!r} has {words[2]} counts and {words[3]} "
+                                  f"items; counts (and a face's vertex indices) are integers")
+            if any(p[-1] == words[-1] for p in props):
+                raise bad(number, f"a second property {words[-1]!r} in element {element!r}")
+            props.append(words[1:])
+        elif words[0] != "end_header":
+            raise bad(number, f"unknown keyword {words[0]!r}; a PLY header has format, "
+                              f"element, property and comment lines")
+    if fmt is None:
+        raise InputError(f"{path}: no format line in the PLY header; {REEXPORT}")
+    for name, count, props in elements:
+        if count and not props:
+            raise InputError(f"{path}: element {name!r} has {count} rows but no properties; "
+                             f"{REEXPORT}")
+    return fmt, elements, body_start
 
 
 def _fan(polygons: list[np.ndarray] | np.ndarray) -> np.ndarray:
@@ -163,8 +241,15 @@ def _face_array(path: Path, name: str, lists: dict) -> np.ndarray | None:
         return None
     key = next((k for k in FACE_LISTS if k in lists), None)
     if key is None:
-        raise InputError(f"{path}: face element has no vertex_indices list")
-    return _fan(lists[key])
+        raise InputError(f"{path}: face element has no vertex_indices list; {REEXPORT}")
+    polygons = lists[key]
+    # Checked here, before int32: an index past 2**31 would wrap onto a valid vertex.
+    flat = (polygons if isinstance(polygons, np.ndarray)
+            else np.concatenate(polygons) if polygons else np.zeros(0, np.int64))
+    if flat.size and (flat.min() < 0 or flat.max() > np.iinfo(np.int32).max):
+        index = int(flat.min() if flat.min() < 0 else flat.max())
+        raise InputError(f"{path}: a face names vertex {index}, which cannot be; {REEXPORT}")
+    return _fan(polygons)
 
 
 def _read_binary(path: Path, body: bytes, elements: list, arrays: dict, order: str) -> None:
@@ -176,11 +261,13 @@ def _read_binary(path: Path, body: bytes, elements: list, arrays: dict, order: s
             if faces is not None:
                 arrays[name] = faces
             continue
+        if not props:
+            continue
         dtype = np.dtype([(p[1], order + PLY_TYPES[p[0]]) for p in props])
         need = count * dtype.itemsize
         if len(body) - offset < need:
             raise InputError(f"{path}: truncated: {name} needs {need} bytes, the file has "
-                             f"{len(body) - offset}; re-export or re-transfer the file")
+                             f"{len(body) - offset}; {RETRANSFER}")
         arrays[name] = np.frombuffer(body, dtype, count, offset).copy()
         offset += need
 
@@ -195,10 +282,19 @@ def _binary_lists(path: Path, body: bytes, offset: int, name: str, count: int, p
     otherwise record by record (polygons of mixed sizes)."""
     def truncated() -> InputError:
         return InputError(f"{path}: truncated: the {name} element runs past the end of the "
-                          f"file; re-export or re-transfer the file")
+                          f"file; {RETRANSFER}")
+
+    def length(dt: np.dtype, at: int) -> int:
+        n = int(np.frombuffer(body, dt, 1, at)[0])
+        if n < 0:
+            raise InputError(f"{path}: a {name} list has length {n}; {REEXPORT}")
+        return n
 
     types = [(p, np.dtype(order + PLY_TYPES[p[1]]), np.dtype(order + PLY_TYPES[p[2]]))
              if p[0] == "list" else (p, np.dtype(order + PLY_TYPES[p[0]]), None) for p in props]
+    list_names = [p[3] for p, _, item in types if item is not None]
+    if count == 0:
+        return {k: np.zeros((0, 0), np.int64) for k in list_names}, offset
     fields, pos = [], offset
     for p, dt, item in types:
         if item is None:
@@ -207,15 +303,16 @@ def _binary_lists(path: Path, body: bytes, offset: int, name: str, count: int, p
             continue
         if pos + dt.itemsize > len(body):
             raise truncated()
-        n = int(np.frombuffer(body, dt, 1, pos)[0])
-        fields += [(p[3] + " count", dt), (p[3], item, (n,))]
+        n = length(dt, pos)
         pos += dt.itemsize + n * item.itemsize
+        if pos > len(body):
+            raise truncated()
+        fields += [(p[3] + " count", dt), (p[3], item, (n,))]
     record = np.dtype(fields)
-    list_names = [p[3] for p, _, item in types if item is not None]
-    if count == 0 or len(body) - offset >= count * record.itemsize:
+    if len(body) - offset >= count * record.itemsize:
         table = np.frombuffer(body, record, count, offset)
         if all(np.all(table[k + " count"] == table[k + " count"][0]) for k in list_names):
-            return ({k: np.asarray(table[k]).astype(np.int64) for k in list_names},
+            return ({k: _list_values(np.asarray(table[k])) for k in list_names},
                     offset + count * record.itemsize)
     lists: dict = {k: [] for k in list_names}
     pos = offset
@@ -226,13 +323,19 @@ def _binary_lists(path: Path, body: bytes, offset: int, name: str, count: int, p
             if item is None:
                 pos += dt.itemsize
                 continue
-            n = int(np.frombuffer(body, dt, 1, pos)[0])
+            n = length(dt, pos)
             pos += dt.itemsize
             if pos + n * item.itemsize > len(body):
                 raise truncated()
-            lists[p[3]].append(np.frombuffer(body, item, n, pos).astype(np.int64))
+            lists[p[3]].append(_list_values(np.frombuffer(body, item, n, pos)))
             pos += n * item.itemsize
     return lists, pos
+
+
+def _list_values(values: np.ndarray) -> np.ndarray:
+    """A list property's values: int64 for integers (a face's corners), float64 otherwise (a
+    face's texture coordinates, read past and dropped)."""
+    return values.astype(np.int64 if values.dtype.kind in "iu" else np.float64)
 
 
 def _read_ascii(path: Path, body: bytes, elements: list, arrays: dict) -> None:
@@ -242,27 +345,51 @@ def _read_ascii(path: Path, body: bytes, elements: list, arrays: dict) -> None:
         chunk = rows[line:line + count]
         if len(chunk) < count:
             raise InputError(f"{path}: truncated: {name} has {count} rows declared, "
-                             f"{len(chunk)} present")
+                             f"{len(chunk)} present; {RETRANSFER}")
         if any(p[0] == "list" for p in props):
             faces = _face_array(path, name, _ascii_lists(path, name, chunk, props))
             if faces is not None:
                 arrays[name] = faces
-        else:
-            try:
-                table = np.array([r.split() for r in chunk], dtype=np.float64)
-            except ValueError:
-                raise InputError(f"{path}: {name} rows must have {len(props)} numbers each, "
-                                 f"one per property") from None
-            table = table.reshape(count, -1)
-            if table.shape[1] != len(props):
-                raise InputError(f"{path}: {name} rows have {table.shape[1]} columns, "
-                                 f"the header declares {len(props)}")
-            dtype = np.dtype([(p[1], PLY_TYPES[p[0]]) for p in props])
-            out = np.empty(count, dtype)
-            for i, p in enumerate(props):
-                out[p[1]] = table[:, i]
-            arrays[name] = out
+        elif props:
+            arrays[name] = _ascii_table(path, name, chunk, props)
         line += count
+
+
+def _ascii_table(path: Path, name: str, rows: list[str], props: list) -> np.ndarray:
+    """The rows of an ASCII element without lists, as a structured array of its properties."""
+    words = [r.split() for r in rows]
+    for number, w in enumerate(words, 1):
+        if len(w) != len(props):
+            raise InputError(f"{path}: {name} row {number} has {len(w)} values, the header "
+                             f"declares {len(props)} properties; {REEXPORT}")
+    try:
+        table = np.array(words, dtype=np.float64).reshape(len(rows), len(props))
+    except ValueError:
+        number = next((i for i, w in enumerate(words, 1) if not _numbers(w)), 1)
+        raise InputError(f"{path}: {name} row {number}: not a number in "
+                         f"{rows[number - 1].strip()[:60]!r}; {REEXPORT}") from None
+    dtype = np.dtype([(p[1], PLY_TYPES[p[0]]) for p in props])
+    out = np.empty(len(rows), dtype)
+    for i, p in enumerate(props):
+        column = table[:, i]
+        if p[0] in INTEGER_TYPES:
+            info = np.iinfo(dtype[p[1]])
+            fits = np.isfinite(column) & (column >= info.min) & (column <= info.max)
+            if not np.all(fits & (column == np.round(column))):
+                number = int(np.flatnonzero(~fits | (column != np.round(column)))[0]) + 1
+                raise InputError(f"{path}: {name} row {number}: {p[1]} = "
+                                 f"{column[number - 1]:g} is not a {p[0]}; {REEXPORT}")
+        with np.errstate(over="ignore"):    # beyond float32: inf, refused as a coordinate
+            out[p[1]] = column
+    return out
+
+
+def _numbers(words: list[str]) -> bool:
+    try:
+        [float(w) for w in words]
+    except ValueError:
+        return False
+    return True
 
 
 def _ascii_lists(path: Path, name: str, rows: list[str], props: list) -> dict:
@@ -276,11 +403,12 @@ def _ascii_lists(path: Path, name: str, rows: list[str], props: list) -> dict:
                     at += 1
                     continue
                 n = int(words[at])
-                lists[p[3]].append(np.array(words[at + 1:at + 1 + n], np.int64))
+                item = np.int64 if p[2] in INTEGER_TYPES else np.float64
+                lists[p[3]].append(np.array(words[at + 1:at + 1 + n], item))
                 if len(lists[p[3]][-1]) != n:
                     raise ValueError
                 at += 1 + n
-        except (ValueError, IndexError):
+        except (ValueError, IndexError, OverflowError):
             raise InputError(f"{path}: {name} row {number} does not match the header's "
                              f"properties; re-export the file") from None
     return lists
@@ -301,13 +429,14 @@ def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
 def read_obj(path: Path) -> Ply:
     """Wavefront OBJ: ``v`` lines (x y z; a trailing colour is ignored), ``vn`` lines (used when
     there is one per vertex) and ``f`` lines (polygons fanned into triangles; negative indices
-    count from the end). InputError names the file and line."""
+    count from the end). InputError names the file and line: a line that is not numbers, NaN
+    or infinite coordinates, no vertices, a face naming a vertex the file lacks."""
     path = Path(path)
     verts, norms, faces = [], [], []
     try:
         text = path.read_text(encoding="utf-8", errors="replace")
     except OSError as exc:
-        raise InputError(f"{path}: cannot read ({exc.strerror})") from None
+        raise InputError(f"{path}: cannot read ({exc.strerror}); check the path") from None
     for lineno, line in enumerate(text.splitlines(), 1):
         fields = line.split()
         if not fields or fields[0] not in ("v", "vn", "f"):
@@ -316,22 +445,32 @@ def read_obj(path: Path) -> Ply:
             try:
                 idx = [int(t.split("/")[0]) for t in fields[1:]]
             except ValueError:
-                raise InputError(f"{path}:{lineno}: a face index is not an integer") from None
+                raise InputError(f"{path}:{lineno}: a face index is not an integer in "
+                                 f"{line.strip()[:60]!r}; re-export the file") from None
             if len(idx) < 3:
-                raise InputError(f"{path}:{lineno}: a face needs at least 3 vertices")
+                raise InputError(f"{path}:{lineno}: a face needs at least 3 vertices; "
+                                 f"re-export the file")
             idx = [i - 1 if i > 0 else len(verts) + i for i in idx]
             faces += [(idx[0], idx[k], idx[k + 1]) for k in range(1, len(idx) - 1)]
             continue
         if len(fields) < 4:
             raise InputError(f"{path}:{lineno}: '{fields[0]}' line has {len(fields) - 1} numbers, "
-                             f"at least 3 expected")
+                             f"at least 3 expected; re-export the file")
         try:
             values = [float(f) for f in fields[1:4]]
         except ValueError:
-            raise InputError(f"{path}:{lineno}: not a number in {line.strip()[:60]!r}") from None
+            raise InputError(f"{path}:{lineno}: not a number in {line.strip()[:60]!r}; "
+                             f"re-export the file") from None
+        if fields[0] == "v" and not all(map(math.isfinite, values)):
+            raise InputError(f"{path}:{lineno}: NaN or infinite coordinates in "
+                             f"{line.strip()[:60]!r}; remove the vertex or re-export the file")
         (verts if fields[0] == "v" else norms).append(values)
     if not verts:
         raise InputError(f"{path}: no vertices ('v' lines) in this OBJ; re-export it")
+    wrong = next((i for tri in faces for i in tri if not 0 <= i < len(verts)), None)
+    if wrong is not None:
+        raise InputError(f"{path}: a face names a vertex outside 1..{len(verts)} (index "
+                         f"{wrong + 1 if wrong >= 0 else wrong - len(verts)}); re-export it")
     normals = np.array(norms, np.float32) if len(norms) == len(verts) else None
     return Ply(points=np.array(verts, np.float64), normals=normals,
                faces=np.array(faces, np.int32).reshape(-1, 3) if faces else None)

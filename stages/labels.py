@@ -54,7 +54,8 @@ def read_labels(path: Path, duration_s: float | None = None,
     duration_s : the audio's duration; labels past it (beyond 10 ms) are an error, and the
                  last gap up to it becomes silence.
     phone_set  : "auto", "arpabet", "ipa" or "xsampa".
-    Gaps become ``"sil"``; adjacent silences merge.
+    Gaps become ``"sil"``; adjacent silences merge. A file without a single interval is an
+    InputError, like every malformed one.
     """
     path = Path(path)
     kind = LABEL_FORMATS.get(path.suffix.lower())
@@ -71,6 +72,9 @@ def read_labels(path: Path, duration_s: float | None = None,
         labels = reader()
     except InputError as exc:
         raise InputError(f"{path}: {exc}") from None
+    if not labels:
+        raise InputError(f"{path}: no labelled intervals in the file; label the phones, or "
+                         f"remove the labels key to segment the speech automatically")
     return normalise(labels, path, duration_s, phone_set)
 
 
@@ -80,7 +84,9 @@ def read_textgrid(path: Path) -> list[Label]:
     try:
         grid = textgrid.openTextgrid(str(path), includeEmptyIntervals=True)
     except Exception as exc:  # praatio raises several types for malformed files
-        raise InputError(f"not a readable TextGrid ({exc}); save it from Praat as a text file")
+        detail = " ".join(str(exc).split()) or type(exc).__name__     # the message is one line
+        raise InputError(f"not a readable TextGrid ({detail}); save it from Praat as a text "
+                         f"file") from None
     names = [n for n in grid.tierNames if grid.getTier(n).tierType == "IntervalTier"]
     chosen = next((n for n in names if n.lower() in PHONE_TIERS), None)
     if chosen is None and len(names) == 1:

@@ -48,6 +48,7 @@ from . import gl
 from .formats import Faces, Image, Points, UV, write_json
 from .images import read_exr, srgb_decode, srgb_encode, write_image
 from .meshes import head_frame
+from .params_check import check_params
 
 VERSION = 4                # 4: a head not in the convention's frame filmed in its own;
 #                            2: PNG frames written with the "up" filter (other bytes);
@@ -74,6 +75,12 @@ class Params:
     texture_format: str = "srgb8"    # srgb8 (fast, 8-bit sRGB) | float16 (HDR, exact)
     frame_format: str = "png"        # png (sRGB 8-bit) | exr (linear half float)
     background_srgb: float = 0.0     # grey level of the background, sRGB in [0, 1]
+
+    def __post_init__(self) -> None:
+        check_params(self, non_negative=("samples",), positive=("margin",),
+                     fractions=("background_srgb",), ranges={"fov_y_deg": (1, 179)},
+                     choices={"blend_space": BLEND_SPACES, "texture_format": TEXTURE_FORMATS,
+                              "frame_format": FRAME_FORMATS})
 
 
 # -- blending ---------------------------------------------------------------------------------

@@ -134,9 +134,10 @@ def validate(points: np.ndarray, normals: np.ndarray | None, path: Path | str,
                          f"(first: point {first}); remove them or re-export the scan")
     if len(points) < MIN_POINTS:
         raise InputError(f"{path}: only {len(points)} points, at least {MIN_POINTS} expected "
-                         f"for a face scan")
+                         f"for a face scan; export the whole scan, not a selection")
     points = points * UNITS_M[units]
-    diagonal = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
+    with np.errstate(over="ignore"):        # coordinates near 1e308: inf, refused below
+        diagonal = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
     if diagonal > MAX_FACE_DIAGONAL_M:
         hint = ("the coordinates look like millimetres: set [capture] units = \"mm\""
                 if 100 < diagonal < 3000 else
@@ -145,8 +146,10 @@ def validate(points: np.ndarray, normals: np.ndarray | None, path: Path | str,
                          f"(~0.3 m); {hint}")
     if normals is not None:
         normals = np.asarray(normals, np.float32)
-        length = np.linalg.norm(normals, axis=1)
-        if normals.shape != points.shape or not np.isfinite(normals).all() or (length == 0).any():
+        with np.errstate(over="ignore"):    # an absurd normal's length is inf: unusable
+            length = np.linalg.norm(normals, axis=1)
+        if (normals.shape != points.shape or not np.isfinite(normals).all()
+                or not np.isfinite(length).all() or (length == 0).any()):
             normals = None          # unusable normals: cleanup estimates its own
         else:
             normals = normals / length[:, None]

@@ -12,13 +12,16 @@ Outputs: template   template.npz: vertices (n, 3) float64 metres, faces (m, 3) i
 
 A user template is validated: every landmark the fit needs (eyes, brows, nose, lips, chin), no
 edge shared by more than two triangles, and a lip opening (a boundary loop through the inner-lip
-landmarks 62 and 66), each a one-line InputError naming the file and the fix.
+landmarks 62 and 66), each a one-line InputError naming the file and the fix. `check` runs that
+validation before anything runs.
 """
 from __future__ import annotations
 
 import json
 from dataclasses import dataclass
+from collections.abc import Callable, Mapping
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -26,6 +29,7 @@ from pipeline import InputError, Stage, StageContext
 
 from .formats import read_obj, read_ply, write_json, write_npz
 from .generic_face import PART_NAMES, SKIN, generic_face
+from .params_check import check_params
 
 VERSION = 6  # 6: teeth and tongue 6.7 mm further back, the incisors 5.2 mm behind the upper
 #              inner lip as ICT-FaceKit's; 3: the generic face's upper incisors 2 mm below its
@@ -46,15 +50,19 @@ class Params:
     h_fine_mm: float = 1.25         # grid step of the built-in face around the mouth
     h_coarse_mm: float = 4.0        # and far from it
 
+    def __post_init__(self) -> None:
+        check_params(self, positive=("h_fine_mm", "h_coarse_mm"))
+
 
 def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
     """The boundary loops of a triangle mesh, as ordered vertex arrays."""
-    half = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    key = {tuple(e) for e in half.tolist()}
+    half = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]).astype(np.int64)
+    # A half-edge is on the boundary when its twin (b, a) is no half-edge: as codes a * n + b.
+    n = int(half.max()) + 1 if len(half) else 0
+    twin = np.isin(half[:, 1] * n + half[:, 0], half[:, 0] * n + half[:, 1])
     nxt = {}
-    for a, b in half.tolist():
-        if (b, a) not in key:
-            nxt[a] = b
+    for a, b in half[~twin].tolist():
+        nxt[a] = b
     loops, seen = [], set()
     for start in sorted(nxt):
         if start in seen:
@@ -82,9 +90,11 @@ def validate_template(vertices: np.ndarray, faces: np.ndarray, landmarks: np.nda
         raise InputError(f"{name}: landmarks {missing} (iBUG-68) are missing; the fit needs "
                          f"{list(REQUIRED_LANDMARKS)}; add them to the landmarks JSON")
     e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    u, c = np.unique(e, axis=0, return_counts=True)
+    # edges as codes a * n + b: the same order as unique rows, without their slow sort
+    n = len(vertices)
+    u, c = np.unique(e[:, 0].astype(np.int64) * n + e[:, 1], return_counts=True)
     if np.any(c > 2):
-        a, b = u[np.argmax(c > 2)]
+        a, b = divmod(int(u[np.argmax(c > 2)]), n)
         raise InputError(f"{name}: {int((c > 2).sum())} non-manifold edges (e.g. {a}-{b} is "
                          f"shared by more than two triangles); repair the mesh (MeshLab: "
                          f"Repair non-manifold edges)")
@@ -113,20 +123,7 @@ def load_user_template(mesh_path: Path, landmarks_path: Path | None) -> dict[str
     if landmarks_path is None:
         raise InputError(f"{mesh_path}: a user template needs [template] landmarks = a JSON of "
                          f"iBUG-68 vertex indices")
-    try:
-        data = json.loads(Path(landmarks_path).read_text(encoding="utf-8"))
-        points = data["points"]
-        lm = -np.ones(68, np.int32)
-        for k, idx in points.items():
-            if int(k) < 0 or int(k) > 67:
-                raise ValueError(f"landmark {k} is not an iBUG-68 index")
-            lm[int(k)] = int(idx)
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise InputError(f"{landmarks_path}: cannot read template landmarks ({exc}); expected "
-                         f'{{"scheme": "ibug68", "points": {{"48": vertex_index, ...}}}}') from None
-    if np.any(lm >= len(v)):
-        raise InputError(f"{landmarks_path}: a landmark names vertex {int(lm.max())}, the mesh "
-                         f"has {len(v)}")
+    lm = read_template_landmarks(Path(landmarks_path), len(v))
     extent = float(np.ptp(v, axis=0).max()) if len(v) else 0.0
     if extent > 2.0:
         raise InputError(f"{mesh_path}: the mesh spans {extent:.1f} units; a face in metres spans "
@@ -136,14 +133,62 @@ def load_user_template(mesh_path: Path, landmarks_path: Path | None) -> dict[str
             "landmarks": lm, "mouth_loop": loop.astype(np.int32)}
 
 
-def run(ctx: StageContext, params: Params) -> None:
-    spec = ctx.input("mesh")
+def read_template_landmarks(path: Path, n_vertices: int) -> np.ndarray:
+    """A user template's landmarks JSON ``{"scheme": "ibug68", "points": {"48": vertex_index}}``
+    as (68,) int32, a vertex per iBUG-68 point, -1 where none; InputError names the file."""
+    expected = '{"scheme": "ibug68", "points": {"48": vertex_index, ...}}'
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{path}: cannot read template landmarks ({exc}); write JSON like "
+                         f"{expected}") from None
+    points = data.get("points") if isinstance(data, dict) else None
+    if not isinstance(points, dict) or data.get("scheme", "ibug68") != "ibug68":
+        raise InputError(f"{path}: template landmarks must be an object like {expected}")
+    lm = -np.ones(68, np.int32)
+    for key, index in points.items():
+        if not (key.isdecimal() and int(key) <= 67):
+            raise InputError(f"{path}: landmark {key!r} is not an iBUG-68 index 0..67; write "
+                             f"JSON like {expected}")
+        # -1 is the template.npz contract's "none"
+        if (not isinstance(index, int) or isinstance(index, bool)
+                or not -1 <= index < n_vertices):
+            raise InputError(f"{path}: landmark {key} is {index!r}, not a vertex index "
+                             f"0..{n_vertices - 1} of the mesh; use the mesh's vertex numbers "
+                             f"(from 0)")
+        lm[int(key)] = index
+    return lm
+
+
+def template_path(spec: Path | str | None) -> Path | None:
+    """The user template's mesh file, or None for the built-in; InputError for an unknown
+    built-in name."""
     if spec is None or str(spec) == BUILTIN:
+        return None
+    if str(spec).startswith("builtin:"):
+        raise InputError(f"session [template] mesh = {str(spec)!r} is not a built-in; use "
+                         f"{BUILTIN!r} or an OBJ/PLY mesh")
+    return Path(spec)
+
+
+def check(inputs: Mapping[str, Path | str | None], setting: Callable[[str], Any],
+          params: Params) -> None:
+    """Before anything runs: refuse an unknown built-in, and a user template (mesh and
+    landmarks) that `load_user_template` would refuse; a face template reads and validates
+    in well under 0.1 s."""
+    mesh = template_path(inputs.get("mesh"))
+    if mesh is not None:
+        load_user_template(mesh, inputs.get("landmarks"))
+
+
+def run(ctx: StageContext, params: Params) -> None:
+    mesh = template_path(ctx.input("mesh"))
+    if mesh is None:
         tmpl = generic_face(params.h_fine_mm, params.h_coarse_mm)
         source = BUILTIN
     else:
-        tmpl = load_user_template(Path(spec), ctx.input("landmarks"))
-        source = Path(spec).name
+        tmpl = load_user_template(mesh, ctx.input("landmarks"))
+        source = mesh.name
     write_npz(ctx.output("template"), tmpl)
     counts = np.bincount(tmpl["part"], minlength=5)
     write_json(ctx.output("report"), {
@@ -157,6 +202,6 @@ def run(ctx: StageContext, params: Params) -> None:
 
 STAGE = Stage(name="template", version=VERSION, params=Params, run=run,
               inputs={"mesh": "session:template.mesh", "landmarks": "session:template.landmarks"},
-              outputs={"template": "template.npz", "report": "template.json"},
+              outputs={"template": "template.npz", "report": "template.json"}, check=check,
               uses=lambda setting: (("mesh",) if str(setting("template.mesh")).startswith("builtin:")
                                     else ("mesh", "landmarks")))

@@ -2,7 +2,9 @@
 
 Inputs:  phones    segment.phones (contiguous ARPAbet phones with times)
          audio     session:speech.audio (only drawn under the weights in the plot)
-Settings: render.fps, render.interpolation, session.visemes
+         inventory session:session.visemes, the viseme inventory: a built-in name ("mpeg4") or
+                   a TOML file, whose bytes are in the key (its phoneme table decides the weights)
+Settings: render.fps, render.interpolation
 Outputs: weights   weights.npy, (n_frames, n_visemes) float32, columns in the order of the
                    session's visemes, rows sum to 1, n_frames = ceil(duration_s * fps), frame i
                    at time i / fps
@@ -27,13 +29,18 @@ Flicker: a viseme segment shorter than ``min_segment_frames`` frames is merged i
 neighbour before keyframes are placed (shortest first, until none is left), so no keyframe
 interval is under that length and no shape flashes for a frame. Cohen-Massaro needs the same
 merge less (dominances overlap), but it is applied too so both methods see the same segments.
+
+`check` refuses, before anything runs, an inventory that does not parse or whose phoneme table
+maps phones to visemes it does not list (`stages.visemes.check_coverage`).
 """
 from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -41,9 +48,10 @@ from pipeline import InputError, Stage, StageContext
 
 from .formats import write_json
 from .labels import write_textgrid
+from .params_check import check_params
 from .phonemes import PHONES, TABLES
 from .plots import figure, save_png
-from .visemes import check_coverage, inventory_table
+from .visemes import INVENTORIES, check_coverage, inventory_table
 
 VERSION = 1
 
@@ -52,6 +60,10 @@ VERSION = 1
 class Params:
     min_segment_frames: float = 1.5     # shorter viseme segments merge into a neighbour
     dominance_rate_per_s: float = 25.0  # cohen-massaro: exp(-rate * s) outside a segment
+
+    def __post_init__(self) -> None:
+        # 0 frames: no merging.
+        check_params(self, non_negative=("min_segment_frames",), positive=("dominance_rate_per_s",))
 
 
 def ease_sine(u: np.ndarray) -> np.ndarray:
@@ -244,13 +256,32 @@ def plot(path: Path, weights: np.ndarray, fps: float, visemes: list[str],
 
 # --- the stage -------------------------------------------------------------------------------
 
+def inventory_of(value: str | Path | None,
+                 captured: tuple[str, ...] | list[str] | None = None) -> dict[str, str]:
+    """An inventory's phone -> viseme table, checked to map only onto captured visemes.
+
+    value    : the ``inventory`` input: a built-in name or a TOML file's Path.
+    captured : the session's visemes (the mapping's items); default: the inventory's own.
+    """
+    if value is None:
+        raise InputError("[session] visemes is empty; name a built-in inventory "
+                         f"({', '.join(INVENTORIES)}) or a TOML file")
+    visemes, _, table = inventory_table(value)
+    check_coverage(table, visemes if captured is None else captured, str(value))
+    return table
+
+
+def check(inputs: Mapping[str, Any], setting: Callable[[str], Any], params: Params) -> None:
+    """Refuse an inventory that does not parse or does not cover its own phoneme table."""
+    inventory_of(inputs.get("inventory"))
+
+
 def run(ctx: StageContext, params: Params) -> None:
     fps = float(ctx.setting("render.fps"))
     interpolation = ctx.setting("render.interpolation")
-    inventory = ctx.setting("session.visemes")
-    _, _, table = inventory_table(inventory)
+    # The mapping's items are the inventory's visemes; their order is the weights' columns.
     captured = list(ctx.items("visemes"))
-    check_coverage(table, captured, str(inventory))
+    table = inventory_of(ctx.input("inventory"), captured)
     phones = json.loads(Path(ctx.input("phones")).read_text(encoding="utf-8"))
     weights, keys, segments = timeline_weights(phones, table, captured, fps, interpolation, params)
     duration = phones[-1]["end_s"]
@@ -281,12 +312,14 @@ def run(ctx: StageContext, params: Params) -> None:
 
 STAGE = Stage(
     name="timeline", version=VERSION, params=Params, run=run,
-    inputs={"phones": "segment.phones", "audio": "session:speech.audio"},
+    inputs={"phones": "segment.phones", "audio": "session:speech.audio",
+            "inventory": "session:session.visemes"},
     outputs={"weights": "weights.npy", "timeline": "timeline.json", "plot": "timeline.png",
              "cues_tsv": "mouth_cues.tsv", "cues_json": "mouth_cues.json",
              "cues_textgrid": "visemes.TextGrid"},
-    settings=("render.fps", "render.interpolation", "session.visemes"),
+    settings=("render.fps", "render.interpolation"),
     publish={"timeline": "timeline.json", "plot": "timeline.png", "cues_tsv": "mouth_cues.tsv",
              "cues_json": "mouth_cues.json", "cues_textgrid": "visemes.TextGrid"},
     tools=("matplotlib", "praatio"),
+    check=check,
 )

@@ -28,6 +28,7 @@ from pipeline import Stage, StageContext
 
 from .formats import write_json
 from .formats import write_npz
+from .params_check import check_params
 
 VERSION = 2
 
@@ -40,6 +41,12 @@ class Params:
     max_iterations: int = 1             # ChartOptions.max_iterations
     max_cost: float = 8.0               # ChartOptions.max_cost (xatlas default 2): larger charts
     normal_deviation_weight: float = 0.5    # ChartOptions (xatlas default 2)
+
+    def __post_init__(self) -> None:
+        # xatlas takes the iteration count as unsigned: a negative one is a TypeError there
+        check_params(self, counts=("max_iterations",),
+                     non_negative=("padding_px_per_512", "smoothing_iterations",
+                                   "max_chart_area", "max_cost", "normal_deviation_weight"))
 
 
 def taubin_smooth(vertices: np.ndarray, faces: np.ndarray, iterations: int,

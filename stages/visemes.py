@@ -12,9 +12,14 @@ A user TOML inventory::
     base = "preston-blair"      # optional: a built-in phoneme table to start from
     [phonemes]                  # viseme -> ARPAbet phones; overrides the base's rows
     closed = ["M", "B", "P"]
+
+A viseme's name becomes a file name (``scans/{viseme}.ply``, the cache's items), so it must be
+one plain path component: not empty, no "/" or "\\", no "..", no leading "." and no control
+characters (`name_problem`).
 """
 from __future__ import annotations
 
+import unicodedata
 from pathlib import Path
 from typing import Any, Callable
 
@@ -40,11 +45,40 @@ def load_inventory(value: str | Path) -> tuple[tuple[str, ...], str]:
     return visemes, neutral
 
 
+def name_problem(name: str) -> str | None:
+    """Why a viseme name cannot be one file-name component, or None when it can."""
+    if not name or not name.strip():
+        return "it is empty"
+    if "/" in name or "\\" in name:
+        return "it holds a path separator"
+    if ".." in name:
+        return "it holds '..'"
+    if name.startswith("."):
+        return "it starts with a dot (a hidden file)"
+    if any(unicodedata.category(c).startswith("C") for c in name):
+        return "it holds a control character"
+    if name != name.strip():
+        return "it starts or ends with a space"
+    return None
+
+
+def builtin_name(value: str | Path) -> str | None:
+    """The built-in inventory ``value`` names ("mpeg4" or "builtin:mpeg4"), or None for a file."""
+    if isinstance(value, str) and value.startswith("builtin:"):
+        name = value.removeprefix("builtin:")
+        if name not in INVENTORIES:
+            raise InputError(f"[session] visemes = {value!r}: no such built-in inventory; use "
+                             f"one of {', '.join(INVENTORIES)} or a TOML file")
+        return name
+    return value if isinstance(value, str) and value in INVENTORIES else None
+
+
 def _read_inventory(value: str | Path) -> tuple[tuple[str, ...], str, dict | None]:
     """`load_inventory`, plus the parsed user TOML (None for a built-in name), so that
     `inventory_table` reads its ``base`` and ``[phonemes]`` without parsing the file again."""
-    if isinstance(value, str) and value in INVENTORIES:
-        return INVENTORIES[value], NEUTRAL[value], None
+    name = builtin_name(value)
+    if name is not None:
+        return INVENTORIES[name], NEUTRAL[name], None
     import tomllib
     path = Path(value)
     try:
@@ -57,8 +91,14 @@ def _read_inventory(value: str | Path) -> tuple[tuple[str, ...], str, dict | Non
             or not all(isinstance(v, str) and v for v in visemes)):
         raise InputError(f"{path}: 'visemes' must be a non-empty list of names, "
                          f"e.g. visemes = [\"rest\", \"aa\", \"oh\"]")
-    if len(set(visemes)) != len(visemes):
-        raise InputError(f"{path}: 'visemes' lists a name twice")
+    for name in visemes:
+        problem = name_problem(name)
+        if problem:
+            raise InputError(f"{path}: viseme name {name!r} cannot be a file name: {problem}; "
+                             f"use letters, digits, '-' and '_'")
+    twice = sorted({v for v in visemes if visemes.count(v) > 1})
+    if twice:
+        raise InputError(f"{path}: 'visemes' lists {twice[0]!r} twice; give each viseme once")
     neutral = data.get("neutral", visemes[0])
     if neutral not in visemes:
         raise InputError(f"{path}: neutral viseme {neutral!r} is not in 'visemes' {visemes}")
@@ -74,7 +114,7 @@ def inventory_table(value: str | Path) -> tuple[tuple[str, ...], str, dict[str, 
     from .phonemes import TABLES, viseme_table
     visemes, neutral, data = _read_inventory(value)
     if data is None:
-        return visemes, neutral, viseme_table(value, visemes)
+        return visemes, neutral, viseme_table(builtin_name(value), visemes)
     path = Path(value)
     base = data.get("base")
     if base is not None and base not in TABLES:

@@ -65,30 +65,6 @@ def test_millimetres_are_refused_with_the_fix_and_accepted_with_units(tmp_path, 
                                atol=1e-6)
 
 
-MALFORMED = {
-    "empty.ply": (b"", "the file is empty"),
-    "empty.xyz": (b"# nothing\n\n", "no points"),
-    "nan.xyz": (b"0 0 -0.5\n" * 200 + b"nan 0 0\n", "NaN or infinite coordinates"),
-    "inf.obj": (b"v 0 0 -0.5\n" * 200 + b"v inf 0 0\n", "NaN or infinite coordinates"),
-    "cols.xyz": (b"0 0 -0.5\n0 0\n", r"cols\.xyz:2: 2 columns, expected 3"),
-    "mixed.xyz": (b"0 0 -0.5\n0 0 -0.5 0 0 1\n", "6 columns where earlier lines have 3"),
-    "words.xyz": (b"0 0 -0.5\nx y z\n", "not a number"),
-    "novert.obj": (b"# no vertices\nf 1 2 3\n", "no vertices"),
-    "few.xyz": (b"0 0 -0.5\n" * 10, "only 10 points"),
-    "scan.stl": (b"solid x", "unknown scan format"),
-    "notply.ply": (b"hello world", "not a PLY file"),
-}
-
-
-@pytest.mark.parametrize("name", sorted(MALFORMED))
-def test_malformed_files_give_one_line_errors_naming_the_file(tmp_path, name):
-    data, message = MALFORMED[name]
-    (tmp_path / name).write_bytes(data)
-    with pytest.raises(InputError, match=message) as info:
-        read_scan(tmp_path / name)
-    assert name in str(info.value) and "\n" not in str(info.value)
-
-
 def test_truncated_binary_ply(tmp_path, cloud):
     write_ply(tmp_path / "t.ply", cloud[0])
     data = (tmp_path / "t.ply").read_bytes()

@@ -73,9 +73,9 @@ def test_rhubarb_cues():
 
 def run_stage(tmp_path, name, visemes=tuple(VISEMES), inventory="mpeg4"):
     (tmp_path / "phones.json").write_text(json.dumps(PHONES), encoding="utf-8")
-    ctx = StageContext.for_test(STAGE, tmp_path / name, inputs={"phones": tmp_path / "phones.json"},
-                                settings={"render.fps": 30, "render.interpolation": "sine",
-                                          "session.visemes": inventory},
+    ctx = StageContext.for_test(STAGE, tmp_path / name, inputs={"phones": tmp_path / "phones.json",
+                                        "inventory": inventory},
+                                settings={"render.fps": 30, "render.interpolation": "sine"},
                                 items={"visemes": visemes})
     STAGE.run(ctx, Params())
     return tmp_path / name
