@@ -18,7 +18,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from stages import rangefinder as rf  # noqa: E402
+from visemesh.devices import rangefinder as rf  # noqa: E402
 from studio.emulator import Emulator  # noqa: E402
 
 BAUD = 921600

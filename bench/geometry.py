@@ -34,13 +34,13 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
+sys.path.insert(0, str(ROOT))
 
 from stages.cleanup import Params as CleanParams, clean  # noqa: E402
 from stages.fit import Params, closest_points_on_mesh, fit_viseme  # noqa: E402
 from pipeline.params import make_params, parse_overrides  # noqa: E402
-from stages.generic_face import generic_face  # noqa: E402
-from stages.visemes import INVENTORIES  # noqa: E402
+from visemesh.registration.generic_face import generic_face  # noqa: E402
+from visemesh.speech.visemes import INVENTORIES  # noqa: E402
 
 
 def demo_scan(viseme: str) -> np.ndarray:
@@ -112,7 +112,7 @@ def bench_demo(visemes: list[str], lm_given: bool, atlas: bool, params: Params =
 def bench_ict(visemes: list[str] | None, lm_given: bool, noise_m: float = 0.0002,
               turn_deg: tuple[float, ...] = (0.0, 0.0), params: Params = Params(),
               seeds: tuple[int, ...] = (0,), points: int = 60000) -> bool:
-    import geometry_data as gd
+    from tests import geometry_data as gd
     if not gd.have_ict():
         print("ict-facekit data absent (../shared/data/ict-facekit)")
         return False
@@ -144,7 +144,7 @@ def _ict_draw(tmpl, visemes, lm_given, targets, noise_m, turn_deg, params, seed,
     fitted from the neutral's fit, a line of figures each against `targets` (lips mean, p95,
     lip landmarks; mm). Returns (every target met, the lip landmarks' largest error per
     viseme, mm)."""
-    import geometry_data as gd
+    from tests import geometry_data as gd
     t_mean, t_p95, t_lm = targets
     lm = tmpl["landmarks"]
     neutral = None

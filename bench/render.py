@@ -39,8 +39,8 @@ sys.path.insert(0, str(ROOT))
 from pipeline import StageContext  # noqa: E402
 from stages import gl  # noqa: E402
 render = importlib.import_module("stages.render")  # noqa: E402
-from stages.generic_face import generic_face  # noqa: E402
-from stages.visemes import INVENTORIES  # noqa: E402
+from visemesh.registration.generic_face import generic_face  # noqa: E402
+from visemesh.speech.visemes import INVENTORIES  # noqa: E402
 from tests import synthetic_face as sf  # noqa: E402
 
 VISEMES = INVENTORIES["mpeg4"]

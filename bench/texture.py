@@ -179,7 +179,7 @@ def pipeline_texture_psnr(workspace: Path) -> dict[str, dict[str, float]]:
     Returns {viseme: {"all", "skin", "interior": dB, "covered": fraction of atlas texels}}.
     """
     from studio import subject
-    from stages.images import read_exr
+    from visemesh.texture.images import read_exr
     outputs = newest_outputs(workspace, "bake", "uv_atlas")
     atlas = np.load(outputs["uv_atlas"]["atlas"])
     visemes = sorted(k[5:-1] for k in outputs if k.startswith("bake[") and f"fit[{k[5:-1]}]" in outputs)

@@ -14,10 +14,10 @@ def __getattr__(name: str):
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
     from pipeline import Pipeline
 
-    from . import (bake, capture, cleanup, colour, contact_sheet, encode, export, fit, meshes,
+    from stages import (bake, capture, cleanup, colour, contact_sheet, encode, export, fit, meshes,
                    render, segment, teeth, template, texture, timeline, uv_atlas)
-    from .session_schema import SESSION_SCHEMA
-    from .visemes import VISEMES
+    from stages.session_schema import SESSION_SCHEMA
+    from visemesh.speech.visemes import VISEMES
 
     stages = tuple(module.STAGE for module in (     # in pipeline order
         capture, cleanup, template, fit, uv_atlas, meshes,

@@ -62,12 +62,12 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import InputError, Stage, StageContext
-from stages.images import read_exr, read_png, srgb_encode, write_exr, write_png
-from stages.formats import Faces, Image, Points, write_json
-from stages.generic_face import CAVITY, PART_NAMES, SKIN
+from visemesh.texture.images import read_exr, read_png, srgb_encode, write_exr, write_png
+from visemesh.formats import Faces, Image, Points, write_json
+from visemesh.registration.generic_face import CAVITY, PART_NAMES, SKIN
 from stages.params_check import check_params
 
-VERSION = 36  # 2: texture.png encoded in float64 (stages.images); 3: coverage.png written as
+VERSION = 36  # 2: texture.png encoded in float64 (visemesh.texture.images); 3: coverage.png written as
 #              (h, w, 1): OpenImageIO 3.2 mis-reads a 2-D array (scrambled rows, heap damage);
 #              unseen texels: neutral only where its photo saw them, inpainting per part;
 #              4: a face's part is its highest corner code (the cavity's rim ring is cavity);

@@ -41,9 +41,9 @@ import numpy as np
 
 from pipeline import DeviceError, InputError, Stage, StageContext
 
-from .formats import read_ply, write_json, write_ply
-from .rangefinder import RangeFinder, Scan, grid_normals, range_to_points
-from .scan_import import UNITS_M, check_scanner_outside, orient_normals, read_scan
+from visemesh.formats import read_ply, write_json, write_ply
+from visemesh.devices.rangefinder import RangeFinder, Scan, grid_normals, range_to_points
+from visemesh.geometry.scans import UNITS_M, check_scanner_outside, orient_normals, read_scan
 
 VERSION = 2
 
@@ -59,7 +59,7 @@ class Params:
     retries: int = 5                 # attempts per step without progress
 
     def __post_init__(self) -> None:
-        from .params_check import check_params
+        from stages.params_check import check_params
         # the protocol sends the resolution as two unsigned 16-bit numbers
         check_params(self, counts=("baudrate",), non_negative=("retries",),
                      positive=("timeout_s",), ranges={"width": (1, 65535), "height": (1, 65535)})

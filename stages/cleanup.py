@@ -39,9 +39,9 @@ import numpy as np
 
 from pipeline import InputError, Stage, StageContext
 
-from .formats import Points, read_ply, write_json, write_ply
-from .params_check import check_params
-from .scan_import import orient_normals
+from visemesh.formats import Points, read_ply, write_json, write_ply
+from stages.params_check import check_params
+from visemesh.geometry.scans import orient_normals
 
 T = TypeVar("T")
 

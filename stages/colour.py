@@ -67,11 +67,11 @@ from typing import Any
 import numpy as np
 
 from pipeline import InputError, Stage, StageContext
-from stages.formats import Image, write_json
-from stages.images import LINEAR_SPACE, srgb_encode, write_exr
+from visemesh.formats import Image, write_json
+from visemesh.texture.images import LINEAR_SPACE, srgb_encode, write_exr
 from stages.params_check import check_params
 
-VERSION = 4  # 2: previews through stages.images (float64 sRGB encoding); 3, 4: clipped patches out
+VERSION = 4  # 2: previews through visemesh.texture.images (float64 sRGB encoding); 3, 4: clipped patches out
 
 WORKING_SPACE = LINEAR_SPACE
 # Patch grid on the upright chart: 6 columns x 4 rows, patch k (1-based) at column (k-1) % 6,

@@ -8,8 +8,8 @@ import argparse
 
 from pipeline import PipelineError
 
-from .phonemes import PHONES
-from .visemes import INVENTORIES, inventory_table
+from visemesh.speech.phonemes import PHONES
+from visemesh.speech.visemes import INVENTORIES, inventory_table
 
 
 def format_table(inventory: str) -> str:

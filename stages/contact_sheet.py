@@ -23,7 +23,7 @@ import numpy as np
 
 from pipeline import Stage, StageContext
 
-from .params_check import check_params
+from stages.params_check import check_params
 
 VERSION = 1
 
@@ -76,7 +76,7 @@ def compose(tiles: list[tuple[str, np.ndarray, str]], tile_px: int, columns: int
 
 
 def run(ctx: StageContext, params: Params) -> None:
-    from stages.images import read_png, write_png
+    from visemesh.texture.images import read_png, write_png
 
     textures, reports = ctx.input("textures"), ctx.input("colour")
     bakes = ctx.input("bake_reports")

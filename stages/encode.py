@@ -26,10 +26,10 @@ import numpy as np
 
 from pipeline import InputError, Stage, StageContext
 
-from .audio import check_audio
-from .audio import read_audio as decode_audio
-from .formats import write_json
-from .images import read_png
+from visemesh.speech.audio import check_audio
+from visemesh.speech.audio import read_audio as decode_audio
+from visemesh.formats import write_json
+from visemesh.texture.images import read_png
 
 VERSION = 5  # 2: audio read by stages/audio.py; more than two channels mixed to mono; 3: x264
 #              on ENCODER_THREADS threads (the same bytes here; other core counts differ);
@@ -60,7 +60,7 @@ class Params:
     audio_kbps: int = 128
 
     def __post_init__(self) -> None:
-        from .params_check import check_params
+        from stages.params_check import check_params
         # x264's range for 8-bit video, and its presets (x264 --help)
         check_params(self, counts=("audio_kbps",), ranges={"crf": (0, 51)},
                      choices={"preset": ("ultrafast", "superfast", "veryfast", "faster", "fast",
@@ -216,7 +216,7 @@ def probe(path: Path) -> dict[str, Any]:
 
 def check(inputs: dict[str, Any], setting: Any, params: Params) -> None:
     """Refuse, before anything renders, a recording the encoder could not read: the same
-    check as segment's (`stages.audio.check_audio`)."""
+    check as segment's (`visemesh.speech.audio.check_audio`)."""
     check_audio(inputs.get("audio"))
 
 

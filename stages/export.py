@@ -34,9 +34,9 @@ import numpy as np
 
 from pipeline import InputError, Stage, StageContext
 
-from .formats import Faces, Points, UV
-from .meshes import head_frame
-from .params_check import check_params
+from visemesh.formats import Faces, Points, UV
+from stages.meshes import head_frame
+from stages.params_check import check_params
 
 VERSION = 2  # 2: a head not in the convention's frame turned upright by the root node
 
@@ -56,7 +56,7 @@ class Params:
 def vertex_normals(vertices: Points, faces: Faces) -> np.ndarray:
     """Area-weighted unit vertex normals, (n, 3) float32; (0, 0, 1) where a vertex has no face
     (glTF wants unit normals everywhere)."""
-    from .fit import vertex_normals as unit_normals
+    from stages.fit import vertex_normals as unit_normals
     n = unit_normals(np.asarray(vertices, dtype=np.float64), np.asarray(faces))
     faceless = ~np.any(n, axis=1)
     n[faceless] = (0.0, 0.0, 1.0)

@@ -74,10 +74,10 @@ import numpy as np
 
 from pipeline import InputError, Stage, StageContext
 
-from .formats import Faces, Points, read_ply, write_json
-from .generic_face import SKIN
-from .params_check import check_params
-from .plots import figure, inside_polygon, save_png
+from visemesh.formats import Faces, Points, read_ply, write_json
+from visemesh.registration.generic_face import SKIN
+from stages.params_check import check_params
+from visemesh.rendering.plots import figure, inside_polygon, save_png
 
 # The logger ctx.log wraps for this stage: `fit_skin` works on arrays and has no ctx.
 log = logging.getLogger(__name__)
@@ -366,7 +366,7 @@ def mouth_interior_points(scan: Points, loop_xyz: Points, forward: np.ndarray,
     that places the interior on these points, so skin and interior split the scan one way).
     The depth test alone misses teeth that stand level with the lips' inner edge.
     """
-    from .interior import mouth_points
+    from visemesh.registration.interior import mouth_points
     scan = np.asarray(scan, np.float64)
     loop_xyz = np.asarray(loop_xyz, np.float64)
     forward, up = np.asarray(forward, np.float64), np.asarray(up, np.float64)
@@ -1098,7 +1098,7 @@ def jaw_weights(tmpl: Points, faces: Faces, lm_skin: np.ndarray, loop: np.ndarra
     chin's patch and below the chin; 0 on the upper half and the upper face; harmonic between,
     so the mouth corners and cheeks take a share and nothing tears at the corners.
     """
-    from .interior import regions as interior_regions
+    from visemesh.registration.interior import regions as interior_regions
     lm = np.maximum(lm_skin, 0)
     pos = {k: int(np.argmin(np.linalg.norm(tmpl[loop] - tmpl[lm[k]], axis=1)))
            for k in (60, 64, 66)}
@@ -1126,7 +1126,7 @@ def open_jaw(start: Points, tmpl: Points, faces: Faces, lm_skin: np.ndarray,
     ICT's "aa"). The fit then starts from an open mouth on open visemes: starting closed, the
     lips slid under the open mouth's skin (on ICT's "aa" the lower inner lip stayed 18 mm too
     high). Returns (vertices (n, 3), angle in degrees)."""
-    from .interior import _hinge, jaw_angle, jaw_pivot, regions as interior_regions
+    from visemesh.registration.interior import _hinge, jaw_angle, jaw_pivot, regions as interior_regions
     lm = np.maximum(lm_skin, 0)
     s_r, r_r, _ = umeyama(tmpl[regions.upper], start[regions.upper])
     pivot, side = jaw_pivot(start, lm, s_r, r_r)
@@ -1271,7 +1271,7 @@ def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
     # the head's axes from the upper face, which the jaw's turn below leaves where it is
     axes = head_axes(tmpl, start, regions.upper)
     if params.profile_landmarks and not lips_complete:
-        from .lip_features import scan_lip_landmarks, template_features
+        from visemesh.registration.lip_features import scan_lip_landmarks, template_features
         window = params.profile_window_mm * 1e-3
         lm0 = np.maximum(lm_skin, 0)
         feats = template_features(tmpl, faces, lm0, window)
@@ -1455,7 +1455,7 @@ def fit_viseme(template: dict, scan: Points, scan_normals: np.ndarray,
     """Fit one viseme: skin, then interior. Returns (vertices (n, 3) float64, report,
     per-vertex error mm (n,) for the error map)."""
     from scipy.spatial import cKDTree
-    from .interior import place_interior
+    from visemesh.registration.interior import place_interior
     skin, report = fit_skin(template, scan, scan_normals, scan_landmarks, scanner_m, neutral,
                             params)
     ids, faces = skin_submesh(template)
@@ -1504,7 +1504,7 @@ def run(ctx: StageContext, params: Params) -> None:
     with np.load(ctx.input("template"), allow_pickle=False) as z:
         template = {k: z[k] for k in z.files}
     lms = read_landmarks(ctx.input("landmarks"))
-    from .cleanup import scanner_position
+    from stages.cleanup import scanner_position
     scanner_m = scanner_position(ctx.input("scanner"))
     neutral_path = ctx.input("neutral")
     neutral = None
@@ -1520,7 +1520,7 @@ def run(ctx: StageContext, params: Params) -> None:
         if report.get("profile_landmarks") else "none: geometry only")
     report["viseme"] = ctx.item
     report["reference"] = "template" if neutral is None else "fit[neutral]"
-    from .formats import write_npz
+    from visemesh.formats import write_npz
     write_npz(ctx.output("fitted"), {"vertices": full.astype(np.float32),
                                      "faces": template["faces"], "part": template["part"],
                                      "landmarks": template["landmarks"]})

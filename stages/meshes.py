@@ -15,7 +15,7 @@ import numpy as np
 
 from pipeline import Stage, StageContext
 
-from .formats import Points, write_ply
+from visemesh.formats import Points, write_ply
 
 VERSION = 1
 

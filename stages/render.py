@@ -44,11 +44,11 @@ import numpy as np
 
 from pipeline import InputError, Stage, StageContext
 
-from . import gl
-from .formats import Faces, Image, Points, UV, write_json
-from .images import read_exr, srgb_decode, srgb_encode, write_image
-from .meshes import head_frame
-from .params_check import check_params
+from visemesh.rendering import gl
+from visemesh.formats import Faces, Image, Points, UV, write_json
+from visemesh.texture.images import read_exr, srgb_decode, srgb_encode, write_image
+from stages.meshes import head_frame
+from stages.params_check import check_params
 
 VERSION = 4                # 4: a head not in the convention's frame filmed in its own;
 #                            2: PNG frames written with the "up" filter (other bytes);

@@ -3,7 +3,7 @@
 Inputs:  audio       session:speech.audio, anything PyAV decodes (WAV read directly), any
                      sample rate and channel count
          transcript  session:speech.transcript, optional UTF-8 text: enables forced alignment
-         labels      session:speech.labels, optional manual segmentation (`stages.labels`)
+         labels      session:speech.labels, optional manual segmentation (`visemesh.speech.labels`)
 Outputs: phones      phones.json: contiguous ``[{"start_s", "end_s", "phone", "word"}]``
                      covering the audio, ARPAbet without stress, ``"sil"`` for silence
          report      segment.json: the method used, audio duration and format, chunks,
@@ -26,7 +26,7 @@ this stage does both, picking the first that applies (``method="auto"``):
    (``uh``, ``um``) become optional, so one the speaker barely voiced cannot sink a chunk;
    a chunk that still fails is merged with the next. Words missing from CMUdict take their
    pronunciation from the session's ``[speech.pronunciations]`` table or from eSpeak NG's
-   letter-to-sound rules (`stages.espeak`) and are listed in the report. Bracketed tokens
+   letter-to-sound rules (`visemesh.speech.espeak`) and are listed in the report. Bracketed tokens
    (``[noise]``, ``<laugh>``) are dropped; a partial word (``wor-``) is aligned by its letters.
 3. ``recognise``: without a transcript, each stretch between the VAD's pauses (at most
    ``max_chunk_s``) is recognised with the en-us language model and the hypothesis is then
@@ -40,7 +40,7 @@ recognised: the phones are all ``"sil"`` and the face stays at rest) or one in w
 was recognised.
 
 `check` refuses, before anything runs, the input the stage would choke on: a recording that does
-not decode, is empty or damaged (`stages.audio.check_audio`), a transcript that is not UTF-8 or
+not decode, is empty or damaged (`visemesh.speech.audio.check_audio`), a transcript that is not UTF-8 or
 has no words, labels that do not parse or do not fit the recording, and a pronunciation table
 with phones that are not ARPAbet.
 """
@@ -58,11 +58,11 @@ import numpy as np
 
 from pipeline import InputError, Stage, StageContext
 
-from .audio import check_audio, read_audio
-from .formats import write_json
-from .labels import read_labels
-from .params_check import check_params
-from .phonemes import ARPABET, PHONE_SETS, SILENCE, normalise_word, strip_stress, to_arpabet
+from visemesh.speech.audio import check_audio, read_audio
+from visemesh.formats import write_json
+from visemesh.speech.labels import read_labels
+from stages.params_check import check_params
+from visemesh.speech.phonemes import ARPABET, PHONE_SETS, SILENCE, normalise_word, strip_stress, to_arpabet
 
 VERSION = 4  # 3: compressed integer audio scaled by 2 ** (bits - 1), as WAV (stages/audio.py);
 #              4: a recording without speech and without a transcript is all silence (it was
@@ -192,7 +192,7 @@ def pronounce(words: list[str], lookup, table: dict) -> tuple[dict[str, str], di
         if word in table:
             phones, source = session_pronunciation(word, table[word]), "session"
         else:
-            from .espeak import text_to_phonemes
+            from visemesh.speech.espeak import text_to_phonemes
             phones, source = text_to_phonemes(word), "espeak-ng"
             if not phones:
                 # Something to align rather than nothing: a neutral vowel, said in the report.

@@ -11,10 +11,10 @@ from dataclasses import dataclass, field
 from pipeline import session_file, setting
 from pipeline.session import in_range, not_empty, numbers, one_of
 
-from .visemes import INVENTORIES
+from visemesh.speech.visemes import INVENTORIES
 
 # Kept here rather than imported, so that reading a session file imports no numpy; the
-# stages check their own registries match (tests/test_session_schema.py).
+# stages check their own registries match (tests/stages/test_session_schema.py).
 INTERPOLATIONS = ("sine", "linear", "cubic", "cohen-massaro")
 UNITS = ("m", "cm", "mm")
 SOURCES = ("serial", "files")

@@ -30,10 +30,10 @@ import numpy as np
 
 from pipeline import InputError, Stage, StageContext
 
-from .bake import load_npz, rasterise_atlas, read_texture, texel_parts
-from .formats import write_json
-from .generic_face import UPPER_TEETH
-from .images import write_exr, write_png
+from stages.bake import load_npz, rasterise_atlas, read_texture, texel_parts
+from visemesh.formats import write_json
+from visemesh.registration.generic_face import UPPER_TEETH
+from visemesh.texture.images import write_exr, write_png
 
 VERSION = 1
 OPEN_MIN_M = 0.002    # inner lips further apart than this: the mouth is open

@@ -27,9 +27,9 @@ import numpy as np
 
 from pipeline import InputError, Stage, StageContext
 
-from .formats import read_obj, read_ply, write_json, write_npz
-from .generic_face import PART_NAMES, SKIN, generic_face
-from .params_check import check_params
+from visemesh.formats import read_obj, read_ply, write_json, write_npz
+from visemesh.registration.generic_face import PART_NAMES, SKIN, generic_face
+from stages.params_check import check_params
 
 VERSION = 6  # 6: teeth and tongue 6.7 mm further back, the incisors 5.2 mm behind the upper
 #              inner lip as ICT-FaceKit's; 3: the generic face's upper incisors 2 mm below its

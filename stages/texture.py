@@ -25,10 +25,10 @@ import numpy as np
 
 from pipeline import InputError, Stage, StageContext
 
-from .bake import OUTSIDE, load_npz, pull_push, read_coverage, read_texture
-from .formats import write_json
-from .images import read_png, srgb_encode, write_exr, write_png
-from .teeth import OPEN_MIN_M, mouth_opening_m
+from stages.bake import OUTSIDE, load_npz, pull_push, read_coverage, read_texture
+from visemesh.formats import write_json
+from visemesh.texture.images import read_png, srgb_encode, write_exr, write_png
+from stages.teeth import OPEN_MIN_M, mouth_opening_m
 
 VERSION = 1
 

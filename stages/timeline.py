@@ -16,7 +16,7 @@ Outputs: weights   weights.npy, (n_frames, n_visemes) float32, columns in the or
                    "phones", for Praat and the tools that read TextGrids
 
 Method (the paper, section "speech animation"): phones become visemes through the inventory's
-phoneme table (`stages.phonemes`), consecutive equal visemes merge, and a keyframe sits at the
+phoneme table (`visemesh.speech.phonemes`), consecutive equal visemes merge, and a keyframe sits at the
 first frame of each viseme (the first frame at or after its start). Between two keyframes the
 weight moves from one viseme to the next with an easing from `INTERPOLATIONS`: ``sine`` (the
 paper's w = (1 - cos(pi u)) / 2, the default), ``linear``, ``cubic`` (the Hermite smoothstep
@@ -31,7 +31,7 @@ interval is under that length and no shape flashes for a frame. Cohen-Massaro ne
 merge less (dominances overlap), but it is applied too so both methods see the same segments.
 
 `check` refuses, before anything runs, an inventory that does not parse or whose phoneme table
-maps phones to visemes it does not list (`stages.visemes.check_coverage`).
+maps phones to visemes it does not list (`visemesh.speech.visemes.check_coverage`).
 """
 from __future__ import annotations
 
@@ -46,12 +46,12 @@ import numpy as np
 
 from pipeline import InputError, Stage, StageContext
 
-from .formats import write_json
-from .labels import write_textgrid
-from .params_check import check_params
-from .phonemes import PHONES, TABLES
-from .plots import figure, save_png
-from .visemes import INVENTORIES, check_coverage, inventory_table
+from visemesh.formats import write_json
+from visemesh.speech.labels import write_textgrid
+from stages.params_check import check_params
+from visemesh.speech.phonemes import PHONES, TABLES
+from visemesh.rendering.plots import figure, save_png
+from visemesh.speech.visemes import INVENTORIES, check_coverage, inventory_table
 
 VERSION = 1
 
@@ -303,7 +303,7 @@ def run(ctx: StageContext, params: Params) -> None:
     write_textgrid(ctx.output("cues_textgrid"), cue_tiers(segments, phones), duration)
     audio = None
     if audio_path and Path(audio_path).exists():
-        from .audio import read_audio
+        from visemesh.speech.audio import read_audio
         audio = read_audio(audio_path)
     plot(ctx.output("plot"), weights, fps, captured, audio)
     ctx.log.info("%d keyframes, %d frames at %g fps (%s)", len(keys), len(weights), fps,

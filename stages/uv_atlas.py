@@ -26,9 +26,9 @@ import numpy as np
 
 from pipeline import Stage, StageContext
 
-from .formats import write_json
-from .formats import write_npz
-from .params_check import check_params
+from visemesh.formats import write_json
+from visemesh.formats import write_npz
+from stages.params_check import check_params
 
 VERSION = 2
 

@@ -20,10 +20,10 @@ from functools import lru_cache
 
 import numpy as np
 
-from stages.images import write_image
+from visemesh.texture.images import write_image
 
-from . import subject
-from .raster import rasterize
+from studio import subject
+from studio.raster import rasterize
 
 WIDTH, HEIGHT = 1024, 768
 CHART_NAME = "ColorChecker24 - After November 2014"

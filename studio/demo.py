@@ -4,7 +4,7 @@
 session.toml, photos/{viseme}.tif (16-bit, srgb_display, from the simulated camera),
 camera.json, landmarks/{viseme}.json (iBUG-68 as if picked by hand: ground truth plus 0.5 mm
 noise), speech.wav + speech.txt + speech.TextGrid: a few English sentences (8.5 s) spoken by
-eSpeak NG (`stages.espeak.speak`) with its own phoneme events as exact labels (tiers "phones",
+eSpeak NG (`visemesh.speech.espeak.speak`) with its own phoneme events as exact labels (tiers "phones",
 ARPAbet with "" for silence, and "words"), so segment reads the labels rather than aligning.
 The scans are not files: the demo attaches the emulated range finder on a pty and the capture
 stage reads them over the serial protocol. The same DIR content every time: the [capture] port
@@ -26,9 +26,9 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.children import process_pool
-from stages.formats import write_json
-from stages.labels import write_textgrid
-from stages.visemes import INVENTORIES
+from visemesh.formats import write_json
+from visemesh.speech.labels import write_textgrid
+from visemesh.speech.visemes import INVENTORIES
 
 log = logging.getLogger(__name__)
 
@@ -79,23 +79,23 @@ def session_toml(port: str = PLACEHOLDER_PORT, chart_corners=None, speech: bool 
 
 
 def _write_photo(job: tuple[str, str]) -> str:
-    from . import camera
+    from studio import camera
     viseme, path = job
     camera.write_photo(path, camera.photo(viseme))
     return path
 
 
 def _speech():
-    """The demo speech (`stages.espeak.Speech`), or None where eSpeak NG is not installed."""
+    """The demo speech (`visemesh.speech.espeak.Speech`), or None where eSpeak NG is not installed."""
     try:
-        from stages.espeak import speak
+        from visemesh.speech.espeak import speak
     except ImportError:
         return None
     return speak(SPEECH_TEXT)
 
 
 def speech_tiers(phones: list[dict], words: list[dict]) -> list[tuple[str, list[tuple]]]:
-    """The TextGrid tiers of the speech labels (`stages.labels.write_textgrid`): "words", then
+    """The TextGrid tiers of the speech labels (`visemesh.speech.labels.write_textgrid`): "words", then
     "phones".
 
     phones : contiguous ``{"start_s", "end_s", "phone"}``, "sil" for silence (left out, so it is
@@ -120,7 +120,7 @@ def build_session(folder: Path, workers: int = 2) -> Path:
     """Write the demo session into ``folder``; returns the session.toml path."""
     from stages.colour import CORNER_PATCHES
 
-    from . import camera, subject
+    from studio import camera, subject
     folder = Path(folder)
     (folder / "photos").mkdir(parents=True, exist_ok=True)
     (folder / "landmarks").mkdir(exist_ok=True)
@@ -143,7 +143,7 @@ def build_session(folder: Path, workers: int = 2) -> Path:
         write_textgrid(folder / "speech.TextGrid", speech_tiers(spoken.phones, spoken.words),
                        spoken.duration_s)
     else:
-        log.warning("stages.espeak is not available: the demo session has no speech")
+        log.warning("visemesh.speech.espeak is not available: the demo session has no speech")
     pix = camera.chart_patch_pixels(cal)
     corners = [pix[k - 1] for k in CORNER_PATCHES]      # patch numbers are 1-based
     toml = folder / "session.toml"
@@ -164,7 +164,7 @@ def set_port(toml: Path, port: str) -> None:
 
 def run_demo(args: argparse.Namespace) -> int:
     from pipeline.cli import main
-    from .emulator import Emulator
+    from studio.emulator import Emulator
     workspace = Path(getattr(args, "workspace", None) or "workspace")
     folder = Path(args.dir) if args.dir else workspace / "demo"
     toml = folder / "session.toml"

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from stages import rangefinder as rf
+from visemesh.devices import rangefinder as rf
 
 log = logging.getLogger(__name__)
 
@@ -75,7 +75,7 @@ class Emulator:
     def __init__(self, faults: list[Fault] | tuple = (), baudrate: int | None = None,
                  encoding: int = rf.ENCODING_DELTA_ZLIB, chunk_bytes: int = 2048,
                  grid=None, seed: int = 0) -> None:
-        from .subject import ScannerGrid
+        from studio.subject import ScannerGrid
         self.faults = list(faults)
         self.baudrate = baudrate
         self.encoding = encoding
@@ -213,14 +213,14 @@ class Emulator:
                 self._reply(io, rf.ERROR, seq, bytes([2]) + f"resolution {w}x{h} outside "
                             f"16x16..{MAX_WIDTH}x{MAX_HEIGHT}".encode())
                 return
-            from .subject import ScannerGrid
+            from studio.subject import ScannerGrid
             scale = w / self.base_grid.width
             self.grid = ScannerGrid(width=w, height=h, fx=self.base_grid.fx * scale,
                                     fy=self.base_grid.fy * scale)
             self._reply(io, rf.RES_OK, seq, struct.pack("<HH", w, h))
         elif kind == rf.SCAN:
             pose, _ = rf.unpack_text(payload, 0)
-            from .subject import MOUTH_SHAPES
+            from studio.subject import MOUTH_SHAPES
             if pose not in MOUTH_SHAPES:
                 self._reply(io, rf.ERROR, seq, bytes([3]) + f"unknown pose {pose!r}; poses are "
                             f"{', '.join(MOUTH_SHAPES)}".encode())
@@ -249,7 +249,7 @@ class Emulator:
 
     def counts(self, pose: str) -> np.ndarray:
         """The range image of a pose on the current grid, as depth counts (h, w) uint16."""
-        from .subject import range_image
+        from studio.subject import range_image
         key = (pose, self.grid)
         if key not in self._cache:
             depth = range_image(pose, self.grid, seed=self.seed)

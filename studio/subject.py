@@ -28,7 +28,7 @@ proportions and topology; fitting has to find this shape. Measured against the t
 a least-squares similarity alignment on iBUG points 17-67: 4.7 mm rms landmark residual and a
 3.9 mm median skin-to-skin gap over the face; relative to the interocular width its eyes are
 16 % narrower, its nose 9 % narrower, 9 % longer and 20 % less prominent, its lower face
-(nose to chin) 8 % longer (tests/test_subject.py checks this).
+(nose to chin) 8 % longer (tests/studio/test_subject.py checks this).
 """
 from __future__ import annotations
 
@@ -38,8 +38,8 @@ from functools import lru_cache
 
 import numpy as np
 
-from stages.generic_face import CAVITY, LOWER_TEETH, SKIN, TONGUE, UPPER_TEETH
-from stages.visemes import INVENTORIES
+from visemesh.registration.generic_face import CAVITY, LOWER_TEETH, SKIN, TONGUE, UPPER_TEETH
+from visemesh.speech.visemes import INVENTORIES
 
 # Where the head sits in the scanner frame: its centre 0.58 m in front of the scanner, so the
 # cheeks are near z = -0.49 and the nose tip near -0.47.
@@ -191,7 +191,7 @@ class Mesh:
     """A ground-truth mesh, scanner frame.
 
     vertices : (n, 3) float64 metres.   faces : (m, 3) int32.   uv : (n, 2) float32 in [0, 1],
-    v up.   part : (n,) uint8 part codes (the template's: `stages.generic_face.SKIN`, ...).
+    v up.   part : (n,) uint8 part codes (the template's: `visemesh.registration.generic_face.SKIN`, ...).
     """
 
     vertices: np.ndarray
@@ -640,7 +640,7 @@ def range_image(viseme: str, grid: ScannerGrid = ScannerGrid(), noise_m: float =
     """Depth (height, width) float64 in metres along -z as the range finder measures it; 0 = no
     return. Gaussian depth noise, ~1 % outliers (flying pixels), small holes and no return at
     grazing angles. Deterministic for a viseme and seed."""
-    from .raster import rasterize
+    from studio.raster import rasterize
     g = mesh(viseme)
     v = g.vertices
     d = -v[:, 2]

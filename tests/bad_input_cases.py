@@ -91,7 +91,7 @@ def speech_samples(seconds: float = SPEECH_S):
 
 def write_labels(path: Path, end_s: float = 0.9, duration_s: float = SPEECH_S) -> None:
     """A TextGrid ("words", "phones") of "ma": M then AA, ending at ``end_s``."""
-    from stages.labels import write_textgrid
+    from visemesh.speech.labels import write_textgrid
     mid = 0.1 + (end_s - 0.1) / 3
     write_textgrid(path, [("words", [(0.1, end_s, "ma")]),
                           ("phones", [(0.1, mid, "M"), (mid, end_s, "AA")])], duration_s)
@@ -123,8 +123,8 @@ def build_base(folder: Path) -> dict[str, dict[str, str]]:
     tables (`BASE_TABLES` with the chart's corners)."""
     import numpy as np
     from stages.colour import CORNER_PATCHES
-    from stages.formats import write_json, write_ply
-    from stages.phonemes import PHONES
+    from visemesh.formats import write_json, write_ply
+    from visemesh.speech.phonemes import PHONES
     from studio import camera, subject
 
     folder = Path(folder)

@@ -7,9 +7,8 @@ from pathlib import Path
 import pytest
 
 from pipeline.cli import main
+from tests.paths import ROOT, SHARED_DATA
 
-ROOT = Path(__file__).resolve().parents[1]
-SHARED_DATA = ROOT.parent / "shared" / "data"
 TOY = "tests.toy_pipeline:PIPELINE"
 
 
@@ -21,6 +20,13 @@ def shared_data(*parts: str) -> Path:
             raise AssertionError(f"{path} is missing and CI=true: the shared data must be there")
         pytest.skip(f"{path} is absent (real data from ../shared/data)")
     return path
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    """`@pytest.mark.shared_data("speech", ...)`: each named folder of ../shared/data must be there."""
+    for mark in item.iter_markers("shared_data"):
+        for folder in mark.args:
+            shared_data(folder)
 
 
 @pytest.fixture

@@ -12,7 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-ICT = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "ict-facekit" / "ict_mouth.npz"
+from tests.paths import SHARED_DATA
+
+ICT = SHARED_DATA / "ict-facekit" / "ict_mouth.npz"
 IN_CI = os.environ.get("CI") == "true"
 
 # ICT expression weights standing in for the mpeg4 visemes (the shapes the lips take).

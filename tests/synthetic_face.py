@@ -1,6 +1,6 @@
 """A tiny seeded synthetic "face" with the shapes of the fit / uv_atlas / bake contracts.
 
-Used by tests/test_render.py, test_export.py, test_encode.py and bench/render.py until the real
+Used by tests/stages/test_render.py, test_export.py, test_encode.py and bench/render.py until the real
 geometry and texture stages exist: a curved skin sheet around z = -0.5 m facing +z, a mouth
 whose lower lip opens per viseme, and a cavity sheet (part 4) behind it; an atlas with one UV
 seam; textures that differ per viseme (tint + checker), linear light.

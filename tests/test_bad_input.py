@@ -104,7 +104,7 @@ def ply_truncated(sb: bic.Sandbox) -> None:
 
 def ply_points(change: Callable):
     def mutate(sb: bic.Sandbox) -> None:
-        from stages.formats import read_ply, write_ply
+        from visemesh.formats import read_ply, write_ply
         path = sb.session / SCAN
         points = read_ply(path).points.astype("float64")
         write_ply(path, change(points).astype("float32"))
@@ -133,7 +133,7 @@ def landmark_70(sb: bic.Sandbox) -> None:
 def grey_photo(sb: bic.Sandbox) -> None:
     import numpy as np
     import OpenImageIO as oiio
-    from stages.images import write_image
+    from visemesh.texture.images import write_image
     cam = json.loads((sb.session / "camera.json").read_text())
     data = np.full((cam["height"], cam["width"], 1), 30000, np.uint16)
     spec = oiio.ImageSpec(cam["width"], cam["height"], 1, oiio.UINT16)

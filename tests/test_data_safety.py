@@ -17,7 +17,7 @@ import pytest
 
 from pipeline.cache import Cache, digest_output
 from pipeline.workspace import Workspace, fault_message
-from tests.test_engine import ran, statuses
+from tests.pipeline.test_engine import ran, statuses
 
 TAKES = "tests.toy_pipeline:PIPELINE_TAKES"
 
@@ -323,7 +323,7 @@ def test_an_edited_inventory_reruns_the_timeline_from_the_session_folder(visemes
     bic.write_labels(session / "speech.TextGrid")
     inventory = session / "visemes.toml"
     everything_aa = 'visemes = ["sil", "aa"]\nneutral = "sil"\n\n[phonemes]\naa = [{}]\n'
-    from stages.phonemes import PHONES
+    from visemesh.speech.phonemes import PHONES
     rest = [p for p in PHONES if p != "sil"]
     inventory.write_text(everything_aa.format(", ".join(f'"{p}"' for p in rest)))
     (session / "session.toml").write_text(

@@ -1,0 +1,195 @@
+"""The capture stage's run() through StageContext.for_test: serial, files, and failures."""
+from __future__ import annotations
+
+import importlib
+import json
+import multiprocessing as mp
+import time
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+import pytest
+
+from pipeline import DeviceError, InputError, StageContext
+from visemesh.formats import read_ply, write_json, write_ply
+from studio import subject
+from studio.emulator import Emulator, Fault
+
+# stages/__init__ binds the name "capture" to the STAGE; the module is in sys.modules.
+capture = importlib.import_module("stages.capture")
+
+PARAMS = capture.Params(width=96, height=114, timeout_s=0.25, retries=2)
+
+
+def ctx_for(tmp_path, item="aa", **settings):
+    base = {"capture.source": "serial", "capture.scanner_position_m": (0.0, 0.0, 0.0),
+            "capture.units": "m", "capture.port": "loop://"}
+    base.update(settings)
+    inputs = base.pop("inputs", {})
+    return StageContext.for_test(capture.STAGE, tmp_path / "out", inputs=inputs,
+                                 settings=base, item=item)
+
+
+def serial_capture(tmp_path, port, item="aa", landmarks=None):
+    """Take ``item`` from the device at ``port`` as the engine does (acquire writes the take's
+    files, then run reads them); returns the take's files."""
+    targets = {"scans": tmp_path / "scans" / f"{item}.ply",
+               "takes": tmp_path / "scans" / f"{item}.capture.json"}
+    targets["scans"].parent.mkdir(parents=True, exist_ok=True)
+    ctx = ctx_for(tmp_path, item, **{"capture.port": port,
+                                     "inputs": {**targets, "landmarks": landmarks}})
+    capture.acquire(targets, ctx.setting, PARAMS, item)
+    capture.run(ctx, PARAMS)
+    return targets
+
+
+def test_serial_capture_writes_a_verified_scan(tmp_path):
+    lm = tmp_path / "aa.landmarks.json"
+    write_json(lm, subject.landmarks_json("aa"))
+    with Emulator() as emu:
+        port = emu.start_socket()
+        take = serial_capture(tmp_path, port, landmarks=lm)
+        counts = emu.counts("aa")
+    out = tmp_path / "out"
+    ply = read_ply(out / "raw_scan.ply")
+    assert len(ply.points) == np.count_nonzero(counts) > 2000
+    assert ply.normals is not None and np.all(ply.normals[:, 2] > -0.2)   # toward +z, mostly
+    # The cloud lies on the subject: most points within 1 mm of the GT surface.
+    from scipy.spatial import cKDTree
+    d, _ = cKDTree(subject.mesh("aa").vertices).query(ply.points)
+    assert np.median(d) < 0.001
+    scanner = json.loads((out / "scanner.json").read_text())
+    assert scanner["position_m"] == [0.0, 0.0, 0.0]
+    assert scanner["device"]["model"].startswith("VM-RF")
+    assert scanner["settings"]["width"] == 96
+    landmarks = json.loads((out / "landmarks.json").read_text())
+    assert landmarks["scheme"] == "ibug68" and len(landmarks["points"]) == 68
+    # The take itself is what the stage read: the raw scan is its bytes, the record its device.
+    assert (out / "raw_scan.ply").read_bytes() == take["scans"].read_bytes()
+    assert json.loads(take["takes"].read_text()) == scanner
+
+
+def test_serial_capture_is_deterministic(tmp_path):
+    digests = []
+    for k in range(2):
+        with Emulator() as emu:
+            serial_capture(tmp_path / str(k), emu.start_socket())
+        digests.append((tmp_path / str(k) / "out" / "raw_scan.ply").read_bytes())
+    assert digests[0] == digests[1]
+
+
+def test_failed_transfer_writes_nothing(tmp_path):
+    with Emulator(faults=[Fault("flip", chunk=1, times=-1)], chunk_bytes=512) as emu:
+        with pytest.raises(DeviceError, match="still corrupt"):
+            serial_capture(tmp_path, emu.start_socket())
+    for folder in (tmp_path / "out", tmp_path / "scans"):
+        assert not folder.exists() or not any(folder.iterdir())
+
+
+def test_no_device_is_a_device_error(tmp_path):
+    with pytest.raises(DeviceError, match="nothing answers"):
+        serial_capture(tmp_path, str(tmp_path / "ttyUSB7"))
+
+
+def test_files_source_keeps_the_frame_and_orients_normals(tmp_path):
+    rng = np.random.default_rng(1)
+    pts = rng.normal([0, 0, 0.5], 0.05, (300, 3)) * 1000          # millimetres, +z frame
+    normals = np.tile([0, 0, 1.0], (300, 1))
+    write_ply(tmp_path / "aa.ply", pts, normals=normals)
+    lm = tmp_path / "aa.json"
+    lm.write_text(json.dumps({"scheme": "ibug68", "points": {"48": [1.0, 2.0, 500.0]}}))
+    ctx = ctx_for(tmp_path, **{"capture.source": "files", "capture.units": "mm",
+                               "capture.scanner_position_m": (0.0, 0.0, 0.0),
+                               "inputs": {"scans": tmp_path / "aa.ply", "landmarks": lm}})
+    capture.run(ctx, PARAMS)
+    out = tmp_path / "out"
+    ply = read_ply(out / "raw_scan.ply")
+    np.testing.assert_allclose(ply.points, pts / 1000, atol=1e-6)
+    assert np.all(ply.normals[:, 2] < 0)          # flipped to face the scanner at the origin
+    assert json.loads((out / "landmarks.json").read_text())["points"] == {
+        "48": [0.001, 0.002, 0.5]}
+    assert json.loads((out / "scanner.json").read_text())["source"] == "files"
+
+
+def test_scanner_position_inside_the_scan_is_bad_input(tmp_path):
+    """A scan exported about its own centre with the session's scanner position left at the
+    origin: every normal would turn inward, and the fit failed as "diverged"."""
+    rng = np.random.default_rng(1)
+    pts = rng.normal([0, 0, 0], [0.05, 0.06, 0.02], (500, 3))
+    write_ply(tmp_path / "aa.ply", pts, normals=np.tile([0, 0, 1.0], (500, 1)))
+    ctx = ctx_for(tmp_path, **{"capture.source": "files", "capture.units": "m",
+                               "capture.scanner_position_m": (0.0, 0.0, 0.0),
+                               "inputs": {"scans": tmp_path / "aa.ply", "landmarks": None}})
+    with pytest.raises(InputError, match=r"aa.ply: the scanner position \[0.0, 0.0, 0.0\] "
+                       r"lies inside the scan .*scanner_position_m .*\[0.0, 0.0, 0.6\]"):
+        capture.run(ctx, PARAMS)
+    assert not (tmp_path / "out" / "raw_scan.ply").exists()          # nothing half-written
+    ctx = ctx_for(tmp_path, **{"capture.source": "files", "capture.units": "m",
+                               "capture.scanner_position_m": (0.0, 0.0, 0.6),
+                               "inputs": {"scans": tmp_path / "aa.ply", "landmarks": None}})
+    capture.run(ctx, PARAMS)
+    assert read_ply(tmp_path / "out" / "raw_scan.ply").normals[:, 2].min() > 0
+
+
+def test_files_source_without_scans_and_bad_source(tmp_path):
+    with pytest.raises(InputError, match="needs \\[capture\\] scans"):
+        capture.run(ctx_for(tmp_path, **{"capture.source": "files"}), PARAMS)
+    with pytest.raises(InputError, match="use one of serial, files"):
+        capture.run(ctx_for(tmp_path, **{"capture.source": "usb"}), PARAMS)
+
+
+def test_bad_landmarks_file(tmp_path):
+    bad = tmp_path / "lm.json"
+    bad.write_text(json.dumps({"scheme": "ibug68", "points": {"70": [0, 0, 0]}}))
+    with pytest.raises(InputError, match="not an iBUG-68 index"):
+        capture.read_landmarks(bad)
+
+
+def test_a_serial_session_acquires_its_scans_a_files_session_reads_them():
+    assert capture.acquiring({"capture.source": "serial"}.get)
+    assert not capture.acquiring({"capture.source": "files"}.get)
+    assert capture.STAGE.acquires == ("scans", "takes")
+    assert capture.STAGE.source and capture.STAGE.over == "visemes"
+    assert "capture.port" in capture.STAGE.unkeyed and "capture.port" not in capture.STAGE.settings
+
+
+def _hold_port(job: tuple[str, float]) -> tuple[float, float]:
+    """In a worker process: hold the port's lock for ``seconds``; (acquired, released) times."""
+    port, seconds = job
+    with capture.port_lock(port, wait_s=30):
+        start = time.monotonic()        # CLOCK_MONOTONIC: one clock for every process
+        time.sleep(seconds)
+        end = time.monotonic()
+    return start, end
+
+
+def test_port_lock_serialises_processes(tmp_path):
+    # Under --scheduler processes each capture item runs in its own process: an in-process
+    # lock would let two talk over one serial line at once.
+    port = f"socket://lock-test-{tmp_path.name}:1"
+    with ProcessPoolExecutor(max_workers=3, mp_context=mp.get_context("spawn")) as pool:
+        spans = sorted(pool.map(_hold_port, [(port, 0.3)] * 3))
+    for (_, end), (start, _) in zip(spans, spans[1:]):
+        assert start >= end                                   # one holder at a time
+    other = f"socket://lock-test-{tmp_path.name}:2"
+    assert capture.port_lock_path(port) != capture.port_lock_path(other)
+
+
+def test_port_lock_held_elsewhere_times_out_with_a_device_error(tmp_path):
+    port = str(tmp_path / "ttyUSB3")
+    with ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn")) as pool:
+        held = pool.submit(_hold_port, (port, 1.5))
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:          # wait until the worker holds the lock
+            try:
+                with capture.port_lock(port, wait_s=0):
+                    pass
+                time.sleep(0.02)
+            except DeviceError:
+                break
+        with pytest.raises(DeviceError, match="still in use by another capture"):
+            with capture.port_lock(port, wait_s=0.2):
+                pass
+        held.result()
+    with capture.port_lock(port, wait_s=1):                   # free again once released
+        pass
