@@ -51,7 +51,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 render = importlib.import_module("stages.render")
-bake = importlib.import_module("stages.bake")
+from visemesh.artefacts import read_texture  # noqa: E402
+from visemesh.rendering.framing import framing_camera  # noqa: E402
+from visemesh.rendering.scene import make_scene, prepare_textures, render_chunk  # noqa: E402
+from visemesh.texture import atlas as bake  # noqa: E402
 from texture import newest_outputs  # noqa: E402  (bench/texture.py, beside this file)
 
 TARGET_PSNR_DB, TARGET_SSIM = 30.0, 0.95
@@ -90,9 +93,9 @@ def ssim(a: np.ndarray, b: np.ndarray, mask: np.ndarray, windows_in_mask: bool =
 def render_one(vertices, uv, faces_uv, vertex_of_uv, texture, camera, size, samples=4):
     """One frame of one mesh + linear texture through render's rasteriser: (h, w, 3) uint8."""
     p = render.Params(samples=samples, texture_format="float16")
-    scene = render.make_scene(np.asarray(vertices, np.float32)[None], uv, faces_uv, vertex_of_uv,
-                              render.prepare_textures([texture], p.texture_format), camera, size, p)
-    return render.render_chunk({"scene": scene, "weights": np.ones((1, 1), np.float32)})[0]
+    scene = make_scene(np.asarray(vertices, np.float32)[None], uv, faces_uv, vertex_of_uv,
+                              prepare_textures([texture], p.texture_format), camera, size, p)
+    return render_chunk({"scene": scene, "weights": np.ones((1, 1), np.float32)})[0]
 
 
 PART_LABELS = ("skin", "upper teeth", "lower teeth", "tongue", "cavity")
@@ -163,7 +166,7 @@ def blends(outputs: dict, atlas, fitted: dict, camera, size) -> None:
     from studio import subject
     pairs = timeline_pairs(outputs, sorted(fitted))
     used = sorted({v for pair in pairs for v in pair})
-    tex = {v: render.read_texture(Path(outputs[f"texture[{v}]"]["texture"])) for v in used}
+    tex = {v: read_texture(Path(outputs[f"texture[{v}]"]["texture"])) for v in used}
     px = next(iter(tex.values())).shape[0]
     truth_mesh = {v: subject.mesh(v) for v in used}
     truth_tex = {v: subject.texture(v, px) for v in used}
@@ -213,14 +216,14 @@ def main(argv: list[str] | None = None) -> int:
     size = (args.size, args.size)
     allv = np.concatenate([fitted[v]["vertices"] for v in visemes]).astype(np.float64)
     part = np.concatenate([fitted[v]["part"] for v in visemes])
-    camera = render.framing_camera(allv, part, size, render.Params().fov_y_deg, render.Params().margin)
+    camera = framing_camera(allv, part, size, render.Params().fov_y_deg, render.Params().margin)
     if args.blends:
         blends(newest_outputs(args.workspace, "fit", "texture", "timeline"), atlas, fitted, camera,
                size)
         return 0
     rows, ok = [], True
     for v in visemes:
-        tex = render.read_texture(Path(outputs[f"texture[{v}]"]["texture"]))
+        tex = read_texture(Path(outputs[f"texture[{v}]"]["texture"]))
         ours = render_one(fitted[v]["vertices"], atlas["uv"], atlas["faces_uv"], atlas["vertex_of_uv"],
                           tex, camera, size)
         gt = subject.mesh(v)

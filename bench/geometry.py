@@ -36,8 +36,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from stages.cleanup import Params as CleanParams, clean  # noqa: E402
-from stages.fit import Params, closest_points_on_mesh, fit_viseme  # noqa: E402
+from visemesh.geometry.cloud import Params as CleanParams, clean  # noqa: E402
+from stages.fit import Params  # noqa: E402
+from visemesh.registration.fit import fit_viseme  # noqa: E402
+from visemesh.geometry.mesh import closest_points_on_mesh  # noqa: E402
 from pipeline.params import make_params, parse_overrides  # noqa: E402
 from visemesh.registration.generic_face import generic_face  # noqa: E402
 from visemesh.speech.visemes import INVENTORIES  # noqa: E402
@@ -101,7 +103,7 @@ def bench_demo(visemes: list[str], lm_given: bool, atlas: bool, params: Params =
               f"{gap:.2f} | collapsed {100 * col:.2f} % | poking "
               f"{rep['interior']['poking_vertices']} {'ok' if good else 'MISS'}")
     if atlas and neutral is not None:
-        from stages.uv_atlas import Params as UVParams, build_atlas
+        from visemesh.geometry.uv import Params as UVParams, build_atlas
         p = UVParams()
         t0 = time.perf_counter()
         _, _, _, info = build_atlas(neutral, tmpl["faces"], 512, 2, p)

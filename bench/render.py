@@ -37,7 +37,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from pipeline import StageContext  # noqa: E402
-from stages import gl  # noqa: E402
+from visemesh.rendering import gl  # noqa: E402
+from visemesh.rendering.framing import framing_camera  # noqa: E402
+from visemesh.rendering.frames import encode_frame, render_encode_chunk  # noqa: E402
+from visemesh.rendering.scene import make_scene as scene_of, prepare_textures, render_chunk  # noqa: E402
 render = importlib.import_module("stages.render")  # noqa: E402
 from visemesh.registration.generic_face import generic_face  # noqa: E402
 from visemesh.speech.visemes import INVENTORIES  # noqa: E402
@@ -118,19 +121,19 @@ def baseline_fps(size: tuple[int, int], n_frames: int, samples: int = 0) -> floa
 
 def make_scene(data: dict, size: tuple[int, int], **params) -> dict:
     p = render.Params(**params)
-    cam = render.framing_camera(data["vertices"].reshape(-1, 3).astype(np.float64),
+    cam = framing_camera(data["vertices"].reshape(-1, 3).astype(np.float64),
                                 np.tile(data["part"], len(VISEMES)), size, p.fov_y_deg, p.margin)
-    return render.make_scene(data["vertices"], data["uv"], data["faces_uv"], data["vertex_of_uv"],
-                             render.prepare_textures(list(data["textures"]), p.texture_format),
+    return scene_of(data["vertices"], data["uv"], data["faces_uv"], data["vertex_of_uv"],
+                             prepare_textures(list(data["textures"]), p.texture_format),
                              cam, size, p)
 
 
 def blend_render_fps(data: dict, size: tuple[int, int], n_frames: int, **params) -> float:
     scene = make_scene(data, size, **params)
     weights = sf.sine_weights(n_frames, len(VISEMES))
-    render.render_chunk({"scene": scene, "weights": weights[:2]})      # context + upload
+    render_chunk({"scene": scene, "weights": weights[:2]})      # context + upload
     t = time.perf_counter()
-    render.render_chunk({"scene": scene, "weights": weights})
+    render_chunk({"scene": scene, "weights": weights})
     return n_frames / (time.perf_counter() - t)
 
 
@@ -138,7 +141,7 @@ def chunk_digest(work: dict) -> str:
     """render_chunk in a worker process, returning a digest (no frame transfer)."""
     import hashlib
     h = hashlib.blake2b(digest_size=8)
-    for f in render.render_chunk(work):
+    for f in render_chunk(work):
         h.update(f.tobytes())
     return h.hexdigest()
 
@@ -162,14 +165,14 @@ def process_fps(data: dict, size: tuple[int, int], n_frames: int, func, procs: i
 
 
 def png_fps(data: dict, size: tuple[int, int], n_frames: int, threads: int) -> float:
-    """PNG encoding alone (`render.encode_frame`) on ``threads`` threads."""
+    """PNG encoding alone (`encode_frame`) on ``threads`` threads."""
     from concurrent.futures import ThreadPoolExecutor
-    frames = render.render_chunk({"scene": make_scene(data, size),
+    frames = render_chunk({"scene": make_scene(data, size),
                                   "weights": sf.sine_weights(min(n_frames, 16), len(VISEMES))})
     frames = [frames[k % len(frames)] for k in range(n_frames)]
     with ThreadPoolExecutor(threads) as pool:
         t = time.perf_counter()
-        list(pool.map(lambda f: render.encode_frame(f, "png"), frames))
+        list(pool.map(lambda f: encode_frame(f, "png"), frames))
         return n_frames / (time.perf_counter() - t)
 
 
@@ -217,7 +220,7 @@ def main(argv: list[str] | None = None) -> int:
     row(f"512 PNG encoding alone, {cpus} threads", lambda: png_fps(d512, s512, n, cpus), None)
     row("512 render stage incl. PNG + input reading", lambda: stage_fps(d512, s512, n), 50.0, s512, 4)
     row("512 render+PNG (render_encode_chunk), 2 processes",
-        lambda: process_fps(d512, s512, n, render.render_encode_chunk), 50.0, s512, 4)
+        lambda: process_fps(d512, s512, n, render_encode_chunk), 50.0, s512, 4)
     if not args.quick:
         d2k = scene_data(2048)
         hd, m = (1920, 1080), max(n // 2, 10)

@@ -21,7 +21,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from stages.segment import Params, read_audio, segment_audio, to_pcm16  # noqa: E402
+from stages.segment import Params  # noqa: E402
+from visemesh.speech.alignment import segment_audio  # noqa: E402
+from visemesh.speech.audio import read_audio  # noqa: E402
+from visemesh.speech.voice import to_pcm16  # noqa: E402
 
 TOLERANCES_MS = (10, 20, 25, 50)
 TARGETS = {"mfa": {25: 0.80, 50: 0.90}, "pocketsphinx-librivox": {10: 0.95}}

@@ -29,10 +29,15 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-import importlib  # noqa: E402
-
-B = importlib.import_module("stages.bake")
-C = importlib.import_module("stages.colour")
+import visemesh.texture.atlas  # noqa: E402
+from visemesh.artefacts import read_coverage  # noqa: E402
+from stages.colour import Params as ColourParams  # noqa: E402
+from visemesh.texture.atlas import rasterise_atlas, texel_parts  # noqa: E402
+from visemesh.texture.bake import SEEN, bake_texture, render_view  # noqa: E402
+from visemesh.texture.camera import parse_camera  # noqa: E402
+from visemesh.texture.chart import reference_rgb  # noqa: E402
+from visemesh.texture.correction import correct_photo, find_chart  # noqa: E402
+from visemesh.texture.photos import read_photo  # noqa: E402
 
 
 def synthetic_scene(grid: int = 160, photo_px: int = 1536, tex_px: int = 512, seed: int = 0):
@@ -63,11 +68,11 @@ def synthetic_scene(grid: int = 160, photo_px: int = 1536, tex_px: int = 512, se
                                                  [np.sin(angle), 0, np.cos(angle)]])
     centre = np.array([0.5 * np.sin(angle) - 0.0, 0.0, -0.5 + 0.5 * np.cos(angle)])
     f = photo_px * 1.9
-    cam = B.parse_camera({"width": photo_px, "height": photo_px, "fx": f, "fy": f,
-                          "cx": photo_px / 2 - 0.5, "cy": photo_px / 2 - 0.5, "k1": -0.08,
-                          "k2": 0.02, "p1": 0.0005, "p2": -0.0003, "k3": 0.0,
-                          "rotation": rot.tolist(), "translation": (-rot @ centre).tolist()})
-    photo = B.render_view(vertices, faces, uv, faces, truth, cam)
+    cam = parse_camera({"width": photo_px, "height": photo_px, "fx": f, "fy": f,
+                        "cx": photo_px / 2 - 0.5, "cy": photo_px / 2 - 0.5, "k1": -0.08,
+                        "k2": 0.02, "p1": 0.0005, "p2": -0.0003, "k3": 0.0,
+                        "rotation": rot.tolist(), "translation": (-rot @ centre).tolist()})
+    photo = render_view(vertices, faces, uv, faces, truth, cam)
     return {"vertices": vertices, "faces": faces.astype(np.int32),
             "part": np.zeros(len(vertices), np.uint8), "uv": uv.astype(np.float32),
             "faces_uv": faces.astype(np.int32), "camera": cam, "photo": photo, "truth": truth}
@@ -83,16 +88,16 @@ def bench_bake_time(repeats: int = 3) -> None:
           "<= 3 s at 2048 on 2 cores)")
     scene = synthetic_scene()
     for size, target in ((512, 0.5), (2048, 3.0)):
-        B._RASTER_CACHE.clear()
+        visemesh.texture.atlas._RASTER_CACHE.clear()
         t0 = time.perf_counter()
-        B.bake_texture(scene["photo"], scene["vertices"], scene["faces"], scene["uv"],
-                       scene["faces_uv"], scene["camera"], size)
+        bake_texture(scene["photo"], scene["vertices"], scene["faces"], scene["uv"],
+                     scene["faces_uv"], scene["camera"], size)
         first = time.perf_counter() - t0
         times = []
         for _ in range(repeats):
             t0 = time.perf_counter()
-            B.bake_texture(scene["photo"], scene["vertices"], scene["faces"], scene["uv"],
-                           scene["faces_uv"], scene["camera"], size)
+            bake_texture(scene["photo"], scene["vertices"], scene["faces"], scene["uv"],
+                         scene["faces_uv"], scene["camera"], size)
             times.append(time.perf_counter() - t0)
         best = min(times)
         print(f"  {size:4d} px: first viseme {first:.2f} s (with the atlas raster), next "
@@ -104,9 +109,9 @@ def bench_synthetic_psnr() -> None:
     print("== bake PSNR vs ground truth, synthetic subject (target >= 30 dB over covered texels)")
     for size in (512, 2048):
         scene = synthetic_scene(tex_px=size)
-        tex, cov = B.bake_texture(scene["photo"], scene["vertices"], scene["faces"], scene["uv"],
-                                  scene["faces_uv"], scene["camera"], size)
-        seen = cov == B.SEEN
+        tex, cov = bake_texture(scene["photo"], scene["vertices"], scene["faces"], scene["uv"],
+                                scene["faces_uv"], scene["camera"], size)
+        seen = cov == SEEN
         print(f"  {size:4d} px: seen {seen.mean():.1%} of texels, PSNR "
               f"{psnr(tex[seen], scene['truth'][seen]):.1f} dB")
 
@@ -123,29 +128,29 @@ def bench_studio(visemes: tuple[str, ...], size: int) -> None:
     print(f"== studio demo photos ({', '.join(visemes)}): colour dE2000 (target <= 1.5 after, "
           f">= 8 before) and bake PSNR at {size} px vs subject.texture (target >= 30 dB)")
     cal = studio_camera.calibration()
-    cam = B.parse_camera(studio_camera.calibration().to_json())
-    params = C.Params()
+    cam = parse_camera(studio_camera.calibration().to_json())
+    params = ColourParams()
     neutral = None
     with tempfile.TemporaryDirectory() as tmp:
         for viseme in visemes:
             path = Path(tmp) / f"{viseme}.tif"
             studio_camera.write_photo(path, studio_camera.photo(viseme, cal))
-            lin = C.read_photo(path, "srgb_display", path.name)
+            lin = read_photo(path, "srgb_display", path.name)
             t0 = time.perf_counter()
-            corrected, rep = C.correct_photo(lin, studio_camera.CHART_NAME, params.method,
-                                             params.degree, None, path.name, params.linearise)
+            corrected, rep = correct_photo(lin, studio_camera.CHART_NAME, params.method,
+                                           params.degree, None, path.name, params.linearise)
             t_colour = time.perf_counter() - t0
             g = subject.mesh(viseme)
             t0 = time.perf_counter()
             # with the parts, as the pipeline bakes (a texel is seen only where its own part
             # is nearest in its pixel: FF's lip tucked 1-2 mm behind the teeth is not)
-            tex, cov = B.bake_texture(corrected, g.vertices, g.faces, g.uv, g.faces, cam, size,
-                                      neutral, part=g.part)
+            tex, cov = bake_texture(corrected, g.vertices, g.faces, g.uv, g.faces, cam, size,
+                                    neutral, part=g.part)
             t_bake = time.perf_counter() - t0
             if neutral is None:
                 neutral = tex
             truth = subject.texture(viseme, size)
-            seen = cov == B.SEEN
+            seen = cov == SEEN
             skin = seen.copy()
             skin[int(size * (1 - subject.SKIN_V0)):] = False
             print(f"  {viseme:4s} dE2000 mean {rep['de2000_before']['mean']:5.2f} -> "
@@ -187,16 +192,16 @@ def pipeline_texture_psnr(workspace: Path) -> dict[str, dict[str, float]]:
     for v in visemes:
         tex = read_exr(Path(outputs[f"bake[{v}]"]["texture"]))
         size = tex.shape[0]
-        coverage = B.read_coverage(Path(outputs[f"bake[{v}]"]["coverage"]), size).reshape(-1)
+        coverage = read_coverage(Path(outputs[f"bake[{v}]"]["coverage"]), size).reshape(-1)
         fitted = np.load(outputs[f"fit[{v}]"]["fitted"])
-        raster = B.rasterise_atlas(atlas["uv"], atlas["faces_uv"], size)
-        seen = coverage[raster.texel] == B.SEEN
+        raster = rasterise_atlas(atlas["uv"], atlas["faces_uv"], size)
+        seen = coverage[raster.texel] == SEEN
         tri, bary = raster.tri[seen], raster.bary[seen].astype(np.float64)
         corners = np.asarray(fitted["vertices"], np.float64)[np.asarray(fitted["faces"])[tri]]
         points = np.einsum("pk,pkd->pd", bary, corners)
         truth = subject.albedo_at(points, v)
         ours = tex.reshape(-1, 3)[raster.texel[seen]]
-        parts = B.texel_parts(raster, fitted["faces"], fitted["part"])[seen]
+        parts = texel_parts(raster, fitted["faces"], fitted["part"])[seen]
         skin = parts == 0
         result[v] = {"all": psnr(ours, truth), "skin": psnr(ours[skin], truth[skin]),
                      "interior": psnr(ours[~skin], truth[~skin]) if (~skin).any() else float("nan"),
@@ -226,14 +231,14 @@ def bench_real_charts() -> None:
         print(f"== real charts: {data} absent; skipped")
         return
     print("== real ColorChecker photos (../shared/data/colour): found and corrected")
-    ref = C.reference_rgb("ColorChecker24 - After November 2014")
+    ref = reference_rgb("ColorChecker24 - After November 2014")
     for stem in ("classic", "source1_img"):
-        img = C.read_photo(data / f"{stem}.png", "srgb_display")
-        corners = C.find_chart(img, ref, stem)
+        img = read_photo(data / f"{stem}.png", "srgb_display")
+        corners = find_chart(img, ref, stem)
         for method, degree in (("Cheung 2004", 1), ("Finlayson 2015", 3), ("Vandermonde", 2)):
             for linearise in (False, True):
-                _, rep = C.correct_photo(img, "ColorChecker24 - After November 2014", method,
-                                         degree, corners, stem, linearise)
+                _, rep = correct_photo(img, "ColorChecker24 - After November 2014", method,
+                                       degree, corners, stem, linearise)
                 print(f"  {stem:12s} {method:15s} deg {degree} ramp {int(linearise)}: dE2000 "
                       f"mean {rep['de2000_before']['mean']:5.2f} -> "
                       f"{rep['de2000_after']['mean']:5.2f} (max {rep['de2000_after']['max']:.2f}; "

@@ -17,7 +17,7 @@ def __getattr__(name: str):
     from stages import (bake, capture, cleanup, colour, contact_sheet, encode, export, fit, meshes,
                    render, segment, teeth, template, texture, timeline, uv_atlas)
     from stages.session_schema import SESSION_SCHEMA
-    from visemesh.speech.visemes import VISEMES
+    from stages.mappings import VISEMES
 
     stages = tuple(module.STAGE for module in (     # in pipeline order
         capture, cleanup, template, fit, uv_atlas, meshes,

@@ -2,7 +2,7 @@
 
 Each section is a frozen dataclass; the engine validates session.toml against these (unknown key,
 wrong type, missing file) and hands stages the values they declare in ``settings``. A field made
-with `session_file` is a path relative to the session folder. DESIGN.md documents each key.
+with `session_file` is a path relative to the session folder. docs/design.md documents each key.
 """
 from __future__ import annotations
 

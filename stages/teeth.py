@@ -18,8 +18,7 @@ the camera, those samples are lip: the demo's RR and oh, photographed from 10 de
 their forward lips, got lip-red teeth where the render's camera sees the person's white ones.
 The median over the open visemes is the colour most of them gave the teeth (stage `texture`
 puts it on every open viseme). The lower row is left out: its placement on open visemes is
-millimetres off, and its pooled colour showed where the person's lower teeth do not (the
-demo's oh lost 1 dB by it).
+millimetres off, and its pooled colour showed where the person's lower teeth do not.
 """
 from __future__ import annotations
 
@@ -30,32 +29,19 @@ import numpy as np
 
 from pipeline import InputError, Stage, StageContext
 
-from stages.bake import load_npz, rasterise_atlas, read_texture, texel_parts
+from visemesh.artefacts import read_atlas, read_fitted, read_texture
+from visemesh.texture.atlas import rasterise_atlas, texel_parts
+from visemesh.texture.teeth import OPEN_MIN_M, mouth_opening_m, pool_texels
 from visemesh.formats import write_json
 from visemesh.registration.generic_face import UPPER_TEETH
 from visemesh.texture.images import write_exr, write_png
 
 VERSION = 1
-OPEN_MIN_M = 0.002    # inner lips further apart than this: the mouth is open
 
 
 @dataclass(frozen=True)
 class Params:
     pass
-
-
-def mouth_opening_m(fitted: dict) -> float:
-    """Distance between the fitted inner lips' midpoints (iBUG 62 and 66), metres."""
-    lm = np.asarray(fitted["landmarks"])
-    v = np.asarray(fitted["vertices"], np.float64)
-    return float(np.linalg.norm(v[lm[62]] - v[lm[66]]))
-
-
-def pool_texels(textures: list[np.ndarray], texels: np.ndarray) -> np.ndarray:
-    """(k, 3) float32: the per-channel median of each of `texels` (k,) (flat atlas indices)
-    over `textures` ((size, size, 3) linear each; at least one)."""
-    flat = np.stack([np.asarray(t, np.float32).reshape(-1, 3)[texels] for t in textures])
-    return np.median(flat, axis=0).astype(np.float32)
 
 
 def run(ctx: StageContext, params: Params) -> None:
@@ -66,13 +52,14 @@ def run(ctx: StageContext, params: Params) -> None:
     if missing:
         raise InputError(f"teeth: no baked texture or fit for viseme(s) {missing}; run bake "
                          f"and fit for them")
-    opened = [v for v in visemes if mouth_opening_m(load_npz(
-        Path(fitted_in[v]), ("vertices", "landmarks"), "fitted mesh")) >= OPEN_MIN_M]
+    fitted = {v: read_fitted(Path(fitted_in[v])) for v in visemes}
+    opened = [v for v in visemes
+              if mouth_opening_m(fitted[v].vertices, fitted[v].landmarks) >= OPEN_MIN_M]
     textures = [read_texture(Path(textures_in[v]), size, f"re-run bake[{v}]") for v in opened]
-    atlas = load_npz(ctx.input("atlas"), ("uv", "faces_uv"), "atlas")
-    raster = rasterise_atlas(atlas["uv"], atlas["faces_uv"], size)
-    first = load_npz(Path(fitted_in[visemes[0]]), ("faces", "part"), "fitted mesh")   # one topology
-    texels = raster.texel[texel_parts(raster, first["faces"], first["part"]) == UPPER_TEETH]
+    atlas = read_atlas(ctx.input("atlas"))
+    raster = rasterise_atlas(atlas.uv, atlas.faces_uv, size)
+    first = fitted[visemes[0]]                       # every viseme has the template's topology
+    texels = raster.texel[texel_parts(raster, first.faces, first.part) == UPPER_TEETH]
     image = np.zeros((size * size, 3), np.float32)
     mask = np.zeros(size * size, np.uint8)
     if textures and len(texels):

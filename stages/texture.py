@@ -11,10 +11,9 @@ Outputs: texture    texture.exr (half float) and texture.png (sRGB 8-bit), the a
                     viseme that render, export and the contact sheet use
          report     texture.json: the opening, and how many texels took the pooled teeth
 
-An open mouth (`teeth.OPEN_MIN_M`) takes its upper teeth's texels from `teeth`. A closed one
-keeps bake's: its teeth show only where its fit leaves a gap the person's lips do not, and
-there the lip colour bake gave them hides it (the demo's sil lost 0.9 dB with another
-viseme's teeth, PP 0.4).
+An open mouth (`visemesh.texture.teeth.OPEN_MIN_M`) takes its upper teeth's texels from
+`teeth`. A closed one keeps bake's: its teeth show only where its fit leaves a gap the
+person's lips do not, and there the lip colour bake gave them hides it.
 """
 from __future__ import annotations
 
@@ -25,10 +24,11 @@ import numpy as np
 
 from pipeline import InputError, Stage, StageContext
 
-from stages.bake import OUTSIDE, load_npz, pull_push, read_coverage, read_texture
+from visemesh.artefacts import read_coverage, read_fitted, read_texture
+from visemesh.texture.bake import OUTSIDE
 from visemesh.formats import write_json
 from visemesh.texture.images import read_png, srgb_encode, write_exr, write_png
-from stages.teeth import OPEN_MIN_M, mouth_opening_m
+from visemesh.texture.teeth import OPEN_MIN_M, mouth_opening_m, with_pooled_teeth
 
 VERSION = 1
 
@@ -38,26 +38,11 @@ class Params:
     pass
 
 
-def with_pooled_teeth(texture: np.ndarray, teeth: np.ndarray, known: np.ndarray,
-                      in_atlas: np.ndarray) -> tuple[np.ndarray, int]:
-    """`texture` (size, size, 3) with the texels `known` ((size, size) bool: the upper teeth's)
-    taken from `teeth`; the texels outside the atlas's charts (`in_atlas` (size, size) bool:
-    False) filled again from the charts (pull-push), so that sampling across a chart's border
-    finds the new colours. Returns (texture, texels taken)."""
-    take = np.flatnonzero(np.asarray(known, bool))
-    if len(take) == 0:
-        return np.asarray(texture, np.float32), 0
-    size = texture.shape[0]
-    out = np.asarray(texture, np.float32).reshape(-1, 3).copy()
-    out[take] = np.asarray(teeth, np.float32).reshape(-1, 3)[take]
-    return pull_push(out.reshape(size, size, 3), np.asarray(in_atlas, bool)), int(len(take))
-
-
 def run(ctx: StageContext, params: Params) -> None:
     size = int(ctx.setting("render.texture_px"))
     texture = read_texture(ctx.input("baked"), size, f"re-run bake[{ctx.item}]")
-    fitted = load_npz(ctx.input("fitted"), ("vertices", "landmarks"), "fitted mesh")
-    opening = mouth_opening_m(fitted)
+    fitted = read_fitted(ctx.input("fitted"))
+    opening = mouth_opening_m(fitted.vertices, fitted.landmarks)
     taken = 0
     if opening >= OPEN_MIN_M:
         teeth = read_texture(ctx.input("teeth"), size, "re-run teeth")

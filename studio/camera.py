@@ -23,7 +23,7 @@ import numpy as np
 from visemesh.texture.images import write_image
 
 from studio import subject
-from studio.raster import rasterize
+from studio.raster import rasterise
 
 WIDTH, HEIGHT = 1024, 768
 CHART_NAME = "ColorChecker24 - After November 2014"
@@ -173,7 +173,7 @@ def photo(viseme: str, cal: Calibration | None = None, seed: int = 0) -> np.ndar
     verts = np.concatenate([g.vertices, cv])
     faces = np.concatenate([g.faces.astype(np.int64), cf + len(g.vertices)])
     pix, z = project(verts, cal)
-    r = rasterize(pix, z, faces, cal.width, cal.height)
+    r = rasterise(pix, z, faces, cal.width, cal.height)
     albedo = np.full((cal.height, cal.width, 3), BACKDROP)
     covered = r.face >= 0
     n_subject = len(g.faces)

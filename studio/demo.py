@@ -118,7 +118,7 @@ def write_wav(path: Path, samples: np.ndarray, rate: int) -> None:
 
 def build_session(folder: Path, workers: int = 2) -> Path:
     """Write the demo session into ``folder``; returns the session.toml path."""
-    from stages.colour import CORNER_PATCHES
+    from visemesh.texture.chart import CORNER_PATCHES
 
     from studio import camera, subject
     folder = Path(folder)

@@ -39,7 +39,7 @@ class Raster:
         return out
 
 
-def rasterize(pixels: np.ndarray, depth: np.ndarray, faces: np.ndarray,
+def rasterise(pixels: np.ndarray, depth: np.ndarray, faces: np.ndarray,
               width: int, height: int) -> Raster:
     """Rasterise projected triangles, nearest first; samples at integer pixel centres.
 

@@ -640,12 +640,12 @@ def range_image(viseme: str, grid: ScannerGrid = ScannerGrid(), noise_m: float =
     """Depth (height, width) float64 in metres along -z as the range finder measures it; 0 = no
     return. Gaussian depth noise, ~1 % outliers (flying pixels), small holes and no return at
     grazing angles. Deterministic for a viseme and seed."""
-    from studio.raster import rasterize
+    from studio.raster import rasterise
     g = mesh(viseme)
     v = g.vertices
     d = -v[:, 2]
     pix = np.stack([grid.cx + grid.fx * v[:, 0] / d, grid.cy - grid.fy * v[:, 1] / d], 1)
-    r = rasterize(pix, d, g.faces, grid.width, grid.height)
+    r = rasterise(pix, d, g.faces, grid.width, grid.height)
     covered = r.face >= 0
     depth = np.zeros((grid.height, grid.width))
     pts = r.interpolate(g.faces, v)

@@ -122,7 +122,7 @@ def build_base(folder: Path) -> dict[str, dict[str, str]]:
     """Write the valid base session's files into ``folder`` (session.toml too); returns its
     tables (`BASE_TABLES` with the chart's corners)."""
     import numpy as np
-    from stages.colour import CORNER_PATCHES
+    from visemesh.texture.chart import CORNER_PATCHES
     from visemesh.formats import write_json, write_ply
     from visemesh.speech.phonemes import PHONES
     from studio import camera, subject

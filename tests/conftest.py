@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from pipeline.cli import main
-from tests.paths import ROOT, SHARED_DATA
+from tests.paths import SHARED_DATA
 
 TOY = "tests.toy_pipeline:PIPELINE"
 

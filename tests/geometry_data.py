@@ -1,4 +1,5 @@
-"""Synthetic range scans for the geometry tests and bench: from the real ICT-FaceKit shapes.
+"""Synthetic range scans for the geometry tests and bench: from the real ICT-FaceKit shapes,
+and from the built-in template's own skin (`synthetic_scan`, with the short fit schedule `FAST`).
 
 A "scan" is what a frontal range finder at the origin (looking down -z) sees of a face placed
 around z = -0.5 m: area-uniform samples of the visible surface (a depth test per angular pixel),
@@ -8,11 +9,12 @@ from __future__ import annotations
 
 import json
 import os
-from pathlib import Path
 
 import numpy as np
 
 from tests.paths import SHARED_DATA
+from visemesh.registration.params import Params
+from visemesh.registration.regions import skin_submesh
 
 ICT = SHARED_DATA / "ict-facekit" / "ict_mouth.npz"
 IN_CI = os.environ.get("CI") == "true"
@@ -130,3 +132,37 @@ def ict_case(viseme: str, seed: int = 0, n_points: int = 60000, landmark_noise_m
     noisy_lm = true_lm + rng.normal(0, landmark_noise_m / np.sqrt(3), true_lm.shape)
     return {"scan": scan, "vertices": v, "faces": f, "face_tri": face_triangles(z),
             "true_landmarks": true_lm, "landmarks": noisy_lm}
+
+
+# a short fit schedule for the tests on the built-in template
+FAST = Params(stiffness=(20.0, 3.0, 0.5), iterations_per_step=2, icp_iterations=10)
+
+
+def synthetic_scan(template, seed=0, jaw_deg=0.0):
+    """The template's own skin, widened 4 %, the face below the lips turned open by jaw_deg
+    about a hinge level with iBUG 0/16 and 80 mm behind the lips (fading in over the 30 mm
+    under the mouth), sampled + noise."""
+    rng = np.random.default_rng(seed)
+    ids, faces = skin_submesh(template)
+    v = template["vertices"][ids].copy()
+    v[:, 0] *= 1.04
+    lm = template["landmarks"]
+    tv = template["vertices"]
+    below = v[:, 1] < tv[lm[62], 1] - 0.0005
+    pivot_y, pivot_z = 0.5 * (tv[lm[0], 1] + tv[lm[16], 1]), tv[lm[62], 2] - 0.080
+    ang = np.radians(jaw_deg) * np.clip((0.0 - v[below, 1]) / 0.03, 0, 1)
+    ry, rz = v[below, 1] - pivot_y, v[below, 2] - pivot_z
+    v[below, 1] = pivot_y + ry * np.cos(ang) - rz * np.sin(ang)
+    v[below, 2] = pivot_z + ry * np.sin(ang) + rz * np.cos(ang)
+    v = v + [0.0, 0.0, -0.52]
+    tri = v[faces]
+    area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    pick = rng.choice(len(faces), 20000, p=area / area.sum())
+    b = rng.dirichlet([1, 1, 1], 20000)
+    pts = (tri[pick] * b[:, :, None]).sum(1)
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    fn /= np.linalg.norm(fn, axis=1, keepdims=True)
+    pts += rng.normal(0, 0.0002, pts.shape)
+    full = template["vertices"].copy()
+    full[ids] = v
+    return pts, fn[pick], full

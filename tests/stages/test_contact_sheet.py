@@ -13,14 +13,6 @@ S = importlib.import_module("stages.contact_sheet")
 B = importlib.import_module("stages.bake")
 
 
-def test_thumbnail_box_filters():
-    img = np.zeros((8, 8, 3), np.uint8)
-    img[:, 4:] = 200
-    small = S.thumbnail(img, 2)
-    assert small.shape == (2, 2, 3) and small[0, 0, 0] == 0 and small[0, 1, 0] == 200
-    assert S.thumbnail(img, 16).shape == (16, 16, 3)
-
-
 def test_run_lays_out_every_viseme(tmp_path):
     visemes = ("sil", "aa", "ou")
     textures, colour, bakes = {}, {}, {}

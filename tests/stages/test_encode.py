@@ -12,6 +12,8 @@ import pytest
 
 from pipeline import InputError, StageContext
 encode = importlib.import_module("stages.encode")
+from visemesh.rendering.video import probe
+from tests.visemesh.rendering.helpers import write_frames
 
 
 def write_wav(path: Path, seconds: float, rate: int = 16000) -> Path:
@@ -23,21 +25,6 @@ def write_wav(path: Path, seconds: float, rate: int = 16000) -> Path:
         w.setframerate(rate)
         w.writeframes(pcm.tobytes())
     return path
-
-
-def write_frames(folder: Path, n: int, size=(64, 48)) -> Path:
-    import OpenImageIO as oiio
-    folder.mkdir(parents=True, exist_ok=True)
-    w, h = size
-    for i in range(n):
-        img = np.zeros((h, w, 3), np.uint8)
-        img[..., 0] = 40 + 6 * i                 # a ramp in red identifies the frame
-        img[..., 1] = 120
-        out = oiio.ImageOutput.create(str(folder / f"frame_{i:05d}.png"))
-        out.open(str(folder / f"frame_{i:05d}.png"), oiio.ImageSpec(w, h, 3, oiio.UINT8))
-        out.write_image(img)
-        out.close()
-    return folder
 
 
 def run_stage(tmp_path: Path, frames: Path, audio: Path, name: str) -> Path:
@@ -54,7 +41,7 @@ def test_video_is_h264_aac_frame_accurate_and_deterministic(tmp_path):
     a = run_stage(tmp_path, frames, audio, "a")
     b = run_stage(tmp_path, frames, audio, "b")
     assert (a / "video.mp4").read_bytes() == (b / "video.mp4").read_bytes()
-    info = encode.probe(a / "video.mp4")
+    info = probe(a / "video.mp4")
     assert info["video"]["codec"] == "h264" and info["video"]["pix_fmt"] == "yuv420p"
     assert info["audio"]["codec"] == "aac"
     assert info["video"]["frames"] == 20 and info["video"]["first_pts"] == 0
@@ -65,33 +52,6 @@ def test_video_is_h264_aac_frame_accurate_and_deterministic(tmp_path):
     assert data.index(b"moov") < data.index(b"mdat")        # faststart: plays while loading
     report = json.loads((a / "encode.json").read_text())
     assert report["frames"] == 20 and report["audio_rate_hz"] == 16000
-
-
-def test_x264_is_given_its_features_less_avx512(tmp_path, monkeypatch):
-    flags = encode.x264_cpu_flags()
-    assert flags is not None, "the libx264 inside PyAV's wheel was not found"
-    assert not flags & encode.X264_CPU_AVX512
-    # and leaving AVX-512 out changes no byte of the stream: the same as x264's own choice
-    imgs = [encode.read_frame(p) for p in encode.frame_files(write_frames(tmp_path / "f", 8))]
-    encode.encode_video(tmp_path / "pinned.mp4", imgs, 25, None, 0, "mono", encode.Params())
-    monkeypatch.setattr(encode, "x264_cpu_flags", lambda: None)
-    encode.encode_video(tmp_path / "auto.mp4", imgs, 25, None, 0, "mono", encode.Params())
-    assert (tmp_path / "pinned.mp4").read_bytes() == (tmp_path / "auto.mp4").read_bytes()
-
-
-def test_decoded_frames_keep_order_and_colour(tmp_path):
-    import av
-    frames = write_frames(tmp_path / "frames", 10)
-    out = tmp_path / "v.mp4"
-    imgs = [encode.read_frame(p) for p in encode.frame_files(frames)]
-    encode.encode_video(out, imgs, 25, None, 0, "mono", encode.Params(crf=10))
-    with av.open(str(out)) as c:
-        decoded = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
-    assert len(decoded) == 10
-    for i, img in enumerate(decoded):
-        # BT.709 in, BT.709 out: the red ramp and the green level survive within 3 levels.
-        assert abs(float(img[..., 0].mean()) - (40 + 6 * i)) < 3
-        assert abs(float(img[..., 1].mean()) - 120) < 3
 
 
 def test_undecodable_audio_is_a_clear_error(tmp_path):
@@ -110,11 +70,3 @@ def test_frame_count_must_match_the_audio(tmp_path):
         run_stage(tmp_path, frames, audio, "short")
 
 
-def test_odd_frame_size_and_missing_frames(tmp_path):
-    with pytest.raises(InputError, match="yuv420p needs even sizes"):
-        encode.encode_video(tmp_path / "x.mp4", [np.zeros((9, 8, 3), np.uint8)], 25, None, 0,
-                            "mono", encode.Params())
-    frames = write_frames(tmp_path / "frames", 3)
-    (frames / "frame_00001.png").unlink()
-    with pytest.raises(InputError, match="not numbered"):
-        encode.frame_files(frames)

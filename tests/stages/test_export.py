@@ -14,6 +14,7 @@ import pytest
 
 from pipeline import InputError, StageContext
 export = importlib.import_module("stages.export")
+from visemesh.rendering.gltf import read_glb
 from tests import synthetic_face as sf
 from tests.paths import ROOT
 
@@ -65,7 +66,7 @@ def test_glb_has_morph_targets_animation_and_texture(tmp_path):
     inputs, data = inputs_for(tmp_path)
     glb = run_stage(tmp_path, inputs, "a")
     assert glb.read_bytes() == run_stage(tmp_path, inputs, "b").read_bytes()
-    gltf, blob = export.read_glb(glb.read_bytes())
+    gltf, blob = read_glb(glb.read_bytes())
     mesh = gltf["meshes"][0]
     assert mesh["extras"]["targetNames"] == list(VISEMES)
     prim = mesh["primitives"][0]
@@ -93,33 +94,6 @@ def test_glb_has_morph_targets_animation_and_texture(tmp_path):
     np.testing.assert_allclose(uv[:, 1], 1 - data["uv"][:, 1], atol=1e-7)   # top-left origin
 
 
-def test_a_head_in_a_depth_cameras_frame_is_turned_upright_by_the_root_node():
-    """+y down and the face toward -z: the root node turns it to glTF's +y up, facing +z (it
-    came out upside down, its back to the viewer); a head in the convention's frame gets no
-    rotation."""
-    from scipy.spatial.transform import Rotation
-    from visemesh.registration.generic_face import generic_face
-    from stages.meshes import head_frame
-    t = generic_face()
-    flip = np.diag([1.0, -1.0, -1.0])
-    v = (t["vertices"].astype(np.float64) @ flip.T).astype(np.float32)
-    n = len(v)
-    uv = np.zeros((n, 2), np.float32)
-    args = (v[None], 0, uv, t["faces"], np.arange(n), np.zeros((2, 1), np.float32), 30.0,
-            ("sil",), None)
-    axes = head_frame(v, t["landmarks"])
-    node = export.build_gltf(*args, export.Params(), axes)[0]["nodes"][0]
-    turned = Rotation.from_quat(node["rotation"]).apply(v) + node["translation"]
-    lm = t["landmarks"]
-    assert turned[lm[27], 1] > turned[lm[8], 1] + 0.05          # brow above chin: upright
-    assert turned[lm[30], 2] > turned[lm[0], 2] + 0.03          # nose in front of the jaw's end
-    assert np.abs((turned.min(0) + turned.max(0)) / 2).max() < 0.01          # centred
-    upright = (v @ flip.T).astype(np.float32)
-    node = export.build_gltf(upright[None], *args[1:], export.Params(),
-                             head_frame(upright, lm))[0]["nodes"][0]
-    assert "rotation" not in node
-
-
 def test_khronos_validator_reports_no_errors(tmp_path):
     inputs, _ = inputs_for(tmp_path)
     issues = validate(run_stage(tmp_path, inputs, "v"))
@@ -130,11 +104,7 @@ def test_khronos_validator_reports_no_errors(tmp_path):
 def test_mismatched_weights_are_rejected(tmp_path):
     inputs, _ = inputs_for(tmp_path)
     np.save(inputs["weights"], np.full((4, 2), 0.5, np.float32))
-    with pytest.raises(InputError, match=r"do not match the 3 visemes"):
+    with pytest.raises(InputError, match=r"do not match the 3 fitted visemes"):
         run_stage(tmp_path, inputs, "bad")
 
 
-def test_vertex_normals_of_a_flat_sheet_face_plus_z():
-    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [5, 5, 5]], float)
-    n = export.vertex_normals(v, np.array([[0, 1, 2]]))
-    np.testing.assert_allclose(n, [[0, 0, 1]] * 4)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from stages import session_schema
 from stages.capture import SOURCES
-from stages.timeline import INTERPOLATIONS
+from visemesh.speech.timeline import INTERPOLATIONS
 from visemesh.geometry.scans import UNITS_M
 
 

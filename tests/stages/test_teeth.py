@@ -1,19 +1,17 @@
 """teeth: the upper teeth's colours pooled over the open visemes; texture: put on each open one."""
 from __future__ import annotations
 
-import importlib
 import json
 from pathlib import Path
 
 import numpy as np
 
 from pipeline import StageContext
+from stages import teeth, texture
 from visemesh.formats import write_npz
 from visemesh.registration.generic_face import SKIN, UPPER_TEETH
 from visemesh.texture.images import read_exr, read_png, write_exr, write_png
 
-teeth = importlib.import_module("stages.teeth")
-texture = importlib.import_module("stages.texture")
 SIZE = 32
 WHITE, RED = (0.8, 0.8, 0.75), (0.5, 0.1, 0.1)
 
@@ -96,7 +94,3 @@ def test_no_open_mouth_pools_nothing(tmp_path):
     assert not (read_png(out / "teeth_known.png") > 0).any()
 
 
-def test_pool_is_the_median_per_texel():
-    a, b, c = (np.full((4, 4, 3), x, np.float32) for x in (0.1, 0.9, 0.8))
-    texels = np.array([0, 5, 15])
-    assert np.allclose(teeth.pool_texels([a, b, c], texels), 0.8)

@@ -9,8 +9,8 @@ import pytest
 
 from studio import camera, subject
 from studio.demo import session_toml, set_port
-from stages.colour import CORNER_PATCHES
-from stages.fit import umeyama
+from visemesh.texture.chart import CORNER_PATCHES
+from visemesh.geometry.mesh import umeyama
 from visemesh.speech.visemes import INVENTORIES
 
 
@@ -143,7 +143,7 @@ def test_session_toml_parses_and_port_can_be_set(tmp_path):
 
 
 def _similarity(src: np.ndarray, dst: np.ndarray):
-    """The least-squares similarity transform (`stages.fit.umeyama`) taking src onto dst, as a
+    """The least-squares similarity transform (`visemesh.geometry.mesh.umeyama`) taking src onto dst, as a
     function."""
     scale, rot, shift = umeyama(src, dst)
     return lambda x: scale * x @ rot.T + shift

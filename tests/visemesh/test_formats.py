@@ -232,3 +232,39 @@ def test_ply_with_no_faces_declared_or_float_lists_reads(tmp_path):
                              "property list uchar float texcoord"],
                             "0 0 0\n1 0 0\n0 1 0\n3 0 1 2 6 0 0 1 0 0 1\n"))
     assert read_ply(path).faces.tolist() == [[0, 1, 2]]
+
+
+def test_obj_normals_follow_the_faces_indices_not_the_order(tmp_path):
+    """A valid OBJ may list its normals in any order: `f v//vn` says which is whose."""
+    (tmp_path / "m.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n"
+                                    "vn 0 1 0\nvn 0 0 1\nvn 1 0 0\n"
+                                    "f 1//3 2//1 3//2\n")
+    obj = read_obj(tmp_path / "m.obj")
+    assert obj.normals.tolist() == [[1, 0, 0], [0, 1, 0], [0, 0, 1]]
+    assert obj.normals.dtype == np.float32
+
+
+def test_obj_normals_by_index_with_texture_coordinates_and_negative_indices(tmp_path):
+    (tmp_path / "m.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 0 1\n"
+                                    "vn 0 0 1\nvn 0 1 0\n"
+                                    "f 1/1/-1 2/2/-2 3/3/-2\n")
+    assert read_obj(tmp_path / "m.obj").normals.tolist() == [[0, 1, 0], [0, 0, 1], [0, 0, 1]]
+
+
+def test_obj_vertex_with_two_normals_takes_their_mean_and_unnamed_vertices_none(tmp_path):
+    """A hard edge: one vertex named with two normals gets their normalised mean; a vertex no
+    face names a normal for leaves the normals to be estimated (None)."""
+    body = "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nvn 1 0 0\nvn 0 1 0\n"
+    (tmp_path / "edge.obj").write_text(body + "f 1//1 2//1 3//1\nf 1//2 3//2 4//2\n")
+    n = read_obj(tmp_path / "edge.obj").normals
+    assert np.allclose(n[0], [2 ** -0.5, 2 ** -0.5, 0]) and np.allclose(n[3], [0, 1, 0])
+    (tmp_path / "part.obj").write_text(body + "f 1//1 2//1 3//1\nf 1 3 4\n")
+    assert read_obj(tmp_path / "part.obj").normals is None
+
+
+def test_obj_point_cloud_pairs_normals_in_order_and_bad_normal_index_is_refused(tmp_path):
+    (tmp_path / "cloud.obj").write_text("v 0 0 0\nv 1 0 0\nvn 0 0 1\nvn 0 1 0\n")
+    assert read_obj(tmp_path / "cloud.obj").normals.tolist() == [[0, 0, 1], [0, 1, 0]]
+    (tmp_path / "bad.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nvn 0 0 1\nf 1//1 2//1 3//5\n")
+    with pytest.raises(InputError, match=r"bad\.obj:5: a face names normal 5, but 1 'vn'"):
+        read_obj(tmp_path / "bad.obj")

@@ -5,8 +5,11 @@ the file, what is wrong and the fix: an empty file, NaN or infinite coordinates,
 count, a truncated binary, or a cloud 1000 times too large for a face (millimetres written as
 metres: set ``[capture] units``). Normals, where the file has them, are turned to face the
 scanner position the session gives (``[capture] scanner_position_m``).
+`read_landmarks` reads the iBUG-68 landmarks a session gives for a scan.
 """
 from __future__ import annotations
+
+import json
 
 from dataclasses import dataclass
 from pathlib import Path
@@ -163,3 +166,43 @@ def orient_normals(points: Points, normals: Normals, scanner_m: np.ndarray) -> N
     out = normals.copy()
     out[flip] *= -1
     return out
+
+
+def scanner_position(path: Path | None) -> np.ndarray:
+    if path is None:
+        return np.zeros(3)
+    try:
+        pos = json.loads(Path(path).read_text(encoding="utf-8"))["position_m"]
+        pos = np.asarray(pos, np.float64).reshape(3)
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise InputError(f"{path}: no valid position_m ({exc}); expected "
+                         f'{{"position_m": [x, y, z], ...}}') from None
+    return pos
+
+
+def read_landmarks(path: Path | None, scale: float = 1.0) -> dict:
+    """A landmarks JSON (contract: {"scheme": "ibug68", "points": {"48": [x, y, z]}}), checked
+    and scaled to metres; None gives an empty set."""
+    if path is None:
+        return {"scheme": "ibug68", "points": {}}
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{path}: cannot read the landmarks ({exc}); write JSON like "
+                         f'{{"scheme": "ibug68", "points": {{"48": [x, y, z]}}}}') from None
+    if not isinstance(data, dict) or data.get("scheme") != "ibug68":
+        raise InputError(f"{path}: landmarks scheme must be \"ibug68\", got "
+                         f"{data.get('scheme') if isinstance(data, dict) else data!r}")
+    points = data.get("points", {})
+    out = {}
+    for key in sorted(points, key=lambda k: int(k) if str(k).isdigit() else -1):
+        value = points[key]
+        if not (str(key).isdigit() and 0 <= int(key) < 68):
+            raise InputError(f"{path}: landmark {key!r} is not an iBUG-68 index 0..67")
+        if (not isinstance(value, list) or len(value) != 3
+                or not all(isinstance(c, (int, float)) and np.isfinite(c) for c in value)):
+            raise InputError(f"{path}: landmark {key} must be [x, y, z] finite numbers, "
+                             f"got {value!r}")
+        out[str(int(key))] = [float(c) * scale for c in value]
+    return {"scheme": "ibug68", "points": out}

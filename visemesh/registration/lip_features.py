@@ -25,7 +25,8 @@ extremum of the profile after removing a linear trend, so that a head pitched di
 from the template does not move it. What this cannot see: a closed mouth with no crease (the
 corners), lips tucked out of the scanner's sight, a wide opening's corners above its middle.
 
-Pure functions only; `fit` calls `template_features` and `scan_lip_landmarks`.
+The profiles themselves are read by `visemesh.registration.lip_profiles`. Pure functions
+only; `visemesh.registration.fit` calls `template_features` and `scan_lip_landmarks`.
 """
 from __future__ import annotations
 
@@ -34,238 +35,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from visemesh.formats import Faces, Points
-
-BAND_HALF_WIDTH_M = 0.0025   # the profile's band about the symmetry plane
-BIN_M = 0.0005               # profile sampling along the head's up axis
-GAP_BEHIND_M = 0.003         # a bin this far behind the front on both sides saw no front
-JUMP_M = 0.0025              # a step this deep between neighbouring bins leaves the surface
-MIN_PROMINENCE_M = 0.00015   # a bulge or hollow less marked than this is not a feature
-
-
-@dataclass(frozen=True)
-class HeadFrame:
-    """Where the head is: `origin` (3,) on the symmetry plane, unit axes side, up, forward."""
-
-    origin: np.ndarray
-    side: np.ndarray
-    up: np.ndarray
-    forward: np.ndarray
-
-    def to_profile(self, points: Points) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        q = np.asarray(points, np.float64) - self.origin
-        return q @ self.side, q @ self.up, q @ self.forward
-
-    def from_profile(self, v: float, depth: float) -> np.ndarray:
-        return self.origin + v * self.up + depth * self.forward
-
-
-def midline_profile(points: Points, frame: HeadFrame, v_top: float, v_bottom: float
-                    ) -> tuple[np.ndarray, np.ndarray]:
-    """(v (m,), depth (m,)): the front-most depth of the points within BAND_HALF_WIDTH_M of the
-    symmetry plane, per BIN_M of height from v_top down to v_bottom (NaN where no point)."""
-    u, v, d = frame.to_profile(points)
-    keep = (np.abs(u) < BAND_HALF_WIDTH_M) & (v <= v_top) & (v >= v_bottom)
-    edges = np.arange(v_top, v_bottom - BIN_M, -BIN_M)
-    centres = edges[:-1] - BIN_M / 2
-    b = np.clip(((v_top - v[keep]) / BIN_M).astype(np.int64), 0, len(centres) - 1)
-    # the front-most point: the band also holds surfaces behind the face's (the mouth's inside
-    # seen through a gap between samples, the far side of a fold)
-    depth = np.full(len(centres), -np.inf)
-    np.maximum.at(depth, b, d[keep])
-    depth[~np.isfinite(depth)] = np.nan
-    return centres, depth
-
-
-def drop_hidden(depth: np.ndarray, reach_bins: int = 2) -> np.ndarray:
-    """depth with NaN in the bins that caught no front point: more than GAP_BEHIND_M behind
-    the front on both sides within `reach_bins` (a real opening is taller than that: inside it,
-    one side at least is opening too); and in a bin that stands out alone, more than JUMP_M
-    (the step that ends a surface, `surface_runs`) in front of the next bins with a point on
-    both sides (within `reach_bins`): an outlier the cleanup left (no face has a spike that
-    narrow). One on ICT's FF (other noise draws), 2.7-3.7 mm in front of its upper lip, cut the
-    lip in two: an "opening" 3-4 mm above the lips' own, and 66 17 mm off."""
-    n = len(depth)
-    pad = np.pad(depth, reach_bins, constant_values=np.nan)
-    above = np.full(n, -np.inf)
-    below = np.full(n, -np.inf)
-    for k in range(1, reach_bins + 1):
-        above = np.fmax(above, pad[reach_bins - k: reach_bins - k + n])
-        below = np.fmax(below, pad[reach_bins + k: reach_bins + k + n])
-    out = depth.copy()
-    out[(above - depth > GAP_BEHIND_M) & (below - depth > GAP_BEHIND_M)] = np.nan
-    # then the spikes, among what is left (beside what lies behind, the surface stands out)
-    ok = np.flatnonzero(np.isfinite(out))
-    if len(ok) >= 3:
-        d, near = out[ok], np.diff(ok) <= reach_bins
-        alone = ((d[1:-1] - d[:-2] > JUMP_M) & (d[1:-1] - d[2:] > JUMP_M)
-                 & near[:-1] & near[1:])
-        out[ok[1:-1][alone]] = np.nan
-    return out
-
-
-def _fill(v: np.ndarray, depth: np.ndarray) -> np.ndarray:
-    ok = np.isfinite(depth)
-    # v runs downward (decreasing): np.interp wants increasing x
-    return np.interp(-v, -v[ok], depth[ok])
-
-
-def _smooth(x: np.ndarray, sigma_bins: float = 2.0) -> np.ndarray:
-    k = np.arange(-3 * int(sigma_bins), 3 * int(sigma_bins) + 1)
-    g = np.exp(-0.5 * (k / sigma_bins) ** 2)
-    return np.convolve(np.pad(x, len(k) // 2, mode="edge"), g / g.sum(), mode="valid")
-
-
-def _extremum(v, d, sign, v_hi, v_lo, line=None):
-    """Index of the bulge (sign +1) or hollow (-1) of d within heights [v_lo, v_hi]: the
-    extremum after removing a linear trend (`line` (v0, d0, v1, d1), else the window's own
-    fit); None when it falls on the window's edge or stands out less than MIN_PROMINENCE_M."""
-    sel = np.flatnonzero((v <= v_hi) & (v >= v_lo))
-    if len(sel) < 5:
-        return None
-    vs, ds = v[sel], d[sel]
-    if line is None:
-        trend = np.polyval(np.polyfit(vs, ds, 1), vs)
-    else:
-        v0, d0, v1, d1 = line
-        trend = d0 + (d1 - d0) * (vs - v0) / (v1 - v0)
-    i = int(np.argmax(sign * (ds - trend)))
-    if i in (0, len(vs) - 1) or sign * (ds[i] - trend[i]) < MIN_PROMINENCE_M:
-        return None
-    return int(sel[i])
-
-
-def surface_runs(depth: np.ndarray, max_missing: int = 3, jump_bins: int = 2
-                 ) -> list[tuple[int, int]]:
-    """[(first bin, last bin)] of the profile's pieces of continuous surface, top to bottom: a
-    piece ends at a step deeper than JUMP_M per bin between valid bins (jump_bins JUMP_M at
-    most, `_jump_bins`) or after more than max_missing empty bins in a row (the mouth's
-    opening, a part the scanner could not see)."""
-    ok = np.flatnonzero(np.isfinite(depth))
-    if len(ok) == 0:
-        return []
-    gap = np.diff(ok)
-    step = np.abs(np.diff(depth[ok]))
-    # The allowed step grows with the empty bins between (a steep slope sampled sparsely), but
-    # not past jump_bins bins' worth: the demo's aa, thinned to ~1 mm, had its upper lip's edge
-    # and the incisors 7.5 mm behind it four bins apart, one "surface" that put 62 on the teeth.
-    cut = np.flatnonzero((gap > max_missing + 1) | (step > JUMP_M * np.minimum(gap, jump_bins)))
-    starts = np.r_[ok[0], ok[cut + 1]]
-    ends = np.r_[ok[cut], ok[-1]]
-    return list(zip(starts.tolist(), ends.tolist()))
-
-
-def find_features(v: np.ndarray, depth: np.ndarray, predicted: dict[str, float],
-                  window_m: float, jump_bins: int = 2) -> dict[str, tuple[float, float]]:
-    """{feature: (v, depth)} down the midline profile (v (m,) heights, decreasing; depth (m,)
-    toward the viewer, NaN where empty), near the predicted heights.
-
-    The upper lip is the bulge within predicted +- window_m, the subnasale the hollow above it.
-    The profile is cut into pieces of continuous surface (`surface_runs`). Below the upper lip's
-    piece, the longest is the lower face's; pieces right above it that are not behind the line
-    from the upper lip's end to it are its too (a lower lip whose underside the scanner did not
-    see), and the rest between are the mouth's inside (teeth, tongue). Then the mouth is open:
-    the upper piece's last bin and the lower lip's piece's first are the opening's edges (iBUG
-    62 and 66 on the midline). When the upper lip's piece runs on, the mouth is closed and the
-    stomion is the crease (a hollow) within a window below the upper lip. The lower lip is the bulge below the opening or stomion (against its window's
-    trend), the chin the bulge below it and the sulcus the hollow between them (against the
-    line joining the ends of their search).
-    """
-    d = drop_hidden(depth)
-    if np.isfinite(d).sum() < 10:
-        return {}
-    filled = _smooth(_fill(v, d))
-    out: dict[str, tuple[float, float]] = {}
-
-    def keep(name, i):
-        if i is not None:
-            out[name] = (float(v[i]), float(d[i] if name.startswith("opening") else filled[i]))
-        return i
-
-    c = predicted["upper_lip"]
-    ul = keep("upper_lip", _extremum(v, filled, 1, c + window_m, c - window_m))
-    if ul is None:
-        return out
-    keep("subnasale", _extremum(v, filled, -1, predicted["subnasale"] + window_m, v[ul]))
-    runs = surface_runs(d, jump_bins=jump_bins)
-    if not runs:
-        return out
-    # the upper lip's piece (its bulge may sit in an empty bin the smoothing filled)
-    k = int(np.argmin([0 if a <= ul <= b else min(abs(ul - a), abs(ul - b)) for a, b in runs]))
-    below = [r for r in runs[k + 1:] if v[r[0]] > v[runs[k][1]] - 4 * window_m]
-    lower = None
-    if below:
-        # the lower face: the longest piece; the pieces right above it that are not behind the
-        # line from the upper lip's end to it belong to it too (a lower lip whose underside the
-        # scanner did not see); teeth, tongue and the mouth's back lie behind that line
-        lower = int(np.argmax([b - a for a, b in below]))
-        v0, d0 = v[runs[k][1]], d[runs[k][1]]
-        v1, d1 = v[below[lower][0]], d[below[lower][0]]
-        while lower > 0:
-            a, b = below[lower - 1]
-            seg = np.flatnonzero(np.isfinite(d[a:b + 1])) + a
-            line = d0 + (d1 - d0) * (v[seg] - v0) / (v1 - v0)
-            if np.median(d[seg] - line) < -JUMP_M:
-                break
-            lower -= 1
-    # an upper lip's surface that runs on far below its bulge went over a closed mouth (lips
-    # pressed, or the lower lip tucked under the upper teeth) and broke somewhere else
-    if lower is not None and v[runs[k][1]] > v[ul] - 1.5 * window_m:
-        keep("opening_top", runs[k][1])
-        edge = keep("opening_bottom", below[lower][0])
-    else:
-        edge = keep("stomion", _extremum(v, filled, -1, v[ul] - BIN_M * 2, v[ul] - window_m * 1.5))
-    if edge is None:
-        return out
-    low = np.flatnonzero(np.isfinite(d))[-1]
-    ll = keep("lower_lip", _extremum(v, filled, 1, v[edge] - BIN_M, v[edge] - 1.5 * window_m))
-    if ll is None:
-        return out
-    chin = keep("chin", _extremum(v, filled, 1, v[ll] - window_m, v[low],
-                                  (v[ll], filled[ll], v[low], filled[low])))
-    if chin is not None:
-        keep("sulcus", _extremum(v, filled, -1, v[ll], v[chin]))
-    return out
-
-
-def surface_points(vertices: Points, faces: Faces, per_m2: float = 4e6, seed: int = 0) -> Points:
-    """Area-uniform samples of a mesh (`per_m2` per square metre, seeded): the template seen as
-    a scan, so that one detector serves both."""
-    tri = np.asarray(vertices, np.float64)[faces]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    n = int(min(max(area.sum() * per_m2, 1000), 400000))
-    rng = np.random.default_rng(seed)
-    pick = rng.choice(len(faces), size=n, p=area / area.sum())
-    r1, r2 = rng.random(n), rng.random(n)
-    s = np.sqrt(r1)
-    bary = np.stack([1 - s, s * (1 - r2), s * r2], axis=1)
-    return (tri[pick] * bary[:, :, None]).sum(1)
-
-
-def predicted_heights(vertices: Points, lm: np.ndarray, frame: HeadFrame) -> dict[str, float]:
-    """Where iBUG landmarks (vertex ids `lm` of `vertices`) put the features the search starts
-    from, as heights along frame.up: the subnasale at 33, the upper lip halfway between its
-    outer and inner midpoints (51, 62), the chin three quarters of the way from 57 to 8."""
-    h = {i: float((vertices[lm[i]] - frame.origin) @ frame.up) for i in (33, 51, 57, 62, 8)}
-    return {"subnasale": h[33], "upper_lip": 0.5 * (h[51] + h[62]),
-            "chin": h[57] + 0.75 * (h[8] - h[57])}
-
-
-def _profile(points: Points, frame: HeadFrame, predicted: dict[str, float], window_m: float,
-             jump_bins: int = 2):
-    top = predicted["subnasale"] + 2 * window_m
-    bottom = predicted["chin"] - 4 * window_m
-    v, depth = midline_profile(points, frame, top, bottom)
-    return v, depth, find_features(v, depth, predicted, window_m, jump_bins)
-
-
-def profile_features(points: Points, frame: HeadFrame, predicted: dict[str, float],
-                     window_m: float, jump_bins: int = 2) -> dict[str, np.ndarray]:
-    """{feature: (3,) point} found on a point set's midline profile (`find_features`)."""
-    return {k: frame.from_profile(*vd)
-            for k, vd in _profile(points, frame, predicted, window_m, jump_bins)[2].items()}
-
-
-# --------------------------------------------------------------------------- the mouth's corners
+from visemesh.registration.lip_profiles import (GAP_BEHIND_M, ProfileFrame, drop_hidden,
+                                                fill_missing, predicted_heights,
+                                                profile_features, read_profile, surface_points)
 
 PIXEL_M = 0.0005             # the front depth image's pixel
 CREASE_REACH_M = 0.004       # a crease's hollowness is measured against the front this far away
@@ -280,7 +52,7 @@ CREASE_OPENING_M = 0.003     # an opening less tall than this on the midline is 
                              # mm too wide, past CREASE_MIN_M alone)
 
 
-def front_depth_image(points: Points, frame: HeadFrame, half_width_m: float, v_top: float,
+def front_depth_image(points: Points, frame: ProfileFrame, half_width_m: float, v_top: float,
                       v_bottom: float) -> np.ndarray:
     """(rows, cols) the front-most depth per PIXEL_M pixel seen along frame.forward, row 0 at
     v_top, column 0 at u = -half_width_m; pixels far behind their 2.5 mm neighbourhood's front
@@ -436,7 +208,7 @@ def lip_line_ends(depth_image: np.ndarray, row: int, centre_col: int, opening_m:
     return ends[0], ends[1]
 
 
-def mouth_corners(points: Points, frame: HeadFrame, v_line: float, opening_m: float = 0.0,
+def mouth_corners(points: Points, frame: ProfileFrame, v_line: float, opening_m: float = 0.0,
                   half_width_m: float = 0.045) -> tuple[np.ndarray, np.ndarray] | None:
     """(point at -u, point at +u) (3,) each: the ends of the lips' line (`lip_line_ends`) on a
     point set, starting on the midline at height v_line (the middle of an opening `opening_m`
@@ -454,7 +226,7 @@ def mouth_corners(points: Points, frame: HeadFrame, v_line: float, opening_m: fl
                  for r, c in ends)
 
 
-def symmetry_offset(points: Points, frame: HeadFrame, v_top: float, v_bottom: float,
+def symmetry_offset(points: Points, frame: ProfileFrame, v_top: float, v_bottom: float,
                     half_width_m: float = 0.03, search_m: float = 0.012) -> float:
     """How far along frame.side the face's symmetry plane lies from frame.origin: the shift
     (metres, within +- search_m, 0.5 mm steps) that makes the front depth image between
@@ -510,8 +282,8 @@ class TemplateFeatures:
     share: tuple
 
 
-def _column_frame(frame: HeadFrame, offset: float) -> HeadFrame:
-    return HeadFrame(frame.origin + offset * frame.side, frame.side, frame.up, frame.forward)
+def _column_frame(frame: ProfileFrame, offset: float) -> ProfileFrame:
+    return ProfileFrame(frame.origin + offset * frame.side, frame.side, frame.up, frame.forward)
 
 
 def _jump_bins(column: tuple) -> int:
@@ -528,7 +300,7 @@ def template_features(vertices: Points, faces: Faces, lm: np.ndarray, window_m: 
     """The features `profile_features` finds on a template's sampled surface along each of
     COLUMNS, for a template in the house frame (+y up, +z toward the viewer) with iBUG landmark
     vertices `lm` (68,)."""
-    nose = HeadFrame(np.asarray(vertices[lm[30]], np.float64), np.eye(3)[0], np.eye(3)[1],
+    nose = ProfileFrame(np.asarray(vertices[lm[30]], np.float64), np.eye(3)[0], np.eye(3)[1],
                      np.eye(3)[2])
     surface = surface_points(vertices, faces)
     offsets, vertex, share = [], [], []
@@ -551,7 +323,7 @@ def template_features(vertices: Points, faces: Faces, lm: np.ndarray, window_m: 
     return TemplateFeatures(tuple(offsets), tuple(vertex), tuple(share))
 
 
-def _column_predictions(vertices: Points, lm: np.ndarray, column: tuple, frame: HeadFrame
+def _column_predictions(vertices: Points, lm: np.ndarray, column: tuple, frame: ProfileFrame
                         ) -> dict[str, float]:
     """The upper lip's height on a column where the column's own landmarks put it (off the
     midline, 51 and 62 would put it too high or low where the lips curve)."""
@@ -578,7 +350,7 @@ def scan_lip_landmarks(scan: Points, start: Points, lm: np.ndarray, features: Te
     (ICT's "oh": its corners in by 0.87, 50 and 58 by 0.97-1.03). Returns (vertex ids (k,),
     target points (k, 3), {name: (3,) point found}).
     """
-    nose = HeadFrame(np.asarray(start[lm[30]], np.float64), np.cross(up, forward), up, forward)
+    nose = ProfileFrame(np.asarray(start[lm[30]], np.float64), np.cross(up, forward), up, forward)
     heights = predicted_heights(start, lm, nose)
     nose = _column_frame(nose, symmetry_offset(scan, nose, heights["subnasale"],
                                                heights["chin"]))
@@ -603,7 +375,7 @@ def scan_lip_landmarks(scan: Points, start: Points, lm: np.ndarray, features: Te
         predicted.update(_column_predictions(start, lm, column, frame))
         predicted.update({name: float((start[i] - frame.origin) @ up)
                           for name, i in features.vertex[k].items()})
-        v, depth, found_vd = _profile(scan, frame, predicted, window_m, _jump_bins(column))
+        v, depth, found_vd = read_profile(scan, frame, predicted, window_m, _jump_bins(column))
         height = {name: vd[0] for name, vd in found_vd.items()}
         if k == 0:
             midline_heights = height
@@ -630,7 +402,7 @@ def scan_lip_landmarks(scan: Points, start: Points, lm: np.ndarray, features: Te
             elif name == "stomion":
                 pull(f"ibug_{column[2]}", lm[column[2]], point)
                 pull(f"ibug_{column[3]}", lm[column[3]], point)
-        filled = _fill(v, drop_hidden(depth)) if height else None
+        filled = fill_missing(v, drop_hidden(depth)) if height else None
 
         def on_profile(name: str, i: int, h: float) -> bool:
             """Pull iBUG i to the profile's surface at height h, if the profile reaches it."""
@@ -678,8 +450,7 @@ def scan_lip_landmarks(scan: Points, start: Points, lm: np.ndarray, features: Te
     return np.array(ids, np.int64), np.array(pos, np.float64).reshape(-1, 3), found
 
 
-
-def found_corners(scan: Points, nose: HeadFrame, height: dict[str, float]
+def found_corners(scan: Points, nose: ProfileFrame, height: dict[str, float]
                   ) -> tuple[np.ndarray, np.ndarray] | None:
     """The mouth's corners on the scan (`mouth_corners`) from the lips' line or opening that the
     midline profile found (`height`: its features' heights), or None: none found, or one nearer

@@ -1,9 +1,10 @@
 """Viseme inventories: which mouth shapes a session captures, and which one is neutral.
 
-The engine maps stages ``over="visemes"``; `VISEMES` resolves that mapping from the session's
-``[session] visemes`` key: a built-in inventory name or a user TOML file. The phoneme -> viseme
-tables live in `visemesh.speech.phonemes`; `inventory_table` joins an inventory to its table, and
-`check_coverage` says which visemes a session has not captured.
+A session's ``[session] visemes`` key names a built-in inventory or a user TOML file
+(`load_inventory`; `stages.mappings.VISEMES` maps the stages ``over="visemes"`` through it). The
+phoneme -> viseme tables live in `visemesh.speech.phonemes`; `inventory_table` joins an inventory
+to its table, `check_coverage` says which visemes a session has not captured, and `inventory_of`
+does both for a stage.
 
 A user TOML inventory::
 
@@ -21,9 +22,10 @@ from __future__ import annotations
 
 import unicodedata
 from pathlib import Path
-from typing import Any, Callable
 
-from pipeline import InputError, Over
+from pipeline import InputError
+
+from visemesh.speech.phonemes import TABLES, viseme_table
 
 # The default inventory: the 15 visemes of OVR/MPEG-4, in their conventional order.
 INVENTORIES: dict[str, tuple[str, ...]] = {
@@ -111,7 +113,6 @@ def inventory_table(value: str | Path) -> tuple[tuple[str, ...], str, dict[str, 
     value : as for `load_inventory`. A user TOML's ``base`` and ``[phonemes]`` build the table
             (`visemesh.speech.phonemes.viseme_table`); without either every phone must be listed.
     """
-    from visemesh.speech.phonemes import TABLES, viseme_table
     visemes, neutral, data = _read_inventory(value)
     if data is None:
         return visemes, neutral, viseme_table(builtin_name(value), visemes)
@@ -147,9 +148,16 @@ def check_coverage(table: dict[str, str], captured: tuple[str, ...] | list[str],
                          f"captured visemes in [phonemes]")
 
 
-def resolve_visemes(setting: Callable[[str], Any]) -> tuple[tuple[str, ...], dict[str, str]]:
-    visemes, neutral = load_inventory(setting("session.visemes"))
-    return visemes, {"neutral": neutral}
+def inventory_of(value: str | Path | None,
+                 captured: tuple[str, ...] | list[str] | None = None) -> dict[str, str]:
+    """An inventory's phone -> viseme table, checked to map only onto captured visemes.
 
-
-VISEMES = Over(name="visemes", placeholder="viseme", resolve=resolve_visemes)
+    value    : the ``inventory`` input: a built-in name or a TOML file's Path.
+    captured : the session's visemes (the mapping's items); default: the inventory's own.
+    """
+    if value is None:
+        raise InputError("[session] visemes is empty; name a built-in inventory "
+                         f"({', '.join(INVENTORIES)}) or a TOML file")
+    visemes, _, table = inventory_table(value)
+    check_coverage(table, visemes if captured is None else captured, str(value))
+    return table

@@ -1,8 +1,8 @@
 """Image files and the sRGB transfer function, shared by the stages that read and write images.
 
-EXR files are linear light (DESIGN.md); PNG files are 8-bit display previews. Both are written
-through OpenImageIO without time stamps, so the same pixels give the same bytes (the cache's
-early cutoff depends on it).
+EXR files are linear light (docs/design.md); PNG files are 8-bit display previews. Both are
+written through OpenImageIO without time stamps, so the same pixels give the same bytes (the
+cache's early cutoff depends on it).
 """
 from __future__ import annotations
 

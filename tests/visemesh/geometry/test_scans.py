@@ -1,12 +1,14 @@
 """Scan import: each format, and a corpus of malformed files with their one-line errors."""
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
 from pipeline import InputError
 from visemesh.formats import write_ply
-from visemesh.geometry.scans import orient_normals, read_scan
+from visemesh.geometry.scans import orient_normals, read_landmarks, read_scan
 
 
 @pytest.fixture
@@ -85,3 +87,10 @@ def test_orient_normals_face_the_scanner(cloud):
     out = orient_normals(pts, normals.astype(np.float32), np.zeros(3))
     assert np.all(np.einsum("ij,ij->i", out, -pts) >= 0)
     assert out.dtype == np.float32
+
+
+def test_bad_landmarks_file(tmp_path):
+    bad = tmp_path / "lm.json"
+    bad.write_text(json.dumps({"scheme": "ibug68", "points": {"70": [0, 0, 0]}}))
+    with pytest.raises(InputError, match="not an iBUG-68 index"):
+        read_landmarks(bad)

@@ -1,13 +1,14 @@
-"""lip_features: the midline profile's lips, meeting line and opening, found on point sets."""
+"""lip_profiles and lip_features: the midline profile's lips, meeting line and opening, found on point sets."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from visemesh.registration.lip_features import (HeadFrame, drop_hidden, find_features, mouth_corners,
-                                 profile_features, surface_runs)
+from visemesh.registration.lip_features import mouth_corners
+from visemesh.registration.lip_profiles import (ProfileFrame, drop_hidden, find_features,
+                                                profile_features, surface_runs)
 
-FRAME = HeadFrame(np.zeros(3), np.eye(3)[0], np.eye(3)[1], np.eye(3)[2])
+FRAME = ProfileFrame(np.zeros(3), np.eye(3)[0], np.eye(3)[1], np.eye(3)[2])
 PREDICTED = {"subnasale": -0.012, "upper_lip": -0.022, "stomion": -0.030, "lower_lip": -0.036,
              "sulcus": -0.048, "chin": -0.060}
 
@@ -115,7 +116,7 @@ def test_no_crease_no_corners():
 
 def test_a_scan_without_a_face_gives_no_landmarks():
     """A flat patch (no lips to find): no landmark, no error; the fit goes on without them."""
-    from stages.fit import skin_submesh
+    from visemesh.registration.regions import skin_submesh
     from visemesh.registration.generic_face import generic_face
     from visemesh.registration.lip_features import scan_lip_landmarks, template_features
     t = generic_face()
@@ -160,7 +161,7 @@ def test_a_step_behind_the_lip_edge_ends_the_surface_even_across_empty_bins():
 
 
 def _template_skin():
-    from stages.fit import skin_submesh
+    from visemesh.registration.regions import skin_submesh
     from visemesh.registration.generic_face import generic_face
     t = generic_face()
     ids, faces = skin_submesh(t)
@@ -194,7 +195,8 @@ def test_a_lip_with_no_border_to_see_takes_its_height_from_the_openings_edge(ope
     landmarks went 6-7.5 mm down with the face below): 57 is placed the start's lip height
     below the opening's bottom edge, on the scan. A closed mouth's meeting line is not the
     inner lip's edge (PP's lies 4.7 mm behind it): there no border is placed."""
-    from visemesh.registration.lip_features import scan_lip_landmarks, surface_points, template_features
+    from visemesh.registration.lip_features import scan_lip_landmarks, template_features
+    from visemesh.registration.lip_profiles import surface_points
     skin, faces, lm = _template_skin()
     feats = template_features(skin, faces, lm, 0.008)
     pts = surface_points(skin, faces, per_m2=6e6, seed=1)

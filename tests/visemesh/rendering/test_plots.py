@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import subprocess
 import sys
-from pathlib import Path
 
 from tests.paths import ROOT
 
@@ -14,12 +13,12 @@ RACE = """
 import sys, threading
 from pathlib import Path
 import numpy as np
-from stages import fit, timeline
+from visemesh.registration import mouth_view, report; from visemesh.speech import timeline
 out, start, errors = Path(sys.argv[1]), threading.Barrier(3), []
 v = np.random.default_rng(0).random((30, 3)); f = np.array([[0, 1, 2], [2, 3, 4]])
 loop = np.array([[x, y, 0.0] for x, y in ((-1, 0), (0, 1), (1, 0), (0, -1))])
-jobs = [lambda: fit.error_png(out / "e.png", v, f, np.ones(30), "e"),
-        lambda: fit.mouth_interior_points(v, loop, np.array([0.0, 0, 1]), np.array([0.0, 1, 0])),
+jobs = [lambda: report.error_png(out / "e.png", v, f, np.ones(30), "e"),
+        lambda: mouth_view.mouth_interior_points(v, loop, np.array([0.0, 0, 1]), np.array([0.0, 1, 0])),
         lambda: timeline.plot(out / "t.png", np.ones((20, 2)) / 2, 25.0, ["a", "b"], None)]
 def run(job):
     start.wait()

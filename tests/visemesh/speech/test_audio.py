@@ -9,7 +9,7 @@ import pytest
 
 from pipeline import InputError
 from visemesh.speech.audio import read_audio
-from stages.encode import read_audio as read_for_encoder
+from visemesh.rendering.video import encoder_audio as read_for_encoder
 
 
 def _pcm(n: int, channels: int, seed: int = 0) -> np.ndarray:

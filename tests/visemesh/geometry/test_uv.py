@@ -1,11 +1,11 @@
-"""uv_atlas: xatlas on the neutral fit, reused by every viseme."""
+"""geometry.uv: xatlas on the neutral fit, reused by every viseme; Taubin smoothing."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
 from visemesh.registration.generic_face import generic_face
-from stages.uv_atlas import build_atlas
+from visemesh.geometry.uv import build_atlas
 
 
 @pytest.fixture(scope="module")
@@ -56,7 +56,7 @@ def test_deterministic(atlas):
 
 
 def test_taubin_smoothing_keeps_a_plane_and_removes_a_spike():
-    from stages.uv_atlas import taubin_smooth
+    from visemesh.geometry.uv import taubin_smooth
     xs, ys = np.meshgrid(np.arange(8.0), np.arange(8.0))
     v = np.column_stack([xs.ravel(), ys.ravel(), np.zeros(64)])
     idx = np.arange(64).reshape(8, 8)

@@ -1,0 +1,191 @@
+"""The viseme timeline: phones -> viseme segments -> keyframes -> per-frame blend weights.
+
+`timeline_weights` is the whole method of the timeline stage (`stages.timeline` describes it):
+`viseme_segments` maps phones through an inventory's table, `merge_short` removes flicker,
+`keyframes` places a keyframe per segment, and `keyframe_weights` (an easing from
+`INTERPOLATIONS`) or `dominance_weights` (Cohen and Massaro 1993) gives the weights, an
+(n_frames, n_visemes) float32 array whose rows sum to 1. `plot` draws them over the waveform.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from pipeline import InputError
+
+from visemesh.rendering.plots import figure, save_png
+from visemesh.speech.phonemes import PHONES
+
+
+class TimelineParams(Protocol):
+    """What `timeline_weights` reads of the timeline stage's ``Params``."""
+
+    min_segment_frames: float     # shorter viseme segments merge into a neighbour
+    dominance_rate_per_s: float   # cohen-massaro: exp(-rate * s) outside a segment
+
+def ease_sine(u: np.ndarray) -> np.ndarray:
+    """The paper's sine interpolation, (1 - cos(pi u)) / 2: slow in, slow out."""
+    return (1.0 - np.cos(np.pi * u)) / 2.0
+
+
+def ease_linear(u: np.ndarray) -> np.ndarray:
+    return u
+
+
+def ease_cubic(u: np.ndarray) -> np.ndarray:
+    """Cubic Hermite with zero slope at both keyframes (smoothstep)."""
+    return u * u * (3.0 - 2.0 * u)
+
+
+INTERPOLATIONS = {"sine": ease_sine, "linear": ease_linear, "cubic": ease_cubic,
+                  "cohen-massaro": None}
+
+
+def viseme_segments(phones: list[dict], table: dict[str, str]) -> list[dict]:
+    """Phones -> viseme segments {start_s, end_s, viseme, phones}, equal neighbours merged."""
+    out: list[dict] = []
+    for p in phones:
+        if p["phone"] not in table:
+            raise InputError(f"phones.json: phone {p['phone']!r} at {p['start_s']:.3f} s is not "
+                             f"an internal phone; expected one of {' '.join(PHONES)}")
+        viseme = table[p["phone"]]
+        if out and out[-1]["viseme"] == viseme:
+            out[-1]["end_s"] = p["end_s"]
+            out[-1]["phones"].append(p["phone"])
+        else:
+            out.append({"start_s": p["start_s"], "end_s": p["end_s"], "viseme": viseme,
+                        "phones": [p["phone"]]})
+    return out
+
+
+def merge_short(segments: list[dict], min_s: float) -> list[dict]:
+    """Merge segments shorter than ``min_s`` into their longer neighbour, shortest first."""
+    segs = [dict(s, phones=list(s["phones"])) for s in segments]
+    while len(segs) > 1:
+        lengths = [s["end_s"] - s["start_s"] for s in segs]
+        i = int(np.argmin(lengths))
+        if lengths[i] >= min_s:
+            break
+        if i == 0:
+            j = 1
+        elif i == len(segs) - 1:
+            j = i - 1
+        else:
+            j = i - 1 if lengths[i - 1] >= lengths[i + 1] else i + 1
+        keep, gone = segs[j], segs[i]
+        keep["start_s"], keep["end_s"] = min(keep["start_s"], gone["start_s"]), max(keep["end_s"], gone["end_s"])
+        keep["phones"] = (gone["phones"] + keep["phones"]) if i < j else (keep["phones"] + gone["phones"])
+        del segs[i]
+        # The merge may have made two equal visemes neighbours: join them.
+        k = 1
+        while k < len(segs):
+            if segs[k]["viseme"] == segs[k - 1]["viseme"]:
+                segs[k - 1]["end_s"] = segs[k]["end_s"]
+                segs[k - 1]["phones"] += segs[k]["phones"]
+                del segs[k]
+            else:
+                k += 1
+    return segs
+
+
+def keyframes(segments: list[dict], fps: float) -> list[dict]:
+    """A keyframe at the first frame at or after each segment's start; on a shared frame the
+    later segment wins (the earlier lasted less than a frame)."""
+    keys: list[dict] = []
+    for s in segments:
+        frame = int(math.ceil(s["start_s"] * fps - 1e-9))
+        key = {"frame": frame, "time_s": round(frame / fps, 6), "viseme": s["viseme"],
+               "phones": s["phones"], "start_s": s["start_s"]}
+        if keys and keys[-1]["frame"] == frame:
+            keys[-1] = key
+        else:
+            keys.append(key)
+    return keys
+
+
+def keyframe_weights(keys: list[dict], n_frames: int, visemes: list[str], ease) -> np.ndarray:
+    """(n_frames, n_visemes) float32: one-hot at each keyframe, eased in between."""
+    column = {v: i for i, v in enumerate(visemes)}
+    weights = np.zeros((n_frames, len(visemes)), np.float64)
+    if not keys:
+        return weights.astype(np.float32)
+    frames = np.arange(n_frames)
+    first = keys[0]
+    weights[frames < first["frame"], column[first["viseme"]]] = 1.0
+    for a, b in zip(keys, keys[1:]):
+        inside = (frames >= a["frame"]) & (frames < b["frame"])
+        u = (frames[inside] - a["frame"]) / (b["frame"] - a["frame"])
+        w = ease(u)
+        weights[inside, column[a["viseme"]]] += 1.0 - w
+        weights[inside, column[b["viseme"]]] += w
+    last = keys[-1]
+    weights[frames >= last["frame"], column[last["viseme"]]] = 1.0
+    return weights.astype(np.float32)
+
+
+def dominance_weights(segments: list[dict], n_frames: int, fps: float, visemes: list[str],
+                      rate_per_s: float) -> np.ndarray:
+    """Cohen and Massaro (1993) dominance blending: (n_frames, n_visemes) float32.
+
+    Dominance of a segment: 1 on [start, end], exp(-rate * distance to the segment) outside.
+    """
+    column = {v: i for i, v in enumerate(visemes)}
+    t = np.arange(n_frames)[:, None] / fps
+    starts = np.array([s["start_s"] for s in segments])[None, :]
+    ends = np.array([s["end_s"] for s in segments])[None, :]
+    distance = np.maximum(starts - t, 0.0) + np.maximum(t - ends, 0.0)
+    dominance = np.exp(-rate_per_s * distance)
+    onehot = np.zeros((len(segments), len(visemes)))
+    onehot[np.arange(len(segments)), [column[s["viseme"]] for s in segments]] = 1.0
+    weights = dominance @ onehot
+    return (weights / weights.sum(axis=1, keepdims=True)).astype(np.float32)
+
+
+def timeline_weights(phones: list[dict], table: dict[str, str], visemes: list[str], fps: float,
+                     interpolation: str,
+                     params: TimelineParams) -> tuple[np.ndarray, list[dict], list[dict]]:
+    """The whole method: (weights (n_frames, n_visemes) float32, keyframes, segments).
+
+    interpolation : a name from `INTERPOLATIONS`.  params : the timeline stage's Params.
+    """
+    if interpolation not in INTERPOLATIONS:
+        raise InputError(f"render.interpolation {interpolation!r} is unknown; use one of "
+                         f"{', '.join(INTERPOLATIONS)}")
+    if fps <= 0:
+        raise InputError(f"render.fps must be positive, got {fps}")
+    if not phones:
+        raise InputError("phones.json is empty; segment the speech first")
+    duration = phones[-1]["end_s"]
+    n_frames = int(math.ceil(duration * fps - 1e-9))
+    segments = merge_short(viseme_segments(phones, table), params.min_segment_frames / fps)
+    keys = keyframes(segments, fps)
+    if interpolation == "cohen-massaro":
+        weights = dominance_weights(segments, n_frames, fps, visemes, params.dominance_rate_per_s)
+    else:
+        weights = keyframe_weights(keys, n_frames, visemes, INTERPOLATIONS[interpolation])
+    return weights, keys, segments
+
+
+def plot(path: Path, weights: np.ndarray, fps: float, visemes: list[str],
+         audio: tuple[np.ndarray, int] | None) -> None:
+    """The weights over the waveform, one line per viseme that is ever used."""
+    fig = figure(12, 4)
+    axis = fig.subplots()
+    t = np.arange(len(weights)) / fps
+    if audio is not None:
+        samples, rate = audio
+        mono = samples.mean(axis=1) if samples.ndim == 2 else samples
+        peak = float(np.abs(mono).max()) or 1.0
+        axis.plot(np.arange(len(mono)) / rate, 0.5 + 0.5 * mono / peak, color="0.8", lw=0.3)
+    for i, name in enumerate(visemes):
+        if weights[:, i].max() > 0:
+            axis.plot(t, weights[:, i], lw=1.0, label=name)
+    axis.set_xlabel("time (s)")
+    axis.set_ylabel("blend weight")
+    axis.set_ylim(-0.02, 1.02)
+    axis.legend(loc="upper right", ncol=8, fontsize=7)
+    fig.tight_layout()
+    save_png(fig, path)
