@@ -37,6 +37,7 @@ layout: its vertices and its linear textures averaged with the same weights). A 
 texture that took another part's colour where its own fit was off can look right at weight 1
 and still show on the lips in every frame next to it; this is where that shows.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -51,11 +52,12 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 render = importlib.import_module("stages.render")
+from texture import newest_outputs  # noqa: E402  (bench/texture.py, beside this file)
+
 from visemesh.artefacts import read_texture  # noqa: E402
 from visemesh.rendering.framing import framing_camera  # noqa: E402
 from visemesh.rendering.scene import make_scene, prepare_textures, render_chunk  # noqa: E402
 from visemesh.texture import atlas as bake  # noqa: E402
-from texture import newest_outputs  # noqa: E402  (bench/texture.py, beside this file)
 
 TARGET_PSNR_DB, TARGET_SSIM = 30.0, 0.95
 
@@ -63,8 +65,8 @@ TARGET_PSNR_DB, TARGET_SSIM = 30.0, 0.95
 def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
     """PSNR in dB of two (h, w, 3) uint8 sRGB images over mask (h, w) bool."""
     err = (a.astype(np.float64) - b.astype(np.float64))[mask]
-    mse = float(np.mean(err ** 2)) if err.size else 0.0
-    return float("inf") if mse == 0 else 10 * np.log10(255.0 ** 2 / mse)
+    mse = float(np.mean(err**2)) if err.size else 0.0
+    return float("inf") if mse == 0 else 10 * np.log10(255.0**2 / mse)
 
 
 def ssim(a: np.ndarray, b: np.ndarray, mask: np.ndarray, windows_in_mask: bool = True) -> float:
@@ -77,32 +79,46 @@ def ssim(a: np.ndarray, b: np.ndarray, mask: np.ndarray, windows_in_mask: bool =
     luma = np.array([0.2126, 0.7152, 0.0722])
     x, y = (im.astype(np.float64) @ luma for im in (a, b))
     c1, c2 = (0.01 * 255) ** 2, (0.03 * 255) ** 2
-    blur = lambda z: ndimage.gaussian_filter(z, 1.5, truncate=3.5)     # noqa: E731
+    blur = lambda z: ndimage.gaussian_filter(z, 1.5, truncate=3.5)  # noqa: E731
     if windows_in_mask:
         m = mask.astype(np.float64)
         weight = np.maximum(blur(m), 1e-12)
-        g = lambda z: blur(z * m) / weight                              # noqa: E731
+        g = lambda z: blur(z * m) / weight  # noqa: E731
     else:
         g = blur
     mx, my = g(x), g(y)
-    vx, vy, cxy = g(x * x) - mx ** 2, g(y * y) - my ** 2, g(x * y) - mx * my
-    s = ((2 * mx * my + c1) * (2 * cxy + c2)) / ((mx ** 2 + my ** 2 + c1) * (vx + vy + c2))
+    vx, vy, cxy = g(x * x) - mx**2, g(y * y) - my**2, g(x * y) - mx * my
+    s = ((2 * mx * my + c1) * (2 * cxy + c2)) / ((mx**2 + my**2 + c1) * (vx + vy + c2))
     return float(s[mask].mean())
 
 
 def render_one(vertices, uv, faces_uv, vertex_of_uv, texture, camera, size, samples=4):
     """One frame of one mesh + linear texture through render's rasteriser: (h, w, 3) uint8."""
     p = render.Params(samples=samples, texture_format="float16")
-    scene = make_scene(np.asarray(vertices, np.float32)[None], uv, faces_uv, vertex_of_uv,
-                              prepare_textures([texture], p.texture_format), camera, size, p)
+    scene = make_scene(
+        np.asarray(vertices, np.float32)[None],
+        uv,
+        faces_uv,
+        vertex_of_uv,
+        prepare_textures([texture], p.texture_format),
+        camera,
+        size,
+        p,
+    )
     return render_chunk({"scene": scene, "weights": np.ones((1, 1), np.float32)})[0]
 
 
 PART_LABELS = ("skin", "upper teeth", "lower teeth", "tongue", "cavity")
 
 
-def part_texture(uv: np.ndarray, faces_uv: np.ndarray, faces: np.ndarray, part: np.ndarray,
-                 size: int, part_uv: dict | None = None) -> np.ndarray:
+def part_texture(
+    uv: np.ndarray,
+    faces_uv: np.ndarray,
+    faces: np.ndarray,
+    part: np.ndarray,
+    size: int,
+    part_uv: dict | None = None,
+) -> np.ndarray:
     """(size, size, 3) float32 texture whose value encodes the part code of each texel's
     triangle ((code + 0.5) / 5 in every channel), texels outside every triangle taking the
     nearest one's. part_uv {code: (u, v)}: parts whose triangles all sit on one uv point (the
@@ -116,7 +132,7 @@ def part_texture(uv: np.ndarray, faces_uv: np.ndarray, faces: np.ndarray, part: 
     half = size // 20
     for c, (u, v) in (part_uv or {}).items():
         r0, c0 = int((1 - v) * size), int(u * size)
-        code[max(r0 - half, 0):r0 + half, max(c0 - half, 0):c0 + half] = c
+        code[max(r0 - half, 0) : r0 + half, max(c0 - half, 0) : c0 + half] = c
     return np.repeat(((code + 0.5) / len(PART_LABELS))[..., None], 3, axis=2).astype(np.float32)
 
 
@@ -151,6 +167,7 @@ def timeline_pairs(outputs: dict, visemes: list[str]) -> list[tuple[str, str]]:
     """The distinct pairs of visemes that follow each other in the run's timeline keyframes
     (each sorted, in order of first appearance)."""
     import json
+
     keyframes = json.loads(Path(outputs["timeline"]["timeline"]).read_text())["keyframes"]
     seq = [k["viseme"] for k in keyframes if k["viseme"] in visemes]
     pairs = []
@@ -163,13 +180,14 @@ def timeline_pairs(outputs: dict, visemes: list[str]) -> list[tuple[str, str]]:
 
 def blends(outputs: dict, atlas, fitted: dict, camera, size) -> None:
     """--blends: each pair of neighbouring visemes at weights 0.5, 0.5 against the truth's."""
-    from studio import subject
+    from studio import albedo, subject
+
     pairs = timeline_pairs(outputs, sorted(fitted))
     used = sorted({v for pair in pairs for v in pair})
     tex = {v: read_texture(Path(outputs[f"texture[{v}]"]["texture"])) for v in used}
     px = next(iter(tex.values())).shape[0]
     truth_mesh = {v: subject.mesh(v) for v in used}
-    truth_tex = {v: subject.texture(v, px) for v in used}
+    truth_tex = {v: albedo.texture(v, px) for v in used}
     a_uv = (atlas["uv"], atlas["faces_uv"], atlas["vertex_of_uv"])
     rows = []
     for a, b in pairs:
@@ -181,83 +199,148 @@ def blends(outputs: dict, atlas, fitted: dict, camera, size) -> None:
         idx = np.arange(len(gt_v))
         ours = render_one(ours_v, *a_uv, ours_t, camera, size)
         truth = render_one(gt_v, ga.uv, ga.faces, idx, gt_t, camera, size)
-        mask, _ = face_mask(render_one(gt_v, ga.uv, ga.faces, idx, np.ones_like(gt_t), camera,
-                                       size, 0),
-                            render_one(ours_v, *a_uv, np.ones_like(ours_t), camera, size, 0))
-        rows.append((f"{a}+{b}", psnr(ours, truth, mask), ssim(ours, truth, mask),
-                     ssim(ours, truth, mask, windows_in_mask=False)))
+        mask, _ = face_mask(
+            render_one(gt_v, ga.uv, ga.faces, idx, np.ones_like(gt_t), camera, size, 0),
+            render_one(ours_v, *a_uv, np.ones_like(ours_t), camera, size, 0),
+        )
+        rows.append(
+            (
+                f"{a}+{b}",
+                psnr(ours, truth, mask),
+                ssim(ours, truth, mask),
+                ssim(ours, truth, mask, windows_in_mask=False),
+            )
+        )
     rows.sort(key=lambda r: r[1])
     for name, p, s, _ in rows:
         print(f"{name:7s} PSNR {p:6.2f} dB  SSIM {s:.4f}")
-    print(f"{len(rows)} neighbouring pairs at 0.5/0.5: PSNR mean "
-          f"{np.mean([r[1] for r in rows]):.2f} dB (lowest {rows[0][1]:.2f}), SSIM mean "
-          f"{np.mean([r[2] for r in rows]):.4f} (whole-image windows "
-          f"{np.mean([r[3] for r in rows]):.4f})")
+    print(
+        f"{len(rows)} neighbouring pairs at 0.5/0.5: PSNR mean "
+        f"{np.mean([r[1] for r in rows]):.2f} dB (lowest {rows[0][1]:.2f}), SSIM mean "
+        f"{np.mean([r[2] for r in rows]):.4f} (whole-image windows "
+        f"{np.mean([r[3] for r in rows]):.4f})"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--workspace", type=Path, default=ROOT / "workspace")
     ap.add_argument("--size", type=int, default=512)
-    ap.add_argument("--by-part", action="store_true",
-                    help="split each viseme's squared error by (true part, our part)")
-    ap.add_argument("--blends", action="store_true",
-                    help="neighbouring visemes half-way, against the truth blended alike")
+    ap.add_argument(
+        "--by-part",
+        action="store_true",
+        help="split each viseme's squared error by (true part, our part)",
+    )
+    ap.add_argument(
+        "--blends",
+        action="store_true",
+        help="neighbouring visemes half-way, against the truth blended alike",
+    )
     args = ap.parse_args(argv)
     try:
-        from studio import subject
+        from studio import albedo, subject
     except ImportError as exc:
-        raise SystemExit(f"studio.subject is not importable ({exc}); this bench needs the "
-                         f"virtual studio's ground truth") from None
+        raise SystemExit(
+            f"studio.subject is not importable ({exc}); this bench needs the "
+            f"virtual studio's ground truth"
+        ) from None
     outputs = newest_outputs(args.workspace, "fit", "texture")
     atlas = np.load(outputs["uv_atlas"]["atlas"])
-    visemes = sorted(k[4:-1] for k in outputs if k.startswith("fit[") and f"texture[{k[4:-1]}]" in outputs)
+    visemes = sorted(
+        k[4:-1] for k in outputs if k.startswith("fit[") and f"texture[{k[4:-1]}]" in outputs
+    )
     fitted = {v: np.load(outputs[f"fit[{v}]"]["fitted"]) for v in visemes}
     size = (args.size, args.size)
     allv = np.concatenate([fitted[v]["vertices"] for v in visemes]).astype(np.float64)
     part = np.concatenate([fitted[v]["part"] for v in visemes])
     camera = framing_camera(allv, part, size, render.Params().fov_y_deg, render.Params().margin)
     if args.blends:
-        blends(newest_outputs(args.workspace, "fit", "texture", "timeline"), atlas, fitted, camera,
-               size)
+        blends(
+            newest_outputs(args.workspace, "fit", "texture", "timeline"),
+            atlas,
+            fitted,
+            camera,
+            size,
+        )
         return 0
     rows, ok = [], True
     for v in visemes:
         tex = read_texture(Path(outputs[f"texture[{v}]"]["texture"]))
-        ours = render_one(fitted[v]["vertices"], atlas["uv"], atlas["faces_uv"], atlas["vertex_of_uv"],
-                          tex, camera, size)
+        ours = render_one(
+            fitted[v]["vertices"],
+            atlas["uv"],
+            atlas["faces_uv"],
+            atlas["vertex_of_uv"],
+            tex,
+            camera,
+            size,
+        )
         gt = subject.mesh(v)
-        gt_tex = subject.texture(v, tex.shape[0])
+        gt_tex = albedo.texture(v, tex.shape[0])
         idx = np.arange(len(gt.vertices))
         truth = render_one(gt.vertices, gt.uv, gt.faces, idx, gt_tex, camera, size)
         # Face mask: where the ground-truth surface is seen (a white texture, no multisampling).
         cover = render_one(gt.vertices, gt.uv, gt.faces, idx, np.ones_like(gt_tex), camera, size, 0)
         white = np.ones_like(tex)
-        ours_cover = render_one(fitted[v]["vertices"], atlas["uv"], atlas["faces_uv"],
-                                atlas["vertex_of_uv"], white, camera, size, 0)
+        ours_cover = render_one(
+            fitted[v]["vertices"],
+            atlas["uv"],
+            atlas["faces_uv"],
+            atlas["vertex_of_uv"],
+            white,
+            camera,
+            size,
+            0,
+        )
         mask, share = face_mask(cover, ours_cover)
         p, s = psnr(ours, truth, mask), ssim(ours, truth, mask)
         s_whole = ssim(ours, truth, mask, windows_in_mask=False)
         ok &= p >= TARGET_PSNR_DB and s >= TARGET_SSIM
         split = []
         if args.by_part:
-            ours_parts = decode_parts(render_one(
-                fitted[v]["vertices"], atlas["uv"], atlas["faces_uv"], atlas["vertex_of_uv"],
-                part_texture(atlas["uv"], atlas["faces_uv"], fitted[v]["faces"],
-                             fitted[v]["part"], tex.shape[0]), camera, size, 0))
-            truth_parts = decode_parts(render_one(
-                gt.vertices, gt.uv, gt.faces, idx,
-                part_texture(gt.uv, gt.faces, gt.faces, gt.part, tex.shape[0], subject.PART_UV),
-                camera, size, 0))
+            ours_parts = decode_parts(
+                render_one(
+                    fitted[v]["vertices"],
+                    atlas["uv"],
+                    atlas["faces_uv"],
+                    atlas["vertex_of_uv"],
+                    part_texture(
+                        atlas["uv"],
+                        atlas["faces_uv"],
+                        fitted[v]["faces"],
+                        fitted[v]["part"],
+                        tex.shape[0],
+                    ),
+                    camera,
+                    size,
+                    0,
+                )
+            )
+            truth_parts = decode_parts(
+                render_one(
+                    gt.vertices,
+                    gt.uv,
+                    gt.faces,
+                    idx,
+                    part_texture(gt.uv, gt.faces, gt.faces, gt.part, tex.shape[0], subject.PART_UV),
+                    camera,
+                    size,
+                    0,
+                )
+            )
             split = error_by_part(ours, truth, ours_parts, truth_parts, mask)
         rows.append((v, p, s, s_whole, share, split))
     for v, p, s, s_whole, share, split in rows:
-        print(f"{v:6s} PSNR {p:6.2f} dB (target {TARGET_PSNR_DB:.0f}, ratio {p / TARGET_PSNR_DB:4.2f})  "
-              f"SSIM {s:.4f} (target {TARGET_SSIM}, ratio {s / TARGET_SSIM:4.2f}; whole-image "
-              f"windows {s_whole:.4f})  over {share:5.1%} of the true head's pixels")
+        print(
+            f"{v:6s} PSNR {p:6.2f} dB (target {TARGET_PSNR_DB:.0f}, ratio {p / TARGET_PSNR_DB:4.2f})  "
+            f"SSIM {s:.4f} (target {TARGET_SSIM}, ratio {s / TARGET_SSIM:4.2f}; whole-image "
+            f"windows {s_whole:.4f})  over {share:5.1%} of the true head's pixels"
+        )
         for frac, a, b, n in split:
-            print(f"         {frac:6.1%} of the squared error: truth {PART_LABELS[a]}, ours "
-                  f"{PART_LABELS[b]} ({n} px)")
+            print(
+                f"         {frac:6.1%} of the squared error: truth {PART_LABELS[a]}, ours "
+                f"{PART_LABELS[b]} ({n} px)"
+            )
     print("all visemes meet the targets" if ok else "some visemes miss the targets")
     return 0 if ok else 1
 

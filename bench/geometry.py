@@ -24,6 +24,7 @@ ict: scans sampled from ICT-FaceKit shapes (../shared/data/ict-facekit), figures
     neutral, and one draw's figures moved by millimetres where three draws' did not.
 Ratios are figure / target (<= 1 meets the target).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -36,18 +37,20 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from visemesh.geometry.cloud import Params as CleanParams, clean  # noqa: E402
-from stages.fit import Params  # noqa: E402
-from visemesh.registration.fit import fit_viseme  # noqa: E402
-from visemesh.geometry.mesh import closest_points_on_mesh  # noqa: E402
 from pipeline.params import make_params, parse_overrides  # noqa: E402
+from stages.fit import Params  # noqa: E402
+from visemesh.geometry.cloud import Params as CleanParams  # noqa: E402
+from visemesh.geometry.cloud import clean  # noqa: E402
+from visemesh.geometry.mesh import closest_points_on_mesh  # noqa: E402
+from visemesh.registration.fit import fit_viseme  # noqa: E402
 from visemesh.registration.generic_face import generic_face  # noqa: E402
 from visemesh.speech.visemes import INVENTORIES  # noqa: E402
 
 
 def demo_scan(viseme: str) -> np.ndarray:
     """The points the capture stage gets from the emulated range finder (default grid)."""
-    from studio.subject import ScannerGrid, range_image
+    from studio.scanner import ScannerGrid, range_image
+
     g = ScannerGrid()
     depth = range_image(viseme, g, seed=0)
     rows, cols = np.nonzero(depth)
@@ -55,13 +58,15 @@ def demo_scan(viseme: str) -> np.ndarray:
     return np.stack([(cols - g.cx) / g.fx * d, -(rows - g.cy) / g.fy * d, -d], axis=1)
 
 
-def bench_demo(visemes: list[str], lm_given: bool, atlas: bool, params: Params = Params()
-               ) -> bool:
-    from studio import subject
+def bench_demo(visemes: list[str], lm_given: bool, atlas: bool, params: Params = Params()) -> bool:
+    from studio import landmarks, subject
+
     t_mean, t_p95, t_lm = (0.4, 1.5, 2.0) if lm_given else (1.0, 3.0, 3.0)
-    print(f"demo (studio subject), landmarks given: {lm_given}; targets: face mean <= {t_mean} mm"
-          f", lips p95 <= {t_p95} mm, lip landmarks and opening <= {t_lm} mm, collapsed < 1 %, "
-          f"cleanup <= 1 s, fit <= 5 s")
+    print(
+        f"demo (studio subject), landmarks given: {lm_given}; targets: face mean <= {t_mean} mm"
+        f", lips p95 <= {t_p95} mm, lip landmarks and opening <= {t_lm} mm, collapsed < 1 %, "
+        f"cleanup <= 1 s, fit <= 5 s"
+    )
     tmpl = generic_face()
     lm = tmpl["landmarks"]
     neutral = None
@@ -74,36 +79,48 @@ def bench_demo(visemes: list[str], lm_given: bool, atlas: bool, params: Params =
         t1 = time.perf_counter()
         lms = {}
         if lm_given:
-            js = subject.landmarks_json(vis, noise_m=0.0005, seed=rng_seed)
+            js = landmarks.landmarks_json(vis, noise_m=0.0005, seed=rng_seed)
             lms = {int(k): np.asarray(p) for k, p in js["points"].items()}
-        full, rep, _, faces, skin = fit_viseme(tmpl, pts, nrm.astype(float), lms, np.zeros(3),
-                                               neutral, params, f"fit[{vis}]")
+        full, rep, _, faces, skin = fit_viseme(
+            tmpl, pts, nrm.astype(float), lms, np.zeros(3), neutral, params, f"fit[{vis}]"
+        )
         t2 = time.perf_counter()
         if neutral is None:
             neutral = full
         gt = subject.mesh(vis)
-        true = subject.landmarks(vis)
+        true = landmarks.landmarks(vis)
         skin_faces = gt.faces[np.all(gt.part[gt.faces] == 0, axis=1)]
         dv, _ = closest_points_on_mesh(skin, gt.vertices, skin_faces)
         lip_lm = np.linalg.norm(full[lm[48:68]] - true[48:68], axis=1)
-        gap = abs(np.linalg.norm(full[lm[62]] - full[lm[66]])
-                  - np.linalg.norm(true[62] - true[66])) * 1e3
+        gap = (
+            abs(np.linalg.norm(full[lm[62]] - full[lm[66]]) - np.linalg.norm(true[62] - true[66]))
+            * 1e3
+        )
         e = rep["errors"]
         col = rep["collapsed_triangles"]
-        good = (e["face"]["mean_mm"] <= t_mean and e["lips"]["p95_mm"] <= t_p95
-                and lip_lm.max() * 1e3 <= t_lm and gap <= t_lm and col < 0.01)
+        good = (
+            e["face"]["mean_mm"] <= t_mean
+            and e["lips"]["p95_mm"] <= t_p95
+            and lip_lm.max() * 1e3 <= t_lm
+            and gap <= t_lm
+            and col < 0.01
+        )
         ok &= good
-        print(f"{vis:4s} clean {t1 - t0:4.2f}s fit {t2 - t1:4.2f}s | face mean "
-              f"{e['face']['mean_mm']:.2f} ({e['face']['mean_mm'] / t_mean:.2f}x) p95 "
-              f"{e['face']['p95_mm']:.2f} max {e['face']['max_mm']:.1f} | lips mean "
-              f"{e['lips']['mean_mm']:.2f} p95 {e['lips']['p95_mm']:.2f} "
-              f"({e['lips']['p95_mm'] / t_p95:.2f}x) | mesh->true mean {dv.mean() * 1e3:.2f} "
-              f"p95 {np.percentile(dv, 95) * 1e3:.2f} | lip lm mean {lip_lm.mean() * 1e3:.2f} "
-              f"max {lip_lm.max() * 1e3:.2f} ({lip_lm.max() * 1e3 / t_lm:.2f}x) | opening "
-              f"{gap:.2f} | collapsed {100 * col:.2f} % | poking "
-              f"{rep['interior']['poking_vertices']} {'ok' if good else 'MISS'}")
+        print(
+            f"{vis:4s} clean {t1 - t0:4.2f}s fit {t2 - t1:4.2f}s | face mean "
+            f"{e['face']['mean_mm']:.2f} ({e['face']['mean_mm'] / t_mean:.2f}x) p95 "
+            f"{e['face']['p95_mm']:.2f} max {e['face']['max_mm']:.1f} | lips mean "
+            f"{e['lips']['mean_mm']:.2f} p95 {e['lips']['p95_mm']:.2f} "
+            f"({e['lips']['p95_mm'] / t_p95:.2f}x) | mesh->true mean {dv.mean() * 1e3:.2f} "
+            f"p95 {np.percentile(dv, 95) * 1e3:.2f} | lip lm mean {lip_lm.mean() * 1e3:.2f} "
+            f"max {lip_lm.max() * 1e3:.2f} ({lip_lm.max() * 1e3 / t_lm:.2f}x) | opening "
+            f"{gap:.2f} | collapsed {100 * col:.2f} % | poking "
+            f"{rep['interior']['poking_vertices']} {'ok' if good else 'MISS'}"
+        )
     if atlas and neutral is not None:
-        from visemesh.geometry.uv import Params as UVParams, build_atlas
+        from visemesh.geometry.uv import Params as UVParams
+        from visemesh.geometry.uv import build_atlas
+
         p = UVParams()
         t0 = time.perf_counter()
         _, _, _, info = build_atlas(neutral, tmpl["faces"], 512, 2, p)
@@ -111,42 +128,56 @@ def bench_demo(visemes: list[str], lm_given: bool, atlas: bool, params: Params =
     return ok
 
 
-def bench_ict(visemes: list[str] | None, lm_given: bool, noise_m: float = 0.0002,
-              turn_deg: tuple[float, ...] = (0.0, 0.0), params: Params = Params(),
-              seeds: tuple[int, ...] = (0,), points: int = 60000) -> bool:
+def bench_ict(
+    visemes: list[str] | None,
+    lm_given: bool,
+    noise_m: float = 0.0002,
+    turn_deg: tuple[float, ...] = (0.0, 0.0),
+    params: Params = Params(),
+    seeds: tuple[int, ...] = (0,),
+    points: int = 60000,
+) -> bool:
     from tests import geometry_data as gd
+
     if not gd.have_ict():
         print("ict-facekit data absent (../shared/data/ict-facekit)")
         return False
     t_mean, t_p95, t_lm = (0.6, 2.0, 2.0) if lm_given else (1.0, 3.0, 3.0)
-    print(f"ICT-FaceKit, landmarks given: {lm_given}; targets lips mean <= {t_mean} mm, p95 <= "
-          f"{t_p95} mm, lip landmarks and opening <= {t_lm} mm, whole mesh <= 1 mm, cleanup <= "
-          f"1 s, fit <= 5 s; range noise {noise_m * 1e3:.2f} mm, head turned {turn_deg} deg "
-          f"(yaw, pitch[, roll]), {points} scan points")
+    print(
+        f"ICT-FaceKit, landmarks given: {lm_given}; targets lips mean <= {t_mean} mm, p95 <= "
+        f"{t_p95} mm, lip landmarks and opening <= {t_lm} mm, whole mesh <= 1 mm, cleanup <= "
+        f"1 s, fit <= 5 s; range noise {noise_m * 1e3:.2f} mm, head turned {turn_deg} deg "
+        f"(yaw, pitch[, roll]), {points} scan points"
+    )
     ok = True
-    worst = []          # per seed and viseme: the lip landmarks' largest error (mm)
+    worst = []  # per seed and viseme: the lip landmarks' largest error (mm)
     tmpl = generic_face()
     for seed in seeds:
         if len(seeds) > 1:
             print(f"noise draw {seed}")
-        met, maxima = _ict_draw(tmpl, visemes, lm_given, (t_mean, t_p95, t_lm), noise_m,
-                                turn_deg, params, seed, points)
+        met, maxima = _ict_draw(
+            tmpl, visemes, lm_given, (t_mean, t_p95, t_lm), noise_m, turn_deg, params, seed, points
+        )
         ok &= met
         worst += maxima
     if len(seeds) > 1:
-        print(f"over {len(seeds)} draws: lip landmarks max, mean over fits {np.mean(worst):.2f} "
-              f"mm, worst {np.max(worst):.2f} mm, {int(np.sum(np.array(worst) <= t_lm))} of "
-              f"{len(worst)} fits within {t_lm} mm")
+        print(
+            f"over {len(seeds)} draws: lip landmarks max, mean over fits {np.mean(worst):.2f} "
+            f"mm, worst {np.max(worst):.2f} mm, {int(np.sum(np.array(worst) <= t_lm))} of "
+            f"{len(worst)} fits within {t_lm} mm"
+        )
     return ok
 
 
-def _ict_draw(tmpl, visemes, lm_given, targets, noise_m, turn_deg, params, seed, points
-              ) -> tuple[bool, list[float]]:
+def _ict_draw(
+    tmpl, visemes, lm_given, targets, noise_m, turn_deg, params, seed, points
+) -> tuple[bool, list[float]]:
     """One noise draw of the ICT cases (scan sampling, range noise, landmark noise): each viseme
     fitted from the neutral's fit, a line of figures each against `targets` (lips mean, p95,
     lip landmarks; mm). Returns (every target met, the lip landmarks' largest error per
     viseme, mm)."""
     from tests import geometry_data as gd
+
     t_mean, t_p95, t_lm = targets
     lm = tmpl["landmarks"]
     neutral = None
@@ -159,30 +190,45 @@ def _ict_draw(tmpl, visemes, lm_given, targets, noise_m, turn_deg, params, seed,
         pts, nrm, crep = clean(sc["points"], np.zeros(3), CleanParams())
         t1 = time.perf_counter()
         lms = {i: case["landmarks"][i] for i in range(68)} if lm_given else {}
-        full, rep, _, faces, skin = fit_viseme(tmpl, pts, nrm.astype(float), lms, np.zeros(3),
-                                               neutral, params, f"fit[{vis}]")
+        full, rep, _, faces, skin = fit_viseme(
+            tmpl, pts, nrm.astype(float), lms, np.zeros(3), neutral, params, f"fit[{vis}]"
+        )
         t2 = time.perf_counter()
         if neutral is None:
             neutral = full
         true = case["true_landmarks"]
         good = ~np.isnan(sc["clean"][:, 0])
-        near = good & case["face_tri"][np.maximum(sc["tri"], 0)] & (
-            np.linalg.norm(sc["clean"] - true[48:68].mean(0), axis=1) < 0.025)
+        near = (
+            good
+            & case["face_tri"][np.maximum(sc["tri"], 0)]
+            & (np.linalg.norm(sc["clean"] - true[48:68].mean(0), axis=1) < 0.025)
+        )
         d, _ = closest_points_on_mesh(sc["clean"][near], skin, faces)
         dv, _ = closest_points_on_mesh(skin, case["vertices"], case["faces"][case["face_tri"]])
         lip_lm = np.linalg.norm(full[lm[48:68]] - true[48:68], axis=1).max() * 1e3
-        gap = abs(np.linalg.norm(full[lm[62]] - full[lm[66]]) - np.linalg.norm(true[62] - true[66])) * 1e3
+        gap = (
+            abs(np.linalg.norm(full[lm[62]] - full[lm[66]]) - np.linalg.norm(true[62] - true[66]))
+            * 1e3
+        )
         mean, p95 = d.mean() * 1e3, np.percentile(d, 95) * 1e3
-        met = (mean <= t_mean and p95 <= t_p95 and lip_lm <= t_lm and gap <= t_lm
-               and dv.mean() <= 0.001 and rep["collapsed_triangles"] < 0.01)
+        met = (
+            mean <= t_mean
+            and p95 <= t_p95
+            and lip_lm <= t_lm
+            and gap <= t_lm
+            and dv.mean() <= 0.001
+            and rep["collapsed_triangles"] < 0.01
+        )
         ok &= met
         maxima.append(lip_lm)
-        print(f"{vis:4s} cleanup {t1 - t0:4.2f}s ({crep['kept']} kept) fit {t2 - t1:4.2f}s | "
-              f"lips mean {mean:.2f} "
-              f"({mean / t_mean:.2f}x) p95 {p95:.2f} ({p95 / t_p95:.2f}x) | mesh->true "
-              f"{dv.mean() * 1e3:.2f} | lip lm max {lip_lm:.2f} ({lip_lm / t_lm:.2f}x) | "
-              f"opening err {gap:.2f} | collapsed {rep['collapsed_triangles']:.4f} | "
-              f"poking {rep['interior']['poking_vertices']} {'ok' if met else 'MISS'}")
+        print(
+            f"{vis:4s} cleanup {t1 - t0:4.2f}s ({crep['kept']} kept) fit {t2 - t1:4.2f}s | "
+            f"lips mean {mean:.2f} "
+            f"({mean / t_mean:.2f}x) p95 {p95:.2f} ({p95 / t_p95:.2f}x) | mesh->true "
+            f"{dv.mean() * 1e3:.2f} | lip lm max {lip_lm:.2f} ({lip_lm / t_lm:.2f}x) | "
+            f"opening err {gap:.2f} | collapsed {rep['collapsed_triangles']:.4f} | "
+            f"poking {rep['interior']['poking_vertices']} {'ok' if met else 'MISS'}"
+        )
     return ok, maxima
 
 
@@ -193,14 +239,25 @@ def main() -> int:
     ap.add_argument("--visemes", default="")
     ap.add_argument("--atlas", action="store_true")
     ap.add_argument("--noise-mm", type=float, default=0.2, help="ict: range noise (issue: 0.2)")
-    ap.add_argument("--turn-deg", default="0,0",
-                    help="ict: head turned by yaw,pitch[,roll] degrees")
-    ap.add_argument("--points", type=int, default=60000,
-                    help="ict: scan points sampled (issue: 60000; cleanup thins past 80000)")
-    ap.add_argument("--seeds", default="0",
-                    help="ict: noise draws, e.g. 0,1,2 (a summary over them is printed)")
-    ap.add_argument("--set", action="append", default=[], dest="overrides",
-                    help="fit.param=value, as visemesh --set")
+    ap.add_argument(
+        "--turn-deg", default="0,0", help="ict: head turned by yaw,pitch[,roll] degrees"
+    )
+    ap.add_argument(
+        "--points",
+        type=int,
+        default=60000,
+        help="ict: scan points sampled (issue: 60000; cleanup thins past 80000)",
+    )
+    ap.add_argument(
+        "--seeds", default="0", help="ict: noise draws, e.g. 0,1,2 (a summary over them is printed)"
+    )
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        dest="overrides",
+        help="fit.param=value, as visemesh --set",
+    )
     args = ap.parse_args()
     overrides = parse_overrides(args.overrides)
     if set(overrides) - {"fit"}:
@@ -215,8 +272,11 @@ def main() -> int:
     if args.data in ("ict", "all"):
         turn = tuple(float(x) for x in args.turn_deg.split(","))
         seeds = tuple(int(x) for x in args.seeds.split(","))
-        met.append(bench_ict(chosen or None, lm_given, args.noise_mm * 1e-3, turn, params, seeds,
-                             args.points))
+        met.append(
+            bench_ict(
+                chosen or None, lm_given, args.noise_mm * 1e-3, turn, params, seeds, args.points
+            )
+        )
     # Figures, not a gate: `make bench` runs every bench whatever it measures.
     print("every target met" if all(met) else "some targets missed (MISS above)")
     return 0

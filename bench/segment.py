@@ -9,6 +9,7 @@ the next begins, silence included; the two ends of the file are not boundaries.
 
 Run: .venv/bin/python bench/segment.py [DATA_DIR]
 """
+
 from __future__ import annotations
 
 import json
@@ -21,8 +22,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from stages.segment import Params  # noqa: E402
-from visemesh.speech.alignment import segment_audio  # noqa: E402
+from visemesh.speech.alignment import Params, segment_audio  # noqa: E402
 from visemesh.speech.audio import read_audio  # noqa: E402
 from visemesh.speech.voice import to_pcm16  # noqa: E402
 
@@ -64,21 +64,36 @@ def main(data: Path) -> int:
             ref, hyp = boundaries(meta["phones"]), boundaries(phones)
             gaps = boundary_gaps(ref, hyp)
             shares = within(gaps)
-            agg = totals.setdefault(folder, {"gaps": [], "seconds": 0.0, "cpu_s": 0.0,
-                                             "audio_s": 0.0})
+            agg = totals.setdefault(
+                folder, {"gaps": [], "seconds": 0.0, "cpu_s": 0.0, "audio_s": 0.0}
+            )
             agg["gaps"].append(gaps)
             agg["seconds"] += elapsed
             agg["cpu_s"] += cpu
             agg["audio_s"] += meta["duration_s"]
             chunks = ", ".join(c["result"] for c in report["chunks"])
-            rows.append((folder, meta_path.name.split(".")[0][-24:], len(ref), shares,
-                         elapsed / meta["duration_s"], chunks,
-                         sorted(report["out_of_dictionary"])))
-    print(f"{'set':22} {'utterance':24} {'bnd':>4} " +
-          " ".join(f"{t:>4}ms" for t in TOLERANCES_MS) + "    RTF  chunks / OOV")
+            rows.append(
+                (
+                    folder,
+                    meta_path.name.split(".")[0][-24:],
+                    len(ref),
+                    shares,
+                    elapsed / meta["duration_s"],
+                    chunks,
+                    sorted(report["out_of_dictionary"]),
+                )
+            )
+    print(
+        f"{'set':22} {'utterance':24} {'bnd':>4} "
+        + " ".join(f"{t:>4}ms" for t in TOLERANCES_MS)
+        + "    RTF  chunks / OOV"
+    )
     for folder, name, n, shares, rtf, chunks, oov in rows:
-        print(f"{folder:22} {name:24} {n:4d} " + " ".join(f"{shares[t]:6.1%}" for t in TOLERANCES_MS)
-              + f" {rtf:6.3f}  {chunks}; oov={oov}")
+        print(
+            f"{folder:22} {name:24} {n:4d} "
+            + " ".join(f"{shares[t]:6.1%}" for t in TOLERANCES_MS)
+            + f" {rtf:6.3f}  {chunks}; oov={oov}"
+        )
     ok = True
     for folder, agg in totals.items():
         gaps = np.concatenate(agg["gaps"])
@@ -89,15 +104,21 @@ def main(data: Path) -> int:
         for t, target in TARGETS[folder].items():
             met = shares[t] >= target
             ok &= met
-            checks.append(f"{t}ms {shares[t]:.1%} vs >= {target:.0%} "
-                          f"({shares[t] / target:.2f}x, {'met' if met else 'NOT met'})")
+            checks.append(
+                f"{t}ms {shares[t]:.1%} vs >= {target:.0%} "
+                f"({shares[t] / target:.2f}x, {'met' if met else 'NOT met'})"
+            )
         met = rtf <= TARGET_RTF
         ok &= met
-        checks.append(f"RTF {rtf:.3f} vs <= {TARGET_RTF} ({'met' if met else 'NOT met'}; "
-                      f"CPU-time RTF {agg['cpu_s'] / agg['audio_s']:.3f})")
+        checks.append(
+            f"RTF {rtf:.3f} vs <= {TARGET_RTF} ({'met' if met else 'NOT met'}; "
+            f"CPU-time RTF {agg['cpu_s'] / agg['audio_s']:.3f})"
+        )
         print(f"overall {folder}: {len(gaps)} boundaries, {line}; " + "; ".join(checks))
     return 0 if ok else 1
 
 
 if __name__ == "__main__":
-    sys.exit(main(Path(sys.argv[1]) if len(sys.argv) > 1 else ROOT.parent / "shared" / "data" / "speech"))
+    sys.exit(
+        main(Path(sys.argv[1]) if len(sys.argv) > 1 else ROOT.parent / "shared" / "data" / "speech")
+    )

@@ -8,6 +8,7 @@ trusted only after every output is re-hashed and matches (`verify`). A corrupt e
 workspace/quarantine/ and recomputed. Entries are written in workspace/tmp/ and renamed into place,
 so a crash or a kill never leaves a half-written entry under cache/.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -25,8 +26,9 @@ CHUNK = 1 << 20
 
 
 def canonical(material: Any) -> bytes:
-    return json.dumps(material, sort_keys=True, separators=(",", ":"), ensure_ascii=False,
-                      allow_nan=False).encode("utf-8")
+    return json.dumps(
+        material, sort_keys=True, separators=(",", ":"), ensure_ascii=False, allow_nan=False
+    ).encode("utf-8")
 
 
 def key_of(material: Mapping[str, Any]) -> str:
@@ -67,9 +69,9 @@ class Entry:
     path: Path
     key: str
     material: Mapping[str, Any]
-    outputs: Mapping[str, Mapping[str, Any]]     # name -> {"file", "sha256", "bytes"}
-    warnings: tuple[str, ...] = ()               # what the stage fell back to (ctx.warn)
-    replaced: bool = False                       # commit found other bytes under the key
+    outputs: Mapping[str, Mapping[str, Any]]  # name -> {"file", "sha256", "bytes"}
+    warnings: tuple[str, ...] = ()  # what the stage fell back to (ctx.warn)
+    replaced: bool = False  # commit found other bytes under the key
 
     def output_path(self, name: str) -> Path:
         return self.path / self.outputs[name]["file"].rstrip("/")
@@ -121,14 +123,23 @@ class Cache:
                 raise Corrupt(f"output {name!r} is missing")
             digest, size = digest_output(target)
             if size != record["bytes"]:
-                raise Corrupt(f"output {name!r} is {size} bytes, the manifest says {record['bytes']}")
+                raise Corrupt(
+                    f"output {name!r} is {size} bytes, the manifest says {record['bytes']}"
+                )
             if digest != record["sha256"]:
                 raise Corrupt(f"output {name!r} does not match its digest")
         warnings = manifest.get("warnings", [])
         return Entry(path, key, material, outputs, tuple(warnings))
 
-    def commit(self, tmp: Path, stage: str, key: str, material: Mapping[str, Any],
-               outputs: Mapping[str, str], warnings: list[str] | tuple[str, ...] = ()) -> Entry:
+    def commit(
+        self,
+        tmp: Path,
+        stage: str,
+        key: str,
+        material: Mapping[str, Any],
+        outputs: Mapping[str, str],
+        warnings: list[str] | tuple[str, ...] = (),
+    ) -> Entry:
         """Hash the outputs in ``tmp``, write the manifest, rename ``tmp`` into place.
 
         An entry already under the key (forced re-runs, a recapture, two items with the same
@@ -142,8 +153,9 @@ class Cache:
         manifest = {"key": key, "material": material, "outputs": records}
         if warnings:
             manifest["warnings"] = list(warnings)
-        (tmp / MANIFEST).write_text(json.dumps(manifest, sort_keys=True, indent=2) + "\n",
-                                    encoding="utf-8")
+        (tmp / MANIFEST).write_text(
+            json.dumps(manifest, sort_keys=True, indent=2) + "\n", encoding="utf-8"
+        )
         final = self.entry_path(stage, key)
         final.parent.mkdir(parents=True, exist_ok=True)
         fsync_tree(tmp)
@@ -179,8 +191,9 @@ class Cache:
 
 
 def same_outputs(a: Mapping[str, Mapping[str, Any]], b: Mapping[str, Mapping[str, Any]]) -> bool:
-    return ({n: (r["file"], r["sha256"], r["bytes"]) for n, r in a.items()}
-            == {n: (r["file"], r["sha256"], r["bytes"]) for n, r in b.items()})
+    return {n: (r["file"], r["sha256"], r["bytes"]) for n, r in a.items()} == {
+        n: (r["file"], r["sha256"], r["bytes"]) for n, r in b.items()
+    }
 
 
 def fsync_tree(path: Path) -> None:

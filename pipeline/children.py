@@ -5,6 +5,7 @@ tracker, which waits for them) would go on rendering for nobody. Each worker ask
 kill it when its parent dies (Linux's PR_SET_PDEATHSIG); where that is not available it watches
 its parent from a thread instead.
 """
+
 from __future__ import annotations
 
 import ctypes
@@ -27,7 +28,7 @@ def die_with_parent() -> None:
             raise OSError(ctypes.get_errno(), "prctl")
     except (OSError, AttributeError):
         threading.Thread(target=_watch_parent, args=(parent,), daemon=True).start()
-    if os.getppid() != parent:      # the parent died before the request took effect
+    if os.getppid() != parent:  # the parent died before the request took effect
         os._exit(1)
 
 
@@ -40,6 +41,9 @@ def _watch_parent(parent: int) -> None:
 def process_pool(workers: int) -> ProcessPoolExecutor:
     """A pool of spawned processes (no fork of a threaded process) that die with this one."""
     import multiprocessing
-    return ProcessPoolExecutor(max_workers=max(1, workers),
-                               mp_context=multiprocessing.get_context("spawn"),
-                               initializer=die_with_parent)
+
+    return ProcessPoolExecutor(
+        max_workers=max(1, workers),
+        mp_context=multiprocessing.get_context("spawn"),
+        initializer=die_with_parent,
+    )

@@ -5,6 +5,7 @@ Heavy modules (dask, numpy, the stages) are imported only by the command that ne
 `visemesh --help` answers at once. Expected errors print one line, exit 2 for bad usage or input
 and 1 for a failed stage; `-v` adds the traceback.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -27,11 +28,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     configure_logging(args.verbose)
     from .errors import PipelineError
+
     try:
         return int(args.handler(args) or 0)
     except PipelineError as exc:
         if args.verbose:
             import traceback
+
             traceback.print_exc()
         print(f"visemesh: error: {exc}", file=sys.stderr)
         return exc.exit_code
@@ -46,8 +49,12 @@ def main(argv: list[str] | None = None) -> int:
 
 def configure_logging(verbose: int) -> None:
     import logging
-    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
-                        format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+
+    logging.basicConfig(
+        level=logging.INFO if verbose else logging.WARNING,
+        format="%(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
 
 
 class Parser(argparse.ArgumentParser):
@@ -83,15 +90,31 @@ def seconds(text: str) -> float:
 
 def build_parser(argv: list[str]) -> argparse.ArgumentParser:
     common = Parser(add_help=False)
-    common.add_argument("--workspace", type=Path, default=argparse.SUPPRESS, metavar="DIR",
-                        help="workspace folder (cache, runs, out); default ./workspace")
-    common.add_argument("-v", "--verbose", action="count", default=argparse.SUPPRESS,
-                        help="log more, and show tracebacks")
-    common.add_argument("--pipeline", default=argparse.SUPPRESS, metavar="MODULE:ATTR",
-                        help="the Pipeline to run (default: the visemesh.stages entry point)")
+    common.add_argument(
+        "--workspace",
+        type=Path,
+        default=argparse.SUPPRESS,
+        metavar="DIR",
+        help="workspace folder (cache, runs, out); default ./workspace",
+    )
+    common.add_argument(
+        "-v",
+        "--verbose",
+        action="count",
+        default=argparse.SUPPRESS,
+        help="log more, and show tracebacks",
+    )
+    common.add_argument(
+        "--pipeline",
+        default=argparse.SUPPRESS,
+        metavar="MODULE:ATTR",
+        help="the Pipeline to run (default: the visemesh.stages entry point)",
+    )
     parser = Parser(
-        prog="visemesh", parents=[common],
-        description="Lip-synced, textured 3D talking faces from per-viseme scans, photos and speech.")
+        prog="visemesh",
+        parents=[common],
+        description="Lip-synced, textured 3D talking faces from per-viseme scans, photos and speech.",
+    )
     sub = parser.add_subparsers(title="commands", metavar="COMMAND", parser_class=Parser)
 
     def session_command(name: str, help_text: str) -> argparse.ArgumentParser:
@@ -100,40 +123,90 @@ def build_parser(argv: list[str]) -> argparse.ArgumentParser:
         return p
 
     p = session_command("run", "run a session's stages, reusing what is cached")
-    p.add_argument("--only", action="append", default=[], metavar="STAGE",
-                   help="run STAGE and what it needs (repeatable)")
-    p.add_argument("--force", action="append", default=[], metavar="STAGE",
-                   help="re-run STAGE (or STAGE[item]) even if cached (repeatable)")
-    p.add_argument("--recapture", action="store_true",
-                   help="take every scan again from the device; earlier takes are kept "
-                        "under scans/takes/")
-    p.add_argument("--strict", action="store_true",
-                   help="a stage that falls back (phones spread evenly, say) fails instead "
-                        "of warning")
-    p.add_argument("--set", action="append", default=[], dest="overrides",
-                   metavar="STAGE.PARAM=VALUE", help="override a stage parameter (repeatable)")
-    p.add_argument("-j", "--jobs", type=count, default=None, metavar="N",
-                   help="parallel tasks (default: the CPU count)")
-    p.add_argument("--scheduler", default="threads",
-                   help="sync | threads | processes | local-cluster | tcp://host:port")
-    p.add_argument("--wait", type=seconds, default=0.0, metavar="SECONDS",
-                   help="wait this long for another run's workspace lock")
+    p.add_argument(
+        "--only",
+        action="append",
+        default=[],
+        metavar="STAGE",
+        help="run STAGE and what it needs (repeatable)",
+    )
+    p.add_argument(
+        "--force",
+        action="append",
+        default=[],
+        metavar="STAGE",
+        help="re-run STAGE (or STAGE[item]) even if cached (repeatable)",
+    )
+    p.add_argument(
+        "--recapture",
+        action="store_true",
+        help="take every scan again from the device; earlier takes are kept under scans/takes/",
+    )
+    p.add_argument(
+        "--strict",
+        action="store_true",
+        help="a stage that falls back (phones spread evenly, say) fails instead of warning",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        dest="overrides",
+        metavar="STAGE.PARAM=VALUE",
+        help="override a stage parameter (repeatable)",
+    )
+    p.add_argument(
+        "-j",
+        "--jobs",
+        type=count,
+        default=None,
+        metavar="N",
+        help="parallel tasks (default: the CPU count)",
+    )
+    p.add_argument(
+        "--scheduler",
+        default="threads",
+        help="sync | threads | processes | local-cluster | tcp://host:port",
+    )
+    p.add_argument(
+        "--wait",
+        type=seconds,
+        default=0.0,
+        metavar="SECONDS",
+        help="wait this long for another run's workspace lock",
+    )
     p.set_defaults(handler=cmd_run)
     p = session_command("status", "per stage: cached, stale (why) or missing")
-    p.add_argument("--set", action="append", default=[], dest="overrides",
-                   metavar="STAGE.PARAM=VALUE", help="as for run")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        dest="overrides",
+        metavar="STAGE.PARAM=VALUE",
+        help="as for run",
+    )
     p.set_defaults(handler=cmd_status)
     p = session_command("explain", "what a stage's key is made of, and what changed")
     p.add_argument("stage", help="stage name")
-    p.add_argument("--set", action="append", default=[], dest="overrides",
-                   metavar="STAGE.PARAM=VALUE", help="as for run")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        dest="overrides",
+        metavar="STAGE.PARAM=VALUE",
+        help="as for run",
+    )
     p.set_defaults(handler=cmd_explain)
     p = session_command("clean", "remove this session's cache entries and published outputs")
-    p.add_argument("--keep-latest", action="store_true",
-                   help="keep the entries of the latest run and out/")
-    p.add_argument("--discard-captures", action="store_true",
-                   help="also remove cache entries that hold captures found nowhere else "
-                        "(made before scans were kept in the session folder)")
+    p.add_argument(
+        "--keep-latest", action="store_true", help="keep the entries of the latest run and out/"
+    )
+    p.add_argument(
+        "--discard-captures",
+        action="store_true",
+        help="also remove cache entries that hold captures found nowhere else "
+        "(made before scans were kept in the session folder)",
+    )
     p.set_defaults(handler=cmd_clean)
     add_plugin_commands(sub, common, argv)
     return parser
@@ -142,6 +215,7 @@ def build_parser(argv: list[str]) -> argparse.ArgumentParser:
 def add_plugin_commands(sub: Any, common: argparse.ArgumentParser, argv: list[str]) -> None:
     """Load only the plugin the command line names; list the others by name."""
     from importlib.metadata import entry_points
+
     plugins = {ep.name: ep for ep in entry_points(group=COMMANDS_GROUP)}
     chosen = first_positional(argv)
     for name in sorted(plugins):
@@ -150,8 +224,9 @@ def add_plugin_commands(sub: Any, common: argparse.ArgumentParser, argv: list[st
             p = sub.choices.get(name)
             if p is not None:
                 for action in common._actions:
-                    if action.option_strings and not any(o in p._option_string_actions
-                                                         for o in action.option_strings):
+                    if action.option_strings and not any(
+                        o in p._option_string_actions for o in action.option_strings
+                    ):
                         p._add_action(action)
         else:
             sub.add_parser(name, help=f"(see visemesh {name} --help)", add_help=False)
@@ -172,35 +247,55 @@ def first_positional(argv: list[str]) -> str | None:
 
 # -- handlers ---------------------------------------------------------------------------------
 
+
 def workspace_of(args: argparse.Namespace) -> Any:
     from .workspace import Workspace
+
     return Workspace(args.workspace)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
     from . import engine
     from .params import parse_overrides
+
     overrides = parse_overrides(args.overrides)
     display = Display(sys.stdout)
-    report = engine.run(args.session, workspace_of(args), ref=getattr(args, "pipeline", None),
-                        only=args.only, force=args.force, recapture=args.recapture,
-                        overrides=overrides, scheduler=args.scheduler, jobs=args.jobs,
-                        wait_s=args.wait, on_record=display.record, on_start=display.start,
-                        command=" ".join(["visemesh", *sys.argv[1:]]), strict=args.strict)
+    report = engine.run(
+        args.session,
+        workspace_of(args),
+        ref=getattr(args, "pipeline", None),
+        only=args.only,
+        force=args.force,
+        recapture=args.recapture,
+        overrides=overrides,
+        scheduler=args.scheduler,
+        jobs=args.jobs,
+        wait_s=args.wait,
+        on_record=display.record,
+        on_start=display.start,
+        command=" ".join(["visemesh", *sys.argv[1:]]),
+        strict=args.strict,
+    )
     display.stop()
     for labels, message, traceback in distinct_errors(report.failed):
         print(f"visemesh: error: {labels}: {message}", file=sys.stderr)
         if args.verbose and traceback:
             print(traceback, file=sys.stderr)
-    warnings = [(r["label"], w) for r in report.records for w in r.get("warnings", ())
-                if r["status"] != "failed"]
+    warnings = [
+        (r["label"], w)
+        for r in report.records
+        for w in r.get("warnings", ())
+        if r["status"] != "failed"
+    ]
     for label, warning in warnings:
         print(f"visemesh: warning: {label}: {warning}", file=sys.stderr)
     counts = report.counts
     warned = f", {len(warnings)} warning{'s' * (len(warnings) != 1)}" if warnings else ""
-    print(f"{counts['ran']} ran, {counts['cached']} cached, {counts['failed']} failed, "
-          f"{counts['skipped']} skipped{warned} in {report.seconds:.1f}s; outputs in "
-          f"{rel(report.out)}; record {rel(report.run_file)}")
+    print(
+        f"{counts['ran']} ran, {counts['cached']} cached, {counts['failed']} failed, "
+        f"{counts['skipped']} skipped{warned} in {report.seconds:.1f}s; outputs in "
+        f"{rel(report.out)}; record {rel(report.run_file)}"
+    )
     return report.exit_code
 
 
@@ -211,7 +306,7 @@ def distinct_errors(failed: list[dict]) -> list[tuple[str, str, str | None]]:
     for record in failed:
         label = record["label"]
         error = record["error"]
-        message = error[len(label) + 2:] if error.startswith(label + ": ") else error
+        message = error[len(label) + 2 :] if error.startswith(label + ": ") else error
         grouped.setdefault(message, []).append(record)
     out = []
     for message, records in grouped.items():
@@ -239,8 +334,14 @@ class Display:
     def start(self, total: int, known: int) -> None:
         if self.stream.isatty() and total - known > 0:
             from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
-            self.progress = Progress("[progress.description]{task.description}", BarColumn(),
-                                     MofNCompleteColumn(), TimeElapsedColumn(), transient=True)
+
+            self.progress = Progress(
+                "[progress.description]{task.description}",
+                BarColumn(),
+                MofNCompleteColumn(),
+                TimeElapsedColumn(),
+                transient=True,
+            )
             self.progress.start()
             self.task = self.progress.add_task("stages", total=total, completed=0)
 
@@ -273,18 +374,21 @@ def format_record(record: dict[str, Any]) -> str:
 
 def survey_session(args: argparse.Namespace) -> tuple[Any, Any, Any, Any]:
     from . import engine
+    from .loader import pipeline_ref
     from .params import parse_overrides
-    ref = engine.pipeline_ref(getattr(args, "pipeline", None))
-    plan = engine.make_plan(ref, args.session, overrides=parse_overrides(args.overrides))
+    from .planning import make_plan
+
+    ref = pipeline_ref(getattr(args, "pipeline", None))
+    plan = make_plan(ref, args.session, overrides=parse_overrides(args.overrides))
     workspace = workspace_of(args)
     state = workspace.load_state(plan.session.folder)
-    known, to_run = engine.survey(plan, workspace, state, set(), False, "sync", 1,
-                                  quarantine=False)
+    known, to_run = engine.survey(plan, workspace, state, set(), False, "sync", 1, quarantine=False)
     return plan, state, known, to_run
 
 
 def cmd_status(args: argparse.Namespace) -> int:
-    from . import engine
+    from .planning import changes
+
     plan, state, known, to_run = survey_session(args)
     for node in plan.nodes:
         label = node.label
@@ -299,8 +403,7 @@ def cmd_status(args: argparse.Namespace) -> int:
             how = "recovered from the cache" if spec.get("recover") else "taken from the device"
             print(f"{label:<16}  missing  -         {where} is to be {how}")
         elif "planned_material" in spec:
-            why = spec.get("note") or "; ".join(engine.changes(spec["previous"],
-                                                               spec["planned_material"]))
+            why = spec.get("note") or "; ".join(changes(spec["previous"], spec["planned_material"]))
             status = "missing" if spec["previous"] is None else "stale"
             print(f"{label:<16}  {status:<7}  {spec['planned_key'][:8]}  {why}")
         else:
@@ -311,13 +414,17 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 def cmd_explain(args: argparse.Namespace) -> int:
     import json
-    from . import engine
+
     from .errors import InputError
+    from .planning import changes
+
     plan, state, known, to_run = survey_session(args)
     nodes = [n for n in plan.nodes if n.stage.name == args.stage]
     if not nodes:
-        raise InputError(f"explain {args.stage}: no such stage; stages are "
-                         f"{', '.join(dict.fromkeys(n.stage.name for n in plan.nodes))}")
+        raise InputError(
+            f"explain {args.stage}: no such stage; stages are "
+            f"{', '.join(dict.fromkeys(n.stage.name for n in plan.nodes))}"
+        )
     for node in nodes:
         label = node.label
         record = known.get(label)
@@ -327,8 +434,10 @@ def cmd_explain(args: argparse.Namespace) -> int:
         if material is None:
             waits = [u for u in node.upstream if u not in known]
             if spec.get("acquire"):
-                print(f"{label}: key not known until its take is written to "
-                      f"{rel(Path(next(iter(spec['acquire'].values()))))}")
+                print(
+                    f"{label}: key not known until its take is written to "
+                    f"{rel(Path(next(iter(spec['acquire'].values()))))}"
+                )
             else:
                 print(f"{label}: key not known until {', '.join(waits)} run")
             continue
@@ -342,7 +451,7 @@ def cmd_explain(args: argparse.Namespace) -> int:
         elif previous == material:
             print("  since last run: nothing changed")
         else:
-            for change in engine.changes(previous, material):
+            for change in changes(previous, material):
                 print(f"  since last run: {change}")
     return 0
 
@@ -350,11 +459,13 @@ def cmd_explain(args: argparse.Namespace) -> int:
 def cmd_clean(args: argparse.Namespace) -> int:
     import json
     import shutil
+
     from .cache import MANIFEST, entry_id
+    from .loader import load_pipeline, pipeline_ref
     from .session import load_session
-    from . import engine
+
     workspace = workspace_of(args)
-    pipeline = engine.load_pipeline(engine.pipeline_ref(getattr(args, "pipeline", None)))
+    pipeline = load_pipeline(pipeline_ref(getattr(args, "pipeline", None)))
     session = load_session(args.session, pipeline.session_schema)
     removed = freed = 0
     with workspace.locked():
@@ -364,8 +475,10 @@ def cmd_clean(args: argparse.Namespace) -> int:
         others = set()
         for other in workspace.all_states():
             if other.get("session") != str(session.folder):
-                others |= {entry_id(n["material"]["stage"], n["key"])
-                           for n in other.get("nodes", {}).values()}
+                others |= {
+                    entry_id(n["material"]["stage"], n["key"])
+                    for n in other.get("nodes", {}).values()
+                }
         doomed = mine - others - (latest if args.keep_latest else set())
         captures = []
         for entry in sorted(doomed):
@@ -385,19 +498,25 @@ def cmd_clean(args: argparse.Namespace) -> int:
                 removed += 1
         doomed -= set(captures)
         if args.keep_latest or captures:
-            state["history"] = {k: v for k, v in state.get("history", {}).items() if k not in doomed}
+            state["history"] = {
+                k: v for k, v in state.get("history", {}).items() if k not in doomed
+            }
             workspace.save_state(session.folder, state)
         else:
             workspace.state_path(session.folder).unlink(missing_ok=True)
         if not args.keep_latest:
             workspace.unpublish(session.name)
     kept = len(mine) - removed - len(captures)
-    print(f"removed {removed} cache entries ({freed / 1e6:.1f} MB); kept {kept} "
-          f"({'latest run or ' if args.keep_latest else ''}shared with other sessions)")
+    print(
+        f"removed {removed} cache entries ({freed / 1e6:.1f} MB); kept {kept} "
+        f"({'latest run or ' if args.keep_latest else ''}shared with other sessions)"
+    )
     if captures:
         labels = ", ".join(state["history"].get(e, e) for e in captures[:4])
         more = f" and {len(captures) - 4} more" if len(captures) > 4 else ""
-        print(f"visemesh: warning: kept {len(captures)} cache entries that hold captures found "
-              f"nowhere else ({labels}{more}); pass --discard-captures to remove them too",
-              file=sys.stderr)
+        print(
+            f"visemesh: warning: kept {len(captures)} cache entries that hold captures found "
+            f"nowhere else ({labels}{more}); pass --discard-captures to remove them too",
+            file=sys.stderr,
+        )
     return 0

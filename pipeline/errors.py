@@ -4,6 +4,7 @@ Every expected failure is a `PipelineError` whose message is one line: what was 
 was expected, where (file, line, viseme) and how to fix it. The CLI prints that line and maps the
 class to an exit code (`exit_code`); `-v` adds the traceback. Library code never prints or exits.
 """
+
 from __future__ import annotations
 
 

@@ -5,6 +5,7 @@ Validation runs before anything else and names the stage, the bad reference and 
 choices: unknown stage or output, an item reference into an unmapped stage, an unknown mapping
 or session key, a cycle, duplicate names, two stages publishing to one path.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -47,7 +48,7 @@ class Node:
     def upstream(self) -> list[str]:
         labels: list[str] = []
         for value in self.inputs.values():
-            for dep in (value.values() if isinstance(value, dict) else [value]):
+            for dep in value.values() if isinstance(value, dict) else [value]:
                 if isinstance(dep, Upstream) and dep.label not in labels:
                     labels.append(dep.label)
         return labels
@@ -65,8 +66,9 @@ def validate(pipeline: Pipeline) -> None:
     for stage in pipeline.stages:
         where = f"stage {stage.name!r}"
         if stage.over is not None and stage.over not in mappings:
-            raise DefinitionError(f"{where}: over={stage.over!r} is not a mapping; mappings are "
-                                  f"{sorted(mappings)}")
+            raise DefinitionError(
+                f"{where}: over={stage.over!r} is not a mapping; mappings are {sorted(mappings)}"
+            )
         for key in tuple(stage.settings) + tuple(stage.unkeyed):
             check_session_key(pipeline, key, f"{where}, setting {key!r}", want_file=False)
         for name, ref in stage.refs.items():
@@ -78,19 +80,27 @@ def validate(pipeline: Pipeline) -> None:
                 raise DefinitionError(f"{at}: no stage {ref.stage!r}; stages are {sorted(stages)}")
             target = stages[ref.stage]
             if ref.output not in target.outputs:
-                raise DefinitionError(f"{at}: stage {ref.stage!r} has no output {ref.output!r}; "
-                                      f"its outputs are {sorted(target.outputs)}")
+                raise DefinitionError(
+                    f"{at}: stage {ref.stage!r} has no output {ref.output!r}; "
+                    f"its outputs are {sorted(target.outputs)}"
+                )
             if ref.item is not None and target.over is None:
-                raise DefinitionError(f"{at}: stage {ref.stage!r} is not mapped, so it has no "
-                                      f"items; write {ref.stage}.{ref.output}")
+                raise DefinitionError(
+                    f"{at}: stage {ref.stage!r} is not mapped, so it has no "
+                    f"items; write {ref.stage}.{ref.output}"
+                )
             if ref.stage == stage.name and ref.item is None:
-                raise DefinitionError(f"{at}: a stage cannot read its own output except one "
-                                      f"fixed item, e.g. {stage.name}[neutral].{ref.output}")
+                raise DefinitionError(
+                    f"{at}: a stage cannot read its own output except one "
+                    f"fixed item, e.g. {stage.name}[neutral].{ref.output}"
+                )
         for name, path in stage.publish.items():
             other = published.get(path)
             if other is not None:
-                raise DefinitionError(f"{where}: publishes {path!r}, which {other} publishes too; "
-                                      f"give one of them another path")
+                raise DefinitionError(
+                    f"{where}: publishes {path!r}, which {other} publishes too; "
+                    f"give one of them another path"
+                )
             published[path] = f"stage {stage.name!r}"
     find_cycle(pipeline)
 
@@ -99,20 +109,25 @@ def check_session_key(pipeline: Pipeline, key: str, where: str, want_file: bool)
     section, _, name = key.partition(".")
     schema = pipeline.session_schema
     if section not in schema:
-        raise DefinitionError(f"{where}: no session section {section!r}; sections are {sorted(schema)}")
+        raise DefinitionError(
+            f"{where}: no session section {section!r}; sections are {sorted(schema)}"
+        )
     fields = {f.name: f for f in dataclasses.fields(schema[section])}
     if name not in fields:
         raise DefinitionError(f"{where}: no key {name!r} in [{section}]; keys are {sorted(fields)}")
     if want_file and not fields[name].metadata.get("file"):
-        raise DefinitionError(f"{where}: [{section}] {name} is not a file key; use settings= for "
-                              f"plain values")
+        raise DefinitionError(
+            f"{where}: [{section}] {name} is not a file key; use settings= for plain values"
+        )
 
 
 def find_cycle(pipeline: Pipeline) -> None:
     """Depth-first search over stage -> upstream stage edges (a fixed item of the stage itself,
     fit -> fit[neutral], is resolved per item and is not a cycle)."""
-    edges = {s.name: sorted({r.stage for r in s.refs.values() if r.stage and r.stage != s.name})
-             for s in pipeline.stages}
+    edges = {
+        s.name: sorted({r.stage for r in s.refs.values() if r.stage and r.stage != s.name})
+        for s in pipeline.stages
+    }
     state: dict[str, int] = {}
     path: list[str] = []
 
@@ -121,9 +136,11 @@ def find_cycle(pipeline: Pipeline) -> None:
         path.append(name)
         for up in edges[name]:
             if state.get(up) == 1:
-                cycle = path[path.index(up):] + [up]
-                raise DefinitionError(f"stage {name!r}: input from {up!r} closes a cycle "
-                                      f"{' -> '.join(reversed(cycle))}; remove one of these inputs")
+                cycle = path[path.index(up) :] + [up]
+                raise DefinitionError(
+                    f"stage {name!r}: input from {up!r} closes a cycle "
+                    f"{' -> '.join(reversed(cycle))}; remove one of these inputs"
+                )
             if up not in state:
                 visit(up)
         path.pop()
@@ -134,8 +151,13 @@ def find_cycle(pipeline: Pipeline) -> None:
             visit(stage.name)
 
 
-def expand(pipeline: Pipeline, session: Session, items: Mapping[str, tuple[str, ...]],
-           aliases: Mapping[str, Mapping[str, str]], only: Iterable[str] = ()) -> list[Node]:
+def expand(
+    pipeline: Pipeline,
+    session: Session,
+    items: Mapping[str, tuple[str, ...]],
+    aliases: Mapping[str, Mapping[str, str]],
+    only: Iterable[str] = (),
+) -> list[Node]:
     """Nodes in a topological order; with ``only``, just those stages and what they need.
     Session files are resolved (and checked) only for the nodes returned."""
     stages = {s.name: s for s in pipeline.stages}
@@ -162,7 +184,7 @@ def expand(pipeline: Pipeline, session: Session, items: Mapping[str, tuple[str, 
                 if name not in needed:
                     node.inputs[name] = None
                 elif ref.setting is not None:
-                    node.inputs[name] = ("session", ref.setting)   # resolved below, if selected
+                    node.inputs[name] = ("session", ref.setting)  # resolved below, if selected
                 else:
                     node.inputs[name] = link(stage, item, ref, stages, items, aliases)
             nodes[node.label] = node
@@ -179,8 +201,11 @@ def expand(pipeline: Pipeline, session: Session, items: Mapping[str, tuple[str, 
     selected = [nodes[label] for label in order]
 
     def resolve(node: Node) -> None:
-        acquiring = (node.stage.acquire is not None and node.stage.acquiring is not None
-                     and node.stage.acquiring(session.setting))
+        acquiring = (
+            node.stage.acquire is not None
+            and node.stage.acquiring is not None
+            and node.stage.acquiring(session.setting)
+        )
         for name, value in node.inputs.items():
             if isinstance(value, tuple) and value and value[0] == "session":
                 placeholder = placeholders.get(node.stage.over) if node.stage.over else None
@@ -200,8 +225,9 @@ def expand(pipeline: Pipeline, session: Session, items: Mapping[str, tuple[str, 
             # a whole run of a partial session (just scans, say): say what its files allow
             runnable = runnable_stages(nodes, order, resolve)
             hint = " ".join(f"--only {name}" for name in runnable)
-            raise InputError(f"{exc}; or run what the session's files allow: {hint}"
-                             if hint else str(exc)) from None
+            raise InputError(
+                f"{exc}; or run what the session's files allow: {hint}" if hint else str(exc)
+            ) from None
     return selected
 
 
@@ -218,15 +244,28 @@ def runnable_stages(nodes: Mapping[str, Node], order: list[str], resolve: Any) -
             continue
         if all(up in ok for up in node.upstream):
             ok.add(label)
-    whole = [name for name in dict.fromkeys(nodes[label].stage.name for label in order)
-             if all(label in ok for label, n in nodes.items() if n.stage.name == name)]
-    read = {nodes[up].stage.name for label in ok for up in nodes[label].upstream
-            if nodes[up].stage.name != nodes[label].stage.name}
+    whole = [
+        name
+        for name in dict.fromkeys(nodes[label].stage.name for label in order)
+        if all(label in ok for label, n in nodes.items() if n.stage.name == name)
+    ]
+    read = {
+        nodes[up].stage.name
+        for label in ok
+        for up in nodes[label].upstream
+        if nodes[up].stage.name != nodes[label].stage.name
+    }
     return [name for name in whole if name not in read]
 
 
-def link(stage: Stage, item: str | None, ref: Any, stages: Mapping[str, Stage],
-         items: Mapping[str, tuple[str, ...]], aliases: Mapping[str, Mapping[str, str]]) -> Any:
+def link(
+    stage: Stage,
+    item: str | None,
+    ref: Any,
+    stages: Mapping[str, Stage],
+    items: Mapping[str, tuple[str, ...]],
+    aliases: Mapping[str, Mapping[str, str]],
+) -> Any:
     target = stages[ref.stage]
     if target.over is None:
         return Upstream(target.name, ref.output)
@@ -234,9 +273,11 @@ def link(stage: Stage, item: str | None, ref: Any, stages: Mapping[str, Stage],
     if ref.item is not None:
         wanted = aliases.get(target.over, {}).get(ref.item, ref.item)
         if wanted not in target_items:
-            raise InputError(f"stage {stage.name!r} needs {ref.stage}[{ref.item}] but the "
-                             f"session's {target.over} are {', '.join(target_items)}; add "
-                             f"{wanted!r} to them")
+            raise InputError(
+                f"stage {stage.name!r} needs {ref.stage}[{ref.item}] but the "
+                f"session's {target.over} are {', '.join(target_items)}; add "
+                f"{wanted!r} to them"
+            )
         if target.name == stage.name and wanted == item:
             return None  # the reference item itself: ctx.input gives None
         return Upstream(target.label(wanted), ref.output)

@@ -10,6 +10,7 @@ The session's name and the items of a mapping become folder and file names: each
 safe path component (`name_problem`).
 ``[params.<stage>]`` tables override stage parameters, exactly like ``--set stage.key=value``.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -53,14 +54,21 @@ class Session:
         """A session value; a file key that names a file gives its absolute Path (inside the
         session folder, else InputError)."""
         value = self.values[key]
-        if key in self.files and isinstance(value, str) and value and not self.is_builtin(key, value):
+        if (
+            key in self.files
+            and isinstance(value, str)
+            and value
+            and not self.is_builtin(key, value)
+        ):
             return self.inside(key, value, value)
         return value
 
     def is_builtin(self, key: str, value: str) -> bool:
         return value in self.files.get(key, ()) or value.startswith("builtin:")
 
-    def file(self, key: str, placeholder: str | None = None, item: str | None = None) -> Path | str | None:
+    def file(
+        self, key: str, placeholder: str | None = None, item: str | None = None
+    ) -> Path | str | None:
         """The file a session key names, for one item: a Path that exists, a builtin name, or
         None when the key is empty. InputError when the file is missing."""
         written = self.values[key]
@@ -74,8 +82,10 @@ class Session:
             return None
         if not path.is_file():
             relative = self.relative(written, placeholder, item)
-            raise InputError(f"{self.toml}: [{section}] {name} = {written!r}: file {relative!r} "
-                             f"not found in the session folder; add the file or fix the path")
+            raise InputError(
+                f"{self.toml}: [{section}] {name} = {written!r}: file {relative!r} "
+                f"not found in the session folder; add the file or fix the path"
+            )
         return path
 
     def path(self, key: str, placeholder: str | None = None, item: str | None = None) -> Path:
@@ -93,12 +103,16 @@ class Session:
         section, name = key.split(".")
         where = f"{self.toml}: [{section}] {name} = {written!r}"
         if Path(relative).is_absolute():
-            raise InputError(f"{where}: an absolute path; session paths are relative to the "
-                             f"session folder: copy the file into it and name it from there")
+            raise InputError(
+                f"{where}: an absolute path; session paths are relative to the "
+                f"session folder: copy the file into it and name it from there"
+            )
         resolved = (self.folder / relative).resolve()
         if not resolved.is_relative_to(self.folder):
-            raise InputError(f"{where}: {relative!r} lies outside the session folder "
-                             f"(resolves to {resolved}); copy the file into the session folder")
+            raise InputError(
+                f"{where}: {relative!r} lies outside the session folder "
+                f"(resolves to {resolved}); copy the file into the session folder"
+            )
         return resolved
 
 
@@ -107,8 +121,10 @@ def load_session(path: Path, schema: Mapping[str, type]) -> Session:
     path = Path(path)
     toml_path = path if path.suffix == ".toml" else path / SESSION_FILE
     if not toml_path.is_file():
-        raise InputError(f"{toml_path}: no session file here; a session is a folder with "
-                         f"{SESSION_FILE} (try `visemesh demo` for an example)")
+        raise InputError(
+            f"{toml_path}: no session file here; a session is a folder with "
+            f"{SESSION_FILE} (try `visemesh demo` for an example)"
+        )
     try:
         data = tomllib.loads(toml_path.read_text(encoding="utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
@@ -118,8 +134,10 @@ def load_session(path: Path, schema: Mapping[str, type]) -> Session:
         raise InputError(f"{toml_path}: [params] must hold tables such as [params.fit]")
     unknown = sorted(set(data) - set(schema))
     if unknown:
-        raise InputError(f"{toml_path}: unknown section [{unknown[0]}]; valid sections are "
-                         f"{', '.join(sorted(schema))} and params.<stage>")
+        raise InputError(
+            f"{toml_path}: unknown section [{unknown[0]}]; valid sections are "
+            f"{', '.join(sorted(schema))} and params.<stage>"
+        )
     values: dict[str, Any] = {}
     files: dict[str, tuple[str, ...]] = {}
     optional: set[str] = set()
@@ -131,8 +149,10 @@ def load_session(path: Path, schema: Mapping[str, type]) -> Session:
         fields = {f.name: f for f in dataclasses.fields(cls)}
         for key in given:
             if key not in fields:
-                raise InputError(f"{toml_path}: unknown key {key!r} in [{section}]; valid keys "
-                                 f"are {', '.join(sorted(fields))}")
+                raise InputError(
+                    f"{toml_path}: unknown key {key!r} in [{section}]; valid keys "
+                    f"are {', '.join(sorted(fields))}"
+                )
         for key, f in fields.items():
             where = f"{toml_path}: [{section}] {key}"
             value = coerce(given[key], hints[key], where) if key in given else default_of(f)
@@ -150,11 +170,18 @@ def load_session(path: Path, schema: Mapping[str, type]) -> Session:
     problem = name_problem(name)
     if problem:
         given = "[session] name" if values.get("session.name") else "the session folder's name"
-        raise InputError(f"{toml_path}: {given} {name!r} {problem}; it names the session's "
-                         f"folder under out/: set [session] name to a plain name such as \"demo\"")
-    return Session(folder=folder, name=name, values=values, files=files,
-                   params={stage: dict(table) for stage, table in params.items()},
-                   optional=frozenset(optional))
+        raise InputError(
+            f"{toml_path}: {given} {name!r} {problem}; it names the session's "
+            f'folder under out/: set [session] name to a plain name such as "demo"'
+        )
+    return Session(
+        folder=folder,
+        name=name,
+        values=values,
+        files=files,
+        params={stage: dict(table) for stage, table in params.items()},
+        optional=frozenset(optional),
+    )
 
 
 def default_of(f: dataclasses.Field) -> Any:
@@ -172,8 +199,9 @@ def coerce(value: Any, annotation: Any, where: str) -> Any:
     if origin is tuple:
         element = typing.get_args(annotation)[0]
         if not isinstance(value, (list, tuple)):
-            raise InputError(f"{where}: expected a list of {TYPE_NAMES.get(element, element)}s, "
-                             f"got {value!r}")
+            raise InputError(
+                f"{where}: expected a list of {TYPE_NAMES.get(element, element)}s, got {value!r}"
+            )
         return tuple(coerce(v, element, where) for v in value)
     if annotation is float and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
@@ -182,8 +210,9 @@ def coerce(value: Any, annotation: Any, where: str) -> Any:
     if annotation in TYPE_NAMES:
         if isinstance(value, annotation) and not (annotation is int and isinstance(value, bool)):
             return value
-        raise InputError(f"{where}: expected {TYPE_NAMES[annotation]}, got {value!r} "
-                         f"({type(value).__name__})")
+        raise InputError(
+            f"{where}: expected {TYPE_NAMES[annotation]}, got {value!r} ({type(value).__name__})"
+        )
     return value
 
 
@@ -200,6 +229,7 @@ def toml_value(value: Any) -> str:
 
 def json_string(text: str) -> str:
     import json
+
     return json.dumps(text, ensure_ascii=False)
 
 
@@ -231,9 +261,11 @@ def name_problem(name: Any) -> str | None:
 # -- value checks for schema fields (``setting(..., check=...)``): each returns the problem in
 # words, or None.
 
+
 def one_of(*choices: str):
     def check(value: Any) -> str | None:
         return None if value in choices else f"use one of {', '.join(choices)}"
+
     return check
 
 
@@ -241,11 +273,13 @@ def in_range(low: float, high: float):
     def check(value: Any) -> str | None:
         ok = isinstance(value, (int, float)) and math.isfinite(value) and low <= value <= high
         return None if ok else f"must lie in {low:g}..{high:g}"
+
     return check
 
 
 def numbers(count: int, low: float = -math.inf, high: float = math.inf, even: bool = False):
     """A list of ``count`` finite numbers within [low, high] (and even, for frame sizes)."""
+
     def check(value: Any) -> str | None:
         want = f"{count} numbers" + (f" in {low:g}..{high:g}" if math.isfinite(low) else "")
         if not isinstance(value, (list, tuple)) or len(value) != count:
@@ -256,6 +290,7 @@ def numbers(count: int, low: float = -math.inf, high: float = math.inf, even: bo
             if even and v % 2:
                 return f"{want}, each even (video encoders need even sizes)"
         return None
+
     return check
 
 

@@ -16,6 +16,7 @@ Input references
 ``"session:speech.audio"``  a file named in session.toml (section ``speech``, key ``audio``),
                             relative to the session folder; ``{viseme}`` in the path is the item.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -29,7 +30,9 @@ from typing import Any
 from .errors import DefinitionError
 
 NAME_RE = re.compile(r"^[a-z][a-z0-9_]*$")
-REF_RE = re.compile(r"^(?P<stage>[a-z][a-z0-9_]*)(\[(?P<item>[^\]]+)\])?\.(?P<output>[a-z][a-z0-9_]*)$")
+REF_RE = re.compile(
+    r"^(?P<stage>[a-z][a-z0-9_]*)(\[(?P<item>[^\]]+)\])?\.(?P<output>[a-z][a-z0-9_]*)$"
+)
 SESSION_REF_RE = re.compile(r"^session:(?P<section>[a-z][a-z0-9_]*)\.(?P<key>[a-z][a-z0-9_]*)$")
 
 
@@ -38,10 +41,10 @@ class Ref:
     """A parsed input reference (see the module docstring)."""
 
     text: str
-    stage: str | None = None        # None for a session file
-    item: str | None = None         # a fixed item of a mapped stage
+    stage: str | None = None  # None for a session file
+    item: str | None = None  # a fixed item of a mapped stage
     output: str | None = None
-    setting: str | None = None      # "section.key" for a session file
+    setting: str | None = None  # "section.key" for a session file
 
     @classmethod
     def parse(cls, text: str, where: str) -> Ref:
@@ -51,7 +54,8 @@ class Ref:
             return cls(text, stage=m["stage"], item=m["item"], output=m["output"])
         raise DefinitionError(
             f"{where}: input reference {text!r} is malformed; write 'stage.output', "
-            f"'stage[item].output' or 'session:section.key'")
+            f"'stage[item].output' or 'session:section.key'"
+        )
 
 
 @dataclass(frozen=True, eq=False)
@@ -115,8 +119,11 @@ class Stage:
             raise DefinitionError(f"{where}: a stage name is lower_snake_case, got {self.name!r}")
         if not isinstance(self.version, int) or isinstance(self.version, bool) or self.version < 1:
             raise DefinitionError(f"{where}: version must be a positive int, got {self.version!r}")
-        if not (dataclasses.is_dataclass(self.params) and isinstance(self.params, type)
-                and self.params.__dataclass_params__.frozen):
+        if not (
+            dataclasses.is_dataclass(self.params)
+            and isinstance(self.params, type)
+            and self.params.__dataclass_params__.frozen
+        ):
             raise DefinitionError(f"{where}: params must be a frozen dataclass type")
         if not callable(self.run):
             raise DefinitionError(f"{where}: run must be callable")
@@ -124,7 +131,9 @@ class Stage:
             raise DefinitionError(f"{where}: declares no outputs; a stage must produce a file")
         for name in list(self.inputs) + list(self.outputs):
             if not NAME_RE.match(name):
-                raise DefinitionError(f"{where}: input/output name {name!r} is not lower_snake_case")
+                raise DefinitionError(
+                    f"{where}: input/output name {name!r} is not lower_snake_case"
+                )
         files = list(self.outputs.values())
         for name, rel in self.outputs.items():
             if not rel or rel.startswith("/") or ".." in Path(rel).parts or rel == "manifest.json":
@@ -134,16 +143,20 @@ class Stage:
             raise DefinitionError(f"{where}: outputs clash on file names {dupes}")
         for name in self.publish:
             if name not in self.outputs:
-                raise DefinitionError(f"{where}: publishes {name!r}, which is not an output; "
-                                      f"outputs are {sorted(self.outputs)}")
+                raise DefinitionError(
+                    f"{where}: publishes {name!r}, which is not an output; "
+                    f"outputs are {sorted(self.outputs)}"
+                )
         for key in tuple(self.settings) + tuple(self.unkeyed):
             if not re.match(r"^[a-z][a-z0-9_]*\.[a-z][a-z0-9_]*$", key):
                 raise DefinitionError(f"{where}: setting {key!r} must be 'section.key'")
 
     @property
     def refs(self) -> dict[str, Ref]:
-        return {name: Ref.parse(text, f"stage {self.name!r}, input {name!r}")
-                for name, text in self.inputs.items()}
+        return {
+            name: Ref.parse(text, f"stage {self.name!r}, input {name!r}")
+            for name, text in self.inputs.items()
+        }
 
     def label(self, item: str | None) -> str:
         return self.name if item is None else f"{self.name}[{item}]"
@@ -183,19 +196,24 @@ class Pipeline:
         for stage in self.stages:
             if stage.name == name:
                 return stage
-        raise DefinitionError(f"no stage named {name!r}; stages are {[s.name for s in self.stages]}")
+        raise DefinitionError(
+            f"no stage named {name!r}; stages are {[s.name for s in self.stages]}"
+        )
 
 
-def session_file(default: str = "", builtins: Collection[str] = (), doc: str = "",
-                 optional: bool = False) -> Any:
+def session_file(
+    default: str = "", builtins: Collection[str] = (), doc: str = "", optional: bool = False
+) -> Any:
     """A session key holding a file path (relative to the session folder, and inside it).
 
     "" means "not given" (the input is None). A value in ``builtins`` or starting with
     "builtin:" names something shipped with visemesh and is passed through as a string.
     ``optional``: a file that is not there is not given (None), rather than an error.
     """
-    return field(default=default, metadata={"file": True, "builtins": tuple(builtins), "doc": doc,
-                                            "optional": optional})
+    return field(
+        default=default,
+        metadata={"file": True, "builtins": tuple(builtins), "doc": doc, "optional": optional},
+    )
 
 
 def setting(default: Any, doc: str = "", check: Callable[[Any], str | None] | None = None) -> Any:
@@ -213,9 +231,17 @@ class StageContext:
     Made by the engine; a test may build one with `StageContext.for_test`.
     """
 
-    def __init__(self, stage: Stage, item: str | None, inputs: Mapping[str, Any],
-                 out_dir: Path, settings: Mapping[str, Any], items: Mapping[str, tuple[str, ...]],
-                 mapper: Callable[[Callable, list], list] | None = None, workers: int = 1) -> None:
+    def __init__(
+        self,
+        stage: Stage,
+        item: str | None,
+        inputs: Mapping[str, Any],
+        out_dir: Path,
+        settings: Mapping[str, Any],
+        items: Mapping[str, tuple[str, ...]],
+        mapper: Callable[[Callable, list], list] | None = None,
+        workers: int = 1,
+    ) -> None:
         self.stage = stage
         self.item = item
         self._inputs = dict(inputs)
@@ -223,30 +249,41 @@ class StageContext:
         self._settings = dict(settings)
         self._items = dict(items)
         self._mapper = mapper
-        self.workers = workers if mapper is not None else 1   # how many tasks ctx.map runs at once
-        self.log = logging.LoggerAdapter(logging.getLogger(f"stages.{stage.name}"),
-                                         {"stage": stage.label(item)})
+        self.workers = workers if mapper is not None else 1  # how many tasks ctx.map runs at once
+        self.log = logging.LoggerAdapter(
+            logging.getLogger(f"stages.{stage.name}"), {"stage": stage.label(item)}
+        )
         self.warnings: list[str] = []
 
     @classmethod
-    def for_test(cls, stage: Stage, out_dir: Path, inputs: Mapping[str, Any] | None = None,
-                 settings: Mapping[str, Any] | None = None, item: str | None = None,
-                 items: Mapping[str, tuple[str, ...]] | None = None) -> StageContext:
+    def for_test(
+        cls,
+        stage: Stage,
+        out_dir: Path,
+        inputs: Mapping[str, Any] | None = None,
+        settings: Mapping[str, Any] | None = None,
+        item: str | None = None,
+        items: Mapping[str, tuple[str, ...]] | None = None,
+    ) -> StageContext:
         return cls(stage, item, inputs or {}, out_dir, settings or {}, items or {})
 
     def input(self, name: str) -> Any:
         """A Path; ``{item: Path}`` for every item of a mapped stage; a str for a builtin
         session value; None for an optional file not given or an item's reference to itself."""
         if name not in self.stage.inputs:
-            raise DefinitionError(f"{self.stage.label(self.item)}: no input {name!r}; "
-                                  f"inputs are {sorted(self.stage.inputs)}")
+            raise DefinitionError(
+                f"{self.stage.label(self.item)}: no input {name!r}; "
+                f"inputs are {sorted(self.stage.inputs)}"
+            )
         return self._inputs.get(name)
 
     def output(self, name: str) -> Path:
         """Where to write output ``name``; a folder output exists already."""
         if name not in self.stage.outputs:
-            raise DefinitionError(f"{self.stage.label(self.item)}: no output {name!r}; "
-                                  f"outputs are {sorted(self.stage.outputs)}")
+            raise DefinitionError(
+                f"{self.stage.label(self.item)}: no output {name!r}; "
+                f"outputs are {sorted(self.stage.outputs)}"
+            )
         rel = self.stage.outputs[name]
         path = self._out_dir / rel.rstrip("/")
         if rel.endswith("/"):
@@ -258,8 +295,10 @@ class StageContext:
     def setting(self, key: str) -> Any:
         """A session value the stage declared in ``settings``."""
         if key not in self._settings:
-            raise DefinitionError(f"{self.stage.label(self.item)}: setting {key!r} is not declared; "
-                                  f"declared are {sorted(self._settings)}")
+            raise DefinitionError(
+                f"{self.stage.label(self.item)}: setting {key!r} is not declared; "
+                f"declared are {sorted(self._settings)}"
+            )
         return self._settings[key]
 
     def warn(self, message: str) -> None:

@@ -7,6 +7,7 @@ so that status and re-runs can say *why* something is stale. Publishing copies w
 into out/<session name>/ with atomic replaces, and removes what a failed stage left there from
 an earlier run, so out/ never shows an old result as the current one.
 """
+
 from __future__ import annotations
 
 import errno
@@ -26,13 +27,17 @@ from .errors import WorkspaceBusy, WorkspaceFault
 
 # What the kernel says when the workspace cannot be written, and what to do about it.
 FAULTS = {
-    errno.ENOSPC: ("no space left on the device", "free some space or pass --workspace DIR on "
-                   "another disk"),
+    errno.ENOSPC: (
+        "no space left on the device",
+        "free some space or pass --workspace DIR on another disk",
+    ),
     errno.EDQUOT: ("disk quota exceeded", "free some space or pass --workspace DIR elsewhere"),
     errno.EROFS: ("read-only file system", "pass --workspace DIR with a writable folder"),
     errno.EACCES: ("permission denied", "make it writable for this user or pass --workspace DIR"),
-    errno.EPERM: ("operation not permitted", "make it writable for this user or pass "
-                  "--workspace DIR"),
+    errno.EPERM: (
+        "operation not permitted",
+        "make it writable for this user or pass --workspace DIR",
+    ),
 }
 # A stage that fails with less than this free has most likely failed for want of space.
 LOW_SPACE_BYTES = 4 << 20
@@ -59,9 +64,12 @@ class Workspace:
             for sub in ("cache", "tmp", "runs", "state", "out"):
                 (self.root / sub).mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            raise WorkspaceFault(fault_message(exc) or f"{self.root}: cannot create the "
-                                 f"workspace ({exc.strerror}); pass --workspace DIR with a "
-                                 f"writable folder") from None
+            raise WorkspaceFault(
+                fault_message(exc)
+                or f"{self.root}: cannot create the "
+                f"workspace ({exc.strerror}); pass --workspace DIR with a "
+                f"writable folder"
+            ) from None
 
     @contextmanager
     def locked(self, wait_s: float = 0.0) -> Iterator[None]:
@@ -84,7 +92,8 @@ class Workspace:
                         holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "?"
                         raise WorkspaceBusy(
                             f"{self.root}: another visemesh run (pid {holder}) holds the workspace; "
-                            f"wait for it, pass --wait SECONDS, or use another --workspace") from None
+                            f"wait for it, pass --wait SECONDS, or use another --workspace"
+                        ) from None
                     time.sleep(0.1)
             try:
                 os.ftruncate(fd, 0)
@@ -95,7 +104,7 @@ class Workspace:
                 raise WorkspaceFault(fault_message(exc) or str(exc)) from None
             yield
         finally:
-            os.close(fd)   # closing releases the flock
+            os.close(fd)  # closing releases the flock
 
     # -- per-session memory of the last key of each node ------------------------------------
 
@@ -110,8 +119,9 @@ class Workspace:
             return {"session": str(session_folder), "nodes": {}, "history": {}}
 
     def save_state(self, session_folder: Path, state: Mapping[str, Any]) -> None:
-        write_atomic(self.state_path(session_folder),
-                     json.dumps(state, sort_keys=True, indent=1).encode())
+        write_atomic(
+            self.state_path(session_folder), json.dumps(state, sort_keys=True, indent=1).encode()
+        )
 
     def all_states(self) -> list[dict[str, Any]]:
         states = []
@@ -129,8 +139,9 @@ class Workspace:
 
     # -- publishing -------------------------------------------------------------------------
 
-    def publish(self, session_name: str, files: Mapping[str, tuple[Path, str]],
-                withdrawn: list[str]) -> None:
+    def publish(
+        self, session_name: str, files: Mapping[str, tuple[Path, str]], withdrawn: list[str]
+    ) -> None:
         """Copy ``files`` (published path -> (source, sha256)) into out/<session>/; remove the
         ``withdrawn`` paths. Unchanged files (same digest as last published) are not copied."""
         out = self.out(session_name)
@@ -148,8 +159,11 @@ class Workspace:
                 target = out / rel.rstrip("/")
                 # The record is what was written, not what is there now: a file deleted or
                 # changed in out/ since is put back.
-                if (record.get(rel) == digest and target.exists()
-                        and digest_output(target)[0] == digest):
+                if (
+                    record.get(rel) == digest
+                    and target.exists()
+                    and digest_output(target)[0] == digest
+                ):
                     continue
                 if source.is_dir():
                     sync_folder(source, target)
@@ -255,7 +269,7 @@ def fault_message(exc: OSError) -> str | None:
 
 
 def free_space(path: Path) -> str:
-    """"12.3 MB free" on the file system holding ``path`` (or its nearest existing parent)."""
+    """ "12.3 MB free" on the file system holding ``path`` (or its nearest existing parent)."""
     probe = Path(path).absolute()
     while not probe.exists() and probe != probe.parent:
         probe = probe.parent

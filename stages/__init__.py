@@ -6,6 +6,7 @@ their names here (``stages.bake`` is the module, ``stages.bake.STAGE`` its decla
 `STAGES` and `PIPELINE` are built on first use, so that importing one module of the package (a
 plugin command's, say) does not import every stage and numpy and scipy with them.
 """
+
 from __future__ import annotations
 
 
@@ -13,19 +14,50 @@ def __getattr__(name: str):
     if name not in ("STAGES", "PIPELINE"):
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
     from pipeline import Pipeline
-
-    from stages import (bake, capture, cleanup, colour, contact_sheet, encode, export, fit, meshes,
-                   render, segment, teeth, template, texture, timeline, uv_atlas)
-    from stages.session_schema import SESSION_SCHEMA
+    from stages import (
+        bake,
+        capture,
+        cleanup,
+        colour,
+        contact_sheet,
+        encode,
+        export,
+        fit,
+        meshes,
+        render,
+        segment,
+        teeth,
+        template,
+        texture,
+        timeline,
+        uv_atlas,
+    )
     from stages.mappings import VISEMES
+    from stages.session_schema import SESSION_SCHEMA
 
-    stages = tuple(module.STAGE for module in (     # in pipeline order
-        capture, cleanup, template, fit, uv_atlas, meshes,
-        colour, bake, teeth, texture, contact_sheet,
-        segment, timeline,
-        render, encode, export,
-    ))
-    globals().update(STAGES=stages, PIPELINE=Pipeline(stages=stages,
-                                                      session_schema=SESSION_SCHEMA,
-                                                      mappings=(VISEMES,)))
+    stages = tuple(
+        module.STAGE
+        for module in (  # in pipeline order
+            capture,
+            cleanup,
+            template,
+            fit,
+            uv_atlas,
+            meshes,
+            colour,
+            bake,
+            teeth,
+            texture,
+            contact_sheet,
+            segment,
+            timeline,
+            render,
+            encode,
+            export,
+        )
+    )
+    globals().update(
+        STAGES=stages,
+        PIPELINE=Pipeline(stages=stages, session_schema=SESSION_SCHEMA, mappings=(VISEMES,)),
+    )
     return globals()[name]

@@ -51,16 +51,15 @@ The code: visemesh.texture.camera (the camera model), atlas (the atlas raster), 
 
 Gortler, S. J., Grzeszczuk, R., Szeliski, R., Cohen, M. F. (1996). The Lumigraph. SIGGRAPH.
 """
-from __future__ import annotations
 
+from __future__ import annotations
 
 import numpy as np
 
 from pipeline import InputError, Stage, StageContext
+from visemesh.artefacts import read_atlas, read_camera, read_coverage, read_fitted, read_texture
 from visemesh.formats import write_json
 from visemesh.registration.generic_face import PART_NAMES
-from visemesh.artefacts import (read_atlas, read_camera, read_coverage, read_fitted,
-                                read_texture)
 from visemesh.texture.atlas import rasterise_atlas, texel_parts
 from visemesh.texture.bake import FROM_NEUTRAL, INPAINTED, OUTSIDE, SEEN, Params, bake_texture
 from visemesh.texture.images import read_exr, srgb_encode, write_exr, write_png
@@ -82,9 +81,11 @@ def run(ctx: StageContext, params: Params) -> None:
     cam = read_camera(ctx.input("calibration"))
     photo = read_exr(ctx.input("photo"))
     if photo.shape[:2] != (cam.height, cam.width):
-        raise InputError(f"photo for {ctx.item}: {photo.shape[1]}x{photo.shape[0]} px, but "
-                         f"camera.json says {cam.width}x{cam.height}; use the calibration of "
-                         f"the camera and resolution that took the photos")
+        raise InputError(
+            f"photo for {ctx.item}: {photo.shape[1]}x{photo.shape[0]} px, but "
+            f"camera.json says {cam.width}x{cam.height}; use the calibration of "
+            f"the camera and resolution that took the photos"
+        )
     fitted = read_fitted(ctx.input("fitted"))
     atlas = read_atlas(ctx.input("atlas"))
     neutral_path = ctx.input("neutral")
@@ -94,9 +95,20 @@ def run(ctx: StageContext, params: Params) -> None:
         neutral_seen = read_coverage(ctx.input("neutral_coverage"), size) == SEEN
     raster = rasterise_atlas(atlas.uv, atlas.faces_uv, size)
     parts = texel_parts(raster, fitted.faces, fitted.part)
-    texture, coverage = bake_texture(photo, fitted.vertices, fitted.faces, atlas.uv,
-                                     atlas.faces_uv, cam, size, neutral, params,
-                                     neutral_seen, fitted.part, parts)
+    texture, coverage = bake_texture(
+        photo,
+        fitted.vertices,
+        fitted.faces,
+        atlas.uv,
+        atlas.faces_uv,
+        cam,
+        size,
+        neutral,
+        params,
+        neutral_seen,
+        fitted.part,
+        parts,
+    )
     write_exr(ctx.output("texture"), texture, half=True)
     write_png(ctx.output("texture_png"), np.rint(srgb_encode(texture) * 255).astype(np.uint8))
     write_png(ctx.output("coverage"), coverage)
@@ -106,28 +118,47 @@ def run(ctx: StageContext, params: Params) -> None:
         "texture_px": size,
         "texels_in_atlas": int(in_atlas),
         "seen_fraction": round(float((codes == SEEN).mean()) if in_atlas else 0.0, 6),
-        "from_neutral_fraction": round(float((codes == FROM_NEUTRAL).mean())
-                                       if in_atlas else 0.0, 6),
+        "from_neutral_fraction": round(
+            float((codes == FROM_NEUTRAL).mean()) if in_atlas else 0.0, 6
+        ),
         "inpainted_fraction": round(float((codes == INPAINTED).mean()) if in_atlas else 0.0, 6),
         "seen_fraction_by_part": {
-            PART_NAMES.get(int(p), str(int(p))): round(float((codes[parts == p] == SEEN).mean()),
-                                                       6)
-            for p in np.unique(parts)},
-        "coverage_codes": {"seen": SEEN, "from_neutral": FROM_NEUTRAL, "inpainted": INPAINTED,
-                           "outside_atlas": OUTSIDE},
+            PART_NAMES.get(int(p), str(int(p))): round(float((codes[parts == p] == SEEN).mean()), 6)
+            for p in np.unique(parts)
+        },
+        "coverage_codes": {
+            "seen": SEEN,
+            "from_neutral": FROM_NEUTRAL,
+            "inpainted": INPAINTED,
+            "outside_atlas": OUTSIDE,
+        },
     }
     ctx.log.info("seen %.1f%% of %d texels", 100 * report["seen_fraction"], in_atlas)
     write_json(ctx.output("report"), report)
 
 
-STAGE = Stage(name="bake", version=VERSION, params=Params, over="visemes",
-              inputs={"photo": "colour.photo_linear", "fitted": "fit.fitted",
-                      "atlas": "uv_atlas.atlas", "calibration": "session:camera.calibration",
-                      "neutral": "bake[neutral].texture",
-                      "neutral_coverage": "bake[neutral].coverage"},
-              outputs={"texture": "texture.exr", "texture_png": "texture.png",
-                       "coverage": "coverage.png", "report": "bake.json"},
-              settings=("render.texture_px",),
-              publish={"coverage": "textures/{viseme}.coverage.png"},
-              tools=("OpenImageIO",),
-              run=run, check=check)
+STAGE = Stage(
+    name="bake",
+    version=VERSION,
+    params=Params,
+    over="visemes",
+    inputs={
+        "photo": "colour.photo_linear",
+        "fitted": "fit.fitted",
+        "atlas": "uv_atlas.atlas",
+        "calibration": "session:camera.calibration",
+        "neutral": "bake[neutral].texture",
+        "neutral_coverage": "bake[neutral].coverage",
+    },
+    outputs={
+        "texture": "texture.exr",
+        "texture_png": "texture.png",
+        "coverage": "coverage.png",
+        "report": "bake.json",
+    },
+    settings=("render.texture_px",),
+    publish={"coverage": "textures/{viseme}.coverage.png"},
+    tools=("OpenImageIO",),
+    run=run,
+    check=check,
+)

@@ -21,10 +21,10 @@ costs, with the lip landmarks about as close. Normals are MeshLab's PCA normals
 (`compute_normal_for_point_clouds`) oriented toward the scanner position (`viewpos`), then made
 consistent with it in numpy so the sign never depends on the library's heuristics.
 """
+
 from __future__ import annotations
 
 from pipeline import Stage, StageContext
-
 from visemesh.formats import read_ply, write_json, write_ply
 from visemesh.geometry.cloud import Params, clean
 from visemesh.geometry.scans import scanner_position
@@ -41,7 +41,13 @@ def run(ctx: StageContext, params: Params) -> None:
     ctx.log.info("kept %d of %d points", report["kept"], report["points_in"])
 
 
-STAGE = Stage(name="cleanup", version=VERSION, params=Params, over="visemes", run=run,
-              inputs={"raw_scan": "capture.raw_scan", "scanner": "capture.scanner"},
-              outputs={"clean_scan": "clean_scan.ply", "report": "cleanup.json"},
-              tools=("pymeshlab",))
+STAGE = Stage(
+    name="cleanup",
+    version=VERSION,
+    params=Params,
+    over="visemes",
+    run=run,
+    inputs={"raw_scan": "capture.raw_scan", "scanner": "capture.scanner"},
+    outputs={"clean_scan": "clean_scan.ply", "report": "cleanup.json"},
+    tools=("pymeshlab",),
+)

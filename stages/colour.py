@@ -57,6 +57,7 @@ Coloration Technology 120, 19-25.
 Finlayson, G. D., Mackiewicz, M., Hurlbert, A. (2015). Color Correction Using Root-Polynomial
 Regression. IEEE Transactions on Image Processing 24(5), 1460-1470.
 """
+
 from __future__ import annotations
 
 import json
@@ -66,11 +67,16 @@ from pathlib import Path
 from typing import Any
 
 from pipeline import InputError, Stage, StageContext
-from visemesh.params_check import check_params
 from visemesh.formats import write_json
+from visemesh.params_check import check_params
 from visemesh.texture.chart import NoChartFound, chart_corners, check_chart, patch_pixels
-from visemesh.texture.correction import (CORRECTION_METHODS, MAX_DEGREE, apply_report,
-                                         borrowed_report, correct_photo)
+from visemesh.texture.correction import (
+    CORRECTION_METHODS,
+    MAX_DEGREE,
+    apply_report,
+    borrowed_report,
+    correct_photo,
+)
 from visemesh.texture.images import write_exr
 from visemesh.texture.photos import check_encoding, check_photo, read_photo
 
@@ -79,27 +85,32 @@ VERSION = 4  # bump when the same inputs and params would give other bytes
 
 @dataclass(frozen=True)
 class Params:
-    method: str = "Finlayson 2015"   # a key of CORRECTION_METHODS
-    degree: int = 3                  # polynomial degree, for Finlayson 2015 and Vandermonde
-    linearise: bool = True           # undo the camera's tone curve on the grey ramp first
+    method: str = "Finlayson 2015"  # a key of CORRECTION_METHODS
+    degree: int = 3  # polynomial degree, for Finlayson 2015 and Vandermonde
+    linearise: bool = True  # undo the camera's tone curve on the grey ramp first
 
     def __post_init__(self) -> None:
         check_params(self, counts=("degree",), choices={"method": CORRECTION_METHODS})
         if self.degree > MAX_DEGREE.get(self.method, self.degree):
-            raise ValueError(f"degree must be at most {MAX_DEGREE[self.method]} for method "
-                             f"{self.method!r}, got {self.degree}")
+            raise ValueError(
+                f"degree must be at most {MAX_DEGREE[self.method]} for method "
+                f"{self.method!r}, got {self.degree}"
+            )
 
 
-def check(inputs: Mapping[str, Path | str | None], setting: Callable[[str], Any],
-          params: Params) -> None:
+def check(
+    inputs: Mapping[str, Path | str | None], setting: Callable[[str], Any], params: Params
+) -> None:
     """Before anything runs (one viseme's photo): the photo opens, is RGB(A), of a plausible
     size and complete; [camera] encoding, chart and chart_corners_px are usable, every patch
     inside the photo. Cheap: no full decode, no chart detection, no colour-science import for
     the charts it ships."""
     path = inputs.get("photo")
     if path is None:
-        raise InputError("session [camera] photos is not set; name the photo files, e.g. "
-                         "photos = \"photos/{viseme}.tif\"")
+        raise InputError(
+            "session [camera] photos is not set; name the photo files, e.g. "
+            'photos = "photos/{viseme}.tif"'
+        )
     check_encoding(setting("camera.encoding"))
     check_chart(setting("camera.chart"))
     corners = chart_corners(setting("camera.chart_corners_px"))
@@ -115,37 +126,59 @@ def run(ctx: StageContext, params: Params) -> None:
     path = ctx.input("photo")
     name = f"photo for {ctx.item}" if ctx.item else "photo"
     if path is None:
-        raise InputError(f"{name}: session [camera] photos is not set; name the photo files, "
-                         f"e.g. photos = \"photos/{{viseme}}.tif\"")
+        raise InputError(
+            f"{name}: session [camera] photos is not set; name the photo files, "
+            f'e.g. photos = "photos/{{viseme}}.tif"'
+        )
     name = f"{Path(path).name} ({ctx.item})" if ctx.item else Path(path).name
     corners = chart_corners(ctx.setting("camera.chart_corners_px"))
     image = read_photo(Path(path), ctx.setting("camera.encoding"), name)
     neutral = ctx.input("neutral")
     try:
-        corrected, report = correct_photo(image, ctx.setting("camera.chart"), params.method,
-                                          params.degree, corners, name, params.linearise)
+        corrected, report = correct_photo(
+            image,
+            ctx.setting("camera.chart"),
+            params.method,
+            params.degree,
+            corners,
+            name,
+            params.linearise,
+        )
     except NoChartFound as exc:
         if neutral is None:
-            raise NoChartFound(f"{exc}; or show the chart in the neutral viseme's photo, whose "
-                               f"correction the photos without one then take") from None
+            raise NoChartFound(
+                f"{exc}; or show the chart in the neutral viseme's photo, whose "
+                f"correction the photos without one then take"
+            ) from None
         # One session, one studio light: the neutral's correction holds for this photo too.
         source = json.loads(Path(neutral).read_text(encoding="utf-8"))
         corrected = apply_report(image, source)
-        report = borrowed_report(source, f"{source['photo']} (the neutral's photo: no chart "
-                                         f"found in this one)")
+        report = borrowed_report(
+            source, f"{source['photo']} (the neutral's photo: no chart found in this one)"
+        )
         ctx.log.warning("%s: no chart found; corrected as the neutral's photo", name)
     report["photo"] = Path(path).name
     report["size_wh"] = [int(image.shape[1]), int(image.shape[0])]
-    ctx.log.info("dE2000 mean %.2f -> %.2f (%s)", report["de2000_before"]["mean"],
-                 report["de2000_after"]["mean"], params.method)
+    ctx.log.info(
+        "dE2000 mean %.2f -> %.2f (%s)",
+        report["de2000_before"]["mean"],
+        report["de2000_after"]["mean"],
+        params.method,
+    )
     write_exr(ctx.output("photo_linear"), corrected)
     write_json(ctx.output("report"), report)
 
 
-STAGE = Stage(name="colour", version=VERSION, params=Params, over="visemes",
-              inputs={"photo": "session:camera.photos", "neutral": "colour[neutral].report"},
-              outputs={"photo_linear": "photo_linear.exr", "report": "colour.json"},
-              settings=("camera.encoding", "camera.chart", "camera.chart_corners_px"),
-              publish={"report": "reports/colour/{viseme}.json"},
-              tools=("OpenImageIO", "colour-science", "colour-checker-detection"),
-              run=run, check=check)
+STAGE = Stage(
+    name="colour",
+    version=VERSION,
+    params=Params,
+    over="visemes",
+    inputs={"photo": "session:camera.photos", "neutral": "colour[neutral].report"},
+    outputs={"photo_linear": "photo_linear.exr", "report": "colour.json"},
+    settings=("camera.encoding", "camera.chart", "camera.chart_corners_px"),
+    publish={"report": "reports/colour/{viseme}.json"},
+    tools=("OpenImageIO", "colour-science", "colour-checker-detection"),
+    run=run,
+    check=check,
+)

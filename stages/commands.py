@@ -2,12 +2,12 @@
 
 Plugged into the engine's CLI through the ``visemesh.commands`` entry point (pyproject.toml).
 """
+
 from __future__ import annotations
 
 import argparse
 
 from pipeline import PipelineError
-
 from visemesh.speech.phonemes import PHONES
 from visemesh.speech.visemes import INVENTORIES, inventory_table
 
@@ -36,7 +36,7 @@ def handle_visemes(args: argparse.Namespace) -> int:
 
 def register_visemes(subparsers) -> None:
     parser = subparsers.add_parser("visemes", help="print the phoneme -> viseme table")
-    parser.add_argument("--inventory", default="mpeg4",
-                        help=f"built-in ({', '.join(INVENTORIES)}) or a TOML file")
+    parser.add_argument(
+        "--inventory", default="mpeg4", help=f"built-in ({', '.join(INVENTORIES)}) or a TOML file"
+    )
     parser.set_defaults(handler=handle_visemes)
-

@@ -12,6 +12,7 @@ Method (visemesh/rendering/contact_sheet.py): thumbnails by box filtering (the t
 the tile for the usual sizes), captions drawn with Pillow's built-in font, so the bytes do not
 depend on the fonts of the machine.
 """
+
 from __future__ import annotations
 
 import json
@@ -19,10 +20,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pipeline import Stage, StageContext
-
+from visemesh.params_check import check_params
 from visemesh.rendering.contact_sheet import compose
 from visemesh.texture.images import read_png, write_png
-from visemesh.params_check import check_params
 
 VERSION = 1  # bump when the same inputs and params would give other bytes
 
@@ -43,18 +43,28 @@ def run(ctx: StageContext, params: Params) -> None:
     for viseme in ctx.items("visemes"):
         colour = json.loads(Path(reports[viseme]).read_text(encoding="utf-8"))
         bake = json.loads(Path(bakes[viseme]).read_text(encoding="utf-8"))
-        chart = ("neutral's chart" if colour.get("correction_from") else
-                 f"dE00 {colour['de2000_before']['mean']:.1f} -> "
-                 f"{colour['de2000_after']['mean']:.2f}")
+        chart = (
+            "neutral's chart"
+            if colour.get("correction_from")
+            else f"dE00 {colour['de2000_before']['mean']:.1f} -> "
+            f"{colour['de2000_after']['mean']:.2f}"
+        )
         caption = f"{chart}  seen {100 * bake['seen_fraction']:.0f}%"
         tiles.append((viseme, read_png(textures[viseme], fix="re-run bake")[..., :3], caption))
     write_png(ctx.output("sheet"), compose(tiles, params.tile_px, params.columns))
 
 
-STAGE = Stage(name="contact_sheet", version=VERSION, params=Params,
-              inputs={"textures": "texture.texture_png", "colour": "colour.report",
-                      "bake_reports": "bake.report"},
-              outputs={"sheet": "contact_sheet.png"},
-              publish={"sheet": "contact_sheet.png"},
-              tools=("pillow",),
-              run=run)
+STAGE = Stage(
+    name="contact_sheet",
+    version=VERSION,
+    params=Params,
+    inputs={
+        "textures": "texture.texture_png",
+        "colour": "colour.report",
+        "bake_reports": "bake.report",
+    },
+    outputs={"sheet": "contact_sheet.png"},
+    publish={"sheet": "contact_sheet.png"},
+    tools=("pillow",),
+    run=run,
+)

@@ -14,6 +14,7 @@ length, which timeline made the frame count match (n_frames = ceil(duration * fp
 two streams end within one frame of each other. RGB -> YUV uses the BT.709 matrix, tagged in the
 stream, so players do not fall back to BT.601 and shift the skin tones.
 """
+
 from __future__ import annotations
 
 import math
@@ -21,7 +22,6 @@ from pathlib import Path
 from typing import Any
 
 from pipeline import InputError, Stage, StageContext
-
 from visemesh.formats import write_json
 from visemesh.rendering.video import Params, encode_video, encoder_audio, frame_files, read_frame
 from visemesh.speech.audio import check_audio
@@ -42,21 +42,30 @@ def run(ctx: StageContext, params: Params) -> None:
     audio, rate, layout = encoder_audio(audio_path)
     expected = math.ceil(audio.shape[1] / rate * fps)
     if abs(expected - len(files)) > 1:
-        raise InputError(f"{audio_path}: {audio.shape[1] / rate:.3f} s of audio needs {expected} "
-                         f"frames at {fps} fps, render made {len(files)}; re-run timeline and "
-                         f"render on this audio")
-    summary = encode_video(ctx.output("video"), (read_frame(f) for f in files), fps, audio, rate,
-                           layout, params)
+        raise InputError(
+            f"{audio_path}: {audio.shape[1] / rate:.3f} s of audio needs {expected} "
+            f"frames at {fps} fps, render made {len(files)}; re-run timeline and "
+            f"render on this audio"
+        )
+    summary = encode_video(
+        ctx.output("video"), (read_frame(f) for f in files), fps, audio, rate, layout, params
+    )
     ctx.log.info("encoded %d frames, %.2f s", summary["frames"], summary["video_s"])
-    write_json(ctx.output("report"), {**summary, "audio_rate_hz": rate, "crf": params.crf,
-                                      "preset": params.preset})
+    write_json(
+        ctx.output("report"),
+        {**summary, "audio_rate_hz": rate, "crf": params.crf, "preset": params.preset},
+    )
 
 
-STAGE = Stage(name="encode", version=VERSION, params=Params,
-              inputs={"frames": "render.frames", "audio": "session:speech.audio"},
-              outputs={"video": "video.mp4", "report": "encode.json"},
-              settings=("render.fps",),
-              publish={"video": "video.mp4"},
-              tools=("av",),
-              check=check,
-              run=run)
+STAGE = Stage(
+    name="encode",
+    version=VERSION,
+    params=Params,
+    inputs={"frames": "render.frames", "audio": "session:speech.audio"},
+    outputs={"video": "video.mp4", "report": "encode.json"},
+    settings=("render.fps",),
+    publish={"video": "video.mp4"},
+    tools=("av",),
+    check=check,
+    run=run,
+)

@@ -22,6 +22,7 @@ glTF expects; the node moves the face's centre to the origin.
 The file is written by a small GLB writer (visemesh/rendering/gltf.py: JSON chunk + one binary
 buffer), so its bytes depend only on the inputs.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -30,11 +31,11 @@ import numpy as np
 
 from pipeline import InputError, Stage, StageContext
 from visemesh.artefacts import read_atlas, read_fitted, read_weights
-
 from visemesh.geometry.head_frame import head_frame
 from visemesh.rendering.gltf import Params, build_gltf, glb_bytes
 
 VERSION = 2  # bump when the same inputs and params would give other bytes
+
 
 def run(ctx: StageContext, params: Params) -> None:
     visemes = tuple(ctx.items("visemes"))
@@ -44,30 +45,52 @@ def run(ctx: StageContext, params: Params) -> None:
         raise InputError(f"export: no fitted mesh for viseme(s) {missing}; run fit for them")
     meshes = [read_fitted(given[v]).vertices for v in visemes]
     if len({m.shape for m in meshes}) != 1:
-        raise InputError(f"export: the fitted meshes differ in vertex count "
-                         f"{sorted({m.shape[0] for m in meshes})}; fit every viseme to one template")
+        raise InputError(
+            f"export: the fitted meshes differ in vertex count "
+            f"{sorted({m.shape[0] for m in meshes})}; fit every viseme to one template"
+        )
     neutral_mesh = read_fitted(ctx.input("neutral"))
     neutral = neutral_mesh.vertices
     axes = head_frame(neutral, neutral_mesh.landmarks)
     matches = [i for i, m in enumerate(meshes) if np.array_equal(m, neutral)]
     if not matches:
-        raise InputError(f"{ctx.input('neutral')}: the neutral mesh is none of the fitted visemes; re-run fit")
+        raise InputError(
+            f"{ctx.input('neutral')}: the neutral mesh is none of the fitted visemes; re-run fit"
+        )
     atlas = read_atlas(ctx.input("atlas"))
     weights = read_weights(Path(ctx.input("weights")), visemes)
     texture = ctx.input("texture")
     png = Path(texture).read_bytes() if texture is not None else None
-    gltf, blob = build_gltf(np.stack(meshes), matches[0], atlas.uv, atlas.faces_uv,
-                            atlas.vertex_of_uv, weights,
-                            float(ctx.setting("render.fps")), visemes, png, params, axes)
+    gltf, blob = build_gltf(
+        np.stack(meshes),
+        matches[0],
+        atlas.uv,
+        atlas.faces_uv,
+        atlas.vertex_of_uv,
+        weights,
+        float(ctx.setting("render.fps")),
+        visemes,
+        png,
+        params,
+        axes,
+    )
     ctx.output("animation").write_bytes(glb_bytes(gltf, blob))
     ctx.log.info("exported %d morph targets, %d frames", len(visemes), len(weights))
 
 
-STAGE = Stage(name="export", version=VERSION, params=Params,
-              inputs={"fitted": "fit.fitted", "neutral": "fit[neutral].fitted",
-                      "atlas": "uv_atlas.atlas", "texture": "texture[neutral].texture_png",
-                      "weights": "timeline.weights"},
-              outputs={"animation": "animation.glb"},
-              settings=("render.fps",),
-              publish={"animation": "animation.glb"},
-              run=run)
+STAGE = Stage(
+    name="export",
+    version=VERSION,
+    params=Params,
+    inputs={
+        "fitted": "fit.fitted",
+        "neutral": "fit[neutral].fitted",
+        "atlas": "uv_atlas.atlas",
+        "texture": "texture[neutral].texture_png",
+        "weights": "timeline.weights",
+    },
+    outputs={"animation": "animation.glb"},
+    settings=("render.fps",),
+    publish={"animation": "animation.glb"},
+    run=run,
+)

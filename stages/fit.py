@@ -63,6 +63,7 @@ Method
      factorise, which is what the ~5 s per viseme budget allows on two cores.
 3. The mouth interior is placed from the fitted skin (visemesh/registration/interior.py).
 """
+
 from __future__ import annotations
 
 import json
@@ -71,7 +72,6 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import InputError, Stage, StageContext
-
 from visemesh.artefacts import FittedMesh, read_fitted, read_template, write_fitted
 from visemesh.formats import read_ply, write_json
 from visemesh.geometry.scans import scanner_position
@@ -93,8 +93,10 @@ def read_landmarks(path: Path | None) -> dict[int, np.ndarray]:
             raise ValueError(f"scheme {data.get('scheme')!r}")
         out = {int(k): np.asarray(v, np.float64).reshape(3) for k, v in pts.items()}
     except (OSError, ValueError, TypeError, AttributeError) as exc:
-        raise InputError(f"{path}: cannot read landmarks ({exc}); expected "
-                         f'{{"scheme": "ibug68", "points": {{"48": [x, y, z], ...}}}}') from None
+        raise InputError(
+            f"{path}: cannot read landmarks ({exc}); expected "
+            f'{{"scheme": "ibug68", "points": {{"48": [x, y, z], ...}}}}'
+        ) from None
     return {k: v for k, v in out.items() if 0 <= k < 68 and np.all(np.isfinite(v))}
 
 
@@ -110,33 +112,69 @@ def run(ctx: StageContext, params: Params) -> None:
     if neutral_path is not None:
         neutral = read_fitted(neutral_path).vertices.astype(np.float64)
     label = f"fit[{ctx.item}]" if ctx.item else "fit"
-    full, report, verr, faces, skin = fit_viseme(template, scan.points, scan.normals.astype(float),
-                                                 lms, scanner_m, neutral, params, label)
+    full, report, verr, faces, skin = fit_viseme(
+        template, scan.points, scan.normals.astype(float), lms, scanner_m, neutral, params, label
+    )
     report["landmark_source"] = (
-        "capture landmarks.json (session, scanner or photos)" if lms else
-        "the scan's profile (lip_features): " + ", ".join(sorted(report["profile_landmarks"]))
-        if report.get("profile_landmarks") else "none: geometry only")
+        "capture landmarks.json (session, scanner or photos)"
+        if lms
+        else "the scan's profile (lip_features): " + ", ".join(sorted(report["profile_landmarks"]))
+        if report.get("profile_landmarks")
+        else "none: geometry only"
+    )
     report["viseme"] = ctx.item
     report["reference"] = "template" if neutral is None else "fit[neutral]"
-    write_fitted(ctx.output("fitted"), FittedMesh(full.astype(np.float32), template["faces"],
-                                                  template["part"], template["landmarks"]))
+    write_fitted(
+        ctx.output("fitted"),
+        FittedMesh(
+            full.astype(np.float32), template["faces"], template["part"], template["landmarks"]
+        ),
+    )
     lm = template["landmarks"]
-    write_json(ctx.output("landmarks_out"), {"scheme": "ibug68", "points": {
-        str(i): [round(float(c), 7) for c in full[lm[i]]] for i in range(68) if lm[i] >= 0}})
+    write_json(
+        ctx.output("landmarks_out"),
+        {
+            "scheme": "ibug68",
+            "points": {
+                str(i): [round(float(c), 7) for c in full[lm[i]]] for i in range(68) if lm[i] >= 0
+            },
+        },
+    )
     write_json(ctx.output("report"), report)
-    error_png(ctx.output("error_map"), skin, faces, verr,
-              f"{label}: mean {report['errors']['face']['mean_mm']:.2f} mm, lips p95 "
-              f"{(report['errors']['lips'] or {}).get('p95_mm', float('nan')):.2f} mm")
+    error_png(
+        ctx.output("error_map"),
+        skin,
+        faces,
+        verr,
+        f"{label}: mean {report['errors']['face']['mean_mm']:.2f} mm, lips p95 "
+        f"{(report['errors']['lips'] or {}).get('p95_mm', float('nan')):.2f} mm",
+    )
     ctx.log.info("mean %.3f mm over the face", report["errors"]["face"]["mean_mm"])
 
 
-STAGE = Stage(name="fit", version=VERSION, params=Params, over="visemes", run=run,
-              inputs={"clean_scan": "cleanup.clean_scan", "template": "template.template",
-                      "landmarks": "capture.landmarks", "scanner": "capture.scanner",
-                      "neutral": "fit[neutral].fitted"},
-              outputs={"fitted": "fitted.npz", "report": "fit.json", "error_map": "fit_error.png",
-                       "landmarks_out": "landmarks.json"},
-              publish={"landmarks_out": "meshes/{viseme}.landmarks.json",
-                       "error_map": "reports/fit_error_{viseme}.png",
-                       "report": "reports/fit_{viseme}.json"},
-              tools=("scipy",))
+STAGE = Stage(
+    name="fit",
+    version=VERSION,
+    params=Params,
+    over="visemes",
+    run=run,
+    inputs={
+        "clean_scan": "cleanup.clean_scan",
+        "template": "template.template",
+        "landmarks": "capture.landmarks",
+        "scanner": "capture.scanner",
+        "neutral": "fit[neutral].fitted",
+    },
+    outputs={
+        "fitted": "fitted.npz",
+        "report": "fit.json",
+        "error_map": "fit_error.png",
+        "landmarks_out": "landmarks.json",
+    },
+    publish={
+        "landmarks_out": "meshes/{viseme}.landmarks.json",
+        "error_map": "reports/fit_error_{viseme}.png",
+        "report": "reports/fit_{viseme}.json",
+    },
+    tools=("scipy",),
+)

@@ -4,14 +4,15 @@
 inventory or a user TOML file, `visemesh.speech.visemes.load_inventory`): its items are the
 inventory's visemes, and its ``neutral`` the inventory's neutral one.
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable
 from typing import Any
 
 from pipeline import Over
-
 from visemesh.speech.visemes import load_inventory
+
 
 def resolve_visemes(setting: Callable[[str], Any]) -> tuple[tuple[str, ...], dict[str, str]]:
     visemes, neutral = load_inventory(setting("session.visemes"))

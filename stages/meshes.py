@@ -7,13 +7,12 @@ Outputs: mesh    mesh.ply: binary PLY, metres, scanner frame, per-vertex u v. A 
                  template vertex each row is); the triangles are the template's, in its order.
 Published as out/<session>/meshes/<viseme>.ply.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-
 from pipeline import Stage, StageContext
-
 from visemesh.artefacts import read_atlas, read_fitted
 from visemesh.formats import write_ply
 from visemesh.geometry.uv import split_at_seams
@@ -29,10 +28,21 @@ class Params:
 def run(ctx: StageContext, params: Params) -> None:
     fitted = read_fitted(ctx.input("fitted"))
     atlas = read_atlas(ctx.input("atlas"))
-    write_ply(ctx.output("mesh"), split_at_seams(fitted.vertices, atlas.vertex_of_uv),
-              uv=atlas.uv, faces=atlas.faces_uv)
+    write_ply(
+        ctx.output("mesh"),
+        split_at_seams(fitted.vertices, atlas.vertex_of_uv),
+        uv=atlas.uv,
+        faces=atlas.faces_uv,
+    )
 
 
-STAGE = Stage(name="meshes", version=VERSION, params=Params, over="visemes", run=run,
-              inputs={"fitted": "fit.fitted", "atlas": "uv_atlas.atlas"},
-              outputs={"mesh": "mesh.ply"}, publish={"mesh": "meshes/{viseme}.ply"})
+STAGE = Stage(
+    name="meshes",
+    version=VERSION,
+    params=Params,
+    over="visemes",
+    run=run,
+    inputs={"fitted": "fit.fitted", "atlas": "uv_atlas.atlas"},
+    outputs={"mesh": "mesh.ply"},
+    publish={"mesh": "meshes/{viseme}.ply"},
+)

@@ -29,6 +29,7 @@ the GIL) with zlib level 1 and the "up" filter while the next frames render. On 
 one process rasterises on about one core and moderngl holds the GIL, so GL work scales with
 worker processes (a process scheduler), not threads.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -37,28 +38,33 @@ import numpy as np
 
 from pipeline import InputError, Stage, StageContext
 from visemesh.artefacts import read_atlas, read_fitted, read_texture, read_weights
-
 from visemesh.formats import write_json
 from visemesh.geometry.head_frame import head_frame
-from visemesh.rendering.framing import framing_camera
 from visemesh.rendering.frames import render_encode_chunk
+from visemesh.rendering.framing import framing_camera
 from visemesh.rendering.scene import Params, make_scene, prepare_textures
 
-VERSION = 4                # bump when the same inputs and params would give other bytes
+VERSION = 4  # bump when the same inputs and params would give other bytes
 
-CHUNK_FRAMES = 32          # fewest frames per ctx.map task: enough to amortise the scene upload
+CHUNK_FRAMES = 32  # fewest frames per ctx.map task: enough to amortise the scene upload
 
 
 def _per_viseme(ctx: StageContext, name: str, visemes: tuple[str, ...], what: str) -> list[Path]:
     given = ctx.input(name) or {}
-    missing = [v for v in visemes if v not in given or given[v] is None or not Path(given[v]).exists()]
+    missing = [
+        v for v in visemes if v not in given or given[v] is None or not Path(given[v]).exists()
+    ]
     if missing:
-        raise InputError(f"render: no {what} for viseme(s) {missing}; run the stage that makes "
-                         f"them (or capture those visemes)")
+        raise InputError(
+            f"render: no {what} for viseme(s) {missing}; run the stage that makes "
+            f"them (or capture those visemes)"
+        )
     extra = sorted(set(given) - set(visemes))
     if extra:
-        raise InputError(f"render: {what} for visemes {extra} that are not in the session's "
-                         f"inventory {list(visemes)}")
+        raise InputError(
+            f"render: {what} for visemes {extra} that are not in the session's "
+            f"inventory {list(visemes)}"
+        )
     return [Path(given[v]) for v in visemes]
 
 
@@ -69,38 +75,56 @@ def run(ctx: StageContext, params: Params) -> None:
     textures = [read_texture(p) for p in texture_paths]
     for p, tex in zip(texture_paths, textures):
         if tex.shape != textures[0].shape:
-            raise InputError(f"{p}: texture {tex.shape[1]}x{tex.shape[0]} differs from "
-                             f"{visemes[0]}'s {textures[0].shape[1]}x{textures[0].shape[0]}; "
-                             f"bake every viseme at one texture_px")
+            raise InputError(
+                f"{p}: texture {tex.shape[1]}x{tex.shape[0]} differs from "
+                f"{visemes[0]}'s {textures[0].shape[1]}x{textures[0].shape[0]}; "
+                f"bake every viseme at one texture_px"
+            )
     n = len(fitted[0].vertices)
     for v, f in zip(visemes, fitted):
         if len(f.vertices) != n or not np.array_equal(f.faces, fitted[0].faces):
-            raise InputError(f"fit[{v}]: topology differs from fit[{visemes[0]}] "
-                             f"({len(f.vertices)} vs {n} vertices); every viseme must be fitted "
-                             f"to one template")
+            raise InputError(
+                f"fit[{v}]: topology differs from fit[{visemes[0]}] "
+                f"({len(f.vertices)} vs {n} vertices); every viseme must be fitted "
+                f"to one template"
+            )
     atlas_path = Path(ctx.input("atlas"))
     atlas = read_atlas(atlas_path)
     if len(atlas.faces_uv) != len(fitted[0].faces) or atlas.vertex_of_uv.max(initial=0) >= n:
-        raise InputError(f"{atlas_path}: atlas ({len(atlas.faces_uv)} faces) does not match the "
-                         f"fitted mesh ({len(fitted[0].faces)} faces, {n} vertices); "
-                         f"re-run uv_atlas")
+        raise InputError(
+            f"{atlas_path}: atlas ({len(atlas.faces_uv)} faces) does not match the "
+            f"fitted mesh ({len(fitted[0].faces)} faces, {n} vertices); "
+            f"re-run uv_atlas"
+        )
     weights = read_weights(Path(ctx.input("weights")), visemes)
 
     width, height = (int(s) for s in ctx.setting("render.size"))
     # Frame every viseme's skin at once, so the camera does not depend on which one is neutral.
-    camera = framing_camera(np.concatenate([f.vertices for f in fitted]).astype(np.float64),
-                            np.tile(fitted[0].part, len(fitted)),
-                            (width, height), params.fov_y_deg, params.margin,
-                            head_frame(fitted[0].vertices, fitted[0].landmarks))
-    scene = make_scene(np.stack([f.vertices for f in fitted]), atlas.uv, atlas.faces_uv,
-                       atlas.vertex_of_uv,
-                       prepare_textures(textures, params.texture_format), camera,
-                       (width, height), params)
+    camera = framing_camera(
+        np.concatenate([f.vertices for f in fitted]).astype(np.float64),
+        np.tile(fitted[0].part, len(fitted)),
+        (width, height),
+        params.fov_y_deg,
+        params.margin,
+        head_frame(fitted[0].vertices, fitted[0].landmarks),
+    )
+    scene = make_scene(
+        np.stack([f.vertices for f in fitted]),
+        atlas.uv,
+        atlas.faces_uv,
+        atlas.vertex_of_uv,
+        prepare_textures(textures, params.texture_format),
+        camera,
+        (width, height),
+        params,
+    )
     # One chunk per worker when there are many frames: every chunk carries the whole scene
     # (all textures) to its worker, which costs as much as rendering at 2048 px textures.
     per_chunk = max(CHUNK_FRAMES, -(-len(weights) // max(ctx.workers, 1)))
-    work = [{"scene": scene, "weights": weights[i:i + per_chunk]}
-            for i in range(0, len(weights), per_chunk)]
+    work = [
+        {"scene": scene, "weights": weights[i : i + per_chunk]}
+        for i in range(0, len(weights), per_chunk)
+    ]
     out = ctx.output("frames")
     ext = params.frame_format
     i, renderer = 0, "none (no frames)"
@@ -110,17 +134,35 @@ def run(ctx: StageContext, params: Params) -> None:
             (out / f"frame_{i:05d}.{ext}").write_bytes(data)
             i += 1
     ctx.log.info("rendered %d frames at %dx%d", i, width, height)
-    write_json(ctx.output("report"), {
-        "frames": i, "fps": ctx.setting("render.fps"), "size": [width, height],
-        "frame_format": ext, "visemes": list(visemes), "blend_space": params.blend_space,
-        "texture_format": params.texture_format, "camera": camera, "renderer": renderer})
+    write_json(
+        ctx.output("report"),
+        {
+            "frames": i,
+            "fps": ctx.setting("render.fps"),
+            "size": [width, height],
+            "frame_format": ext,
+            "visemes": list(visemes),
+            "blend_space": params.blend_space,
+            "texture_format": params.texture_format,
+            "camera": camera,
+            "renderer": renderer,
+        },
+    )
 
 
-STAGE = Stage(name="render", version=VERSION, params=Params,
-              inputs={"fitted": "fit.fitted", "textures": "texture.texture",
-                      "atlas": "uv_atlas.atlas", "weights": "timeline.weights"},
-              outputs={"frames": "frames/", "report": "render.json"},
-              settings=("render.fps", "render.size"),
-              publish={"frames": "frames/"},
-              tools=("moderngl", "OpenImageIO"),
-              run=run)
+STAGE = Stage(
+    name="render",
+    version=VERSION,
+    params=Params,
+    inputs={
+        "fitted": "fit.fitted",
+        "textures": "texture.texture",
+        "atlas": "uv_atlas.atlas",
+        "weights": "timeline.weights",
+    },
+    outputs={"frames": "frames/", "report": "render.json"},
+    settings=("render.fps", "render.size"),
+    publish={"frames": "frames/"},
+    tools=("moderngl", "OpenImageIO"),
+    run=run,
+)

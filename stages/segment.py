@@ -48,42 +48,23 @@ not decode, is empty or damaged (`visemesh.speech.audio.check_audio`), a transcr
 UTF-8 or has no words, labels that do not parse or do not fit the recording, and a pronunciation
 table with phones that are not ARPAbet.
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from pipeline import InputError, Stage, StageContext
 from visemesh.artefacts import write_phones
-
-from visemesh.params_check import check_params
 from visemesh.formats import write_json
-from visemesh.speech.alignment import contiguous, segment_audio
+from visemesh.speech.alignment import Params, contiguous, segment_audio
 from visemesh.speech.audio import check_audio, read_audio
 from visemesh.speech.labels import read_labels
 from visemesh.speech.lexicon import session_pronunciation, tokenise
-from visemesh.speech.phonemes import PHONE_SETS
 from visemesh.speech.voice import to_pcm16
 
 VERSION = 4  # bump when the same inputs and params would give other bytes
-METHODS = ("auto", "labels", "align", "recognise")
-LABEL_PHONE_SETS = ("auto",) + PHONE_SETS
-
-
-@dataclass(frozen=True)
-class Params:
-    method: str = "auto"              # auto | labels | align | recognise
-    phone_set: str = "auto"           # labels: auto | arpabet | ipa | xsampa
-    max_chunk_s: float = 12.0         # longest stretch aligned in one go
-    min_pause_s: float = 0.2          # a pause at least this long may split the recording
-    vad_aggressiveness: int = 2       # WebRTC VAD mode 0 (lenient) - 3 (strict)
-
-    def __post_init__(self) -> None:
-        check_params(self, positive=("max_chunk_s",), non_negative=("min_pause_s",),
-                     ranges={"vad_aggressiveness": (0, 3)},      # WebRTC VAD's modes
-                     choices={"method": METHODS, "phone_set": LABEL_PHONE_SETS})
 
 
 def chosen_method(method: str, labels: Any, transcript: Any) -> str:
@@ -92,11 +73,15 @@ def chosen_method(method: str, labels: Any, transcript: Any) -> str:
     if method == "auto":
         return "labels" if labels else "align" if transcript else "recognise"
     if method == "labels" and not labels:
-        raise InputError("segment: method = labels, but [speech] labels is not set; name "
-                         "a TextGrid, Audacity, HTK or JSON label file")
+        raise InputError(
+            "segment: method = labels, but [speech] labels is not set; name "
+            "a TextGrid, Audacity, HTK or JSON label file"
+        )
     if method == "align" and not transcript:
-        raise InputError("segment: method = align, but [speech] transcript is not set; "
-                         "name a text file with the words spoken")
+        raise InputError(
+            "segment: method = align, but [speech] transcript is not set; "
+            "name a text file with the words spoken"
+        )
     return method
 
 
@@ -107,14 +92,20 @@ def read_transcript(path: Path) -> str:
     except OSError as exc:
         raise InputError(f"{path}: cannot read the transcript ({exc.strerror})") from None
     except UnicodeDecodeError as exc:
-        raise InputError(f"{path}: the transcript is not UTF-8 text (byte {exc.start}: "
-                         f"{exc.object[exc.start:exc.start + 1]!r}); save it as UTF-8") from None
+        raise InputError(
+            f"{path}: the transcript is not UTF-8 text (byte {exc.start}: "
+            f"{exc.object[exc.start : exc.start + 1]!r}); save it as UTF-8"
+        ) from None
     if "\x00" in text:
-        raise InputError(f"{path}: the transcript holds NUL bytes (UTF-16, or no text at "
-                         f"all); save it as UTF-8 text")
+        raise InputError(
+            f"{path}: the transcript holds NUL bytes (UTF-16, or no text at "
+            f"all); save it as UTF-8 text"
+        )
     if not tokenise(text):
-        raise InputError(f"{path}: the transcript has no words; write the words spoken, or "
-                         f"remove the transcript key to recognise them")
+        raise InputError(
+            f"{path}: the transcript has no words; write the words spoken, or "
+            f"remove the transcript key to recognise them"
+        )
     return text
 
 
@@ -144,8 +135,13 @@ def run(ctx: StageContext, params: Params) -> None:
     duration = len(samples) / rate
     labels, transcript_path = ctx.input("labels"), ctx.input("transcript")
     method = chosen_method(params.method, labels, transcript_path)
-    report = {"audio": {"duration_s": round(duration, 6), "sample_rate": rate,
-                        "channels": int(samples.shape[1])}}
+    report = {
+        "audio": {
+            "duration_s": round(duration, 6),
+            "sample_rate": rate,
+            "channels": int(samples.shape[1]),
+        }
+    }
     if method == "labels":
         phones = read_labels(labels, duration, params.phone_set)
         report.update(method="labels", labels=Path(labels).name, warnings=[])
@@ -154,8 +150,9 @@ def run(ctx: StageContext, params: Params) -> None:
         pronunciations = dict(ctx.setting("speech.pronunciations") or {})
         pcm = to_pcm16(samples, rate)
         # The file's name, not its path: the report is the same wherever the session lies.
-        phones, auto = segment_audio(pcm, params, transcript, pronunciations,
-                                     source=Path(audio_path).name)
+        phones, auto = segment_audio(
+            pcm, params, transcript, pronunciations, source=Path(audio_path).name
+        )
         # Times were computed at 16 kHz; rescale the end onto the original duration.
         phones = contiguous(phones, duration)
         report.update(auto)
@@ -170,9 +167,15 @@ def run(ctx: StageContext, params: Params) -> None:
 
 
 STAGE = Stage(
-    name="segment", version=VERSION, params=Params, run=run,
-    inputs={"audio": "session:speech.audio", "transcript": "session:speech.transcript",
-            "labels": "session:speech.labels"},
+    name="segment",
+    version=VERSION,
+    params=Params,
+    run=run,
+    inputs={
+        "audio": "session:speech.audio",
+        "transcript": "session:speech.transcript",
+        "labels": "session:speech.labels",
+    },
     outputs={"phones": "phones.json", "report": "segment.json"},
     settings=("speech.pronunciations",),
     publish={"phones": "phones.json"},

@@ -20,6 +20,7 @@ The median over the open visemes is the colour most of them gave the teeth (stag
 puts it on every open viseme). The lower row is left out: its placement on open visemes is
 millimetres off, and its pooled colour showed where the person's lower teeth do not.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -28,13 +29,12 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import InputError, Stage, StageContext
-
 from visemesh.artefacts import read_atlas, read_fitted, read_texture
-from visemesh.texture.atlas import rasterise_atlas, texel_parts
-from visemesh.texture.teeth import OPEN_MIN_M, mouth_opening_m, pool_texels
 from visemesh.formats import write_json
 from visemesh.registration.generic_face import UPPER_TEETH
+from visemesh.texture.atlas import rasterise_atlas, texel_parts
 from visemesh.texture.images import write_exr, write_png
+from visemesh.texture.teeth import OPEN_MIN_M, mouth_opening_m, pool_texels
 
 VERSION = 1
 
@@ -50,15 +50,17 @@ def run(ctx: StageContext, params: Params) -> None:
     textures_in, fitted_in = ctx.input("textures") or {}, ctx.input("fitted") or {}
     missing = [v for v in visemes if not textures_in.get(v) or not fitted_in.get(v)]
     if missing:
-        raise InputError(f"teeth: no baked texture or fit for viseme(s) {missing}; run bake "
-                         f"and fit for them")
+        raise InputError(
+            f"teeth: no baked texture or fit for viseme(s) {missing}; run bake and fit for them"
+        )
     fitted = {v: read_fitted(Path(fitted_in[v])) for v in visemes}
-    opened = [v for v in visemes
-              if mouth_opening_m(fitted[v].vertices, fitted[v].landmarks) >= OPEN_MIN_M]
+    opened = [
+        v for v in visemes if mouth_opening_m(fitted[v].vertices, fitted[v].landmarks) >= OPEN_MIN_M
+    ]
     textures = [read_texture(Path(textures_in[v]), size, f"re-run bake[{v}]") for v in opened]
     atlas = read_atlas(ctx.input("atlas"))
     raster = rasterise_atlas(atlas.uv, atlas.faces_uv, size)
-    first = fitted[visemes[0]]                       # every viseme has the template's topology
+    first = fitted[visemes[0]]  # every viseme has the template's topology
     texels = raster.texel[texel_parts(raster, first.faces, first.part) == UPPER_TEETH]
     image = np.zeros((size * size, 3), np.float32)
     mask = np.zeros(size * size, np.uint8)
@@ -68,14 +70,18 @@ def run(ctx: StageContext, params: Params) -> None:
     write_exr(ctx.output("teeth"), image.reshape(size, size, 3), half=True)
     write_png(ctx.output("known"), mask.reshape(size, size, 1))
     ctx.log.info("upper teeth pooled over %d open visemes", len(opened))
-    write_json(ctx.output("report"), {"upper_teeth_texels": int(len(texels)),
-                                      "pooled_from": opened})
+    write_json(
+        ctx.output("report"), {"upper_teeth_texels": int(len(texels)), "pooled_from": opened}
+    )
 
 
-STAGE = Stage(name="teeth", version=VERSION, params=Params,
-              inputs={"textures": "bake.texture", "fitted": "fit.fitted",
-                      "atlas": "uv_atlas.atlas"},
-              outputs={"teeth": "teeth.exr", "known": "teeth_known.png", "report": "teeth.json"},
-              settings=("render.texture_px",),
-              tools=("OpenImageIO",),
-              run=run)
+STAGE = Stage(
+    name="teeth",
+    version=VERSION,
+    params=Params,
+    inputs={"textures": "bake.texture", "fitted": "fit.fitted", "atlas": "uv_atlas.atlas"},
+    outputs={"teeth": "teeth.exr", "known": "teeth_known.png", "report": "teeth.json"},
+    settings=("render.texture_px",),
+    tools=("OpenImageIO",),
+    run=run,
+)

@@ -16,37 +16,38 @@ edge shared by more than two triangles, and a lip opening (a boundary loop throu
 landmarks 62 and 66), each a one-line InputError naming the file and the fix
 (visemesh/registration/template.py). `check` runs that validation before anything runs.
 """
+
 from __future__ import annotations
 
-from dataclasses import dataclass
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from pipeline import Stage, StageContext
-
 from visemesh.artefacts import write_template
 from visemesh.formats import write_json
+from visemesh.params_check import check_params
 from visemesh.registration.generic_face import PART_NAMES, generic_face
 from visemesh.registration.template import BUILTIN, load_user_template, template_path
-from visemesh.params_check import check_params
 
 VERSION = 6  # bump when the same inputs and params would give other bytes
 
 
 @dataclass(frozen=True)
 class Params:
-    h_fine_mm: float = 1.25         # grid step of the built-in face around the mouth
-    h_coarse_mm: float = 4.0        # and far from it
+    h_fine_mm: float = 1.25  # grid step of the built-in face around the mouth
+    h_coarse_mm: float = 4.0  # and far from it
 
     def __post_init__(self) -> None:
         check_params(self, positive=("h_fine_mm", "h_coarse_mm"))
 
 
-def check(inputs: Mapping[str, Path | str | None], setting: Callable[[str], Any],
-          params: Params) -> None:
+def check(
+    inputs: Mapping[str, Path | str | None], setting: Callable[[str], Any], params: Params
+) -> None:
     """Before anything runs: refuse an unknown built-in, and a user template (mesh and
     landmarks) that `load_user_template` would refuse; a face template reads and validates
     in well under 0.1 s."""
@@ -65,17 +66,29 @@ def run(ctx: StageContext, params: Params) -> None:
         source = mesh.name
     write_template(ctx.output("template"), tmpl)
     counts = np.bincount(tmpl["part"], minlength=5)
-    write_json(ctx.output("report"), {
-        "source": source, "vertices": int(len(tmpl["vertices"])),
-        "triangles": int(len(tmpl["faces"])),
-        "parts": {PART_NAMES[i]: int(counts[i]) for i in range(5)},
-        "landmarks": [int(i) for i in np.where(tmpl["landmarks"] >= 0)[0]],
-        "mouth_loop_vertices": int(len(tmpl["mouth_loop"]))})
+    write_json(
+        ctx.output("report"),
+        {
+            "source": source,
+            "vertices": int(len(tmpl["vertices"])),
+            "triangles": int(len(tmpl["faces"])),
+            "parts": {PART_NAMES[i]: int(counts[i]) for i in range(5)},
+            "landmarks": [int(i) for i in np.where(tmpl["landmarks"] >= 0)[0]],
+            "mouth_loop_vertices": int(len(tmpl["mouth_loop"])),
+        },
+    )
     ctx.log.info("%s: %d vertices, %d triangles", source, len(tmpl["vertices"]), len(tmpl["faces"]))
 
 
-STAGE = Stage(name="template", version=VERSION, params=Params, run=run,
-              inputs={"mesh": "session:template.mesh", "landmarks": "session:template.landmarks"},
-              outputs={"template": "template.npz", "report": "template.json"}, check=check,
-              uses=lambda setting: (("mesh",) if str(setting("template.mesh")).startswith("builtin:")
-                                    else ("mesh", "landmarks")))
+STAGE = Stage(
+    name="template",
+    version=VERSION,
+    params=Params,
+    run=run,
+    inputs={"mesh": "session:template.mesh", "landmarks": "session:template.landmarks"},
+    outputs={"template": "template.npz", "report": "template.json"},
+    check=check,
+    uses=lambda setting: (
+        ("mesh",) if str(setting("template.mesh")).startswith("builtin:") else ("mesh", "landmarks")
+    ),
+)

@@ -15,6 +15,7 @@ An open mouth (`visemesh.texture.teeth.OPEN_MIN_M`) takes its upper teeth's texe
 `teeth`. A closed one keeps bake's: its teeth show only where its fit leaves a gap the
 person's lips do not, and there the lip colour bake gave them hides it.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -23,10 +24,9 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import InputError, Stage, StageContext
-
 from visemesh.artefacts import read_coverage, read_fitted, read_texture
-from visemesh.texture.bake import OUTSIDE
 from visemesh.formats import write_json
+from visemesh.texture.bake import OUTSIDE
 from visemesh.texture.images import read_png, srgb_encode, write_exr, write_png
 from visemesh.texture.teeth import OPEN_MIN_M, mouth_opening_m, with_pooled_teeth
 
@@ -54,16 +54,26 @@ def run(ctx: StageContext, params: Params) -> None:
     write_exr(ctx.output("texture"), texture, half=True)
     write_png(ctx.output("texture_png"), np.rint(srgb_encode(texture) * 255).astype(np.uint8))
     ctx.log.info("mouth opening %.1f mm, %d upper-teeth texels pooled", opening * 1e3, taken)
-    write_json(ctx.output("report"), {"opening_mm": round(opening * 1e3, 3),
-                                      "pooled_teeth_texels": taken})
+    write_json(
+        ctx.output("report"), {"opening_mm": round(opening * 1e3, 3), "pooled_teeth_texels": taken}
+    )
 
 
-STAGE = Stage(name="texture", version=VERSION, params=Params, over="visemes",
-              inputs={"baked": "bake.texture", "coverage": "bake.coverage",
-                      "fitted": "fit.fitted", "teeth": "teeth.teeth", "teeth_known": "teeth.known"},
-              outputs={"texture": "texture.exr", "texture_png": "texture.png",
-                       "report": "texture.json"},
-              settings=("render.texture_px",),
-              publish={"texture": "textures/{viseme}.exr", "texture_png": "textures/{viseme}.png"},
-              tools=("OpenImageIO",),
-              run=run)
+STAGE = Stage(
+    name="texture",
+    version=VERSION,
+    params=Params,
+    over="visemes",
+    inputs={
+        "baked": "bake.texture",
+        "coverage": "bake.coverage",
+        "fitted": "fit.fitted",
+        "teeth": "teeth.teeth",
+        "teeth_known": "teeth.known",
+    },
+    outputs={"texture": "texture.exr", "texture_png": "texture.png", "report": "texture.json"},
+    settings=("render.texture_px",),
+    publish={"texture": "textures/{viseme}.exr", "texture_png": "textures/{viseme}.png"},
+    tools=("OpenImageIO",),
+    run=run,
+)

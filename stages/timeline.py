@@ -34,36 +34,23 @@ The method is `visemesh.speech.timeline.timeline_weights`, the exports `visemesh
 `check` refuses, before anything runs, an inventory that does not parse or whose phoneme table
 maps phones to visemes it does not list (`visemesh.speech.visemes.check_coverage`).
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-
 from pipeline import Stage, StageContext
 from visemesh.artefacts import read_phones, write_weights
-
-from visemesh.params_check import check_params
 from visemesh.formats import write_json
 from visemesh.speech.audio import read_audio
 from visemesh.speech.cues import cue_tiers, rhubarb_cues, rhubarb_tsv
 from visemesh.speech.labels import write_textgrid
-from visemesh.speech.timeline import plot, timeline_weights
+from visemesh.speech.timeline import Params, plot, timeline_weights
 from visemesh.speech.visemes import inventory_of
 
 VERSION = 1  # bump when the same inputs and params would give other bytes
-
-
-@dataclass(frozen=True)
-class Params:
-    min_segment_frames: float = 1.5     # shorter viseme segments merge into a neighbour
-    dominance_rate_per_s: float = 25.0  # cohen-massaro: exp(-rate * s) outside a segment
-
-    def __post_init__(self) -> None:
-        # 0 frames: no merging.
-        check_params(self, non_negative=("min_segment_frames",), positive=("dominance_rate_per_s",))
 
 
 def check(inputs: Mapping[str, Any], setting: Callable[[str], Any], params: Params) -> None:
@@ -81,39 +68,72 @@ def run(ctx: StageContext, params: Params) -> None:
     weights, keys, segments = timeline_weights(phones, table, captured, fps, interpolation, params)
     duration = phones[-1]["end_s"]
     write_weights(ctx.output("weights"), weights)
-    write_json(ctx.output("timeline"), {
-        "fps": fps, "interpolation": interpolation, "duration_s": duration,
-        "n_frames": int(len(weights)), "visemes": captured,
-        "keyframes": [{k: key[k] for k in ("frame", "time_s", "viseme", "phones")} for key in keys],
-        "segments": [{"start_s": s["start_s"], "end_s": s["end_s"], "viseme": s["viseme"]}
-                     for s in segments],
-    })
+    write_json(
+        ctx.output("timeline"),
+        {
+            "fps": fps,
+            "interpolation": interpolation,
+            "duration_s": duration,
+            "n_frames": int(len(weights)),
+            "visemes": captured,
+            "keyframes": [
+                {k: key[k] for k in ("frame", "time_s", "viseme", "phones")} for key in keys
+            ],
+            "segments": [
+                {"start_s": s["start_s"], "end_s": s["end_s"], "viseme": s["viseme"]}
+                for s in segments
+            ],
+        },
+    )
     cues = rhubarb_cues(phones, params.min_segment_frames / fps)
     ctx.output("cues_tsv").write_text(rhubarb_tsv(cues), encoding="utf-8")
     audio_path = ctx.input("audio")
-    write_json(ctx.output("cues_json"), {
-        "metadata": {"soundFile": Path(audio_path).name if audio_path else "",
-                     "duration": round(duration, 2)},
-        "mouthCues": cues})
+    write_json(
+        ctx.output("cues_json"),
+        {
+            "metadata": {
+                "soundFile": Path(audio_path).name if audio_path else "",
+                "duration": round(duration, 2),
+            },
+            "mouthCues": cues,
+        },
+    )
     write_textgrid(ctx.output("cues_textgrid"), cue_tiers(segments, phones), duration)
     audio = None
     if audio_path and Path(audio_path).exists():
         audio = read_audio(audio_path)
     plot(ctx.output("plot"), weights, fps, captured, audio)
-    ctx.log.info("%d keyframes, %d frames at %g fps (%s)", len(keys), len(weights), fps,
-                 interpolation)
+    ctx.log.info(
+        "%d keyframes, %d frames at %g fps (%s)", len(keys), len(weights), fps, interpolation
+    )
 
 
 STAGE = Stage(
-    name="timeline", version=VERSION, params=Params, run=run,
-    inputs={"phones": "segment.phones", "audio": "session:speech.audio",
-            "inventory": "session:session.visemes"},
-    outputs={"weights": "weights.npy", "timeline": "timeline.json", "plot": "timeline.png",
-             "cues_tsv": "mouth_cues.tsv", "cues_json": "mouth_cues.json",
-             "cues_textgrid": "visemes.TextGrid"},
+    name="timeline",
+    version=VERSION,
+    params=Params,
+    run=run,
+    inputs={
+        "phones": "segment.phones",
+        "audio": "session:speech.audio",
+        "inventory": "session:session.visemes",
+    },
+    outputs={
+        "weights": "weights.npy",
+        "timeline": "timeline.json",
+        "plot": "timeline.png",
+        "cues_tsv": "mouth_cues.tsv",
+        "cues_json": "mouth_cues.json",
+        "cues_textgrid": "visemes.TextGrid",
+    },
     settings=("render.fps", "render.interpolation"),
-    publish={"timeline": "timeline.json", "plot": "timeline.png", "cues_tsv": "mouth_cues.tsv",
-             "cues_json": "mouth_cues.json", "cues_textgrid": "visemes.TextGrid"},
+    publish={
+        "timeline": "timeline.json",
+        "plot": "timeline.png",
+        "cues_tsv": "mouth_cues.tsv",
+        "cues_json": "mouth_cues.json",
+        "cues_textgrid": "visemes.TextGrid",
+    },
     tools=("matplotlib", "praatio"),
     check=check,
 )

@@ -19,11 +19,10 @@ the mouth interior included, gets UVs. Because the neutral layout is reused for 
 texel means the same point of the face in every texture (the paper's normalisation to the
 neutral face).
 """
+
 from __future__ import annotations
 
-
 from pipeline import Stage, StageContext
-
 from visemesh.artefacts import Atlas, read_fitted, write_atlas
 from visemesh.formats import write_json
 from visemesh.geometry.uv import Params, build_atlas
@@ -41,6 +40,13 @@ def run(ctx: StageContext, params: Params) -> None:
     ctx.log.info("%d charts, utilisation %.2f", info["charts"], info["utilization"])
 
 
-STAGE = Stage(name="uv_atlas", version=VERSION, params=Params, run=run,
-              inputs={"fitted": "fit[neutral].fitted"}, settings=("render.texture_px",),
-              outputs={"atlas": "atlas.npz", "report": "uv_atlas.json"}, tools=("xatlas",))
+STAGE = Stage(
+    name="uv_atlas",
+    version=VERSION,
+    params=Params,
+    run=run,
+    inputs={"fitted": "fit[neutral].fitted"},
+    settings=("render.texture_px",),
+    outputs={"atlas": "atlas.npz", "report": "uv_atlas.json"},
+    tools=("xatlas",),
+)

@@ -14,6 +14,7 @@ byte); a pty alone has no line rate. Faults (`Fault`) corrupt or interrupt chose
 dropped bytes, a flipped bit, garbage before a frame, a stall, a disconnect, or the device going
 silent for good.
 """
+
 from __future__ import annotations
 
 import logging
@@ -32,7 +33,7 @@ from visemesh.devices import rangefinder as rf
 
 log = logging.getLogger(__name__)
 
-DEPTH_UNIT_M = 2e-5            # 20 um per count: 0..1.31 m in 16 bits, far below the noise
+DEPTH_UNIT_M = 2e-5  # 20 um per count: 0..1.31 m in 16 bits, far below the noise
 MODEL, SERIAL, FIRMWARE = "VM-RF200 emulated", "EMU-0001", "1.2.0"
 MAX_WIDTH, MAX_HEIGHT = 1024, 1024
 
@@ -64,7 +65,7 @@ class _Closed(Exception):
 class Emulator:
     """A VMRF/1 range finder in a thread.
 
-    grid      : the default range grid (studio.subject.ScannerGrid); SET_RES scales it.
+    grid      : the default range grid (studio.scanner.ScannerGrid); SET_RES scales it.
     faults    : faults to inject.
     baudrate  : pace output at this line rate; None = as fast as the transport goes.
     encoding  : range stream encoding (rf.ENCODING_RAW or rf.ENCODING_DELTA_ZLIB).
@@ -72,10 +73,17 @@ class Emulator:
     seed      : the subject's scan noise seed.
     """
 
-    def __init__(self, faults: list[Fault] | tuple = (), baudrate: int | None = None,
-                 encoding: int = rf.ENCODING_DELTA_ZLIB, chunk_bytes: int = 2048,
-                 grid=None, seed: int = 0) -> None:
-        from studio.subject import ScannerGrid
+    def __init__(
+        self,
+        faults: list[Fault] | tuple = (),
+        baudrate: int | None = None,
+        encoding: int = rf.ENCODING_DELTA_ZLIB,
+        chunk_bytes: int = 2048,
+        grid=None,
+        seed: int = 0,
+    ) -> None:
+        from studio.scanner import ScannerGrid
+
         self.faults = list(faults)
         self.baudrate = baudrate
         self.encoding = encoding
@@ -99,7 +107,7 @@ class Emulator:
     def start_pty(self) -> str:
         """Serve on a new pseudo-terminal; returns the device path the driver opens."""
         master, slave = os.openpty()
-        tty.setraw(slave)           # raw bytes both ways: no echo, no line editing
+        tty.setraw(slave)  # raw bytes both ways: no echo, no line editing
         tty.setraw(master)
         os.set_blocking(master, False)
         self._master, self._slave = master, slave
@@ -203,27 +211,45 @@ class Emulator:
 
     def _handle(self, io, kind: int, seq: int, payload: bytes, buf: bytearray) -> None:
         if kind == rf.IDENT:
-            body = (rf.MAGIC + bytes([rf.PROTOCOL_VERSION]) + rf.pack_text(MODEL)
-                    + rf.pack_text(SERIAL) + rf.pack_text(FIRMWARE)
-                    + struct.pack("<HH", MAX_WIDTH, MAX_HEIGHT))
+            body = (
+                rf.MAGIC
+                + bytes([rf.PROTOCOL_VERSION])
+                + rf.pack_text(MODEL)
+                + rf.pack_text(SERIAL)
+                + rf.pack_text(FIRMWARE)
+                + struct.pack("<HH", MAX_WIDTH, MAX_HEIGHT)
+            )
             self._reply(io, rf.IDENT_OK, seq, body)
         elif kind == rf.SET_RES:
             w, h = struct.unpack_from("<HH", payload)
             if not (16 <= w <= MAX_WIDTH and 16 <= h <= MAX_HEIGHT):
-                self._reply(io, rf.ERROR, seq, bytes([2]) + f"resolution {w}x{h} outside "
-                            f"16x16..{MAX_WIDTH}x{MAX_HEIGHT}".encode())
+                self._reply(
+                    io,
+                    rf.ERROR,
+                    seq,
+                    bytes([2])
+                    + f"resolution {w}x{h} outside 16x16..{MAX_WIDTH}x{MAX_HEIGHT}".encode(),
+                )
                 return
-            from studio.subject import ScannerGrid
+            from studio.scanner import ScannerGrid
+
             scale = w / self.base_grid.width
-            self.grid = ScannerGrid(width=w, height=h, fx=self.base_grid.fx * scale,
-                                    fy=self.base_grid.fy * scale)
+            self.grid = ScannerGrid(
+                width=w, height=h, fx=self.base_grid.fx * scale, fy=self.base_grid.fy * scale
+            )
             self._reply(io, rf.RES_OK, seq, struct.pack("<HH", w, h))
         elif kind == rf.SCAN:
             pose, _ = rf.unpack_text(payload, 0)
-            from studio.subject import MOUTH_SHAPES
+            from studio.mouth import MOUTH_SHAPES
+
             if pose not in MOUTH_SHAPES:
-                self._reply(io, rf.ERROR, seq, bytes([3]) + f"unknown pose {pose!r}; poses are "
-                            f"{', '.join(MOUTH_SHAPES)}".encode())
+                self._reply(
+                    io,
+                    rf.ERROR,
+                    seq,
+                    bytes([3])
+                    + f"unknown pose {pose!r}; poses are {', '.join(MOUTH_SHAPES)}".encode(),
+                )
                 return
             counts = self.counts(pose)
             stream = rf.encode_range(counts, self.encoding)
@@ -232,9 +258,25 @@ class Emulator:
             self._next_id += 1
             self.scans[scan_id] = (stream, *rf.scan_check(counts))
             g = self.grid
-            self._reply(io, rf.SCAN_OK, seq, rf.SCAN_OK_FMT.pack(
-                scan_id, g.width, g.height, g.fx, g.fy, g.cx, g.cy, DEPTH_UNIT_M, self.encoding,
-                len(stream), self.chunk_bytes, chunks))
+            self._reply(
+                io,
+                rf.SCAN_OK,
+                seq,
+                rf.SCAN_OK_FMT.pack(
+                    scan_id,
+                    g.width,
+                    g.height,
+                    g.fx,
+                    g.fy,
+                    g.cx,
+                    g.cy,
+                    DEPTH_UNIT_M,
+                    self.encoding,
+                    len(stream),
+                    self.chunk_bytes,
+                    chunks,
+                ),
+            )
         elif kind == rf.SEND:
             scan_id, first = rf.SEND_FMT.unpack_from(payload)
             if scan_id not in self.scans:
@@ -249,7 +291,8 @@ class Emulator:
 
     def counts(self, pose: str) -> np.ndarray:
         """The range image of a pose on the current grid, as depth counts (h, w) uint16."""
-        from studio.subject import range_image
+        from studio.scanner import range_image
+
         key = (pose, self.grid)
         if key not in self._cache:
             depth = range_image(pose, self.grid, seed=self.seed)
@@ -263,8 +306,8 @@ class Emulator:
         rate = None if self.baudrate is None else self.baudrate / 10.0
         for index in range(first, chunks):
             if io.pending():
-                return                      # a new request: the host wants something else
-            part = stream[index * self.chunk_bytes:(index + 1) * self.chunk_bytes]
+                return  # a new request: the host wants something else
+            part = stream[index * self.chunk_bytes : (index + 1) * self.chunk_bytes]
             frame = rf.encode_frame(rf.DATA, index, rf.DATA_HEAD.pack(scan_id, index) + part)
             for fault in self.faults:
                 if not fault.hits(index):
@@ -273,7 +316,7 @@ class Emulator:
                 log.debug("fault %s at chunk %d", fault.kind, index)
                 if fault.kind == "drop":
                     cut = len(frame) // 2
-                    frame = frame[:cut] + frame[cut + 7:]
+                    frame = frame[:cut] + frame[cut + 7 :]
                 elif fault.kind == "flip":
                     body = bytearray(frame)
                     body[rf.HEADER.size + 2 + rf.DATA_HEAD.size + len(part) // 3] ^= 0x10
@@ -283,7 +326,7 @@ class Emulator:
                 elif fault.kind == "stall":
                     self._stop.wait(fault.stall_s)
                 elif fault.kind == "disconnect":
-                    io.write(frame[:len(frame) // 2])
+                    io.write(frame[: len(frame) // 2])
                     io.close_by_fault()
                     raise _Closed()
                 elif fault.kind == "silent":

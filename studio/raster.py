@@ -6,6 +6,7 @@ front and where on it the pixel lands. Triangles of the synthetic head are about
 so every triangle is expanded into the pixel centres inside its bounding box at once (no Python
 loop over triangles) and a sort keeps the nearest candidate per pixel.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -39,8 +40,9 @@ class Raster:
         return out
 
 
-def rasterise(pixels: np.ndarray, depth: np.ndarray, faces: np.ndarray,
-              width: int, height: int) -> Raster:
+def rasterise(
+    pixels: np.ndarray, depth: np.ndarray, faces: np.ndarray, width: int, height: int
+) -> Raster:
     """Rasterise projected triangles, nearest first; samples at integer pixel centres.
 
     pixels : (n, 2) float64, vertex positions in pixels (x = column, y = row; (0, 0) is the
@@ -50,8 +52,8 @@ def rasterise(pixels: np.ndarray, depth: np.ndarray, faces: np.ndarray,
     faces  : (m, 3) int vertex indices.
     """
     faces = np.asarray(faces, dtype=np.int64)
-    p = pixels[faces]                     # (m, 3, 2)
-    z = depth[faces]                      # (m, 3)
+    p = pixels[faces]  # (m, 3, 2)
+    z = depth[faces]  # (m, 3)
     lo = np.ceil(p.min(axis=1)).astype(np.int64)
     hi = np.floor(p.max(axis=1)).astype(np.int64)
     lo = np.maximum(lo, 0)
@@ -88,7 +90,7 @@ def rasterise(pixels: np.ndarray, depth: np.ndarray, faces: np.ndarray,
     wz /= wz.sum(axis=1, keepdims=True)
     pixel_depth = 1.0 / (ws / z[tri]).sum(axis=1)
     key = py * width + px
-    order = np.lexsort((tri, pixel_depth, key))     # ties broken by triangle id: deterministic
+    order = np.lexsort((tri, pixel_depth, key))  # ties broken by triangle id: deterministic
     key_sorted = key[order]
     first = order[np.r_[True, key_sorted[1:] != key_sorted[:-1]]]
     face.reshape(-1)[key[first]] = tri[first]

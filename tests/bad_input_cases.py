@@ -21,6 +21,7 @@ group) and reported as such.
 ``python -m tests.bad_input_cases serve`` is the server's entry point (one JSON request a line
 on stdin, one JSON answer a line on stdout).
 """
+
 from __future__ import annotations
 
 import json
@@ -36,8 +37,8 @@ from pathlib import Path
 from typing import Any, Callable
 
 ROOT = Path(__file__).resolve().parents[1]
-VISEMES = ("sil", "aa")            # the user inventory's visemes; "sil" is its neutral
-CHANGED = "aa"                     # the viseme whose files the scan and photo cases damage
+VISEMES = ("sil", "aa")  # the user inventory's visemes; "sil" is its neutral
+CHANGED = "aa"  # the viseme whose files the scan and photo cases damage
 SPEECH_S = 1.0
 RATE_HZ = 16000
 # The studio camera at a quarter of its resolution (the same view): photos in 0.7 s, not 4.5.
@@ -47,35 +48,49 @@ SCAN_GRID = dict(width=96, height=114, fx=190.0, fy=190.0)
 # session.toml of the base, as TOML literals per section and key (a case edits one).
 BASE_TABLES: dict[str, dict[str, str]] = {
     "session": {"name": '"bad"', "visemes": '"visemes.toml"'},
-    "capture": {"source": '"files"', "scans": '"scans/{viseme}.ply"',
-                "landmarks": '"landmarks/{viseme}.json"', "units": '"m"',
-                "scanner_position_m": "[0.0, 0.0, 0.0]"},
-    "camera": {"photos": '"photos/{viseme}.tif"', "encoding": '"srgb_display"',
-               "calibration": '"camera.json"'},          # chart_corners_px: see build_base
-    "speech": {"audio": '"speech.wav"', "transcript": '"speech.txt"',
-               "labels": '"speech.TextGrid"'},
-    "render": {"fps": "30", "size": "[128, 128]", "texture_px": "128",
-               "interpolation": '"sine"'},
+    "capture": {
+        "source": '"files"',
+        "scans": '"scans/{viseme}.ply"',
+        "landmarks": '"landmarks/{viseme}.json"',
+        "units": '"m"',
+        "scanner_position_m": "[0.0, 0.0, 0.0]",
+    },
+    "camera": {
+        "photos": '"photos/{viseme}.tif"',
+        "encoding": '"srgb_display"',
+        "calibration": '"camera.json"',
+    },  # chart_corners_px: see build_base
+    "speech": {
+        "audio": '"speech.wav"',
+        "transcript": '"speech.txt"',
+        "labels": '"speech.TextGrid"',
+    },
+    "render": {"fps": "30", "size": "[128, 128]", "texture_px": "128", "interpolation": '"sine"'},
 }
 
 
 def toml_text(tables: dict[str, dict[str, str]]) -> str:
-    return "".join(f"[{section}]\n" + "".join(f"{k} = {v}\n" for k, v in keys.items()) + "\n"
-                   for section, keys in tables.items())
+    return "".join(
+        f"[{section}]\n" + "".join(f"{k} = {v}\n" for k, v in keys.items()) + "\n"
+        for section, keys in tables.items()
+    )
 
 
 def env() -> dict[str, str]:
     out = dict(os.environ)
-    out["PYTHONPATH"] = str(ROOT) + (os.pathsep + out["PYTHONPATH"] if out.get("PYTHONPATH")
-                                     else "")
+    out["PYTHONPATH"] = str(ROOT) + (
+        os.pathsep + out["PYTHONPATH"] if out.get("PYTHONPATH") else ""
+    )
     out.pop("VISEMESH_PIPELINE", None)
     return out
 
 
 # -- the base session ---------------------------------------------------------------------------
 
+
 def write_wav(path: Path, samples, rate: int = RATE_HZ) -> None:
     import numpy as np
+
     with wave.open(str(path), "wb") as out:
         out.setnchannels(1)
         out.setsampwidth(2)
@@ -85,6 +100,7 @@ def write_wav(path: Path, samples, rate: int = RATE_HZ) -> None:
 
 def speech_samples(seconds: float = SPEECH_S):
     import numpy as np
+
     t = np.arange(int(round(seconds * RATE_HZ))) / RATE_HZ
     return np.round(0.3 * 32767 * np.sin(2 * np.pi * 220 * t)).astype("<i2")
 
@@ -92,17 +108,23 @@ def speech_samples(seconds: float = SPEECH_S):
 def write_labels(path: Path, end_s: float = 0.9, duration_s: float = SPEECH_S) -> None:
     """A TextGrid ("words", "phones") of "ma": M then AA, ending at ``end_s``."""
     from visemesh.speech.labels import write_textgrid
+
     mid = 0.1 + (end_s - 0.1) / 3
-    write_textgrid(path, [("words", [(0.1, end_s, "ma")]),
-                          ("phones", [(0.1, mid, "M"), (mid, end_s, "AA")])], duration_s)
+    write_textgrid(
+        path,
+        [("words", [(0.1, end_s, "ma")]), ("phones", [(0.1, mid, "M"), (mid, end_s, "AA")])],
+        duration_s,
+    )
 
 
 def scan_points(viseme: str):
     """(n, 3) float64 metres: the range finder's view of the subject, as the device sees it."""
     import numpy as np
-    from studio import subject
-    grid = subject.ScannerGrid(**SCAN_GRID)
-    depth = subject.range_image(viseme, grid)
+
+    from studio import scanner
+
+    grid = scanner.ScannerGrid(**SCAN_GRID)
+    depth = scanner.range_image(viseme, grid)
     rows, cols = np.nonzero(depth)
     d = depth[rows, cols]
     return np.stack([(cols - grid.cx) / grid.fx * d, -(rows - grid.cy) / grid.fy * d, -d], 1)
@@ -110,29 +132,38 @@ def scan_points(viseme: str):
 
 def small_camera():
     import dataclasses
+
     from studio import camera
+
     c = camera.calibration()
     s = CAMERA_SCALE
-    return dataclasses.replace(c, width=round(c.width * s), height=round(c.height * s),
-                               fx=c.fx * s, fy=c.fy * s, cx=(c.cx + 0.5) * s - 0.5,
-                               cy=(c.cy + 0.5) * s - 0.5)
+    return dataclasses.replace(
+        c,
+        width=round(c.width * s),
+        height=round(c.height * s),
+        fx=c.fx * s,
+        fy=c.fy * s,
+        cx=(c.cx + 0.5) * s - 0.5,
+        cy=(c.cy + 0.5) * s - 0.5,
+    )
 
 
 def build_base(folder: Path) -> dict[str, dict[str, str]]:
     """Write the valid base session's files into ``folder`` (session.toml too); returns its
     tables (`BASE_TABLES` with the chart's corners)."""
     import numpy as np
-    from visemesh.texture.chart import CORNER_PATCHES
+
+    from studio import camera, landmarks
     from visemesh.formats import write_json, write_ply
     from visemesh.speech.phonemes import PHONES
-    from studio import camera, subject
+    from visemesh.texture.chart import CORNER_PATCHES
 
     folder = Path(folder)
     for sub in ("scans", "photos", "landmarks"):
         (folder / sub).mkdir(parents=True, exist_ok=True)
     for v in VISEMES:
         write_ply(folder / "scans" / f"{v}.ply", scan_points(v).astype(np.float32))
-        write_json(folder / "landmarks" / f"{v}.json", subject.landmarks_json(v))
+        write_json(folder / "landmarks" / f"{v}.json", landmarks.landmarks_json(v))
     cal = small_camera()
     for v in VISEMES:
         camera.write_photo(folder / "photos" / f"{v}.tif", camera.photo(v, cal))
@@ -144,11 +175,12 @@ def build_base(folder: Path) -> dict[str, dict[str, str]]:
     write_labels(folder / "speech.TextGrid")
     rest = ", ".join(f'"{p}"' for p in PHONES if p != "sil")
     (folder / "visemes.toml").write_text(
-        f'visemes = ["sil", "aa"]\nneutral = "sil"\n\n[phonemes]\naa = [{rest}]\n',
-        encoding="utf-8")
+        f'visemes = ["sil", "aa"]\nneutral = "sil"\n\n[phonemes]\naa = [{rest}]\n', encoding="utf-8"
+    )
     tables = json.loads(json.dumps(BASE_TABLES))
-    tables["camera"]["chart_corners_px"] = "[" + ", ".join(
-        f"[{x:.2f}, {y:.2f}]" for x, y in corners) + "]"
+    tables["camera"]["chart_corners_px"] = (
+        "[" + ", ".join(f"[{x:.2f}, {y:.2f}]" for x, y in corners) + "]"
+    )
     (folder / "session.toml").write_text(toml_text(tables), encoding="utf-8")
     return tables
 
@@ -162,7 +194,7 @@ class Sandbox:
     root: Path
     tables: dict[str, dict[str, str]]
     text: str | None = None
-    keep: list[int] = field(default_factory=list)     # fds held open while the case runs
+    keep: list[int] = field(default_factory=list)  # fds held open while the case runs
 
     @property
     def session(self) -> Path:
@@ -206,11 +238,17 @@ def leftovers(ws: Path) -> list[str]:
     (a session named "..", published beside out/)."""
     found = []
     if (ws / "cache").is_dir():
-        found += [f"cache/{p.relative_to(ws / 'cache').as_posix()}"
-                  for p in sorted((ws / "cache").rglob("*")) if p.is_file()]
+        found += [
+            f"cache/{p.relative_to(ws / 'cache').as_posix()}"
+            for p in sorted((ws / "cache").rglob("*"))
+            if p.is_file()
+        ]
     if (ws / "out").is_dir():
-        found += [f"out/{p.relative_to(ws / 'out').as_posix()}"
-                  for p in sorted((ws / "out").rglob("*")) if p.is_file()]
+        found += [
+            f"out/{p.relative_to(ws / 'out').as_posix()}"
+            for p in sorted((ws / "out").rglob("*"))
+            if p.is_file()
+        ]
     if ws.is_dir():
         for top in sorted(ws.iterdir()):
             if top.name in BOOKKEEPING or top.name == "out":
@@ -230,22 +268,34 @@ class Outcome:
     how: str = "forked"
 
     def describe(self, tail: int = 1500) -> str:
-        state = (f"killed after {self.seconds:.0f} s (still running)" if self.timed_out
-                 else f"exit {self.code} after {self.seconds:.1f} s")
+        state = (
+            f"killed after {self.seconds:.0f} s (still running)"
+            if self.timed_out
+            else f"exit {self.code} after {self.seconds:.1f} s"
+        )
         out = self.stdout[-tail:]
-        return (f"{state} ({self.how})\n--- stderr ---\n{self.stderr.rstrip()}\n"
-                f"--- stdout (tail) ---\n{out.rstrip()}")
+        return (
+            f"{state} ({self.how})\n--- stderr ---\n{self.stderr.rstrip()}\n"
+            f"--- stdout (tail) ---\n{out.rstrip()}"
+        )
 
 
 # -- running the CLI ----------------------------------------------------------------------------
+
 
 def run_fresh(argv: list[str], limit_s: float, folder: Path) -> Outcome:
     """``python -m pipeline ARGV`` in a new process (its own process group, killed whole at
     ``limit_s``)."""
     started = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, "-m", "pipeline", *argv], cwd=ROOT, env=env(),
-                            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, start_new_session=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pipeline", *argv],
+        cwd=ROOT,
+        env=env(),
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        start_new_session=True,
+    )
     try:
         out, err = proc.communicate(timeout=limit_s)
         timed_out = False
@@ -253,9 +303,14 @@ def run_fresh(argv: list[str], limit_s: float, folder: Path) -> Outcome:
         os.killpg(proc.pid, signal.SIGKILL)
         out, err = proc.communicate()
         timed_out = True
-    return Outcome(None if timed_out else proc.returncode, out.decode("utf-8", "replace"),
-                   err.decode("utf-8", "replace"), time.perf_counter() - started, timed_out,
-                   how="python -m pipeline")
+    return Outcome(
+        None if timed_out else proc.returncode,
+        out.decode("utf-8", "replace"),
+        err.decode("utf-8", "replace"),
+        time.perf_counter() - started,
+        timed_out,
+        how="python -m pipeline",
+    )
 
 
 class CliServer:
@@ -263,10 +318,17 @@ class CliServer:
     docstring). One request at a time; use one server per worker thread."""
 
     def __init__(self) -> None:
-        self.proc = subprocess.Popen([sys.executable, "-m", "tests.bad_input_cases", "serve"],
-                                     cwd=ROOT, env=env(), stdin=subprocess.PIPE,
-                                     stdout=subprocess.PIPE, stderr=None, text=True, bufsize=1,
-                                     start_new_session=True)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "tests.bad_input_cases", "serve"],
+            cwd=ROOT,
+            env=env(),
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=None,
+            text=True,
+            bufsize=1,
+            start_new_session=True,
+        )
         self.ready = False
 
     def wait_ready(self, timeout_s: float = 120.0) -> None:
@@ -286,9 +348,13 @@ class CliServer:
         if not line:
             raise RuntimeError("the CLI server died")
         answer = json.loads(line)
-        return Outcome(answer["code"], out.read_text("utf-8", "replace"),
-                       err.read_text("utf-8", "replace"), answer["seconds"],
-                       answer["timed_out"])
+        return Outcome(
+            answer["code"],
+            out.read_text("utf-8", "replace"),
+            err.read_text("utf-8", "replace"),
+            answer["seconds"],
+            answer["timed_out"],
+        )
 
     def close(self) -> None:
         if self.proc.poll() is None:
@@ -303,6 +369,7 @@ class CliServer:
 def _child(request: dict[str, Any], main: Callable[[list[str]], int]) -> None:
     """In the forked child: run the CLI as ``python -m pipeline`` would, then exit."""
     import traceback
+
     code = 1
     try:
         os.setsid()
@@ -324,7 +391,7 @@ def _child(request: dict[str, Any], main: Callable[[list[str]], int]) -> None:
             else:
                 print(exc.code, file=sys.stderr)
                 code = 1
-        except BaseException:       # what the interpreter does with an uncaught exception
+        except BaseException:  # what the interpreter does with an uncaught exception
             traceback.print_exc()
             code = 1
     finally:
@@ -338,9 +405,12 @@ def _child(request: dict[str, Any], main: Callable[[list[str]], int]) -> None:
 def serve() -> None:
     """The server loop: import what a run needs, then fork one child per request line."""
     import dask.threaded  # noqa: F401 - warm imports only; the children start from here
-    from pipeline import engine
+
+    from pipeline import engine  # noqa: F401 - warm imports only
     from pipeline.cli import main
-    engine.load_pipeline(engine.pipeline_ref())
+    from pipeline.loader import load_pipeline, pipeline_ref
+
+    load_pipeline(pipeline_ref())
     try:
         import colour  # noqa: F401 - the colour stage's library, 3-5 s to import
     except ImportError:
@@ -368,8 +438,13 @@ def serve() -> None:
                 break
             time.sleep(0.01)
         code = None if timed_out else os.waitstatus_to_exitcode(status)
-        print(json.dumps({"code": code, "timed_out": timed_out,
-                          "seconds": time.perf_counter() - started}), file=reply, flush=True)
+        print(
+            json.dumps(
+                {"code": code, "timed_out": timed_out, "seconds": time.perf_counter() - started}
+            ),
+            file=reply,
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

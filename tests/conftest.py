@@ -1,4 +1,5 @@
 """Shared fixtures: a toy session folder and a CLI runner bound to the toy pipeline."""
+
 from __future__ import annotations
 
 import os

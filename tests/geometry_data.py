@@ -5,6 +5,7 @@ A "scan" is what a frontal range finder at the origin (looking down -z) sees of 
 around z = -0.5 m: area-uniform samples of the visible surface (a depth test per angular pixel),
 0.2 mm noise along the ray, 1 % outliers, a few small holes. Everything is seeded.
 """
+
 from __future__ import annotations
 
 import json
@@ -25,12 +26,17 @@ VISEME_SHAPES: dict[str, dict[str, float]] = {
     "PP": {"mouthPress_L": 0.6, "mouthPress_R": 0.6, "mouthRollLower": 0.3},
     "FF": {"mouthRollLower": 0.7, "mouthUpperUp_L": 0.3, "mouthUpperUp_R": 0.3, "jawOpen": 0.1},
     "aa": {"jawOpen": 0.6, "mouthLowerDown_L": 0.4, "mouthLowerDown_R": 0.4},
-    "E": {"mouthStretch_L": 0.6, "mouthStretch_R": 0.6, "jawOpen": 0.25,
-          "mouthSmile_L": 0.3, "mouthSmile_R": 0.3},
+    "E": {
+        "mouthStretch_L": 0.6,
+        "mouthStretch_R": 0.6,
+        "jawOpen": 0.25,
+        "mouthSmile_L": 0.3,
+        "mouthSmile_R": 0.3,
+    },
     "oh": {"mouthFunnel": 0.7, "jawOpen": 0.35},
     "ou": {"mouthPucker": 0.9, "mouthFunnel": 0.3, "jawOpen": 0.1},
 }
-PLACE = np.array([0.0, 0.0, -0.62])        # ICT nose tip (z 0.131) ends near z = -0.49
+PLACE = np.array([0.0, 0.0, -0.62])  # ICT nose tip (z 0.131) ends near z = -0.49
 
 
 def have_ict() -> bool:
@@ -56,9 +62,17 @@ def face_triangles(z) -> np.ndarray:
     return (poly >= lo) & (poly <= hi)
 
 
-def sample_scan(vertices: np.ndarray, faces: np.ndarray, seed: int, n_points: int = 60000,
-                noise_m: float = 0.0002, outlier_frac: float = 0.01, holes: int = 4,
-                hole_radius_m: float = 0.003, pixel_rad: float = 0.0008):
+def sample_scan(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    seed: int,
+    n_points: int = 60000,
+    noise_m: float = 0.0002,
+    outlier_frac: float = 0.01,
+    holes: int = 4,
+    hole_radius_m: float = 0.003,
+    pixel_rad: float = 0.0008,
+):
     """Visible-surface sampling from a scanner at the origin.
 
     Returns dict: points (n, 3) noisy with outliers, clean (n, 3) noise-free (NaN for
@@ -98,10 +112,12 @@ def sample_scan(vertices: np.ndarray, faces: np.ndarray, seed: int, n_points: in
     noisy = clean + ray * rng.normal(0, noise_m, (len(idx), 1))
     n_out = int(outlier_frac * len(idx))
     out_pts = noisy[rng.integers(len(noisy), size=n_out)] + rng.uniform(-0.02, 0.02, (n_out, 3))
-    return {"points": np.vstack([noisy, out_pts]),
-            "clean": np.vstack([clean, np.full((n_out, 3), np.nan)]),
-            "tri": np.concatenate([pick[idx], -np.ones(n_out, np.int64)]),
-            "normals": np.vstack([fn[pick[idx]], np.zeros((n_out, 3))])}
+    return {
+        "points": np.vstack([noisy, out_pts]),
+        "clean": np.vstack([clean, np.full((n_out, 3), np.nan)]),
+        "tri": np.concatenate([pick[idx], -np.ones(n_out, np.int64)]),
+        "normals": np.vstack([fn[pick[idx]], np.zeros((n_out, 3))]),
+    }
 
 
 def head_turn(yaw_deg: float, pitch_deg: float, roll_deg: float = 0.0) -> np.ndarray:
@@ -114,8 +130,14 @@ def head_turn(yaw_deg: float, pitch_deg: float, roll_deg: float = 0.0) -> np.nda
     return rz @ ry @ rx
 
 
-def ict_case(viseme: str, seed: int = 0, n_points: int = 60000, landmark_noise_m: float = 0.0015,
-             noise_m: float = 0.0002, turn_deg: tuple[float, ...] = (0.0, 0.0)):
+def ict_case(
+    viseme: str,
+    seed: int = 0,
+    n_points: int = 60000,
+    landmark_noise_m: float = 0.0015,
+    noise_m: float = 0.0002,
+    turn_deg: tuple[float, ...] = (0.0, 0.0),
+):
     """One ICT viseme: scan, true landmarks, perturbed landmarks, true mesh. noise_m is the
     scan's range noise; turn_deg (yaw, pitch[, roll]) turns the head about its placement
     first."""
@@ -130,8 +152,14 @@ def ict_case(viseme: str, seed: int = 0, n_points: int = 60000, landmark_noise_m
     rng = np.random.default_rng([seed + 1000, list(VISEME_SHAPES).index(viseme)])
     true_lm = v[z["landmarks68"]]
     noisy_lm = true_lm + rng.normal(0, landmark_noise_m / np.sqrt(3), true_lm.shape)
-    return {"scan": scan, "vertices": v, "faces": f, "face_tri": face_triangles(z),
-            "true_landmarks": true_lm, "landmarks": noisy_lm}
+    return {
+        "scan": scan,
+        "vertices": v,
+        "faces": f,
+        "face_tri": face_triangles(z),
+        "true_landmarks": true_lm,
+        "landmarks": noisy_lm,
+    }
 
 
 # a short fit schedule for the tests on the built-in template

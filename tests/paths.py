@@ -1,4 +1,5 @@
 """Where the tests find the project and the real data beside it (../shared/data)."""
+
 from __future__ import annotations
 
 from pathlib import Path

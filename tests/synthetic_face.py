@@ -5,6 +5,7 @@ geometry and texture stages exist: a curved skin sheet around z = -0.5 m facing 
 whose lower lip opens per viseme, and a cavity sheet (part 4) behind it; an atlas with one UV
 seam; textures that differ per viseme (tint + checker), linear light.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -17,8 +18,10 @@ def face(n_visemes: int = 3, grid: int = 24, texture_px: int = 64, seed: int = 0
     faces_uv (m, 3) int32, vertex_of_uv (k,) int32, textures (V, px, px, 3) float32 linear."""
     rng = np.random.default_rng(seed)
     s = np.linspace(-1.0, 1.0, grid)
-    gx, gy = np.meshgrid(s, s)                       # row 0 = bottom (y = -1)
-    skin = np.stack([0.08 * gx, 0.10 * gy, -0.5 + 0.04 * (1 - 0.5 * (gx**2 + gy**2))], -1).reshape(-1, 3)
+    gx, gy = np.meshgrid(s, s)  # row 0 = bottom (y = -1)
+    skin = np.stack([0.08 * gx, 0.10 * gy, -0.5 + 0.04 * (1 - 0.5 * (gx**2 + gy**2))], -1).reshape(
+        -1, 3
+    )
     cavity = skin.copy()
     cavity[:, :2] *= 0.35
     cavity[:, 1] -= 0.03
@@ -63,20 +66,33 @@ def face(n_visemes: int = 3, grid: int = 24, texture_px: int = 64, seed: int = 0
         tex = tint * (0.7 + 0.3 * checker[..., None])
         textures.append(tex)
     textures = np.asarray(textures, np.float32)
-    return {"vertices": vertices, "faces": faces, "part": part, "uv": uv, "faces_uv": faces_uv,
-            "vertex_of_uv": vertex_of_uv, "textures": textures}
+    return {
+        "vertices": vertices,
+        "faces": faces,
+        "part": part,
+        "uv": uv,
+        "faces_uv": faces_uv,
+        "vertex_of_uv": vertex_of_uv,
+        "textures": textures,
+    }
 
 
 def write_inputs(data: dict, folder: Path, visemes: tuple[str, ...], weights: np.ndarray) -> dict:
     """Write the upstream files render reads; returns render's inputs dict."""
     import OpenImageIO as oiio
+
     folder.mkdir(parents=True, exist_ok=True)
     fitted, textures = {}, {}
     landmarks = np.full(68, -1, np.int32)
     for i, v in enumerate(visemes):
         fitted[v] = folder / f"fitted_{v}.npz"
-        np.savez(fitted[v], vertices=data["vertices"][i], faces=data["faces"], part=data["part"],
-                 landmarks=landmarks)
+        np.savez(
+            fitted[v],
+            vertices=data["vertices"][i],
+            faces=data["faces"],
+            part=data["part"],
+            landmarks=landmarks,
+        )
         textures[v] = folder / f"texture_{v}.exr"
         tex = data["textures"][i]
         spec = oiio.ImageSpec(tex.shape[1], tex.shape[0], 3, oiio.HALF)

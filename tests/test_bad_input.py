@@ -9,6 +9,7 @@ The cases run up front, two at a time, when the module's first case asks for its
 `outcomes` fixture); most in a child forked from a warm CLI process, a few (FRESH) in a new
 ``python -m pipeline``.
 """
+
 from __future__ import annotations
 
 import json
@@ -38,42 +39,48 @@ class Case:
     id: str
     mutate: Callable[[bic.Sandbox], list[str] | None] | None
     args: tuple[str, ...]
-    names: tuple[str, ...]           # what the error line must name
+    names: tuple[str, ...]  # what the error line must name
     code: int = 2
-    clean: bool = True               # refused before anything ran: no entry, no output
+    clean: bool = True  # refused before anything ran: no entry, no output
     limit_s: float = LIMIT_S
-    fresh: bool = False              # run in a new `python -m pipeline`
-    absent: Callable[[bic.Sandbox], Path] | None = None   # a path the run must not create
+    fresh: bool = False  # run in a new `python -m pipeline`
+    absent: Callable[[bic.Sandbox], Path] | None = None  # a path the run must not create
 
 
 # -- mutations ----------------------------------------------------------------------------------
 
+
 def setting(section: str, key: str, literal: str):
     def mutate(sb: bic.Sandbox) -> None:
         sb.set(section, key, literal)
+
     return mutate
 
 
 def session_text(text: str):
     def mutate(sb: bic.Sandbox) -> None:
         sb.text = text
+
     return mutate
 
 
 def append_toml(extra: str):
     def mutate(sb: bic.Sandbox) -> None:
         sb.text = bic.toml_text(sb.tables) + extra
+
     return mutate
 
 
 def write_bytes(rel: str, data: bytes):
     def mutate(sb: bic.Sandbox) -> None:
         (sb.session / rel).write_bytes(data)
+
     return mutate
 
 
 def garbage(n: int = 4096, seed: int = 1) -> bytes:
     import numpy as np
+
     return np.random.default_rng(seed).integers(0, 256, n, dtype=np.uint8).tobytes()
 
 
@@ -87,27 +94,31 @@ PHOTO_NAME = f"{bic.CHANGED}.tif"
 
 def ply_header(old: bytes, new: bytes):
     """Replace the header line matching the regex ``old`` with ``new``."""
+
     def mutate(sb: bic.Sandbox) -> None:
         path = sb.session / SCAN
         head, sep, body = path.read_bytes().partition(b"end_header\n")
         changed, n = re.subn(rb"(?m)^" + old + rb"$", new, head, count=1)
         assert n == 1, (old, head)
         path.write_bytes(changed + sep + body)
+
     return mutate
 
 
 def ply_truncated(sb: bic.Sandbox) -> None:
     path = sb.session / SCAN
     head, sep, body = path.read_bytes().partition(b"end_header\n")
-    path.write_bytes(head + sep + body[:len(body) // 2 + 5])
+    path.write_bytes(head + sep + body[: len(body) // 2 + 5])
 
 
 def ply_points(change: Callable):
     def mutate(sb: bic.Sandbox) -> None:
         from visemesh.formats import read_ply, write_ply
+
         path = sb.session / SCAN
         points = read_ply(path).points.astype("float64")
         write_ply(path, change(points).astype("float32"))
+
     return mutate
 
 
@@ -120,6 +131,7 @@ def with_nan(points):
 def inventory(text: str):
     def mutate(sb: bic.Sandbox) -> None:
         (sb.session / "visemes.toml").write_text(text, encoding="utf-8")
+
     return mutate
 
 
@@ -133,7 +145,9 @@ def landmark_70(sb: bic.Sandbox) -> None:
 def grey_photo(sb: bic.Sandbox) -> None:
     import numpy as np
     import OpenImageIO as oiio
+
     from visemesh.texture.images import write_image
+
     cam = json.loads((sb.session / "camera.json").read_text())
     data = np.full((cam["height"], cam["width"], 1), 30000, np.uint16)
     spec = oiio.ImageSpec(cam["width"], cam["height"], 1, oiio.UINT16)
@@ -190,9 +204,10 @@ def missing_scan(sb: bic.Sandbox) -> None:
 
 def serial(port: Callable[[bic.Sandbox], str]):
     def mutate(sb: bic.Sandbox) -> None:
-        shutil.rmtree(sb.session / "scans")      # nothing taken yet: capture asks the device
+        shutil.rmtree(sb.session / "scans")  # nothing taken yet: capture asks the device
         sb.set("capture", "source", '"serial"')
         sb.set("capture", "port", json.dumps(port(sb)))
+
     return mutate
 
 
@@ -217,17 +232,31 @@ BAKE = ("--only", "bake")
 
 CASES = [
     # session.toml
-    Case("session-not-toml", session_text('[session\nname = "bad"\n'), SEG, ("session.toml",),
-         fresh=True),
+    Case(
+        "session-not-toml",
+        session_text('[session\nname = "bad"\n'),
+        SEG,
+        ("session.toml",),
+        fresh=True,
+    ),
     Case("session-unknown-section", append_toml("[bogus]\nx = 1\n"), SEG, ("[bogus]",)),
     Case("session-unknown-key", setting("render", "fpss", "30"), SEG, ("fpss", "[render]")),
     Case("session-wrong-type", setting("render", "fps", '"thirty"'), TIM, ("[render] fps",)),
     Case("name-dotdot", setting("session", "name", '".."'), SEG, ("[session] name",)),
-    Case("name-absolute-folder", name_absolute, SEG, ("[session] name",),
-         absent=lambda sb: sb.root / "elsewhere"),
+    Case(
+        "name-absolute-folder",
+        name_absolute,
+        SEG,
+        ("[session] name",),
+        absent=lambda sb: sb.root / "elsewhere",
+    ),
     Case("name-with-slash", setting("session", "name", '"a/b"'), SEG, ("[session] name",)),
-    Case("name-control-char", setting("session", "name", '"bad\\u0007name"'), SEG,
-         ("[session] name",)),
+    Case(
+        "name-control-char",
+        setting("session", "name", '"bad\\u0007name"'),
+        SEG,
+        ("[session] name",),
+    ),
     Case("fps-0", setting("render", "fps", "0"), TIM, ("[render] fps",)),
     Case("fps-10000", setting("render", "fps", "10000"), TIM, ("[render] fps",)),
     Case("size-0x0", setting("render", "size", "[0, 0]"), SEG, ("[render] size",)),
@@ -235,23 +264,43 @@ CASES = [
     Case("size-100000", setting("render", "size", "[100000, 100000]"), SEG, ("[render] size",)),
     Case("size-odd-511", setting("render", "size", "[511, 512]"), SEG, ("[render] size",)),
     Case("texture-px-0", setting("render", "texture_px", "0"), SEG, ("[render] texture_px",)),
-    Case("interpolation-bogus", setting("render", "interpolation", '"bogus"'), TIM,
-         ("[render] interpolation",)),
+    Case(
+        "interpolation-bogus",
+        setting("render", "interpolation", '"bogus"'),
+        TIM,
+        ("[render] interpolation",),
+    ),
     Case("source-usb", setting("capture", "source", '"usb"'), CAP, ("[capture] source",)),
     Case("units-inch", setting("capture", "units", '"inch"'), CAP, ("[capture] units",)),
-    Case("scanner-position-2-numbers", setting("capture", "scanner_position_m", "[0, 0]"), CAP,
-         ("[capture] scanner_position_m",)),
-    Case("chart-corners-3-pairs",
-         setting("camera", "chart_corners_px", "[[10, 10], [50, 10], [50, 40]]"), COL,
-         ("[camera] chart_corners_px",)),
+    Case(
+        "scanner-position-2-numbers",
+        setting("capture", "scanner_position_m", "[0, 0]"),
+        CAP,
+        ("[capture] scanner_position_m",),
+    ),
+    Case(
+        "chart-corners-3-pairs",
+        setting("camera", "chart_corners_px", "[[10, 10], [50, 10], [50, 40]]"),
+        COL,
+        ("[camera] chart_corners_px",),
+    ),
     Case("audio-absolute-outside", audio_absolute, SEG, ("[speech] audio",)),
     Case("scans-parent-folder", scans_outside, CAP, ("[capture] scans",)),
     Case("audio-symlink-outside", audio_symlink, SEG, ("speech.wav", "outside")),
     # the viseme inventory
-    Case("inventory-viseme-escapes", inventory('visemes = ["sil", "../../escape"]\n'), CAP,
-         ("../../escape",), absent=lambda sb: sb.root / "escape.ply"),
-    Case("inventory-viseme-twice", inventory('visemes = ["sil", "aa", "aa"]\n'), TIM,
-         ("visemes.toml",)),
+    Case(
+        "inventory-viseme-escapes",
+        inventory('visemes = ["sil", "../../escape"]\n'),
+        CAP,
+        ("../../escape",),
+        absent=lambda sb: sb.root / "escape.ply",
+    ),
+    Case(
+        "inventory-viseme-twice",
+        inventory('visemes = ["sil", "aa", "aa"]\n'),
+        TIM,
+        ("visemes.toml",),
+    ),
     Case("inventory-not-toml", inventory("visemes = [sil, aa\n"), TIM, ("visemes.toml",)),
     Case("scan-missing", missing_scan, CAP, (SCAN_NAME,)),
     # the command line
@@ -262,51 +311,97 @@ CASES = [
     Case("wait-nan", None, SEG + ("--wait", "nan"), ("--wait",)),
     Case("scheduler-bogus", None, SEG + ("--scheduler", "bogus"), ("--scheduler bogus",)),
     Case("only-no-such-stage", None, ("--only", "nosuchstage"), ("--only nosuchstage",)),
-    Case("force-no-such-stage", None, SEG + ("--force", "nosuchstage"),
-         ("--force nosuchstage",)),
+    Case("force-no-such-stage", None, SEG + ("--force", "nosuchstage"), ("--force nosuchstage",)),
     Case("set-unknown-param", None, SEG + ("--set", "fit.nosuch=1"), ("fit", "nosuch")),
     Case("set-bad-format", None, SEG + ("--set", "badformat"), ("--set", "badformat")),
     Case("set-setting-not-param", None, SEG + ("--set", "render.fps=60"), ("render", "fps")),
     Case("recapture-files-session", None, CAP + ("--recapture",), ("--recapture",)),
     # scans
     Case("scan-empty", write_bytes(SCAN, b""), CAP, (SCAN_NAME,)),
-    Case("scan-vertex-count-20k59", ply_header(rb"element vertex \d+", b"element vertex 20k59"),
-         CAP, (SCAN_NAME,)),
-    Case("scan-property-quad", ply_header(rb"property float x", b"property quad x"), CAP,
-         (SCAN_NAME,)),
+    Case(
+        "scan-vertex-count-20k59",
+        ply_header(rb"element vertex \d+", b"element vertex 20k59"),
+        CAP,
+        (SCAN_NAME,),
+    ),
+    Case(
+        "scan-property-quad",
+        ply_header(rb"property float x", b"property quad x"),
+        CAP,
+        (SCAN_NAME,),
+    ),
     Case("scan-truncated-body", ply_truncated, CAP, (SCAN_NAME,)),
     Case("scan-nan-coordinates", ply_points(with_nan), CAP, (SCAN_NAME,)),
     Case("scan-10-points", ply_points(lambda p: p[:10]), CAP, (SCAN_NAME,)),
     Case("scan-garbage-bytes", write_bytes(SCAN, garbage()), CAP, (SCAN_NAME,), fresh=True),
-    Case("scan-millimetres-as-metres", ply_points(lambda p: p * 1000.0), CAP,
-         (SCAN_NAME, "units")),
-    Case("landmarks-not-json", write_bytes(LANDMARKS, b'{"scheme": "ibug68", "points": {'), CAP,
-         (LANDMARKS_NAME,)),
+    Case("scan-millimetres-as-metres", ply_points(lambda p: p * 1000.0), CAP, (SCAN_NAME, "units")),
+    Case(
+        "landmarks-not-json",
+        write_bytes(LANDMARKS, b'{"scheme": "ibug68", "points": {'),
+        CAP,
+        (LANDMARKS_NAME,),
+    ),
     Case("landmark-index-70", landmark_70, CAP, (LANDMARKS_NAME, "70")),
     # photos and the camera
     Case("photo-not-an-image", write_bytes(PHOTO, garbage(20000, seed=2)), COL, (PHOTO_NAME,)),
     Case("photo-one-channel", grey_photo, COL, (PHOTO_NAME,)),
-    Case("camera-not-json", write_bytes("camera.json", b'{"width": 256, "height": '), BAKE,
-         ("camera.json",), limit_s=BAKE_LIMIT_S),
-    Case("camera-missing-keys", camera_missing_keys, BAKE, ("camera.json", "fx"),
-         limit_s=BAKE_LIMIT_S),
+    Case(
+        "camera-not-json",
+        write_bytes("camera.json", b'{"width": 256, "height": '),
+        BAKE,
+        ("camera.json",),
+        limit_s=BAKE_LIMIT_S,
+    ),
+    Case(
+        "camera-missing-keys",
+        camera_missing_keys,
+        BAKE,
+        ("camera.json", "fx"),
+        limit_s=BAKE_LIMIT_S,
+    ),
     # speech
     Case("audio-empty-wav", empty_wav, SEG, ("speech.wav",)),
-    Case("audio-garbage-bytes", write_bytes("speech.wav", garbage(8000, seed=3)), SEG,
-         ("speech.wav",)),
-    Case("transcript-not-utf8", write_bytes("speech.txt", b"ma caf\xe9 \xff\xfe\n"),
-         SEG + ("--set", "segment.method=align"), ("speech.txt",)),
-    Case("labels-textgrid-unparsable",
-         write_bytes("speech.TextGrid", b'File type = "ooTextFile"\nObject class = "TextGrid"\n'
-                                        b'xmin = oops\nxmax = \ntiers? <exists>\nsize = 2\n'),
-         SEG, ("speech.TextGrid",)),
+    Case(
+        "audio-garbage-bytes",
+        write_bytes("speech.wav", garbage(8000, seed=3)),
+        SEG,
+        ("speech.wav",),
+    ),
+    Case(
+        "transcript-not-utf8",
+        write_bytes("speech.txt", b"ma caf\xe9 \xff\xfe\n"),
+        SEG + ("--set", "segment.method=align"),
+        ("speech.txt",),
+    ),
+    Case(
+        "labels-textgrid-unparsable",
+        write_bytes(
+            "speech.TextGrid",
+            b'File type = "ooTextFile"\nObject class = "TextGrid"\n'
+            b"xmin = oops\nxmax = \ntiers? <exists>\nsize = 2\n",
+        ),
+        SEG,
+        ("speech.TextGrid",),
+    ),
     Case("labels-past-audio-end", labels_past_end, SEG, ("speech.TextGrid",)),
     # a device that does not answer: a fault, exit 1; other stages may have run
-    Case("serial-port-nothing-there", serial(no_device), CAP, ("ttyNOTHING",), code=1,
-         clean=False, fresh=True),
-    Case("serial-port-silent-pty", serial(silent_pty),
-         CAP + ("--set", "capture.timeout_s=0.2", "--set", "capture.retries=1"), ("/dev/pts/",),
-         code=1, clean=False),
+    Case(
+        "serial-port-nothing-there",
+        serial(no_device),
+        CAP,
+        ("ttyNOTHING",),
+        code=1,
+        clean=False,
+        fresh=True,
+    ),
+    Case(
+        "serial-port-silent-pty",
+        serial(silent_pty),
+        CAP + ("--set", "capture.timeout_s=0.2", "--set", "capture.retries=1"),
+        ("/dev/pts/",),
+        code=1,
+        clean=False,
+    ),
 ]
 
 # Controls: the base session itself runs (so a case fails for what it changed, nothing else).
@@ -314,6 +409,7 @@ CONTROLS = [("segment", SEG), ("capture", CAP), ("timeline", TIM)]
 
 
 # -- running them -------------------------------------------------------------------------------
+
 
 @pytest.fixture(scope="module")
 def base(tmp_path_factory):
@@ -335,7 +431,7 @@ def outcomes(request, tmp_path_factory):
             wanted_cases.append(spec.params["case"])
         elif "control" in spec.params:
             wanted_controls.append(spec.params["control"])
-    servers = [bic.CliServer() for _ in range(WORKERS)]      # warming while the base is built
+    servers = [bic.CliServer() for _ in range(WORKERS)]  # warming while the base is built
     try:
         folder, tables = request.getfixturevalue("base")
         root = tmp_path_factory.mktemp("bad_input_cases")
@@ -344,8 +440,9 @@ def outcomes(request, tmp_path_factory):
             sb = bic.sandbox(folder, tables, root / case.id)
             extra = case.mutate(sb) if case.mutate else None
             sb.write_toml()
-            jobs.append((case.id, sb, list(case.args) + list(extra or ()), case.limit_s,
-                         case.fresh))
+            jobs.append(
+                (case.id, sb, list(case.args) + list(extra or ()), case.limit_s, case.fresh)
+            )
         for name, args in wanted_controls:
             sb = bic.sandbox(folder, tables, root / f"control-{name}")
             sb.write_toml()
@@ -381,8 +478,10 @@ def problems(case: Case, sb: bic.Sandbox, got: bic.Outcome) -> list[str]:
     """Everything the case's outcome gets wrong, in words."""
     found = []
     if got.timed_out:
-        found.append(f"still running after {case.limit_s:.0f} s: the bad input was not refused "
-                     f"before the stages ran")
+        found.append(
+            f"still running after {case.limit_s:.0f} s: the bad input was not refused "
+            f"before the stages ran"
+        )
     elif got.code != case.code:
         found.append(f"exit code {got.code}, expected {case.code}")
     lines = got.stderr.strip().splitlines()

@@ -4,6 +4,7 @@ stale or misnamed entry, out/ is what .published.json says, faults are one clean
 Every test runs a toy pipeline (tests/toy_pipeline.py) through the real CLI; PIPELINE_TAKES's
 capture takes its scans from a "device" (a text file) as the range finder does.
 """
+
 from __future__ import annotations
 
 import errno
@@ -39,11 +40,15 @@ def take_session(toy_session: Path, device: Path) -> Path:
 def published_matches_files(out: Path) -> None:
     """out/ holds exactly what .published.json says, with those digests."""
     record = json.loads((out / ".published.json").read_text())
-    files = {p.relative_to(out).as_posix() for p in out.rglob("*")
-             if p.is_file() and p.name != ".published.json"}
+    files = {
+        p.relative_to(out).as_posix()
+        for p in out.rglob("*")
+        if p.is_file() and p.name != ".published.json"
+    }
     # A recorded folder ("pages/") stands for every file in it.
-    covered = {f for f in files for rel in record if f == rel or
-               (rel.endswith("/") and f.startswith(rel))}
+    covered = {
+        f for f in files for rel in record if f == rel or (rel.endswith("/") and f.startswith(rel))
+    }
     assert record and covered == files
     for rel, digest in record.items():
         assert digest_output(out / rel.rstrip("/"))[0] == digest, rel
@@ -53,6 +58,7 @@ def published_matches_files(out: Path) -> None:
 def shout_runs(run):
     """The toy's shout stage runs ``run(ctx, params, original)`` for the block's duration."""
     import tests.toy_pipeline as toy
+
     original = toy.SHOUT.run
     object.__setattr__(toy.SHOUT, "run", lambda ctx, params: run(ctx, params, original))
     try:
@@ -66,14 +72,22 @@ def test_a_take_is_written_into_the_session_before_anything_uses_it(visemesh, ta
     assert code == 0 and "took a from device.txt; written to scans/a.txt" in out
     assert (take_session / "scans" / "a.txt").read_text() == "first light a\n"
     assert json.loads((take_session / "scans" / "b.take.json").read_text()) == {
-        "device": "device.txt"}
+        "device": "device.txt"
+    }
     # The session folder holds no temporary file of the takes.
     assert sorted(p.name for p in (take_session / "scans").iterdir()) == [
-        "a.take.json", "a.txt", "b.take.json", "b.txt", "c.take.json", "c.txt"]
+        "a.take.json",
+        "a.txt",
+        "b.take.json",
+        "b.txt",
+        "c.take.json",
+        "c.txt",
+    ]
 
 
 def test_a_moved_session_reuses_its_takes_and_cache_without_the_device(
-        visemesh, take_session, device, tmp_path):
+    visemesh, take_session, device, tmp_path
+):
     visemesh("run", str(take_session), pipeline=TAKES)
     device.unlink()
     moved = tmp_path / "elsewhere" / "toy"
@@ -82,8 +96,7 @@ def test_a_moved_session_reuses_its_takes_and_cache_without_the_device(
     assert code == 0 and set(statuses(out).values()) == {"cached"}
 
 
-def test_recapture_keeps_the_earlier_take_and_serves_the_new_one(visemesh, take_session,
-                                                                 device):
+def test_recapture_keeps_the_earlier_take_and_serves_the_new_one(visemesh, take_session, device):
     visemesh("run", str(take_session), pipeline=TAKES)
     device.write_text("second light\n")
     code, out, _ = visemesh("run", str(take_session), "--recapture", pipeline=TAKES)
@@ -124,7 +137,7 @@ def test_takes_kept_only_in_the_cache_come_back_into_the_session(visemesh, toy_s
     """A workspace from before takes were kept in the session folder: its captures are
     entries keyed by the session. The first run recovers them into scans/, without the
     device, and everything downstream stays cached."""
-    visemesh("run", str(toy_session))                    # PIPELINE: takes in the cache only
+    visemesh("run", str(toy_session))  # PIPELINE: takes in the cache only
     code, out, _ = visemesh("run", str(toy_session), pipeline=TAKES)
     assert code == 0 and "recovered the take kept only in the cache" in out
     assert (toy_session / "scans" / "b.txt").read_text() == "scan of b\n"
@@ -163,6 +176,7 @@ def test_a_commit_onto_a_key_with_other_bytes_replaces_the_entry(tmp_path):
     cache = Cache(tmp_path / "cache", tmp_path / "quarantine")
     material = {"stage": "toy", "n": 1}
     from pipeline.cache import key_of
+
     key = key_of(material)
     for text in ("old\n", "new\n"):
         tmp = tmp_path / f"tmp-{text.strip()}"
@@ -179,6 +193,7 @@ def test_a_commit_onto_a_key_with_other_bytes_replaces_the_entry(tmp_path):
 def test_a_commit_of_the_same_bytes_keeps_the_entry(tmp_path):
     cache = Cache(tmp_path / "cache", tmp_path / "quarantine")
     from pipeline.cache import key_of
+
     material = {"stage": "toy"}
     for n in range(2):
         tmp = tmp_path / f"tmp{n}"
@@ -189,7 +204,8 @@ def test_a_commit_of_the_same_bytes_keeps_the_entry(tmp_path):
 
 
 def test_forcing_a_stage_that_gives_other_bytes_publishes_the_files_digests(
-        visemesh, toy_session, monkeypatch):
+    visemesh, toy_session, monkeypatch
+):
     visemesh("run", str(toy_session))
 
     def shout_differently(ctx, params, original):
@@ -226,9 +242,14 @@ def test_warnings_are_kept_with_the_entry_and_strict_makes_them_errors(visemesh,
     assert not (visemesh.workspace / "out" / "toy" / "shout.txt").exists()
 
 
-@pytest.mark.parametrize("number, words", [(errno.ENOSPC, "no space left on the device"),
-                                           (errno.EROFS, "read-only file system"),
-                                           (errno.EACCES, "permission denied")])
+@pytest.mark.parametrize(
+    "number, words",
+    [
+        (errno.ENOSPC, "no space left on the device"),
+        (errno.EROFS, "read-only file system"),
+        (errno.EACCES, "permission denied"),
+    ],
+)
 def test_a_workspace_fault_is_one_line_with_the_path_and_free_space(tmp_path, number, words):
     message = fault_message(OSError(number, "os text", str(tmp_path / "x.exr")))
     assert message.startswith(f"{tmp_path / 'x.exr'}: {words} (")
@@ -239,6 +260,7 @@ def test_a_workspace_fault_is_one_line_with_the_path_and_free_space(tmp_path, nu
 def test_a_read_only_workspace_is_refused_in_one_line(visemesh, toy_session, monkeypatch):
     # As root no folder is read-only to us: the kernel's answer is played instead.
     import os
+
     real_open = os.open
 
     def read_only(path, *args, **kwargs):
@@ -253,8 +275,9 @@ def test_a_read_only_workspace_is_refused_in_one_line(visemesh, toy_session, mon
     assert ".lock: read-only file system (" in err and "--workspace DIR" in err
 
 
-def test_a_full_disk_during_a_stage_is_said_once_with_a_run_record(visemesh, toy_session,
-                                                                   monkeypatch):
+def test_a_full_disk_during_a_stage_is_said_once_with_a_run_record(
+    visemesh, toy_session, monkeypatch
+):
     def shout_onto_a_full_disk(ctx, params, original):
         raise OSError(errno.ENOSPC, "No space left on device", str(ctx.output("shout")))
 
@@ -278,22 +301,26 @@ def test_session_paths_stay_inside_the_session_folder(visemesh, toy_session, tmp
     code, _, err = visemesh("run", str(toy_session))
     assert code == 2 and "lies outside the session folder" in err
     assert not (visemesh.workspace / "cache").exists() or not any(
-        (visemesh.workspace / "cache").rglob("manifest.json"))
+        (visemesh.workspace / "cache").rglob("manifest.json")
+    )
 
 
 @pytest.mark.parametrize("name", ["..", "/some/folder", "a/b", ".hidden", "tab\there"])
 def test_a_session_name_is_one_safe_folder_name(visemesh, toy_session, name):
     (toy_session / "session.toml").write_text(
-        f'[session]\nname = {json.dumps(name)}\nletters = ["a"]\n')
+        f'[session]\nname = {json.dumps(name)}\nletters = ["a"]\n'
+    )
     code, _, err = visemesh("run", str(toy_session))
     assert code == 2 and "[session] name" in err and len(err.strip().splitlines()) == 1
     assert not (visemesh.workspace / "out").exists() or not any(
-        (visemesh.workspace / "out").iterdir())
+        (visemesh.workspace / "out").iterdir()
+    )
 
 
 def test_an_item_name_is_one_safe_file_name(visemesh, toy_session):
     (toy_session / "session.toml").write_text(
-        '[session]\nname = "toy"\nletters = ["a", "../../escape"]\n')
+        '[session]\nname = "toy"\nletters = ["a", "../../escape"]\n'
+    )
     code, _, err = visemesh("run", str(toy_session))
     assert code == 2 and "'../../escape' holds a path separator" in err
 
@@ -312,11 +339,13 @@ def test_workspace_state_files_survive_a_failed_write(tmp_path, monkeypatch):
     assert not list((tmp_path / "ws").rglob("*.tmp"))
 
 
-def test_an_edited_inventory_reruns_the_timeline_from_the_session_folder(visemesh, tmp_path,
-                                                                         monkeypatch):
+def test_an_edited_inventory_reruns_the_timeline_from_the_session_folder(
+    visemesh, tmp_path, monkeypatch
+):
     """The inventory's bytes are in timeline's key, and its path is the session folder's
     whatever the current directory."""
     from tests import bad_input_cases as bic
+
     session = tmp_path / "speaking"
     session.mkdir()
     bic.write_wav(session / "speech.wav", bic.speech_samples())
@@ -324,19 +353,22 @@ def test_an_edited_inventory_reruns_the_timeline_from_the_session_folder(visemes
     inventory = session / "visemes.toml"
     everything_aa = 'visemes = ["sil", "aa"]\nneutral = "sil"\n\n[phonemes]\naa = [{}]\n'
     from visemesh.speech.phonemes import PHONES
+
     rest = [p for p in PHONES if p != "sil"]
     inventory.write_text(everything_aa.format(", ".join(f'"{p}"' for p in rest)))
     (session / "session.toml").write_text(
         '[session]\nvisemes = "visemes.toml"\n[speech]\naudio = "speech.wav"\n'
-        'labels = "speech.TextGrid"\n')
-    monkeypatch.chdir(tmp_path)                 # not the session folder
+        'labels = "speech.TextGrid"\n'
+    )
+    monkeypatch.chdir(tmp_path)  # not the session folder
     code, out, err = visemesh("run", str(session), "--only", "timeline", pipeline="stages:PIPELINE")
     assert code == 0, err
     weights = visemesh.workspace / "out" / "speaking" / "timeline.json"
     first = weights.read_bytes()
     # M now maps to the neutral: the lips close on it no more.
-    inventory.write_text(everything_aa.format(", ".join(f'"{p}"' for p in rest if p != "M"))
-                         + 'sil = ["sil", "M"]\n')
+    inventory.write_text(
+        everything_aa.format(", ".join(f'"{p}"' for p in rest if p != "M")) + 'sil = ["sil", "M"]\n'
+    )
     code, out, err = visemesh("run", str(session), "--only", "timeline", pipeline="stages:PIPELINE")
     assert code == 0, err
     assert statuses(out)["timeline"] == "ran" and statuses(out)["segment"] == "cached"

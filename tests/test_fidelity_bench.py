@@ -1,4 +1,5 @@
 """bench/fidelity.py's SSIM: windows that stay inside the compared region."""
+
 from __future__ import annotations
 
 import importlib.util
@@ -11,7 +12,7 @@ BENCH = Path(__file__).resolve().parents[1] / "bench"
 
 
 def fidelity():
-    sys.path.insert(0, str(BENCH))          # fidelity imports its sibling texture.py
+    sys.path.insert(0, str(BENCH))  # fidelity imports its sibling texture.py
     try:
         spec = importlib.util.spec_from_file_location("fidelity_bench", BENCH / "fidelity.py")
         module = importlib.util.module_from_spec(spec)
@@ -36,5 +37,5 @@ def test_ssim_over_a_mask_ignores_what_lies_outside_it():
     assert f.ssim(ours, truth, mask) > 0.9999
     assert f.ssim(ours, truth, mask, windows_in_mask=False) < 0.9
     flat = ours.copy()
-    flat[20:44, 20:44] = 140                 # the face's texture lost inside the mask
+    flat[20:44, 20:44] = 140  # the face's texture lost inside the mask
     assert f.ssim(flat, truth, mask) < 0.8

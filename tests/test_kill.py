@@ -8,6 +8,7 @@ each killed part-way (after a random number of the nodes it has to run, and a ra
 of a second more) and then run to its end. This is the slowest test of the suite (several
 minutes on two cores).
 """
+
 from __future__ import annotations
 
 import os
@@ -27,26 +28,49 @@ from tests.paths import ROOT
 pytestmark = pytest.mark.slow
 
 # The stages whose entries a trial may take away (capture's too: it re-reads the scans).
-STAGES = ("capture", "cleanup", "fit", "uv_atlas", "meshes", "colour", "bake", "teeth",
-          "texture", "contact_sheet", "segment", "timeline", "render", "encode", "export")
+STAGES = (
+    "capture",
+    "cleanup",
+    "fit",
+    "uv_atlas",
+    "meshes",
+    "colour",
+    "bake",
+    "teeth",
+    "texture",
+    "contact_sheet",
+    "segment",
+    "timeline",
+    "render",
+    "encode",
+    "export",
+)
 TRIALS = 10
 STRAY_WAIT_S = 10.0
 
 
 def demo_command(workspace: Path, session: Path) -> list[str]:
-    return [sys.executable, "-m", "pipeline", "--workspace", str(workspace), "demo",
-            str(session)]
+    return [sys.executable, "-m", "pipeline", "--workspace", str(workspace), "demo", str(session)]
 
 
 def run_to_end(workspace: Path, session: Path) -> None:
-    done = subprocess.run(demo_command(workspace, session), cwd=ROOT, capture_output=True,
-                          text=True, env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=900)
+    done = subprocess.run(
+        demo_command(workspace, session),
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        env=dict(os.environ, PYTHONPATH=str(ROOT)),
+        timeout=900,
+    )
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
 
 
 def tree(folder: Path) -> dict[str, bytes]:
-    return {p.relative_to(folder).as_posix(): p.read_bytes()
-            for p in sorted(folder.rglob("*")) if p.is_file()}
+    return {
+        p.relative_to(folder).as_posix(): p.read_bytes()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
 
 
 def group_alive(pgid: int) -> bool:
@@ -62,10 +86,15 @@ def kill_part_way(workspace: Path, session: Path, after_ran: int, extra_s: float
     must die by themselves) ``extra_s`` after its ``after_ran``-th node ran (0: after its
     start), so that the moment falls in its work however long the run; True when it was killed
     mid-run. Fails when any process of the group outlives it by STRAY_WAIT_S."""
-    proc = subprocess.Popen(demo_command(workspace, session), cwd=ROOT, text=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
-                            env=dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1"),
-                            start_new_session=True)
+    proc = subprocess.Popen(
+        demo_command(workspace, session),
+        cwd=ROOT,
+        text=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        env=dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1"),
+        start_new_session=True,
+    )
     ran = threading.Semaphore(0)
 
     def count_ran() -> None:
@@ -80,7 +109,7 @@ def kill_part_way(workspace: Path, session: Path, after_ran: int, extra_s: float
         while not ran.acquire(timeout=0.1):
             if proc.poll() is not None:
                 reader.join()
-                return False                    # done before the moment came
+                return False  # done before the moment came
     try:
         proc.wait(timeout=extra_s)
         reader.join()
@@ -123,11 +152,10 @@ def take_away(workspace: Path, session: Path, rng: random.Random) -> tuple[list[
 
 def test_kill_at_random_moments_then_a_run_gives_the_uninterrupted_outputs(tmp_path):
     from studio.demo import build_session
+
     built = tmp_path / "built"
     build_session(built)
-    started = time.monotonic()
     run_to_end(tmp_path / "reference", shutil.copytree(built, tmp_path / "ref-session"))
-    cold_s = time.monotonic() - started
     reference = tree(tmp_path / "reference" / "out" / "demo")
     assert "video.mp4" in reference and "animation.glb" in reference
 
@@ -142,7 +170,8 @@ def test_kill_at_random_moments_then_a_run_gives_the_uninterrupted_outputs(tmp_p
         run_to_end(workspace, session)
         assert tree(workspace / "out" / "demo") == reference, (
             f"trial {trial}: killed {extra_s:.2f} s after its {after_ran}th node ran, with "
-            f"{', '.join(gone)} taken away")
+            f"{', '.join(gone)} taken away"
+        )
         # A take killed before its rename leaves a temporary file; the next take removes it.
         assert not list(session.rglob(".*.tmp")), f"trial {trial}: a take's temporary file left"
         assert not list((workspace / "out").rglob(".*.tmp")), f"trial {trial}: out/ holds a temp"

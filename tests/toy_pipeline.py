@@ -11,12 +11,12 @@
 
 Params make a stage sleep (for kill tests) or fail (for failure tests).
 """
+
 from __future__ import annotations
 
 import os
 import time
 from dataclasses import dataclass, replace
-
 from pathlib import Path
 
 from pipeline import DeviceError, Over, Pipeline, Stage, session_file, setting
@@ -43,9 +43,11 @@ class RenderSection:
 
 
 SCHEMA = {"session": SessionSection, "text": TextSection, "render": RenderSection}
-LETTERS = Over("letters", "letter",
-               lambda setting: (tuple(setting("session.letters")),
-                                {"neutral": setting("session.letters")[0]}))
+LETTERS = Over(
+    "letters",
+    "letter",
+    lambda setting: (tuple(setting("session.letters")), {"neutral": setting("session.letters")[0]}),
+)
 
 
 @dataclass(frozen=True)
@@ -112,23 +114,62 @@ def run_shout(ctx, params) -> None:
     ctx.output("shout").write_text(ctx.input("words").read_text().upper())
 
 
-CAPTURE = Stage(name="capture", version=1, params=NoParams, run=run_capture, over="letters",
-                source=True, outputs={"raw": "raw.txt"}, unkeyed=("text.port",))
-CLEAN = Stage(name="clean", version=1, params=CleanParams, run=run_clean, over="letters",
-              inputs={"raw": "capture.raw"}, outputs={"clean": "clean.txt"})
-FIT = Stage(name="fit", version=1, params=NoParams, run=run_fit, over="letters",
-            inputs={"clean": "clean.clean", "neutral": "fit[neutral].fit"},
-            outputs={"fit": "fit.txt"}, publish={"fit": "fits/{letter}.txt"})
-WORDS = Stage(name="words", version=1, params=WordsParams, run=run_words,
-              inputs={"words": "session:text.words"}, outputs={"words": "words.txt"})
-SUMMARY = Stage(name="summary", version=1, params=NoParams, run=run_summary,
-                inputs={"fits": "fit.fit", "words": "words.words"}, settings=("render.fps",),
-                outputs={"summary": "summary.txt", "pages": "pages/"},
-                publish={"summary": "summary.txt", "pages": "pages/"})
-SHOUT = Stage(name="shout", version=1, params=NoParams, run=run_shout,
-              inputs={"words": "words.words"}, outputs={"shout": "shout.txt"},
-              publish={"shout": "shout.txt"})
-
+CAPTURE = Stage(
+    name="capture",
+    version=1,
+    params=NoParams,
+    run=run_capture,
+    over="letters",
+    source=True,
+    outputs={"raw": "raw.txt"},
+    unkeyed=("text.port",),
+)
+CLEAN = Stage(
+    name="clean",
+    version=1,
+    params=CleanParams,
+    run=run_clean,
+    over="letters",
+    inputs={"raw": "capture.raw"},
+    outputs={"clean": "clean.txt"},
+)
+FIT = Stage(
+    name="fit",
+    version=1,
+    params=NoParams,
+    run=run_fit,
+    over="letters",
+    inputs={"clean": "clean.clean", "neutral": "fit[neutral].fit"},
+    outputs={"fit": "fit.txt"},
+    publish={"fit": "fits/{letter}.txt"},
+)
+WORDS = Stage(
+    name="words",
+    version=1,
+    params=WordsParams,
+    run=run_words,
+    inputs={"words": "session:text.words"},
+    outputs={"words": "words.txt"},
+)
+SUMMARY = Stage(
+    name="summary",
+    version=1,
+    params=NoParams,
+    run=run_summary,
+    inputs={"fits": "fit.fit", "words": "words.words"},
+    settings=("render.fps",),
+    outputs={"summary": "summary.txt", "pages": "pages/"},
+    publish={"summary": "summary.txt", "pages": "pages/"},
+)
+SHOUT = Stage(
+    name="shout",
+    version=1,
+    params=NoParams,
+    run=run_shout,
+    inputs={"words": "words.words"},
+    outputs={"shout": "shout.txt"},
+    publish={"shout": "shout.txt"},
+)
 
 
 def acquire_take(targets, setting, params, item) -> str:
@@ -152,19 +193,31 @@ def run_capture_take(ctx, params) -> None:
     ctx.output("raw").write_text(ctx.input("scan").read_text())
 
 
-CAPTURE_TAKES = Stage(name="capture", version=1, params=NoParams, run=run_capture_take,
-                      over="letters", source=True,
-                      inputs={"scan": "session:text.scans", "take": "session:text.takes"},
-                      outputs={"raw": "raw.txt"}, unkeyed=("text.port",),
-                      acquire=acquire_take, acquiring=lambda setting: True,
-                      acquires=("scan", "take"), recover=recover_take)
+CAPTURE_TAKES = Stage(
+    name="capture",
+    version=1,
+    params=NoParams,
+    run=run_capture_take,
+    over="letters",
+    source=True,
+    inputs={"scan": "session:text.scans", "take": "session:text.takes"},
+    outputs={"raw": "raw.txt"},
+    unkeyed=("text.port",),
+    acquire=acquire_take,
+    acquiring=lambda setting: True,
+    acquires=("scan", "take"),
+    recover=recover_take,
+)
 
 STAGES = (CAPTURE, CLEAN, FIT, WORDS, SUMMARY, SHOUT)
 PIPELINE = Pipeline(stages=STAGES, session_schema=SCHEMA, mappings=(LETTERS,))
 # clean at VERSION 2 with the very same output: downstream must stay cached (early cutoff).
-PIPELINE_CLEAN_V2 = Pipeline(stages=tuple(replace(s, version=2) if s is CLEAN else s
-                                          for s in STAGES),
-                             session_schema=SCHEMA, mappings=(LETTERS,))
+PIPELINE_CLEAN_V2 = Pipeline(
+    stages=tuple(replace(s, version=2) if s is CLEAN else s for s in STAGES),
+    session_schema=SCHEMA,
+    mappings=(LETTERS,),
+)
 # capture takes its scans from a device into the session folder, keyed by their bytes.
-PIPELINE_TAKES = Pipeline(stages=(CAPTURE_TAKES,) + STAGES[1:], session_schema=SCHEMA,
-                          mappings=(LETTERS,))
+PIPELINE_TAKES = Pipeline(
+    stages=(CAPTURE_TAKES,) + STAGES[1:], session_schema=SCHEMA, mappings=(LETTERS,)
+)

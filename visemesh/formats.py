@@ -1,17 +1,17 @@
-"""File formats shared by the stages and the studio: PLY meshes and clouds, sorted-key JSON.
+"""File formats shared by the stages and the studio: PLY meshes and clouds, sorted-key JSON, npz.
 
-PLY is written binary little-endian (DESIGN.md) with float32 coordinates; read accepts binary
+PLY is written binary little-endian with float32 coordinates; read accepts binary
 little/big-endian and ASCII, vertex properties x y z [nx ny nz] [red green blue] [u v / s t] and
 faces as a list property, whatever else the elements carry (a face's colour or texture
 coordinates, as MeshLab and scanner software write them); polygons become triangle fans. A file
 the readers cannot use is an InputError of one line naming it, the problem and the fix, never
 another exception. Array aliases used across stages live here.
 """
+
 from __future__ import annotations
 
 import io
 import json
-import math
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,20 +21,33 @@ import numpy as np
 
 from pipeline import InputError
 
-Points = np.ndarray   # (n, 3) float64, metres
+Points = np.ndarray  # (n, 3) float64, metres
 Normals = np.ndarray  # (n, 3) float32, unit length
-Faces = np.ndarray    # (m, 3) int32, vertex indices
-UV = np.ndarray       # (n, 2) float32 in [0, 1]
-Image = np.ndarray    # (h, w, c) float32, linear light unless a name says otherwise
+Faces = np.ndarray  # (m, 3) int32, vertex indices
+UV = np.ndarray  # (n, 2) float32 in [0, 1]
+Image = np.ndarray  # (h, w, c) float32, linear light unless a name says otherwise
 
 PLY_TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
-    "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
 }
 PLY_FORMATS = ("ascii", "binary_little_endian", "binary_big_endian")
 INTEGER_TYPES = frozenset(k for k, v in PLY_TYPES.items() if v[0] in "iu")
-FACE_LISTS = ("vertex_indices", "vertex_index")    # the face element's list of corners
+FACE_LISTS = ("vertex_indices", "vertex_index")  # the face element's list of corners
 REEXPORT = "re-export it as PLY (binary or ASCII)"
 RETRANSFER = "re-export or re-transfer the file"
 
@@ -45,20 +58,26 @@ class Ply:
 
     points: Points
     normals: Normals | None = None
-    colors: np.ndarray | None = None     # (n, 3) uint8
+    colors: np.ndarray | None = None  # (n, 3) uint8
     uv: UV | None = None
     faces: Faces | None = None
 
 
 def write_json(path: Path, data: Any) -> None:
     """Sorted keys, two-space indent, trailing newline: the same data gives the same bytes."""
-    Path(path).write_text(json.dumps(data, sort_keys=True, indent=2, allow_nan=False) + "\n",
-                          encoding="utf-8")
+    Path(path).write_text(
+        json.dumps(data, sort_keys=True, indent=2, allow_nan=False) + "\n", encoding="utf-8"
+    )
 
 
-def write_ply(path: Path, points: Points, normals: Normals | None = None,
-              colors: np.ndarray | None = None, uv: UV | None = None,
-              faces: Faces | None = None) -> None:
+def write_ply(
+    path: Path,
+    points: Points,
+    normals: Normals | None = None,
+    colors: np.ndarray | None = None,
+    uv: UV | None = None,
+    faces: Faces | None = None,
+) -> None:
     """Write a binary little-endian PLY: float32 x y z, optional nx ny nz, red green blue, u v."""
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] != 3:
@@ -66,9 +85,11 @@ def write_ply(path: Path, points: Points, normals: Normals | None = None,
     n = len(points)
     fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
     columns = [points[:, 0], points[:, 1], points[:, 2]]
-    for names, values, dtype in ((("nx", "ny", "nz"), normals, "<f4"),
-                                 (("red", "green", "blue"), colors, "u1"),
-                                 (("u", "v"), uv, "<f4")):
+    for names, values, dtype in (
+        (("nx", "ny", "nz"), normals, "<f4"),
+        (("red", "green", "blue"), colors, "u1"),
+        (("u", "v"), uv, "<f4"),
+    ):
         if values is None:
             continue
         values = np.asarray(values)
@@ -116,38 +137,46 @@ def read_ply(path: Path) -> Ply:
         _read_binary(path, data[body_start:], elements, arrays, order)
     vertex = arrays.get("vertex")
     if vertex is None or not {"x", "y", "z"} <= set(vertex.dtype.names or ()):
-        raise InputError(f"{path}: no vertex element with x, y, z; {REEXPORT} with the "
-                         f"vertex positions as properties x, y, z")
+        raise InputError(
+            f"{path}: no vertex element with x, y, z; {REEXPORT} with the "
+            f"vertex positions as properties x, y, z"
+        )
 
     def columns(*names: str) -> np.ndarray | None:
         if all(n in vertex.dtype.names for n in names):
             return np.stack([vertex[n] for n in names], axis=1)
         return None
 
-    with np.errstate(all="ignore"):     # a signalling NaN warns in the cast; refused below
+    with np.errstate(all="ignore"):  # a signalling NaN warns in the cast; refused below
         points = columns("x", "y", "z").astype(np.float64)
     bad = ~np.isfinite(points).all(axis=1)
     if bad.any():
-        raise InputError(f"{path}: {int(bad.sum())} vertices have NaN or infinite coordinates "
-                         f"(first: vertex {int(np.flatnonzero(bad)[0])}); remove them or "
-                         f"re-export the file")
+        raise InputError(
+            f"{path}: {int(bad.sum())} vertices have NaN or infinite coordinates "
+            f"(first: vertex {int(np.flatnonzero(bad)[0])}); remove them or "
+            f"re-export the file"
+        )
     faces = arrays.get("face")
-    if faces is not None and faces.dtype.names:     # a face element without a list
+    if faces is not None and faces.dtype.names:  # a face element without a list
         raise InputError(f"{path}: face element has no vertex_indices list; {REEXPORT}")
     if faces is not None and len(faces) and faces.max() >= len(points):
-        raise InputError(f"{path}: a face names vertex {int(faces.max())}, the file has "
-                         f"{len(points)} vertices; {REEXPORT}")
+        raise InputError(
+            f"{path}: a face names vertex {int(faces.max())}, the file has "
+            f"{len(points)} vertices; {REEXPORT}"
+        )
     uv = columns("u", "v")
     if uv is None:
         uv = columns("s", "t")
     colors = columns("red", "green", "blue")
     normals = columns("nx", "ny", "nz")
-    with np.errstate(all="ignore"):     # NaN normals are dropped by their readers
-        return Ply(points=points,
-                   normals=None if normals is None else normals.astype(np.float32),
-                   colors=None if colors is None else colors.astype(np.uint8),
-                   uv=None if uv is None else uv.astype(np.float32),
-                   faces=faces)
+    with np.errstate(all="ignore"):  # NaN normals are dropped by their readers
+        return Ply(
+            points=points,
+            normals=None if normals is None else normals.astype(np.float32),
+            colors=None if colors is None else colors.astype(np.uint8),
+            uv=None if uv is None else uv.astype(np.float32),
+            faces=faces,
+        )
 
 
 def _ply_header(path: Path, data: bytes) -> tuple[str, list, int]:
@@ -168,21 +197,27 @@ def _ply_header(path: Path, data: bytes) -> tuple[str, list, int]:
     for number, line in enumerate(data[:end].decode("ascii", "replace").splitlines()[1:], 2):
         words = line.split()
         if not words or words[0] in ("comment", "obj_info"):
-            continue    # free text, in any encoding
+            continue  # free text, in any encoding
         if "\ufffd" in line or not all(c.isprintable() or c.isspace() for c in line):
-            raise bad(number, "not text (binary or non-ASCII bytes); the file is damaged or "
-                              "not a PLY")
+            raise bad(
+                number, "not text (binary or non-ASCII bytes); the file is damaged or not a PLY"
+            )
         if words[0] == "format":
             if len(words) < 2 or words[1] not in PLY_FORMATS:
-                raise bad(number, f"unsupported PLY format {' '.join(words[1:2])!r}, expected "
-                                  f"one of {', '.join(PLY_FORMATS)}")
+                raise bad(
+                    number,
+                    f"unsupported PLY format {' '.join(words[1:2])!r}, expected "
+                    f"one of {', '.join(PLY_FORMATS)}",
+                )
             if fmt is not None:
                 raise bad(number, "a second format line")
             fmt = words[1]
         elif words[0] == "element":
             if len(words) != 3 or not words[2].isdecimal():
-                raise bad(number, f"{line.strip()!r} is not 'element <name> <count>' with a "
-                                  f"whole number count")
+                raise bad(
+                    number,
+                    f"{line.strip()!r} is not 'element <name> <count>' with a whole number count",
+                )
             if any(e[0] == words[1] for e in elements):
                 raise bad(number, f"a second element {words[1]!r}")
             elements.append((words[1], int(words[2]), []))
@@ -195,30 +230,44 @@ def _ply_header(path: Path, data: bytes) -> tuple[str, list, int]:
             elif len(words) == 5 and words[1] == "list":
                 types = words[2:4]
             else:
-                raise bad(number, f"{line.strip()!r} is not 'property <type> <name>' or "
-                                  f"'property list <count type> <item type> <name>'")
+                raise bad(
+                    number,
+                    f"{line.strip()!r} is not 'property <type> <name>' or "
+                    f"'property list <count type> <item type> <name>'",
+                )
             unknown = [t for t in types if t not in PLY_TYPES]
             if unknown:
-                raise bad(number, f"unknown property type {unknown[0]!r}; PLY types are char, "
-                                  f"uchar, short, ushort, int, uint, float, double (or int8 "
-                                  f"... float64)")
-            if words[1] == "list" and (words[2] not in INTEGER_TYPES or (
-                    element == "face" and words[4] in FACE_LISTS
-                    and words[3] not in INTEGER_TYPES)):
-                raise bad(number, f"list {words[4]!r} has {words[2]} counts and {words[3]} "
-                                  f"items; counts (and a face's vertex indices) are integers")
+                raise bad(
+                    number,
+                    f"unknown property type {unknown[0]!r}; PLY types are char, "
+                    f"uchar, short, ushort, int, uint, float, double (or int8 "
+                    f"... float64)",
+                )
+            if words[1] == "list" and (
+                words[2] not in INTEGER_TYPES
+                or (element == "face" and words[4] in FACE_LISTS and words[3] not in INTEGER_TYPES)
+            ):
+                raise bad(
+                    number,
+                    f"list {words[4]!r} has {words[2]} counts and {words[3]} "
+                    f"items; counts (and a face's vertex indices) are integers",
+                )
             if any(p[-1] == words[-1] for p in props):
                 raise bad(number, f"a second property {words[-1]!r} in element {element!r}")
             props.append(words[1:])
         elif words[0] != "end_header":
-            raise bad(number, f"unknown keyword {words[0]!r}; a PLY header has format, "
-                              f"element, property and comment lines")
+            raise bad(
+                number,
+                f"unknown keyword {words[0]!r}; a PLY header has format, "
+                f"element, property and comment lines",
+            )
     if fmt is None:
         raise InputError(f"{path}: no format line in the PLY header; {REEXPORT}")
     for name, count, props in elements:
         if count and not props:
-            raise InputError(f"{path}: element {name!r} has {count} rows but no properties; "
-                             f"{REEXPORT}")
+            raise InputError(
+                f"{path}: element {name!r} has {count} rows but no properties; {REEXPORT}"
+            )
     return fmt, elements, body_start
 
 
@@ -244,8 +293,13 @@ def _face_array(path: Path, name: str, lists: dict) -> np.ndarray | None:
         raise InputError(f"{path}: face element has no vertex_indices list; {REEXPORT}")
     polygons = lists[key]
     # Checked here, before int32: an index past 2**31 would wrap onto a valid vertex.
-    flat = (polygons if isinstance(polygons, np.ndarray)
-            else np.concatenate(polygons) if polygons else np.zeros(0, np.int64))
+    flat = (
+        polygons
+        if isinstance(polygons, np.ndarray)
+        else np.concatenate(polygons)
+        if polygons
+        else np.zeros(0, np.int64)
+    )
     if flat.size and (flat.min() < 0 or flat.max() > np.iinfo(np.int32).max):
         index = int(flat.min() if flat.min() < 0 else flat.max())
         raise InputError(f"{path}: a face names vertex {index}, which cannot be; {REEXPORT}")
@@ -266,23 +320,28 @@ def _read_binary(path: Path, body: bytes, elements: list, arrays: dict, order: s
         dtype = np.dtype([(p[1], order + PLY_TYPES[p[0]]) for p in props])
         need = count * dtype.itemsize
         if len(body) - offset < need:
-            raise InputError(f"{path}: truncated: {name} needs {need} bytes, the file has "
-                             f"{len(body) - offset}; {RETRANSFER}")
+            raise InputError(
+                f"{path}: truncated: {name} needs {need} bytes, the file has "
+                f"{len(body) - offset}; {RETRANSFER}"
+            )
         arrays[name] = np.frombuffer(body, dtype, count, offset).copy()
         offset += need
 
 
-def _binary_lists(path: Path, body: bytes, offset: int, name: str, count: int, props: list,
-                  order: str) -> tuple[dict, int]:
+def _binary_lists(
+    path: Path, body: bytes, offset: int, name: str, count: int, props: list, order: str
+) -> tuple[dict, int]:
     """An element with list properties (a face's corners, and maybe its colour or texture
     coordinates beside them). Returns ({list property: (count, k) array or list of arrays},
     the offset past the element).
 
     Read in one go where every record's lists are as long as the first's (a triangle mesh);
     otherwise record by record (polygons of mixed sizes)."""
+
     def truncated() -> InputError:
-        return InputError(f"{path}: truncated: the {name} element runs past the end of the "
-                          f"file; {RETRANSFER}")
+        return InputError(
+            f"{path}: truncated: the {name} element runs past the end of the file; {RETRANSFER}"
+        )
 
     def length(dt: np.dtype, at: int) -> int:
         n = int(np.frombuffer(body, dt, 1, at)[0])
@@ -290,8 +349,12 @@ def _binary_lists(path: Path, body: bytes, offset: int, name: str, count: int, p
             raise InputError(f"{path}: a {name} list has length {n}; {REEXPORT}")
         return n
 
-    types = [(p, np.dtype(order + PLY_TYPES[p[1]]), np.dtype(order + PLY_TYPES[p[2]]))
-             if p[0] == "list" else (p, np.dtype(order + PLY_TYPES[p[0]]), None) for p in props]
+    types = [
+        (p, np.dtype(order + PLY_TYPES[p[1]]), np.dtype(order + PLY_TYPES[p[2]]))
+        if p[0] == "list"
+        else (p, np.dtype(order + PLY_TYPES[p[0]]), None)
+        for p in props
+    ]
     list_names = [p[3] for p, _, item in types if item is not None]
     if count == 0:
         return {k: np.zeros((0, 0), np.int64) for k in list_names}, offset
@@ -312,8 +375,10 @@ def _binary_lists(path: Path, body: bytes, offset: int, name: str, count: int, p
     if len(body) - offset >= count * record.itemsize:
         table = np.frombuffer(body, record, count, offset)
         if all(np.all(table[k + " count"] == table[k + " count"][0]) for k in list_names):
-            return ({k: _list_values(np.asarray(table[k])) for k in list_names},
-                    offset + count * record.itemsize)
+            return (
+                {k: _list_values(np.asarray(table[k])) for k in list_names},
+                offset + count * record.itemsize,
+            )
     lists: dict = {k: [] for k in list_names}
     pos = offset
     for _ in range(count):
@@ -342,10 +407,12 @@ def _read_ascii(path: Path, body: bytes, elements: list, arrays: dict) -> None:
     rows = body.decode("ascii", "replace").splitlines()
     line = 0
     for name, count, props in elements:
-        chunk = rows[line:line + count]
+        chunk = rows[line : line + count]
         if len(chunk) < count:
-            raise InputError(f"{path}: truncated: {name} has {count} rows declared, "
-                             f"{len(chunk)} present; {RETRANSFER}")
+            raise InputError(
+                f"{path}: truncated: {name} has {count} rows declared, "
+                f"{len(chunk)} present; {RETRANSFER}"
+            )
         if any(p[0] == "list" for p in props):
             faces = _face_array(path, name, _ascii_lists(path, name, chunk, props))
             if faces is not None:
@@ -360,14 +427,18 @@ def _ascii_table(path: Path, name: str, rows: list[str], props: list) -> np.ndar
     words = [r.split() for r in rows]
     for number, w in enumerate(words, 1):
         if len(w) != len(props):
-            raise InputError(f"{path}: {name} row {number} has {len(w)} values, the header "
-                             f"declares {len(props)} properties; {REEXPORT}")
+            raise InputError(
+                f"{path}: {name} row {number} has {len(w)} values, the header "
+                f"declares {len(props)} properties; {REEXPORT}"
+            )
     try:
         table = np.array(words, dtype=np.float64).reshape(len(rows), len(props))
     except ValueError:
         number = next((i for i, w in enumerate(words, 1) if not _numbers(w)), 1)
-        raise InputError(f"{path}: {name} row {number}: not a number in "
-                         f"{rows[number - 1].strip()[:60]!r}; {REEXPORT}") from None
+        raise InputError(
+            f"{path}: {name} row {number}: not a number in "
+            f"{rows[number - 1].strip()[:60]!r}; {REEXPORT}"
+        ) from None
     dtype = np.dtype([(p[1], PLY_TYPES[p[0]]) for p in props])
     out = np.empty(len(rows), dtype)
     for i, p in enumerate(props):
@@ -377,9 +448,11 @@ def _ascii_table(path: Path, name: str, rows: list[str], props: list) -> np.ndar
             fits = np.isfinite(column) & (column >= info.min) & (column <= info.max)
             if not np.all(fits & (column == np.round(column))):
                 number = int(np.flatnonzero(~fits | (column != np.round(column)))[0]) + 1
-                raise InputError(f"{path}: {name} row {number}: {p[1]} = "
-                                 f"{column[number - 1]:g} is not a {p[0]}; {REEXPORT}")
-        with np.errstate(over="ignore"):    # beyond float32: inf, refused as a coordinate
+                raise InputError(
+                    f"{path}: {name} row {number}: {p[1]} = "
+                    f"{column[number - 1]:g} is not a {p[0]}; {REEXPORT}"
+                )
+        with np.errstate(over="ignore"):  # beyond float32: inf, refused as a coordinate
             out[p[1]] = column
     return out
 
@@ -404,13 +477,15 @@ def _ascii_lists(path: Path, name: str, rows: list[str], props: list) -> dict:
                     continue
                 n = int(words[at])
                 item = np.int64 if p[2] in INTEGER_TYPES else np.float64
-                lists[p[3]].append(np.array(words[at + 1:at + 1 + n], item))
+                lists[p[3]].append(np.array(words[at + 1 : at + 1 + n], item))
                 if len(lists[p[3]][-1]) != n:
                     raise ValueError
                 at += 1 + n
         except (ValueError, IndexError, OverflowError):
-            raise InputError(f"{path}: {name} row {number} does not match the header's "
-                             f"properties; re-export the file") from None
+            raise InputError(
+                f"{path}: {name} row {number} does not match the header's "
+                f"properties; re-export the file"
+            ) from None
     return lists
 
 
@@ -424,89 +499,3 @@ def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
             info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
             info.external_attr = 0o644 << 16
             zf.writestr(info, buf.getvalue())
-
-
-def read_obj(path: Path) -> Ply:
-    """Wavefront OBJ: ``v`` lines (x y z; a trailing colour is ignored), ``vn`` lines and ``f``
-    lines (``v``, ``v/vt``, ``v//vn`` or ``v/vt/vn`` corners; polygons fanned into triangles;
-    negative indices count from the end).
-
-    Normals: where faces name them (``v//vn``), each vertex takes the normals its corners name
-    (their normalised mean where a vertex has several, as at a hard edge); a file whose faces
-    name none, or name each vertex's own, and has one ``vn`` per ``v`` (a point cloud, say)
-    pairs them in order. Otherwise, where some vertex is left without one, normals are None.
-    InputError names the file and line: a line that is not numbers, NaN or infinite
-    coordinates, no vertices, a face naming a vertex or normal the file lacks."""
-    path = Path(path)
-    verts, norms, faces = [], [], []
-    corner_normals: list[tuple[int, int]] = []     # (vertex, normal) named by a face corner
-    try:
-        text = path.read_text(encoding="utf-8", errors="replace")
-    except OSError as exc:
-        raise InputError(f"{path}: cannot read ({exc.strerror}); check the path") from None
-    for lineno, line in enumerate(text.splitlines(), 1):
-        fields = line.split()
-        if not fields or fields[0] not in ("v", "vn", "f"):
-            continue
-        if fields[0] == "f":
-            try:
-                corners = [corner.split("/") for corner in fields[1:]]
-                idx = [int(c[0]) for c in corners]
-                nidx = [int(c[2]) if len(c) > 2 and c[2] else None for c in corners]
-            except ValueError:
-                raise InputError(f"{path}:{lineno}: a face index is not an integer in "
-                                 f"{line.strip()[:60]!r}; re-export the file") from None
-            if len(idx) < 3:
-                raise InputError(f"{path}:{lineno}: a face needs at least 3 vertices; "
-                                 f"re-export the file")
-            idx = [i - 1 if i > 0 else len(verts) + i for i in idx]
-            faces += [(idx[0], idx[k], idx[k + 1]) for k in range(1, len(idx) - 1)]
-            for vertex, normal in zip(idx, nidx):
-                if normal is None:
-                    continue
-                normal = normal - 1 if normal > 0 else len(norms) + normal
-                if not 0 <= normal < len(norms):
-                    raise InputError(f"{path}:{lineno}: a face names normal {normal + 1}, but "
-                                     f"{len(norms)} 'vn' lines precede it; re-export the file")
-                corner_normals.append((vertex, normal))
-            continue
-        if len(fields) < 4:
-            raise InputError(f"{path}:{lineno}: '{fields[0]}' line has {len(fields) - 1} numbers, "
-                             f"at least 3 expected; re-export the file")
-        try:
-            values = [float(f) for f in fields[1:4]]
-        except ValueError:
-            raise InputError(f"{path}:{lineno}: not a number in {line.strip()[:60]!r}; "
-                             f"re-export the file") from None
-        if fields[0] == "v" and not all(map(math.isfinite, values)):
-            raise InputError(f"{path}:{lineno}: NaN or infinite coordinates in "
-                             f"{line.strip()[:60]!r}; remove the vertex or re-export the file")
-        (verts if fields[0] == "v" else norms).append(values)
-    if not verts:
-        raise InputError(f"{path}: no vertices ('v' lines) in this OBJ; re-export it")
-    wrong = next((i for tri in faces for i in tri if not 0 <= i < len(verts)), None)
-    if wrong is not None:
-        raise InputError(f"{path}: a face names a vertex outside 1..{len(verts)} (index "
-                         f"{wrong + 1 if wrong >= 0 else wrong - len(verts)}); re-export it")
-    return Ply(points=np.array(verts, np.float64),
-               normals=_obj_normals(len(verts), np.array(norms, np.float32), corner_normals),
-               faces=np.array(faces, np.int32).reshape(-1, 3) if faces else None)
-
-
-def _obj_normals(n_vertices: int, normals: np.ndarray,
-                 corner_normals: list[tuple[int, int]]) -> np.ndarray | None:
-    """(n, 3) float32 per-vertex normals from an OBJ's ``vn`` list, or None (see `read_obj`)."""
-    if not corner_normals:
-        return normals.reshape(-1, 3) if len(normals) == n_vertices else None
-    pairs = np.array(sorted(set(corner_normals)), np.int64)     # sorted by vertex
-    if len(normals) == n_vertices and np.array_equal(pairs[:, 0], pairs[:, 1]):
-        return normals.reshape(-1, 3)        # one per vertex, in order, as the faces say
-    per_vertex = np.bincount(pairs[:, 0], minlength=n_vertices)
-    if per_vertex.min() == 0:
-        return None
-    if per_vertex.max() == 1:
-        return normals[pairs[:, 1]]
-    summed = np.zeros((n_vertices, 3), np.float64)
-    np.add.at(summed, pairs[:, 0], normals[pairs[:, 1]].astype(np.float64))
-    length = np.linalg.norm(summed, axis=1, keepdims=True)
-    return (summed / np.where(length > 0, length, 1.0)).astype(np.float32)

@@ -1,5 +1,5 @@
-"""Work split over the machine's cores with threads (numpy releases the GIL in its kernels).
-"""
+"""Work split over the machine's cores with threads (numpy releases the GIL in its kernels)."""
+
 from __future__ import annotations
 
 import os

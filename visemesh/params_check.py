@@ -6,6 +6,7 @@ with a ValueError naming the field, what it must be and what was given:
 ``neighbours must be an integer >= 1, got 0``. `pipeline.params.make_params` turns it into a
 one-line ParamsError (exit 2) before anything runs.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -20,19 +21,29 @@ import numpy as np
 # value must pass and how a message says it.
 _TYPES = {
     "bool": (lambda v: isinstance(v, (bool, np.bool_)), "true or false"),
-    "int": (lambda v: isinstance(v, numbers.Integral) and not isinstance(v, (bool, np.bool_)),
-            "an integer"),
-    "float": (lambda v: isinstance(v, numbers.Real) and not isinstance(v, (bool, np.bool_)),
-              "a number"),
+    "int": (
+        lambda v: isinstance(v, numbers.Integral) and not isinstance(v, (bool, np.bool_)),
+        "an integer",
+    ),
+    "float": (
+        lambda v: isinstance(v, numbers.Real) and not isinstance(v, (bool, np.bool_)),
+        "a number",
+    ),
     "str": (lambda v: isinstance(v, str), "text"),
     "tuple": (lambda v: isinstance(v, (tuple, list)), "a list"),
 }
 
 
-def check_params(params: Any, *, counts: Iterable[str] = (), non_negative: Iterable[str] = (),
-                 positive: Iterable[str] = (), fractions: Iterable[str] = (),
-                 ranges: Mapping[str, tuple[float, float]] | None = None,
-                 choices: Mapping[str, Collection[str]] | None = None) -> None:
+def check_params(
+    params: Any,
+    *,
+    counts: Iterable[str] = (),
+    non_negative: Iterable[str] = (),
+    positive: Iterable[str] = (),
+    fractions: Iterable[str] = (),
+    ranges: Mapping[str, tuple[float, float]] | None = None,
+    choices: Mapping[str, Collection[str]] | None = None,
+) -> None:
     """Raise ValueError for the first field of ``params`` (a Params dataclass) it cannot hold.
 
     Every field must have its annotated type (bool, int, float, str, tuple) and every number in
@@ -58,24 +69,32 @@ def check_params(params: Any, *, counts: Iterable[str] = (), non_negative: Itera
         for item in items:
             if isinstance(item, numbers.Real) and not math.isfinite(item):
                 raise ValueError(f"{f.name} must be finite, got {value!r}")
-    rules = ([(name, "an integer >= 1", lambda v: isinstance(v, numbers.Integral) and v >= 1)
-              for name in counts]
-             + [(name, ">= 0", lambda v: v >= 0) for name in non_negative]
-             + [(name, "> 0", lambda v: v > 0) for name in positive]
-             + [(name, "in [0, 1]", lambda v: 0 <= v <= 1) for name in fractions]
-             + [(name, f"in [{lo:g}, {hi:g}]", lambda v, lo=lo, hi=hi: lo <= v <= hi)
-                for name, (lo, hi) in (ranges or {}).items()])
+    rules = (
+        [
+            (name, "an integer >= 1", lambda v: isinstance(v, numbers.Integral) and v >= 1)
+            for name in counts
+        ]
+        + [(name, ">= 0", lambda v: v >= 0) for name in non_negative]
+        + [(name, "> 0", lambda v: v > 0) for name in positive]
+        + [(name, "in [0, 1]", lambda v: 0 <= v <= 1) for name in fractions]
+        + [
+            (name, f"in [{lo:g}, {hi:g}]", lambda v, lo=lo, hi=hi: lo <= v <= hi)
+            for name, (lo, hi) in (ranges or {}).items()
+        ]
+    )
     for name, what, ok in rules:
         value = getattr(params, name)
         items = value if isinstance(value, (tuple, list)) else (value,)
         if not items:
             raise ValueError(f"{name} must be a non-empty list of numbers {what}, got {value!r}")
         for item in items:
-            if not (isinstance(item, numbers.Real) and not isinstance(item, (bool, np.bool_))
-                    and ok(item)):
+            if not (
+                isinstance(item, numbers.Real)
+                and not isinstance(item, (bool, np.bool_))
+                and ok(item)
+            ):
                 raise ValueError(f"{name} must be {what}, got {value!r}")
     for name, valid in (choices or {}).items():
         value = getattr(params, name)
         if value not in valid:
-            raise ValueError(f"{name} must be one of {', '.join(map(repr, valid))}, "
-                             f"got {value!r}")
+            raise ValueError(f"{name} must be one of {', '.join(map(repr, valid))}, got {value!r}")

@@ -1,4 +1,5 @@
 """The cache key and entries: golden key, sensitivity, verification, atomic commit."""
+
 from __future__ import annotations
 
 import copy
@@ -9,11 +10,16 @@ import pytest
 
 from pipeline.cache import Cache, Corrupt, canonical, digest_output, key_of
 
-MATERIAL = {"schema": 1, "stage": "fit", "version": 3, "item": "aa",
-            "params": {"iterations": 40, "stiffness": [50.0, 20.0]},
-            "settings": {"render.fps": 30},
-            "inputs": {"clean_scan": "ab" * 32, "neutral": None},
-            "tools": {"pymeshlab": "2025.7"}}
+MATERIAL = {
+    "schema": 1,
+    "stage": "fit",
+    "version": 3,
+    "item": "aa",
+    "params": {"iterations": 40, "stiffness": [50.0, 20.0]},
+    "settings": {"render.fps": 30},
+    "inputs": {"clean_scan": "ab" * 32, "neutral": None},
+    "tools": {"pymeshlab": "2025.7"},
+}
 
 
 def test_golden_key():
@@ -28,11 +34,19 @@ def test_key_ignores_dict_order():
     assert canonical(reordered) == canonical(MATERIAL)
 
 
-@pytest.mark.parametrize("path, value", [
-    (("version",), 4), (("item",), "oh"), (("params", "iterations"), 41),
-    (("settings", "render.fps"), 25), (("inputs", "clean_scan"), "cd" * 32),
-    (("inputs", "neutral"), "ef" * 32), (("tools", "pymeshlab"), "2025.8"), (("schema",), 2),
-])
+@pytest.mark.parametrize(
+    "path, value",
+    [
+        (("version",), 4),
+        (("item",), "oh"),
+        (("params", "iterations"), 41),
+        (("settings", "render.fps"), 25),
+        (("inputs", "clean_scan"), "cd" * 32),
+        (("inputs", "neutral"), "ef" * 32),
+        (("tools", "pymeshlab"), "2025.8"),
+        (("schema",), 2),
+    ],
+)
 def test_key_changes_with_each_relevant_input(path, value):
     changed = copy.deepcopy(MATERIAL)
     target = changed

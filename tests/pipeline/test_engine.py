@@ -2,6 +2,7 @@
 
 Every test runs the toy pipeline (tests/toy_pipeline.py) through the real CLI.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -34,12 +35,27 @@ def ran(out: str) -> set[str]:
 
 
 def tree_digest(folder: Path) -> dict[str, str]:
-    return {p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(folder.rglob("*")) if p.is_file() and p.name != ".published.json"}
+    return {
+        p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file() and p.name != ".published.json"
+    }
 
 
-ALL = {"capture[a]", "capture[b]", "capture[c]", "clean[a]", "clean[b]", "clean[c]",
-       "fit[a]", "fit[b]", "fit[c]", "words", "summary", "shout"}
+ALL = {
+    "capture[a]",
+    "capture[b]",
+    "capture[c]",
+    "clean[a]",
+    "clean[b]",
+    "clean[c]",
+    "fit[a]",
+    "fit[b]",
+    "fit[c]",
+    "words",
+    "summary",
+    "shout",
+}
 
 
 def test_first_run_runs_everything_second_run_nothing(visemesh, toy_session):
@@ -47,7 +63,9 @@ def test_first_run_runs_everything_second_run_nothing(visemesh, toy_session):
     assert code == 0
     assert ran(out) == ALL
     published = visemesh.workspace / "out" / "toy"
-    assert (published / "fits" / "b.txt").read_text() == "SCAN OF B\ngain 1.0\non SCAN OF A\ngain 1.0\non itself\n"
+    assert (
+        published / "fits" / "b.txt"
+    ).read_text() == "SCAN OF B\ngain 1.0\non SCAN OF A\ngain 1.0\non itself\n"
     assert sorted(p.name for p in (published / "pages").iterdir()) == ["a.txt", "b.txt", "c.txt"]
     code, out, _ = visemesh("run", str(toy_session))
     assert code == 0
@@ -62,7 +80,8 @@ def test_param_change_reruns_only_what_depends_on_it(visemesh, toy_session):
     assert "params: repeat 1 -> 2" in out
     # the same value written as a session table gives the same key: nothing re-runs
     (toy_session / "session.toml").write_text(
-        (toy_session / "session.toml").read_text() + "\n[params.clean]\nrepeat = 2\n")
+        (toy_session / "session.toml").read_text() + "\n[params.clean]\nrepeat = 2\n"
+    )
     code, out, _ = visemesh("run", str(toy_session))
     assert code == 0 and ran(out) == set()
 
@@ -75,7 +94,9 @@ def test_float_param_given_as_int_gives_the_same_key(visemesh, toy_session):
 
 def test_version_bump_with_identical_output_stops_early(visemesh, toy_session):
     visemesh("run", str(toy_session))
-    code, out, _ = visemesh("run", str(toy_session), pipeline="tests.toy_pipeline:PIPELINE_CLEAN_V2")
+    code, out, _ = visemesh(
+        "run", str(toy_session), pipeline="tests.toy_pipeline:PIPELINE_CLEAN_V2"
+    )
     assert code == 0
     assert ran(out) == {"clean[a]", "clean[b]", "clean[c]"}
     assert "version 1 -> 2" in out
@@ -102,19 +123,22 @@ def test_failed_stage_leaves_no_entry_and_withdraws_its_outputs(visemesh, toy_se
     assert "visemesh: error: words: ValueError: asked to fail" in err
     assert sorted((visemesh.workspace / "cache" / "words").iterdir()) == entries_before
     assert list((visemesh.workspace / "tmp").iterdir()) == []
-    assert not (published / "shout.txt").exists()       # no stale result presented as current
+    assert not (published / "shout.txt").exists()  # no stale result presented as current
     assert (published / "fits" / "a.txt").exists()
 
 
 def test_corrupted_entry_is_reported_and_recomputed(visemesh, toy_session):
     visemesh("run", str(toy_session))
     before = tree_digest(visemesh.workspace / "out" / "toy")
-    (entry,) = [p for p in (visemesh.workspace / "cache" / "clean").iterdir()
-                if (p / "clean.txt").read_text().startswith("SCAN OF A")]
-    (entry / "clean.txt").write_text("SCAN OF A\ngain 9.9\n")      # same length, other bytes
+    (entry,) = [
+        p
+        for p in (visemesh.workspace / "cache" / "clean").iterdir()
+        if (p / "clean.txt").read_text().startswith("SCAN OF A")
+    ]
+    (entry / "clean.txt").write_text("SCAN OF A\ngain 9.9\n")  # same length, other bytes
     code, out, _ = visemesh("run", str(toy_session))
     assert code == 0
-    assert ran(out) == {"clean[a]"}                                 # the rest cut off early
+    assert ran(out) == {"clean[a]"}  # the rest cut off early
     assert "cache entry was corrupt" in out
     assert len(list((visemesh.workspace / "quarantine").iterdir())) == 1
     assert tree_digest(visemesh.workspace / "out" / "toy") == before
@@ -145,12 +169,13 @@ def test_a_session_needs_only_the_files_of_the_stages_that_run(visemesh, toy_ses
 def test_source_runs_once_unless_recaptured(visemesh, toy_session):
     visemesh("run", str(toy_session))
     (toy_session / "session.toml").write_text(
-        (toy_session / "session.toml").read_text() + '[text]\nport = "/dev/ttyUSB7"\n')
+        (toy_session / "session.toml").read_text() + '[text]\nport = "/dev/ttyUSB7"\n'
+    )
     code, out, _ = visemesh("run", str(toy_session))
-    assert code == 0 and ran(out) == set()         # the port says where, not what
+    assert code == 0 and ran(out) == set()  # the port says where, not what
     code, out, _ = visemesh("run", str(toy_session), "--recapture")
     assert {"capture[a]", "capture[b]", "capture[c]"} <= ran(out)
-    assert "clean[a]" not in ran(out)              # same bytes captured: cut off
+    assert "clean[a]" not in ran(out)  # same bytes captured: cut off
 
 
 def test_run_record_says_what_ran_and_why(visemesh, toy_session):
@@ -194,8 +219,18 @@ def test_clean_removes_this_sessions_entries(visemesh, toy_session):
 
 
 def toy_command(workspace: Path, session: Path, *extra: str) -> list[str]:
-    return [sys.executable, "-m", "pipeline", "--workspace", str(workspace), "--pipeline", TOY,
-            "run", str(session), *extra]
+    return [
+        sys.executable,
+        "-m",
+        "pipeline",
+        "--workspace",
+        str(workspace),
+        "--pipeline",
+        TOY,
+        "run",
+        str(session),
+        *extra,
+    ]
 
 
 def toy_env(marker: Path | None = None) -> dict[str, str]:
@@ -215,20 +250,28 @@ def wait_for(path: Path, timeout_s: float = 30) -> None:
 def test_sigkill_mid_stage_then_rerun_equals_an_uninterrupted_run(tmp_path, toy_session):
     killed_ws, clean_ws, marker = tmp_path / "killed", tmp_path / "clean", tmp_path / "marker"
     slow = ("--set", "clean.sleep_s=1.0")
-    proc = subprocess.Popen(toy_command(killed_ws, toy_session, *slow), env=toy_env(marker),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        toy_command(killed_ws, toy_session, *slow),
+        env=toy_env(marker),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     wait_for(marker)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     # The stage was writing its output when it died: nothing of it may be in the cache.
-    assert not (killed_ws / "cache" / "clean").exists() or not any((killed_ws / "cache" / "clean").iterdir())
+    assert not (killed_ws / "cache" / "clean").exists() or not any(
+        (killed_ws / "cache" / "clean").iterdir()
+    )
     assert any((killed_ws / "tmp").iterdir())
-    rerun = subprocess.run(toy_command(killed_ws, toy_session, *slow), env=toy_env(),
-                           capture_output=True, text=True)
+    rerun = subprocess.run(
+        toy_command(killed_ws, toy_session, *slow), env=toy_env(), capture_output=True, text=True
+    )
     assert rerun.returncode == 0, rerun.stderr
     assert not any((killed_ws / "tmp").iterdir())
-    fresh = subprocess.run(toy_command(clean_ws, toy_session, *slow), env=toy_env(),
-                           capture_output=True, text=True)
+    fresh = subprocess.run(
+        toy_command(clean_ws, toy_session, *slow), env=toy_env(), capture_output=True, text=True
+    )
     assert fresh.returncode == 0, fresh.stderr
     assert tree_digest(killed_ws / "out" / "toy") == tree_digest(clean_ws / "out" / "toy")
     assert tree_digest(killed_ws / "cache") == tree_digest(clean_ws / "cache")
@@ -236,29 +279,54 @@ def test_sigkill_mid_stage_then_rerun_equals_an_uninterrupted_run(tmp_path, toy_
 
 def test_two_concurrent_runs_one_fails_clearly_or_waits(tmp_path, toy_session, visemesh):
     marker = tmp_path / "marker"
-    holder = subprocess.Popen(toy_command(visemesh.workspace, toy_session, "--set", "clean.sleep_s=1.5"),
-                              env=toy_env(marker), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    holder = subprocess.Popen(
+        toy_command(visemesh.workspace, toy_session, "--set", "clean.sleep_s=1.5"),
+        env=toy_env(marker),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
     wait_for(marker)
     code, out, err = visemesh("run", str(toy_session), "--set", "clean.sleep_s=1.5")
     assert code == 1
     assert f"another visemesh run (pid {holder.pid}) holds the workspace" in err
     code, out, err = visemesh("run", str(toy_session), "--set", "clean.sleep_s=1.5", "--wait", "60")
     assert holder.wait() == 0
-    assert code == 0 and ran(out) == set()        # it waited, then found everything done
-    assert all(json.loads(p.read_text())["counts"]["failed"] == 0
-               for p in (visemesh.workspace / "runs").glob("*.json"))
+    assert code == 0 and ran(out) == set()  # it waited, then found everything done
+    assert all(
+        json.loads(p.read_text())["counts"]["failed"] == 0
+        for p in (visemesh.workspace / "runs").glob("*.json")
+    )
 
 
 @pytest.mark.slow
 def test_same_bytes_on_every_scheduler(tmp_path, toy_session, monkeypatch):
-    monkeypatch.setenv("PYTHONPATH", str(ROOT))   # cluster workers import the toy pipeline
+    monkeypatch.setenv("PYTHONPATH", str(ROOT))  # cluster workers import the toy pipeline
     from pipeline.cli import main
+
     digests = {}
     for scheduler in ("sync", "threads", "processes", "local-cluster"):
         workspace = tmp_path / scheduler
-        assert main(["--workspace", str(workspace), "--pipeline", TOY, "run", str(toy_session),
-                     "--scheduler", scheduler, "-j", "2"]) == 0
-        digests[scheduler] = (tree_digest(workspace / "out" / "toy"), tree_digest(workspace / "cache"))
+        assert (
+            main(
+                [
+                    "--workspace",
+                    str(workspace),
+                    "--pipeline",
+                    TOY,
+                    "run",
+                    str(toy_session),
+                    "--scheduler",
+                    scheduler,
+                    "-j",
+                    "2",
+                ]
+            )
+            == 0
+        )
+        digests[scheduler] = (
+            tree_digest(workspace / "out" / "toy"),
+            tree_digest(workspace / "cache"),
+        )
     assert all(d == digests["sync"] for d in digests.values())
 
 
@@ -266,16 +334,41 @@ def test_same_bytes_on_every_scheduler(tmp_path, toy_session, monkeypatch):
 def test_tcp_scheduler_address(tmp_path, toy_session):
     distributed = pytest.importorskip("distributed")
     from pipeline.cli import main
-    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False, protocol="tcp",
-                                  dashboard_address=None) as cluster:
+
+    with distributed.LocalCluster(
+        n_workers=1, threads_per_worker=2, processes=False, protocol="tcp", dashboard_address=None
+    ) as cluster:
         address = cluster.scheduler_address
         assert address.startswith("tcp://")
-        code = main(["--workspace", str(tmp_path / "ws"), "--pipeline", TOY, "run",
-                     str(toy_session), "--scheduler", address])
+        code = main(
+            [
+                "--workspace",
+                str(tmp_path / "ws"),
+                "--pipeline",
+                TOY,
+                "run",
+                str(toy_session),
+                "--scheduler",
+                address,
+            ]
+        )
     assert code == 0
     reference = tmp_path / "ref"
-    assert main(["--workspace", str(reference), "--pipeline", TOY, "run", str(toy_session),
-                 "--scheduler", "sync"]) == 0
+    assert (
+        main(
+            [
+                "--workspace",
+                str(reference),
+                "--pipeline",
+                TOY,
+                "run",
+                str(toy_session),
+                "--scheduler",
+                "sync",
+            ]
+        )
+        == 0
+    )
     assert tree_digest(tmp_path / "ws" / "out" / "toy") == tree_digest(reference / "out" / "toy")
 
 

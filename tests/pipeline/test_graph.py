@@ -1,4 +1,5 @@
 """Graph validation: every mistake is caught before anything runs, with the valid choices."""
+
 from __future__ import annotations
 
 from dataclasses import replace
@@ -20,13 +21,18 @@ def test_the_toy_pipeline_is_valid():
 
 def test_unknown_stage_reference():
     bad = replace(FIT, inputs={"clean": "cleen.clean"})
-    with pytest.raises(DefinitionError, match=r"stage 'fit', input 'clean' = 'cleen.clean': no stage 'cleen'; stages are \["):
+    with pytest.raises(
+        DefinitionError,
+        match=r"stage 'fit', input 'clean' = 'cleen.clean': no stage 'cleen'; stages are \[",
+    ):
         validate(pipeline_with(*[bad if s is FIT else s for s in STAGES]))
 
 
 def test_unknown_output_lists_outputs():
     bad = replace(FIT, inputs={"clean": "clean.cleaned"})
-    with pytest.raises(DefinitionError, match=r"has no output 'cleaned'; its outputs are \['clean'\]"):
+    with pytest.raises(
+        DefinitionError, match=r"has no output 'cleaned'; its outputs are \['clean'\]"
+    ):
         validate(pipeline_with(*[bad if s is FIT else s for s in STAGES]))
 
 
@@ -48,16 +54,27 @@ def test_duplicate_name():
 
 
 def test_clashing_publish_paths():
-    other = Stage(name="fit2", version=1, params=NoParams, run=run_fit, over="letters",
-                  inputs={"clean": "clean.clean", "neutral": "fit[neutral].fit"},
-                  outputs={"fit": "fit.txt"}, publish={"fit": "fits/{letter}.txt"})
-    with pytest.raises(DefinitionError, match="publishes 'fits/{letter}.txt', which stage 'fit' publishes too"):
+    other = Stage(
+        name="fit2",
+        version=1,
+        params=NoParams,
+        run=run_fit,
+        over="letters",
+        inputs={"clean": "clean.clean", "neutral": "fit[neutral].fit"},
+        outputs={"fit": "fit.txt"},
+        publish={"fit": "fits/{letter}.txt"},
+    )
+    with pytest.raises(
+        DefinitionError, match="publishes 'fits/{letter}.txt', which stage 'fit' publishes too"
+    ):
         validate(pipeline_with(*STAGES, other))
 
 
 def test_unknown_session_key_and_mapping():
     bad = replace(SUMMARY, settings=("render.fsp",))
-    with pytest.raises(DefinitionError, match=r"no key 'fsp' in \[render\]; keys are \['fps', 'scale'\]"):
+    with pytest.raises(
+        DefinitionError, match=r"no key 'fsp' in \[render\]; keys are \['fps', 'scale'\]"
+    ):
         validate(pipeline_with(*[bad if s is SUMMARY else s for s in STAGES]))
     with pytest.raises(DefinitionError, match="over='visemes' is not a mapping"):
         validate(pipeline_with(*STAGES, replace(FIT, name="fit3", over="visemes")))

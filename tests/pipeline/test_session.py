@@ -1,4 +1,5 @@
 """session.toml validation: unknown keys, wrong types, missing files, defaults in one place."""
+
 from __future__ import annotations
 
 import pytest
@@ -16,23 +17,29 @@ def write(folder, text):
 
 def test_defaults_fill_every_key(tmp_path):
     session = load_session(write(tmp_path / "s", ""), SCHEMA)
-    assert session.name == "s"                       # the folder's name by default
+    assert session.name == "s"  # the folder's name by default
     assert session.values["render.fps"] == 30
     assert session.values["session.letters"] == ("a", "b", "c")
 
 
 def test_unknown_key_names_it_and_lists_valid_keys(tmp_path):
-    with pytest.raises(InputError, match=r"unknown key 'fsp' in \[render\]; valid keys are fps, scale"):
+    with pytest.raises(
+        InputError, match=r"unknown key 'fsp' in \[render\]; valid keys are fps, scale"
+    ):
         load_session(write(tmp_path / "s", "[render]\nfsp = 25\n"), SCHEMA)
 
 
 def test_unknown_section(tmp_path):
-    with pytest.raises(InputError, match=r"unknown section \[rendr\]; valid sections are render, session, text"):
+    with pytest.raises(
+        InputError, match=r"unknown section \[rendr\]; valid sections are render, session, text"
+    ):
         load_session(write(tmp_path / "s", "[rendr]\nfps = 25\n"), SCHEMA)
 
 
 def test_wrong_type_names_key_and_expected_type(tmp_path):
-    with pytest.raises(InputError, match=r"\[render\] fps: expected an integer, got 'fast' \(str\)"):
+    with pytest.raises(
+        InputError, match=r"\[render\] fps: expected an integer, got 'fast' \(str\)"
+    ):
         load_session(write(tmp_path / "s", '[render]\nfps = "fast"\n'), SCHEMA)
     with pytest.raises(InputError, match=r"\[session\] letters: expected a list"):
         load_session(write(tmp_path / "t", '[session]\nletters = "abc"\n'), SCHEMA)
@@ -47,7 +54,9 @@ def test_int_for_float_is_accepted_and_equal(tmp_path):
 
 def test_missing_file_is_named_as_written(tmp_path):
     session = load_session(write(tmp_path / "s", '[text]\nwords = "in/words.txt"\n'), SCHEMA)
-    with pytest.raises(InputError, match=r"\[text\] words = 'in/words.txt': file 'in/words.txt' not found"):
+    with pytest.raises(
+        InputError, match=r"\[text\] words = 'in/words.txt': file 'in/words.txt' not found"
+    ):
         session.file("text.words")
 
 

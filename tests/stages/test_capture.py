@@ -1,4 +1,5 @@
 """The capture stage's run() through StageContext.for_test: serial, files, and failures."""
+
 from __future__ import annotations
 
 import importlib
@@ -8,9 +9,9 @@ import numpy as np
 import pytest
 
 from pipeline import DeviceError, InputError, StageContext
-from visemesh.formats import read_ply, write_json, write_ply
-from studio import subject
+from studio import landmarks, subject
 from studio.emulator import Emulator, Fault
+from visemesh.formats import read_ply, write_json, write_ply
 
 # stages/__init__ binds the name "capture" to the STAGE; the module is in sys.modules.
 capture = importlib.import_module("stages.capture")
@@ -19,22 +20,30 @@ PARAMS = capture.Params(width=96, height=114, timeout_s=0.25, retries=2)
 
 
 def ctx_for(tmp_path, item="aa", **settings):
-    base = {"capture.source": "serial", "capture.scanner_position_m": (0.0, 0.0, 0.0),
-            "capture.units": "m", "capture.port": "loop://"}
+    base = {
+        "capture.source": "serial",
+        "capture.scanner_position_m": (0.0, 0.0, 0.0),
+        "capture.units": "m",
+        "capture.port": "loop://",
+    }
     base.update(settings)
     inputs = base.pop("inputs", {})
-    return StageContext.for_test(capture.STAGE, tmp_path / "out", inputs=inputs,
-                                 settings=base, item=item)
+    return StageContext.for_test(
+        capture.STAGE, tmp_path / "out", inputs=inputs, settings=base, item=item
+    )
 
 
 def serial_capture(tmp_path, port, item="aa", landmarks=None):
     """Take ``item`` from the device at ``port`` as the engine does (acquire writes the take's
     files, then run reads them); returns the take's files."""
-    targets = {"scans": tmp_path / "scans" / f"{item}.ply",
-               "takes": tmp_path / "scans" / f"{item}.capture.json"}
+    targets = {
+        "scans": tmp_path / "scans" / f"{item}.ply",
+        "takes": tmp_path / "scans" / f"{item}.capture.json",
+    }
     targets["scans"].parent.mkdir(parents=True, exist_ok=True)
-    ctx = ctx_for(tmp_path, item, **{"capture.port": port,
-                                     "inputs": {**targets, "landmarks": landmarks}})
+    ctx = ctx_for(
+        tmp_path, item, **{"capture.port": port, "inputs": {**targets, "landmarks": landmarks}}
+    )
     capture.acquire(targets, ctx.setting, PARAMS, item)
     capture.run(ctx, PARAMS)
     return targets
@@ -42,7 +51,7 @@ def serial_capture(tmp_path, port, item="aa", landmarks=None):
 
 def test_serial_capture_writes_a_verified_scan(tmp_path):
     lm = tmp_path / "aa.landmarks.json"
-    write_json(lm, subject.landmarks_json("aa"))
+    write_json(lm, landmarks.landmarks_json("aa"))
     with Emulator() as emu:
         port = emu.start_socket()
         take = serial_capture(tmp_path, port, landmarks=lm)
@@ -50,17 +59,18 @@ def test_serial_capture_writes_a_verified_scan(tmp_path):
     out = tmp_path / "out"
     ply = read_ply(out / "raw_scan.ply")
     assert len(ply.points) == np.count_nonzero(counts) > 2000
-    assert ply.normals is not None and np.all(ply.normals[:, 2] > -0.2)   # toward +z, mostly
+    assert ply.normals is not None and np.all(ply.normals[:, 2] > -0.2)  # toward +z, mostly
     # The cloud lies on the subject: most points within 1 mm of the GT surface.
     from scipy.spatial import cKDTree
+
     d, _ = cKDTree(subject.mesh("aa").vertices).query(ply.points)
     assert np.median(d) < 0.001
     scanner = json.loads((out / "scanner.json").read_text())
     assert scanner["position_m"] == [0.0, 0.0, 0.0]
     assert scanner["device"]["model"].startswith("VM-RF")
     assert scanner["settings"]["width"] == 96
-    landmarks = json.loads((out / "landmarks.json").read_text())
-    assert landmarks["scheme"] == "ibug68" and len(landmarks["points"]) == 68
+    written = json.loads((out / "landmarks.json").read_text())
+    assert written["scheme"] == "ibug68" and len(written["points"]) == 68
     # The take itself is what the stage read: the raw scan is its bytes, the record its device.
     assert (out / "raw_scan.ply").read_bytes() == take["scans"].read_bytes()
     assert json.loads(take["takes"].read_text()) == scanner
@@ -90,21 +100,26 @@ def test_no_device_is_a_device_error(tmp_path):
 
 def test_files_source_keeps_the_frame_and_orients_normals(tmp_path):
     rng = np.random.default_rng(1)
-    pts = rng.normal([0, 0, 0.5], 0.05, (300, 3)) * 1000          # millimetres, +z frame
+    pts = rng.normal([0, 0, 0.5], 0.05, (300, 3)) * 1000  # millimetres, +z frame
     normals = np.tile([0, 0, 1.0], (300, 1))
     write_ply(tmp_path / "aa.ply", pts, normals=normals)
     lm = tmp_path / "aa.json"
     lm.write_text(json.dumps({"scheme": "ibug68", "points": {"48": [1.0, 2.0, 500.0]}}))
-    ctx = ctx_for(tmp_path, **{"capture.source": "files", "capture.units": "mm",
-                               "capture.scanner_position_m": (0.0, 0.0, 0.0),
-                               "inputs": {"scans": tmp_path / "aa.ply", "landmarks": lm}})
+    ctx = ctx_for(
+        tmp_path,
+        **{
+            "capture.source": "files",
+            "capture.units": "mm",
+            "capture.scanner_position_m": (0.0, 0.0, 0.0),
+            "inputs": {"scans": tmp_path / "aa.ply", "landmarks": lm},
+        },
+    )
     capture.run(ctx, PARAMS)
     out = tmp_path / "out"
     ply = read_ply(out / "raw_scan.ply")
     np.testing.assert_allclose(ply.points, pts / 1000, atol=1e-6)
-    assert np.all(ply.normals[:, 2] < 0)          # flipped to face the scanner at the origin
-    assert json.loads((out / "landmarks.json").read_text())["points"] == {
-        "48": [0.001, 0.002, 0.5]}
+    assert np.all(ply.normals[:, 2] < 0)  # flipped to face the scanner at the origin
+    assert json.loads((out / "landmarks.json").read_text())["points"] == {"48": [0.001, 0.002, 0.5]}
     assert json.loads((out / "scanner.json").read_text())["source"] == "files"
 
 
@@ -114,16 +129,31 @@ def test_scanner_position_inside_the_scan_is_bad_input(tmp_path):
     rng = np.random.default_rng(1)
     pts = rng.normal([0, 0, 0], [0.05, 0.06, 0.02], (500, 3))
     write_ply(tmp_path / "aa.ply", pts, normals=np.tile([0, 0, 1.0], (500, 1)))
-    ctx = ctx_for(tmp_path, **{"capture.source": "files", "capture.units": "m",
-                               "capture.scanner_position_m": (0.0, 0.0, 0.0),
-                               "inputs": {"scans": tmp_path / "aa.ply", "landmarks": None}})
-    with pytest.raises(InputError, match=r"aa.ply: the scanner position \[0.0, 0.0, 0.0\] "
-                       r"lies inside the scan .*scanner_position_m .*\[0.0, 0.0, 0.6\]"):
+    ctx = ctx_for(
+        tmp_path,
+        **{
+            "capture.source": "files",
+            "capture.units": "m",
+            "capture.scanner_position_m": (0.0, 0.0, 0.0),
+            "inputs": {"scans": tmp_path / "aa.ply", "landmarks": None},
+        },
+    )
+    with pytest.raises(
+        InputError,
+        match=r"aa.ply: the scanner position \[0.0, 0.0, 0.0\] "
+        r"lies inside the scan .*scanner_position_m .*\[0.0, 0.0, 0.6\]",
+    ):
         capture.run(ctx, PARAMS)
-    assert not (tmp_path / "out" / "raw_scan.ply").exists()          # nothing half-written
-    ctx = ctx_for(tmp_path, **{"capture.source": "files", "capture.units": "m",
-                               "capture.scanner_position_m": (0.0, 0.0, 0.6),
-                               "inputs": {"scans": tmp_path / "aa.ply", "landmarks": None}})
+    assert not (tmp_path / "out" / "raw_scan.ply").exists()  # nothing half-written
+    ctx = ctx_for(
+        tmp_path,
+        **{
+            "capture.source": "files",
+            "capture.units": "m",
+            "capture.scanner_position_m": (0.0, 0.0, 0.6),
+            "inputs": {"scans": tmp_path / "aa.ply", "landmarks": None},
+        },
+    )
     capture.run(ctx, PARAMS)
     assert read_ply(tmp_path / "out" / "raw_scan.ply").normals[:, 2].min() > 0
 
@@ -141,5 +171,3 @@ def test_a_serial_session_acquires_its_scans_a_files_session_reads_them():
     assert capture.STAGE.acquires == ("scans", "takes")
     assert capture.STAGE.source and capture.STAGE.over == "visemes"
     assert "capture.port" in capture.STAGE.unkeyed and "capture.port" not in capture.STAGE.settings
-
-

@@ -1,4 +1,5 @@
 """colour stage: its run end to end, a photo without a chart, bad corners."""
+
 from __future__ import annotations
 
 import json
@@ -16,10 +17,17 @@ from visemesh.texture.correction import delta_e2000
 
 def _run(tmp_path, photo, corners=(), neutral=None, item="aa"):
     out = tmp_path / "out"
-    ctx = StageContext.for_test(colour_stage.STAGE, out,
-                                inputs={"photo": photo, "neutral": neutral}, item=item,
-                                settings={"camera.encoding": "srgb_display", "camera.chart": CHART,
-                                          "camera.chart_corners_px": corners})
+    ctx = StageContext.for_test(
+        colour_stage.STAGE,
+        out,
+        inputs={"photo": photo, "neutral": neutral},
+        item=item,
+        settings={
+            "camera.encoding": "srgb_display",
+            "camera.chart": CHART,
+            "camera.chart_corners_px": corners,
+        },
+    )
     colour_stage.STAGE.run(ctx, colour_stage.Params())
     return out
 
@@ -32,7 +40,7 @@ def test_a_photo_without_a_chart_takes_the_neutral_photos_correction(tmp_path):
     ref = reference_rgb(CHART)
     bare = np.full((480, 640, 3), 0.18, np.float32)
     for k, (y, x) in zip((1, 13, 15), ((60, 60), (200, 300), (330, 450))):
-        bare[y:y + 60, x:x + 60] = ref[k]
+        bare[y : y + 60, x : x + 60] = ref[k]
     write_image(tmp_path / "aa.tif", np.clip(bare @ CAST.T, 0, 1).astype(np.float32))
     out = _run(tmp_path / "aa", tmp_path / "aa.tif", neutral=neutral / "colour.json")
     rep = json.loads((out / "colour.json").read_text())
@@ -41,8 +49,8 @@ def test_a_photo_without_a_chart_takes_the_neutral_photos_correction(tmp_path):
     assert rep["chart_found_by"] is None and rep["matrix"] == own["matrix"]
     lin = images.read_exr(out / "photo_linear.exr")
     for k, (y, x) in zip((1, 13, 15), ((60, 60), (200, 300), (330, 450))):
-        got = np.median(lin[y + 10:y + 50, x + 10:x + 50].reshape(-1, 3), axis=0)
-        assert delta_e2000(got[None], ref[k][None])[0] < 2.0, k     # the cast is gone
+        got = np.median(lin[y + 10 : y + 50, x + 10 : x + 50].reshape(-1, 3), axis=0)
+        assert delta_e2000(got[None], ref[k][None])[0] < 2.0, k  # the cast is gone
     # the neutral's own photo must show the chart
     with pytest.raises(InputError, match="no 24-patch colour chart found.*neutral viseme's photo"):
         _run(tmp_path / "n2", tmp_path / "aa.tif", item="sil")
@@ -68,5 +76,3 @@ def test_bad_corners_are_an_input_error(tmp_path):
     write_image(tmp_path / "aa.tif", img)
     with pytest.raises(InputError, match="4 \\[x, y\\] pairs expected"):
         _run(tmp_path, tmp_path / "aa.tif", [[1, 2], [3, 4]])
-
-

@@ -1,10 +1,12 @@
 """commands: the ``visemesh visemes`` command."""
+
 from __future__ import annotations
 
 import argparse
 import re
 
 from stages.commands import register_visemes
+
 
 def test_visemes_command_prints_table(capsys):
     parser = argparse.ArgumentParser()

@@ -1,7 +1,6 @@
 """encode: H.264 + AAC MP4, frame-accurate, deterministic, with clear errors for bad input."""
-from __future__ import annotations
 
-import importlib
+from __future__ import annotations
 
 import json
 import wave
@@ -11,9 +10,9 @@ import numpy as np
 import pytest
 
 from pipeline import InputError, StageContext
-encode = importlib.import_module("stages.encode")
-from visemesh.rendering.video import probe
+from stages import encode
 from tests.visemesh.rendering.helpers import write_frames
+from visemesh.rendering.video import probe
 
 
 def write_wav(path: Path, seconds: float, rate: int = 16000) -> Path:
@@ -29,15 +28,16 @@ def write_wav(path: Path, seconds: float, rate: int = 16000) -> Path:
 
 def run_stage(tmp_path: Path, frames: Path, audio: Path, name: str) -> Path:
     out = tmp_path / name
-    ctx = StageContext.for_test(encode.STAGE, out, inputs={"frames": frames, "audio": audio},
-                                settings={"render.fps": 25})
+    ctx = StageContext.for_test(
+        encode.STAGE, out, inputs={"frames": frames, "audio": audio}, settings={"render.fps": 25}
+    )
     encode.run(ctx, encode.Params(preset="veryfast"))
     return out
 
 
 def test_video_is_h264_aac_frame_accurate_and_deterministic(tmp_path):
-    frames = write_frames(tmp_path / "frames", 20)         # 0.8 s at 25 fps
-    audio = write_wav(tmp_path / "speech.wav", 0.79)        # ceil(0.79 * 25) = 20 frames
+    frames = write_frames(tmp_path / "frames", 20)  # 0.8 s at 25 fps
+    audio = write_wav(tmp_path / "speech.wav", 0.79)  # ceil(0.79 * 25) = 20 frames
     a = run_stage(tmp_path, frames, audio, "a")
     b = run_stage(tmp_path, frames, audio, "b")
     assert (a / "video.mp4").read_bytes() == (b / "video.mp4").read_bytes()
@@ -49,7 +49,7 @@ def test_video_is_h264_aac_frame_accurate_and_deterministic(tmp_path):
     assert info["video"]["duration_s"] == pytest.approx(0.8)
     assert abs(info["audio"]["duration_s"] - 0.79) < 1 / 25
     data = (a / "video.mp4").read_bytes()
-    assert data.index(b"moov") < data.index(b"mdat")        # faststart: plays while loading
+    assert data.index(b"moov") < data.index(b"mdat")  # faststart: plays while loading
     report = json.loads((a / "encode.json").read_text())
     assert report["frames"] == 20 and report["audio_rate_hz"] == 16000
 
@@ -68,5 +68,3 @@ def test_frame_count_must_match_the_audio(tmp_path):
     audio = write_wav(tmp_path / "speech.wav", 2.0)
     with pytest.raises(InputError, match="needs 50 frames at 25 fps, render made 5"):
         run_stage(tmp_path, frames, audio, "short")
-
-

@@ -1,7 +1,6 @@
 """export: glTF 2.0 binary with morph targets per viseme, the weights animation and the texture."""
-from __future__ import annotations
 
-import importlib
+from __future__ import annotations
 
 import json
 import os
@@ -13,10 +12,10 @@ import numpy as np
 import pytest
 
 from pipeline import InputError, StageContext
-export = importlib.import_module("stages.export")
-from visemesh.rendering.gltf import read_glb
+from stages import export
 from tests import synthetic_face as sf
 from tests.paths import ROOT
+from visemesh.rendering.gltf import read_glb
 
 VISEMES = ("sil", "PP", "aa")
 
@@ -31,14 +30,23 @@ def validator_dir() -> Path | None:
 def validate(glb: Path) -> dict:
     node, pkg = shutil.which("node"), validator_dir()
     if node is None or pkg is None:
-        pytest.skip("the Khronos glTF validator needs node and the npm package gltf-validator: "
-                    "npm install --prefix .venv/node gltf-validator@2.0.0-dev.3.10")
-    script = ("const v=require(process.argv[1]);const fs=require('fs');"
-              "v.validateBytes(new Uint8Array(fs.readFileSync(process.argv[2])),{maxIssues:50})"
-              ".then(r=>{console.log(JSON.stringify(r.issues));})"
-              ".catch(e=>{console.error(String(e));process.exit(3);});")
-    out = subprocess.run([node, "-e", script, str(pkg), str(glb)], capture_output=True, text=True,
-                         timeout=60, check=True)
+        pytest.skip(
+            "the Khronos glTF validator needs node and the npm package gltf-validator: "
+            "npm install --prefix .venv/node gltf-validator@2.0.0-dev.3.10"
+        )
+    script = (
+        "const v=require(process.argv[1]);const fs=require('fs');"
+        "v.validateBytes(new Uint8Array(fs.readFileSync(process.argv[2])),{maxIssues:50})"
+        ".then(r=>{console.log(JSON.stringify(r.issues));})"
+        ".catch(e=>{console.error(String(e));process.exit(3);});"
+    )
+    out = subprocess.run(
+        [node, "-e", script, str(pkg), str(glb)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    )
     return json.loads(out.stdout)
 
 
@@ -47,17 +55,28 @@ def inputs_for(tmp_path: Path, n_frames: int = 12) -> dict:
     inputs = sf.write_inputs(data, tmp_path / "in", VISEMES, sf.sine_weights(n_frames, 3))
     png = tmp_path / "in" / "texture.png"
     import OpenImageIO as oiio
+
     out = oiio.ImageOutput.create(str(png))
     out.open(str(png), oiio.ImageSpec(16, 16, 3, oiio.UINT8))
     out.write_image(np.full((16, 16, 3), 128, np.uint8))
     out.close()
-    return {"fitted": inputs["fitted"], "neutral": inputs["fitted"]["sil"], "atlas": inputs["atlas"],
-            "texture": png, "weights": inputs["weights"]}, data
+    return {
+        "fitted": inputs["fitted"],
+        "neutral": inputs["fitted"]["sil"],
+        "atlas": inputs["atlas"],
+        "texture": png,
+        "weights": inputs["weights"],
+    }, data
 
 
 def run_stage(tmp_path: Path, inputs: dict, name: str) -> Path:
-    ctx = StageContext.for_test(export.STAGE, tmp_path / name, inputs=inputs,
-                                settings={"render.fps": 30}, items={"visemes": VISEMES})
+    ctx = StageContext.for_test(
+        export.STAGE,
+        tmp_path / name,
+        inputs=inputs,
+        settings={"render.fps": 30},
+        items={"visemes": VISEMES},
+    )
     export.run(ctx, export.Params())
     return tmp_path / name / "animation.glb"
 
@@ -79,19 +98,25 @@ def test_glb_has_morph_targets_animation_and_texture(tmp_path):
     def array(index, dtype, width):
         acc = gltf["accessors"][index]
         view = gltf["bufferViews"][acc["bufferView"]]
-        raw = blob[view["byteOffset"]:view["byteOffset"] + view["byteLength"]]
-        return np.frombuffer(raw, dtype).reshape(acc["count"], width) if width > 1 else np.frombuffer(raw, dtype)
+        raw = blob[view["byteOffset"] : view["byteOffset"] + view["byteLength"]]
+        return (
+            np.frombuffer(raw, dtype).reshape(acc["count"], width)
+            if width > 1
+            else np.frombuffer(raw, dtype)
+        )
 
     # base + sum w_v target_v reproduces render's blend sum w_v fitted_v (all vertices).
     base = array(prim["attributes"]["POSITION"], "<f4", 3)
     w = np.array([0.2, 0.3, 0.5])
     morphed = base + sum(wi * array(t["POSITION"], "<f4", 3) for wi, t in zip(w, prim["targets"]))
     expect = np.tensordot(w, data["vertices"], 1)[data["vertex_of_uv"]]
-    np.testing.assert_allclose(morphed, expect, atol=1e-6)      # scanner frame in the mesh
+    np.testing.assert_allclose(morphed, expect, atol=1e-6)  # scanner frame in the mesh
     centre = (expect.min(0) + expect.max(0)) / 2
-    np.testing.assert_allclose(gltf["nodes"][0]["translation"], -centre, atol=0.02)  # node: to origin
+    np.testing.assert_allclose(
+        gltf["nodes"][0]["translation"], -centre, atol=0.02
+    )  # node: to origin
     uv = array(prim["attributes"]["TEXCOORD_0"], "<f4", 2)
-    np.testing.assert_allclose(uv[:, 1], 1 - data["uv"][:, 1], atol=1e-7)   # top-left origin
+    np.testing.assert_allclose(uv[:, 1], 1 - data["uv"][:, 1], atol=1e-7)  # top-left origin
 
 
 def test_khronos_validator_reports_no_errors(tmp_path):
@@ -106,5 +131,3 @@ def test_mismatched_weights_are_rejected(tmp_path):
     np.save(inputs["weights"], np.full((4, 2), 0.5, np.float32))
     with pytest.raises(InputError, match=r"do not match the 3 fitted visemes"):
         run_stage(tmp_path, inputs, "bad")
-
-

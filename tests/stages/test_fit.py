@@ -1,4 +1,5 @@
 """fit stage: its outputs through StageContext, and a bad input refused."""
+
 from __future__ import annotations
 
 import json
@@ -8,10 +9,9 @@ import pytest
 
 from pipeline import InputError, StageContext
 from stages.fit import STAGE
+from tests.geometry_data import FAST, synthetic_scan
 from visemesh.formats import write_npz, write_ply
 from visemesh.registration.generic_face import generic_face
-
-from tests.geometry_data import FAST, synthetic_scan
 
 
 @pytest.fixture(scope="module")
@@ -25,22 +25,27 @@ def test_stage_outputs_and_errors(tmp_path, template):
     write_npz(tmp_path / "template.npz", template)
     (tmp_path / "lm.json").write_text(json.dumps({"scheme": "ibug68", "points": {}}))
     (tmp_path / "scanner.json").write_text(json.dumps({"position_m": [0, 0, 0]}))
-    inputs = {"clean_scan": tmp_path / "scan.ply", "template": tmp_path / "template.npz",
-              "landmarks": tmp_path / "lm.json", "scanner": tmp_path / "scanner.json",
-              "neutral": None}
+    inputs = {
+        "clean_scan": tmp_path / "scan.ply",
+        "template": tmp_path / "template.npz",
+        "landmarks": tmp_path / "lm.json",
+        "scanner": tmp_path / "scanner.json",
+        "neutral": None,
+    }
     ctx = StageContext.for_test(STAGE, tmp_path / "out", inputs=inputs, item="sil")
     STAGE.run(ctx, FAST)
     with np.load(tmp_path / "out" / "fitted.npz") as z:
         assert z["vertices"].dtype == np.float32
         assert np.array_equal(z["faces"], template["faces"])
     rep = json.loads((tmp_path / "out" / "fit.json").read_text())
-    assert rep["landmark_source"].startswith("the scan's profile")   # none given
+    assert rep["landmark_source"].startswith("the scan's profile")  # none given
     assert {"mean_mm", "p95_mm", "max_mm"} <= set(rep["errors"]["lips"])
     lmj = json.loads((tmp_path / "out" / "landmarks.json").read_text())
     assert lmj["scheme"] == "ibug68" and len(lmj["points"]) == 68
     assert (tmp_path / "out" / "fit_error.png").stat().st_size > 1000
     write_ply(tmp_path / "few.ply", pts[:100], normals=nrm[:100])
-    ctx = StageContext.for_test(STAGE, tmp_path / "bad",
-                                inputs={**inputs, "clean_scan": tmp_path / "few.ply"}, item="aa")
+    ctx = StageContext.for_test(
+        STAGE, tmp_path / "bad", inputs={**inputs, "clean_scan": tmp_path / "few.ply"}, item="aa"
+    )
     with pytest.raises(InputError, match="100 points"):
         STAGE.run(ctx, FAST)

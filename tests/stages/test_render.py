@@ -1,8 +1,7 @@
 """render: the stage (synthetic data of the contracts' shapes); the library's tests are in
 tests/visemesh/rendering/."""
-from __future__ import annotations
 
-import importlib
+from __future__ import annotations
 
 import json
 from pathlib import Path
@@ -11,7 +10,7 @@ import numpy as np
 import pytest
 
 from pipeline import InputError, StageContext
-render = importlib.import_module("stages.render")
+from stages import render
 from tests import synthetic_face as sf
 from tests.visemesh.rendering.helpers import decode_png, uniform_textures
 
@@ -20,10 +19,15 @@ VISEMES = ("sil", "PP", "aa")
 
 # -- the stage ---------------------------------------------------------------------------------
 
+
 def run_stage(tmp_path: Path, inputs: dict, out: str, **params) -> Path:
-    ctx = StageContext.for_test(render.STAGE, tmp_path / out, inputs=inputs,
-                                settings={"render.fps": 30, "render.size": (48, 40)},
-                                items={"visemes": VISEMES})
+    ctx = StageContext.for_test(
+        render.STAGE,
+        tmp_path / out,
+        inputs=inputs,
+        settings={"render.fps": 30, "render.size": (48, 40)},
+        items={"visemes": VISEMES},
+    )
     render.run(ctx, render.Params(**params))
     return tmp_path / out
 
@@ -41,7 +45,9 @@ def test_stage_writes_png_frames_independent_of_chunking(tmp_path, monkeypatch):
     img = decode_png((a / "frames" / names[0]).read_bytes(), tmp_path)
     assert img.shape == (40, 48, 3)
     report = json.loads((a / "render.json").read_text())
-    assert report["frames"] == 7 and report["size"] == [48, 40] and report["visemes"] == list(VISEMES)
+    assert (
+        report["frames"] == 7 and report["size"] == [48, 40] and report["visemes"] == list(VISEMES)
+    )
     assert (a / "render.json").read_bytes() == (b / "render.json").read_bytes()
 
 
@@ -58,10 +64,13 @@ def test_stage_rejects_mismatched_weights_and_missing_texture(tmp_path):
 
 def test_stage_exr_frames_are_linear(tmp_path):
     import OpenImageIO as oiio
+
     data = sf.face(n_visemes=3, grid=6, texture_px=8)
     data["textures"] = uniform_textures([(0.2, 0.2, 0.2)] * 3, px=8)
     inputs = sf.write_inputs(data, tmp_path / "in", VISEMES, sf.sine_weights(1, 3))
-    out = run_stage(tmp_path, inputs, "exr", frame_format="exr", texture_format="float16", samples=0)
+    out = run_stage(
+        tmp_path, inputs, "exr", frame_format="exr", texture_format="float16", samples=0
+    )
     buf = oiio.ImageBuf(str(out / "frames" / "frame_00000.exr"))
     px = buf.get_pixels(oiio.FLOAT)
     assert px.shape == (40, 48, 3)
@@ -69,6 +78,7 @@ def test_stage_exr_frames_are_linear(tmp_path):
 
 
 # -- speed paths keep the bytes -------------------------------------------------------------------
+
 
 def test_stage_bytes_repeat_and_do_not_depend_on_chunks_with_msaa(tmp_path, monkeypatch):
     data = sf.face(n_visemes=3, grid=10, texture_px=16)

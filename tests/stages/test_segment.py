@@ -1,4 +1,5 @@
 """segment: the stage, with labels, a transcript or neither, and its warnings."""
+
 from __future__ import annotations
 
 import json
@@ -25,8 +26,12 @@ def test_without_a_transcript_the_stage_recognises_then_aligns(tmp_path):
     write_wav(tmp_path / "a.wav", speak("open the window please"), 16000)
     outputs = []
     for n in range(2):
-        ctx = StageContext.for_test(STAGE, tmp_path / str(n), inputs={"audio": tmp_path / "a.wav"},
-                                    settings={"speech.pronunciations": {}})
+        ctx = StageContext.for_test(
+            STAGE,
+            tmp_path / str(n),
+            inputs={"audio": tmp_path / "a.wav"},
+            settings={"speech.pronunciations": {}},
+        )
         STAGE.run(ctx, Params())
         outputs.append((tmp_path / str(n) / "phones.json").read_bytes())
     assert outputs[0] == outputs[1]
@@ -37,8 +42,9 @@ def test_without_a_transcript_the_stage_recognises_then_aligns(tmp_path):
     phones = json.loads(outputs[0])
     spoken = [p for p in phones if p["phone"] != "sil"]
     # Every recognised word was aligned, with phones, in order, inside the clip.
-    assert [w for i, w in enumerate(p["word"] for p in spoken)
-            if i == 0 or w != spoken[i - 1]["word"]] == recognised
+    assert [
+        w for i, w in enumerate(p["word"] for p in spoken) if i == 0 or w != spoken[i - 1]["word"]
+    ] == recognised
     assert phones[-1]["end_s"] == pytest.approx(report["audio"]["duration_s"])
 
 
@@ -48,9 +54,12 @@ def test_librivox_alignment_matches_pocketsphinx_reference_and_stage_is_determin
     meta = json.loads((folder / f"{LIBRIVOX}.phones.json").read_text(encoding="utf-8"))
     outputs = []
     for n in range(2):
-        ctx = StageContext.for_test(STAGE, tmp_path / str(n), inputs={
-            "audio": folder / f"{LIBRIVOX}.wav", "transcript": folder / f"{LIBRIVOX}.txt"},
-            settings={"speech.pronunciations": {}})
+        ctx = StageContext.for_test(
+            STAGE,
+            tmp_path / str(n),
+            inputs={"audio": folder / f"{LIBRIVOX}.wav", "transcript": folder / f"{LIBRIVOX}.txt"},
+            settings={"speech.pronunciations": {}},
+        )
         STAGE.run(ctx, Params())
         outputs.append((tmp_path / str(n) / "phones.json").read_bytes())
     assert outputs[0] == outputs[1]
@@ -66,14 +75,21 @@ def test_librivox_alignment_matches_pocketsphinx_reference_and_stage_is_determin
 def test_stage_with_labels_and_missing_inputs(tmp_path):
     write_wav(tmp_path / "a.wav", np.zeros(8000, np.int16), 16000)
     (tmp_path / "l.txt").write_text("0.1\t0.3\tM\n", encoding="utf-8")
-    ctx = StageContext.for_test(STAGE, tmp_path / "out", inputs={
-        "audio": tmp_path / "a.wav", "labels": tmp_path / "l.txt"},
-        settings={"speech.pronunciations": {}})
+    ctx = StageContext.for_test(
+        STAGE,
+        tmp_path / "out",
+        inputs={"audio": tmp_path / "a.wav", "labels": tmp_path / "l.txt"},
+        settings={"speech.pronunciations": {}},
+    )
     STAGE.run(ctx, Params())
     phones = json.loads((tmp_path / "out" / "phones.json").read_text(encoding="utf-8"))
     assert [p["phone"] for p in phones] == ["sil", "M", "sil"]
-    ctx = StageContext.for_test(STAGE, tmp_path / "o2", inputs={"audio": tmp_path / "a.wav"},
-                                settings={"speech.pronunciations": {}})
+    ctx = StageContext.for_test(
+        STAGE,
+        tmp_path / "o2",
+        inputs={"audio": tmp_path / "a.wav"},
+        settings={"speech.pronunciations": {}},
+    )
     with pytest.raises(InputError, match="method = align, but \\[speech\\] transcript is not set"):
         STAGE.run(ctx, Params(method="align"))
 
@@ -85,8 +101,9 @@ def run_on(tmp_path, name, pcm, transcript=None):
     if transcript is not None:
         (tmp_path / f"{name}.txt").write_text(transcript, encoding="utf-8")
         inputs["transcript"] = tmp_path / f"{name}.txt"
-    ctx = StageContext.for_test(STAGE, tmp_path / name, inputs=inputs,
-                                settings={"speech.pronunciations": {}})
+    ctx = StageContext.for_test(
+        STAGE, tmp_path / name, inputs=inputs, settings={"speech.pronunciations": {}}
+    )
     STAGE.run(ctx, Params())
     phones = json.loads((tmp_path / name / "phones.json").read_text(encoding="utf-8"))
     report = json.loads((tmp_path / name / "segment.json").read_text(encoding="utf-8"))
@@ -111,8 +128,10 @@ def test_an_alignment_that_fails_is_spread_evenly_with_a_warning(tmp_path):
     phones, report, warnings = run_on(tmp_path, "short", speak("hello")[:3200], words)
     assert report["chunks"][0]["result"] == "spread evenly"
     assert [w for w in dict.fromkeys(p["word"] for p in phones) if w] == words.split()
-    assert any("spread evenly" in w and "its 7 words ('hello world this is a short ...')" in w
-               for w in warnings)
+    assert any(
+        "spread evenly" in w and "its 7 words ('hello world this is a short ...')" in w
+        for w in warnings
+    )
 
 
 def test_a_clean_alignment_warns_of_nothing(tmp_path):

@@ -1,4 +1,5 @@
 """template stage: the built-in template's bytes, run after run."""
+
 from __future__ import annotations
 
 import numpy as np

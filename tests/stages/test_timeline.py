@@ -1,4 +1,5 @@
 """timeline: the stage's outputs and its coverage check."""
+
 from __future__ import annotations
 
 import json
@@ -16,10 +17,13 @@ VISEMES = list(INVENTORIES["mpeg4"])
 
 def run_stage(tmp_path, name, visemes=tuple(VISEMES), inventory="mpeg4"):
     (tmp_path / "phones.json").write_text(json.dumps(PHONES), encoding="utf-8")
-    ctx = StageContext.for_test(STAGE, tmp_path / name, inputs={"phones": tmp_path / "phones.json",
-                                        "inventory": inventory},
-                                settings={"render.fps": 30, "render.interpolation": "sine"},
-                                items={"visemes": visemes})
+    ctx = StageContext.for_test(
+        STAGE,
+        tmp_path / name,
+        inputs={"phones": tmp_path / "phones.json", "inventory": inventory},
+        settings={"render.fps": 30, "render.interpolation": "sine"},
+        items={"visemes": visemes},
+    )
     STAGE.run(ctx, Params())
     return tmp_path / name
 

@@ -1,4 +1,5 @@
 """The virtual studio's subject and camera: ground truth shapes, mouth shapes, texture, photos."""
+
 from __future__ import annotations
 
 import json
@@ -7,20 +8,20 @@ import tomllib
 import numpy as np
 import pytest
 
-from studio import camera, subject
+from studio import albedo, camera, landmarks, scanner, subject
 from studio.demo import session_toml, set_port
-from visemesh.texture.chart import CORNER_PATCHES
 from visemesh.geometry.mesh import umeyama
 from visemesh.speech.visemes import INVENTORIES
+from visemesh.texture.chart import CORNER_PATCHES
 
 
 def lip_gap(viseme: str) -> float:
-    lm = subject.landmarks(viseme)
+    lm = landmarks.landmarks(viseme)
     return float(np.linalg.norm(lm[62] - lm[66]))
 
 
 def mouth_width(viseme: str) -> float:
-    lm = subject.landmarks(viseme)
+    lm = landmarks.landmarks(viseme)
     return float(np.linalg.norm(lm[48] - lm[54]))
 
 
@@ -38,11 +39,11 @@ def test_mesh_shapes_and_shared_topology():
 def test_head_has_face_proportions_in_the_scanner_frame():
     v = subject.mesh("sil").vertices
     size = v.max(axis=0) - v.min(axis=0)
-    assert 0.13 < size[0] < 0.17 and 0.2 < size[1] < 0.26            # width, height, metres
-    assert -0.49 < v[:, 2].max() < -0.45                               # nose tip toward +z
-    lm = subject.landmarks("sil")
-    assert lm[30, 2] == pytest.approx(v[:, 2].max(), abs=0.004)        # landmark 30: nose tip
-    assert lm[36, 0] < lm[45, 0] and lm[48, 0] < lm[54, 0]             # subject's right is -x
+    assert 0.13 < size[0] < 0.17 and 0.2 < size[1] < 0.26  # width, height, metres
+    assert -0.49 < v[:, 2].max() < -0.45  # nose tip toward +z
+    lm = landmarks.landmarks("sil")
+    assert lm[30, 2] == pytest.approx(v[:, 2].max(), abs=0.004)  # landmark 30: nose tip
+    assert lm[36, 0] < lm[45, 0] and lm[48, 0] < lm[54, 0]  # subject's right is -x
 
 
 def test_mouth_shapes_open_close_round_and_spread():
@@ -50,52 +51,56 @@ def test_mouth_shapes_open_close_round_and_spread():
     assert lip_gap("aa") > 0.012 and lip_gap("aa") > lip_gap("oh") > lip_gap("ou")
     assert mouth_width("E") > mouth_width("sil") + 0.005
     assert mouth_width("ou") < mouth_width("sil") - 0.005
-    sil, ou = subject.landmarks("sil"), subject.landmarks("ou")
-    assert ou[51, 2] > sil[51, 2] + 0.003                               # rounded lips protrude
+    sil, ou = landmarks.landmarks("sil"), landmarks.landmarks("ou")
+    assert ou[51, 2] > sil[51, 2] + 0.003  # rounded lips protrude
 
 
 def test_lower_teeth_and_tongue_ride_with_the_jaw():
     sil, aa = subject.mesh("sil"), subject.mesh("aa")
-    for part, moves in ((subject.LOWER_TEETH, True), (subject.TONGUE, True),
-                        (subject.UPPER_TEETH, False)):
+    for part, moves in (
+        (subject.LOWER_TEETH, True),
+        (subject.TONGUE, True),
+        (subject.UPPER_TEETH, False),
+    ):
         sel = sil.part == part
         shift = np.linalg.norm(aa.vertices[sel] - sil.vertices[sel], axis=1).mean()
         assert (shift > 0.008) == moves
 
 
 def test_texture_and_creases_depend_on_the_shape():
-    sil, e = subject.texture("sil", 256), subject.texture("E", 256)
+    sil, e = albedo.texture("sil", 256), albedo.texture("E", 256)
     assert sil.shape == (256, 256, 3) and sil.dtype == np.float32
     assert 0 <= sil.min() and sil.max() <= 1
-    assert subject.crease_depth("E")["nasolabial"] > 2 * subject.crease_depth("sil")["nasolabial"]
+    assert albedo.crease_depth("E")["nasolabial"] > 2 * albedo.crease_depth("sil")["nasolabial"]
     diff = np.abs(e - sil).sum(axis=2)
-    assert diff.max() > 0.1 and (diff > 0.02).mean() < 0.1              # local, not global
+    assert diff.max() > 0.1 and (diff > 0.02).mean() < 0.1  # local, not global
 
 
 def test_albedo_at_matches_the_texture_function():
     m = subject.mesh("aa")
     skin = np.flatnonzero(m.part == subject.SKIN)[::997]
-    got = subject.albedo_at(m.vertices[skin], "aa")
-    want = subject.albedo_uv(m.uv[skin], m.part[skin], "aa")
+    got = albedo.albedo_at(m.vertices[skin], "aa")
+    want = albedo.albedo_uv(m.uv[skin], m.part[skin], "aa")
     assert got.shape == (len(skin), 3)
     np.testing.assert_allclose(got, want, atol=1e-9)
     teeth = m.vertices[m.part == subject.UPPER_TEETH][:3]
-    np.testing.assert_allclose(subject.albedo_at(teeth, "aa"),
-                               np.tile(subject.PART_ALBEDO[subject.UPPER_TEETH], (3, 1)))
+    np.testing.assert_allclose(
+        albedo.albedo_at(teeth, "aa"), np.tile(albedo.PART_ALBEDO[subject.UPPER_TEETH], (3, 1))
+    )
 
 
 def test_range_image_is_noisy_holed_and_deterministic():
-    grid = subject.ScannerGrid()
-    clean = subject.range_image("sil", grid, noise_m=0, outlier_fraction=0, holes=0)
-    noisy = subject.range_image("sil", grid)
+    grid = scanner.ScannerGrid()
+    clean = scanner.range_image("sil", grid, noise_m=0, outlier_fraction=0, holes=0)
+    noisy = scanner.range_image("sil", grid)
     assert 15000 < np.count_nonzero(noisy) < 40000
     both = (clean > 0) & (noisy > 0)
     err = noisy[both] - clean[both]
     inliers = np.abs(err) < 0.002
-    assert 0.005 < 1 - inliers.mean() < 0.02                          # ~1 % outliers
-    assert np.std(err[inliers]) == pytest.approx(0.0002, rel=0.2)      # 0.2 mm noise
-    assert np.count_nonzero(clean) > np.count_nonzero(noisy)           # holes
-    assert np.array_equal(noisy, subject.range_image("sil", grid))
+    assert 0.005 < 1 - inliers.mean() < 0.02  # ~1 % outliers
+    assert np.std(err[inliers]) == pytest.approx(0.0002, rel=0.2)  # 0.2 mm noise
+    assert np.count_nonzero(clean) > np.count_nonzero(noisy)  # holes
+    assert np.array_equal(noisy, scanner.range_image("sil", grid))
 
 
 def test_camera_photo_has_a_chart_and_a_colour_cast():
@@ -110,8 +115,21 @@ def test_camera_photo_has_a_chart_and_a_colour_cast():
 
 def test_calibration_json_contract():
     cal = camera.calibration().to_json()
-    assert set(cal) == {"width", "height", "fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2",
-                        "k3", "rotation", "translation"}
+    assert set(cal) == {
+        "width",
+        "height",
+        "fx",
+        "fy",
+        "cx",
+        "cy",
+        "k1",
+        "k2",
+        "p1",
+        "p2",
+        "k3",
+        "rotation",
+        "translation",
+    }
     r = np.array(cal["rotation"])
     np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-9)
     # The face centre projects near the image centre, in front of the camera.
@@ -121,6 +139,7 @@ def test_calibration_json_contract():
 
 def test_photo_file_is_16_bit_and_reproducible(tmp_path):
     import OpenImageIO as oiio
+
     img = camera.photo("PP")[:64, :96]
     for name in ("a.tif", "b.tif"):
         camera.write_photo(tmp_path / name, img)
@@ -137,7 +156,7 @@ def test_session_toml_parses_and_port_can_be_set(tmp_path):
     data = tomllib.loads(toml.read_text())
     assert data["capture"]["port"] == "/dev/pts/9" and data["capture"]["source"] == "serial"
     assert len(data["camera"]["chart_corners_px"]) == 4
-    lm = subject.landmarks_json("aa", noise_m=0.0005, seed=7)
+    lm = landmarks.landmarks_json("aa", noise_m=0.0005, seed=7)
     assert lm["scheme"] == "ibug68" and len(lm["points"]) == 68
     json.dumps(lm)
 
@@ -152,27 +171,31 @@ def _similarity(src: np.ndarray, dst: np.ndarray):
 def test_subject_is_a_different_person_from_the_template():
     # Fitting the template to the studio's scans proves nothing if they are the same face.
     from scipy.spatial import cKDTree
+
     from visemesh.registration.generic_face import SKIN, generic_face
+
     template = generic_face()
     t_lm = template["vertices"][template["landmarks"]]
-    s_lm = subject.landmarks("sil")
-    inner = np.arange(17, 68)                 # brows, eyes, nose, mouth: same placement rules
+    s_lm = landmarks.landmarks("sil")
+    inner = np.arange(17, 68)  # brows, eyes, nose, mouth: same placement rules
     to_template = _similarity(s_lm[inner], t_lm[inner])
     residual = np.linalg.norm(to_template(s_lm[inner]) - t_lm[inner], axis=1)
-    assert np.sqrt((residual ** 2).mean()) > 0.003            # not a scaled, moved copy
+    assert np.sqrt((residual**2).mean()) > 0.003  # not a scaled, moved copy
 
-    def proportions(lm):                                      # ratios to the interocular width
-        d = lambda a, b: np.linalg.norm(lm[a] - lm[b])        # noqa: E731
+    def proportions(lm):  # ratios to the interocular width
+        d = lambda a, b: np.linalg.norm(lm[a] - lm[b])  # noqa: E731
         return np.array([d(36, 39), d(31, 35), d(27, 33), d(48, 54), d(33, 8)]) / d(36, 45)
-    ratio = proportions(s_lm) / proportions(t_lm)            # eye, nose width, nose, mouth, chin
+
+    ratio = proportions(s_lm) / proportions(t_lm)  # eye, nose width, nose, mouth, chin
     assert (np.abs(ratio - 1) > 0.04).sum() >= 3
     # The surfaces differ by millimetres over the face once the landmarks are aligned.
     m = subject.mesh("sil")
     skin = to_template(m.vertices[m.part == subject.SKIN])
     t_skin = template["vertices"][template["part"] == SKIN]
     lo, hi = t_skin.min(axis=0) + 0.01, t_skin.max(axis=0) - 0.01
-    face = (np.all((skin[:, :2] > lo[:2]) & (skin[:, :2] < hi[:2]), axis=1)
-            & (skin[:, 2] > hi[2] - 0.05))
+    face = np.all((skin[:, :2] > lo[:2]) & (skin[:, :2] < hi[:2]), axis=1) & (
+        skin[:, 2] > hi[2] - 0.05
+    )
     gap, _ = cKDTree(t_skin).query(skin[face])
     assert np.median(gap) > 0.002
 
@@ -180,14 +203,17 @@ def test_subject_is_a_different_person_from_the_template():
 def _demo_speech_files(folder: str) -> dict[str, bytes]:
     """In a fresh process: the demo's speech files, as build_session writes them."""
     from pathlib import Path
-    from visemesh.speech.labels import write_textgrid
+
     from studio import demo
+    from visemesh.speech.labels import write_textgrid
+
     spoken = demo._speech()
     out = Path(folder)
     out.mkdir(parents=True, exist_ok=True)
     demo.write_wav(out / "speech.wav", spoken.samples, spoken.rate)
-    write_textgrid(out / "speech.TextGrid", demo.speech_tiers(spoken.phones, spoken.words),
-                   spoken.duration_s)
+    write_textgrid(
+        out / "speech.TextGrid", demo.speech_tiers(spoken.phones, spoken.words), spoken.duration_s
+    )
     return {name: (out / name).read_bytes() for name in ("speech.wav", "speech.TextGrid")}
 
 
@@ -197,9 +223,10 @@ def test_demo_speech_labels_read_back_through_labels_and_segment(tmp_path):
     from concurrent.futures import ProcessPoolExecutor
 
     from pipeline import StageContext
+    from studio import demo
     from visemesh.speech.labels import read_labels
     from visemesh.speech.phonemes import TABLES
-    from studio import demo
+
     segment = importlib.import_module("stages.segment")
     # Fresh processes, as build_session synthesises (eSpeak's output depends on what the same
     # process synthesised before): the same bytes both times.
@@ -213,8 +240,9 @@ def test_demo_speech_labels_read_back_through_labels_and_segment(tmp_path):
     assert all(p["phone"] != "sil" for p in spoken.phones if p["espeak"])
     assert {TABLES["mpeg4"][p["phone"]] for p in spoken.phones} == set(INVENTORIES["mpeg4"])
     words = [w["word"] for w in spoken.words]
-    assert " ".join(words) == " ".join(demo.SPEECH_TEXT.replace(",", "").replace(".", "")
-                                       .replace("!", "").split())
+    assert " ".join(words) == " ".join(
+        demo.SPEECH_TEXT.replace(",", "").replace(".", "").replace("!", "").split()
+    )
     want = [(p["phone"], p["word"]) for p in spoken.phones]
     grid = tmp_path / "a" / "speech.TextGrid"
     read = read_labels(grid, spoken.duration_s)
@@ -223,8 +251,11 @@ def test_demo_speech_labels_read_back_through_labels_and_segment(tmp_path):
     np.testing.assert_allclose([p["start_s"] for p in read], starts, atol=1e-6)
     assert read[-1]["end_s"] == pytest.approx(spoken.duration_s, abs=1e-6)
     # The segment stage takes the labels as they are (method "labels", no alignment).
-    ctx = StageContext.for_test(segment.STAGE, tmp_path / "seg", inputs={
-        "audio": tmp_path / "a" / "speech.wav", "labels": grid, "transcript": None})
+    ctx = StageContext.for_test(
+        segment.STAGE,
+        tmp_path / "seg",
+        inputs={"audio": tmp_path / "a" / "speech.wav", "labels": grid, "transcript": None},
+    )
     segment.run(ctx, segment.Params())
     phones = json.loads((tmp_path / "seg" / "phones.json").read_text())
     report = json.loads((tmp_path / "seg" / "segment.json").read_text())
@@ -238,13 +269,14 @@ def test_demo_command_says_where_the_outputs_are(tmp_path, monkeypatch, capsys):
 
     import pipeline.cli
     from studio import demo
+
     seen = {}
 
     def fake_build(folder):
         folder.mkdir(parents=True)
         (folder / "session.toml").write_text(session_toml())
 
-    def fake_main(argv):                       # the pipeline itself is tested elsewhere
+    def fake_main(argv):  # the pipeline itself is tested elsewhere
         toml = (tmp_path / "ws" / "demo" / "session.toml").read_text()
         seen["port"] = tomllib.loads(toml)["capture"]["port"]
         seen["argv"] = argv
@@ -258,8 +290,12 @@ def test_demo_command_says_where_the_outputs_are(tmp_path, monkeypatch, capsys):
     assert demo.run_demo(args) == 0
     out = capsys.readouterr().out
     assert seen["port"].startswith("/dev/") and seen["port"] != demo.PLACEHOLDER_PORT  # the pty
-    assert seen["argv"] == ["run", str(tmp_path / "ws" / "demo"), "--workspace",
-                            str(tmp_path / "ws")]
+    assert seen["argv"] == [
+        "run",
+        str(tmp_path / "ws" / "demo"),
+        "--workspace",
+        str(tmp_path / "ws"),
+    ]
     base = tmp_path / "ws" / "out" / "demo"
     assert f"{base / 'video.mp4'}\n" in out and f"{base / 'frames'}\n" in out
     assert f"{base / 'animation.glb'}  (not made" in out
@@ -267,8 +303,12 @@ def test_demo_command_says_where_the_outputs_are(tmp_path, monkeypatch, capsys):
     toml = (tmp_path / "ws" / "demo" / "session.toml").read_text()
     assert tomllib.loads(toml)["capture"]["port"] == demo.PLACEHOLDER_PORT
     # Parameters reach the run, as `visemesh run --set` takes them.
-    args = argparse.Namespace(workspace=tmp_path / "ws", dir=None, verbose=0,
-                              overrides=["render.samples=0", "fit.iterations_per_step=2"])
+    args = argparse.Namespace(
+        workspace=tmp_path / "ws",
+        dir=None,
+        verbose=0,
+        overrides=["render.samples=0", "fit.iterations_per_step=2"],
+    )
     assert demo.run_demo(args) == 0
     assert seen["argv"][-4:] == ["--set", "render.samples=0", "--set", "fit.iterations_per_step=2"]
 
@@ -295,11 +335,10 @@ def _skin_hits(mesh, origin, target):
 def test_open_mouths_are_open_to_the_scanner(viseme):
     # The scanner looks into an open mouth: the line of sight to the middle of the opening
     # crosses no skin (a lip stretched over the gap once hid every opening from scans and photos).
-    from studio import subject
-    mesh, marks = subject.mesh(viseme), subject.landmarks(viseme)
+    mesh, marks = subject.mesh(viseme), landmarks.landmarks(viseme)
     assert np.linalg.norm(marks[62] - marks[66]) > 0.005
-    centre = (marks[62] + marks[66]) / 2 - np.array([0.0, 0.0, 0.005])   # just behind the lips
+    centre = (marks[62] + marks[66]) / 2 - np.array([0.0, 0.0, 0.005])  # just behind the lips
     assert _skin_hits(mesh, np.zeros(3), centre) == 0
     closed = subject.mesh("sil")
-    lips = subject.landmarks("sil")
+    lips = landmarks.landmarks("sil")
     assert _skin_hits(closed, np.zeros(3), (lips[62] + lips[66]) / 2 - np.array([0, 0, 0.005])) >= 1

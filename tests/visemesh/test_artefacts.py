@@ -1,5 +1,6 @@
 """The artefact readers and writers: what they write they read back, the same arrays give the
 same bytes, and a damaged or foreign file is one line naming it and the stage to re-run."""
+
 from __future__ import annotations
 
 import json
@@ -45,17 +46,28 @@ def test_fitted_mesh_round_trip_and_missing_array(face, tmp_path):
     assert back.vertices.dtype == np.float32
     assert np.array_equal(back.vertices, face["vertices"].astype(np.float32))
     assert np.array_equal(back.faces, face["faces"]) and np.array_equal(back.part, face["part"])
-    write_npz(tmp_path / "old.npz", {"vertices": face["vertices"], "faces": face["faces"],
-                                     "part": face["part"]})
-    with pytest.raises(InputError, match=r"^old\.npz: not a fitted mesh \(no landmarks\); "
-                                         r"re-run fit$"):
+    write_npz(
+        tmp_path / "old.npz",
+        {"vertices": face["vertices"], "faces": face["faces"], "part": face["part"]},
+    )
+    with pytest.raises(
+        InputError,
+        match=r"^old\.npz: not a fitted mesh \(no landmarks\); "
+        r"re-run fit$",
+    ):
         A.read_fitted(tmp_path / "old.npz")
 
 
 def test_fitted_mesh_of_the_wrong_shape_and_a_damaged_file(tmp_path):
-    write_npz(tmp_path / "flat.npz", {"vertices": np.zeros((4, 2)), "faces": np.zeros((2, 3)),
-                                      "part": np.zeros(4, np.uint8),
-                                      "landmarks": np.zeros(68, np.int32)})
+    write_npz(
+        tmp_path / "flat.npz",
+        {
+            "vertices": np.zeros((4, 2)),
+            "faces": np.zeros((2, 3)),
+            "part": np.zeros(4, np.uint8),
+            "landmarks": np.zeros(68, np.int32),
+        },
+    )
     with pytest.raises(InputError, match=r"flat\.npz: needs vertices \(n, 3\).*re-run fit"):
         A.read_fitted(tmp_path / "flat.npz")
     (tmp_path / "cut.npz").write_bytes(b"PK\x03\x04 not a zip")
@@ -64,14 +76,20 @@ def test_fitted_mesh_of_the_wrong_shape_and_a_damaged_file(tmp_path):
 
 
 def test_atlas_round_trip(tmp_path):
-    atlas = A.Atlas(np.array([[0, 0], [1, 0], [0, 1]], np.float32), np.array([[0, 1, 2]], np.int32),
-                    np.array([0, 1, 2], np.int32))
+    atlas = A.Atlas(
+        np.array([[0, 0], [1, 0], [0, 1]], np.float32),
+        np.array([[0, 1, 2]], np.int32),
+        np.array([0, 1, 2], np.int32),
+    )
     A.write_atlas(tmp_path / "atlas.npz", atlas)
     back = A.read_atlas(tmp_path / "atlas.npz")
     assert np.array_equal(back.uv, atlas.uv) and back.uv.dtype == np.float32
     write_npz(tmp_path / "half.npz", {"uv": atlas.uv, "faces_uv": atlas.faces_uv})
-    with pytest.raises(InputError, match=r"half\.npz: not a UV atlas \(no vertex_of_uv\); "
-                                         r"re-run uv_atlas"):
+    with pytest.raises(
+        InputError,
+        match=r"half\.npz: not a UV atlas \(no vertex_of_uv\); "
+        r"re-run uv_atlas",
+    ):
         A.read_atlas(tmp_path / "half.npz")
 
 
@@ -95,8 +113,10 @@ def test_coverage_codes(tmp_path):
 
 
 def test_phones_round_trip_and_refusals(tmp_path):
-    phones = [{"start_s": 0.0, "end_s": 0.1, "phone": "SIL", "word": None},
-              {"start_s": 0.1, "end_s": 0.3, "phone": "M", "word": "ma"}]
+    phones = [
+        {"start_s": 0.0, "end_s": 0.1, "phone": "SIL", "word": None},
+        {"start_s": 0.1, "end_s": 0.3, "phone": "M", "word": "ma"},
+    ]
     A.write_phones(tmp_path / "phones.json", phones)
     assert A.read_phones(tmp_path / "phones.json") == phones
     (tmp_path / "bad.json").write_text(json.dumps([{"start_s": 0}]))
@@ -113,7 +133,9 @@ def test_weights_round_trip_and_what_they_must_be(tmp_path):
     back = A.read_weights(tmp_path / "w.npy", VISEMES)
     assert back.dtype == np.float32 and np.array_equal(back, weights)
     np.save(tmp_path / "two.npy", np.full((4, 2), 0.5))
-    with pytest.raises(InputError, match=r"do not match the 3 fitted visemes \['sil', 'PP', 'aa'\]"):
+    with pytest.raises(
+        InputError, match=r"do not match the 3 fitted visemes \['sil', 'PP', 'aa'\]"
+    ):
         A.read_weights(tmp_path / "two.npy", VISEMES)
     np.save(tmp_path / "half.npy", np.array([[1, 0, 0], [0.5, 0, 0]], float))
     with pytest.raises(InputError, match="frame 1 weights sum to 0.5000"):

@@ -1,11 +1,13 @@
 """Shared file formats (stages/formats.py): PLY, OBJ, deterministic npz."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
 from pipeline import InputError
-from visemesh.formats import read_obj, read_ply, write_npz, write_ply
+from visemesh.formats import read_ply, write_npz, write_ply
+from visemesh.geometry.obj import read_obj
 
 
 def test_ply_round_trip_binary(tmp_path):
@@ -17,9 +19,11 @@ def test_ply_round_trip_binary(tmp_path):
 
 
 def test_obj_fans_polygons_and_reads_normals(tmp_path):
-    (tmp_path / "m.obj").write_text("v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\n"
-                                    "vn 0 0 1\nvn 0 0 1\nvn 0 0 1\nvn 0 0 1\n"
-                                    "f 1/1/1 2/2/2 3/3/3 -1\n")
+    (tmp_path / "m.obj").write_text(
+        "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\n"
+        "vn 0 0 1\nvn 0 0 1\nvn 0 0 1\nvn 0 0 1\n"
+        "f 1/1/1 2/2/2 3/3/3 -1\n"
+    )
     obj = read_obj(tmp_path / "m.obj")
     assert obj.points.shape == (4, 3) and obj.normals.shape == (4, 3)
     assert obj.faces.tolist() == [[0, 1, 2], [0, 2, 3]]
@@ -48,27 +52,37 @@ def test_ply_faces_beside_colours_and_polygons_are_read(tmp_path):
     """MeshLab and scanner software write a face's colour (or texture coordinates) beside its
     corners; quads and other polygons become triangle fans."""
     v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [2, 0, 0]], np.float32) * 0.01
-    head = ["element vertex 5", "property float x", "property float y", "property float z",
-            "element face 2", "property list uchar int vertex_indices",
-            "property uchar red", "property uchar green", "property uchar blue"]
+    head = [
+        "element vertex 5",
+        "property float x",
+        "property float y",
+        "property float z",
+        "element face 2",
+        "property list uchar int vertex_indices",
+        "property uchar red",
+        "property uchar green",
+        "property uchar blue",
+    ]
     tri = np.empty(1, [("n", "u1"), ("i", "<i4", (3,)), ("rgb", "u1", (3,))])
     tri["n"], tri["i"], tri["rgb"] = 3, [1, 4, 2], [9, 9, 9]
     quad = np.empty(1, [("n", "u1"), ("i", "<i4", (4,)), ("rgb", "u1", (3,))])
     quad["n"], quad["i"], quad["rgb"] = 4, [0, 1, 2, 3], [7, 7, 7]
     # all triangles (one read), then a triangle and a quad (record by record)
-    for faces, expect in ((tri.tobytes() * 2, [[1, 4, 2], [1, 4, 2]]),
-                          (tri.tobytes() + quad.tobytes(), [[1, 4, 2], [0, 1, 2], [0, 2, 3]])):
+    for faces, expect in (
+        (tri.tobytes() * 2, [[1, 4, 2], [1, 4, 2]]),
+        (tri.tobytes() + quad.tobytes(), [[1, 4, 2], [0, 1, 2], [0, 2, 3]]),
+    ):
         path = tmp_path / "m.ply"
         path.write_bytes(_ply(head, v.tobytes() + faces))
         ply = read_ply(path)
         np.testing.assert_allclose(ply.points, v, atol=1e-7)
         assert ply.faces.tolist() == expect
     big = tri.astype([("n", "u1"), ("i", ">i4", (3,)), ("rgb", "u1", (3,))])
-    path.write_bytes(_ply(head, v.astype(">f4").tobytes() + big.tobytes() * 2,
-                          "binary_big_endian"))
+    path.write_bytes(_ply(head, v.astype(">f4").tobytes() + big.tobytes() * 2, "binary_big_endian"))
     assert read_ply(path).faces.tolist() == [[1, 4, 2], [1, 4, 2]]
-    text = ("\n".join(" ".join(map(str, r)) for r in v.tolist())
-            + "\n3 1 4 2 9 9 9\n4 0 1 2 3 7 7 7\n")
+    text = (
+        "\n".join(" ".join(map(str, r)) for r in v.tolist()) + "\n3 1 4 2 9 9 9\n4 0 1 2 3 7 7 7\n"
+    )
     path.write_bytes(_ply(head, text.encode(), "ascii"))
     assert read_ply(path).faces.tolist() == [[1, 4, 2], [0, 1, 2], [0, 2, 3]]
     path.write_bytes(_ply(head, v.tobytes() + tri.tobytes() + quad.tobytes()[:9]))
@@ -95,47 +109,77 @@ def _ascii(header: list[str], rows: str) -> bytes:
 MALFORMED = {
     "count.ply": (_ply(["element vertex 20k59", *XYZ], BINARY), "is not 'element <name> <count>'"),
     "quad.ply": (_binary(["property quad x", *XYZ[1:]]), "unknown property type 'quad'"),
-    "noformat.ply": (b"ply\nelement vertex 200\n" + "\n".join(XYZ).encode() + b"\nend_header\n"
-                     + BINARY, "no format line"),
-    "format.ply": (_ply(["element vertex 200", *XYZ], BINARY, "binary_middle_endian"),
-                   "unsupported PLY format 'binary_middle_endian'"),
-    "listcount.ply": (_binary([*XYZ, "element face 1", "property list float int vertex_indices"]),
-                      "has float counts"),
-    "listitems.ply": (_binary([*XYZ, "element face 1",
-                               "property list uchar double vertex_indices"]), "double items"),
-    "listwords.ply": (_binary([*XYZ, "element face 1", "property list uchar vertex_indices"]),
-                      "is not 'property <type> <name>'"),
+    "noformat.ply": (
+        b"ply\nelement vertex 200\n" + "\n".join(XYZ).encode() + b"\nend_header\n" + BINARY,
+        "no format line",
+    ),
+    "format.ply": (
+        _ply(["element vertex 200", *XYZ], BINARY, "binary_middle_endian"),
+        "unsupported PLY format 'binary_middle_endian'",
+    ),
+    "listcount.ply": (
+        _binary([*XYZ, "element face 1", "property list float int vertex_indices"]),
+        "has float counts",
+    ),
+    "listitems.ply": (
+        _binary([*XYZ, "element face 1", "property list uchar double vertex_indices"]),
+        "double items",
+    ),
+    "listwords.ply": (
+        _binary([*XYZ, "element face 1", "property list uchar vertex_indices"]),
+        "is not 'property <type> <name>'",
+    ),
     "noname.ply": (_binary(["property float"]), "is not 'property <type> <name>'"),
     "twice.ply": (_binary([*XYZ, "property float x"]), "a second property 'x'"),
     "noz.ply": (_binary(XYZ[:2]), "no vertex element with x, y, z"),
-    "nofaces.ply": (_binary([*XYZ, "element face 1", "property uchar flags"], BINARY + b"\0"),
-                    "face element has no vertex_indices list"),
+    "nofaces.ply": (
+        _binary([*XYZ, "element face 1", "property uchar flags"], BINARY + b"\0"),
+        "face element has no vertex_indices list",
+    ),
     "orphan.ply": (_ply([*XYZ, "element vertex 200"], BINARY), "a property before any element"),
     "keyword.ply": (_binary([*XYZ, "colour red"]), "unknown keyword 'colour'"),
     "emptyelement.ply": (_binary([*XYZ, "element extra 3"]), "has 3 rows but no properties"),
     "truncated.ply": (_ply(["element vertex 2000", *XYZ], BINARY), "truncated: vertex needs"),
     "truncfaces.ply": (_binary([*XYZ, *FACE]), "truncated: the face element"),
-    "facerange.ply": (_binary([*XYZ, *FACE], BINARY + b"\3" + np.array([0, 1, 999], "<i4")
-                              .tobytes()), "a face names vertex 999, the file has 200"),
-    "facesign.ply": (_binary([*XYZ, "element face 1", "property list char int vertex_indices"],
-                             BINARY + b"\xff"), "a face list has length -1"),
-    "nan.ply": (_binary(XYZ, BINARY[:-4] + np.float32("nan").tobytes()),
-                r"1 vertices have NaN or infinite coordinates \(first: vertex 199\)"),
+    "facerange.ply": (
+        _binary([*XYZ, *FACE], BINARY + b"\3" + np.array([0, 1, 999], "<i4").tobytes()),
+        "a face names vertex 999, the file has 200",
+    ),
+    "facesign.ply": (
+        _binary(
+            [*XYZ, "element face 1", "property list char int vertex_indices"], BINARY + b"\xff"
+        ),
+        "a face list has length -1",
+    ),
+    "nan.ply": (
+        _binary(XYZ, BINARY[:-4] + np.float32("nan").tobytes()),
+        r"1 vertices have NaN or infinite coordinates \(first: vertex 199\)",
+    ),
     "zero.ply": (_ply(["element vertex 0", *XYZ], b""), "no points"),
-    "binaryheader.ply": (b"ply\nformat ascii 1.0\n\xff\xfe\x00\x01\nelement vertex 1\n"
-                         b"end_header\n0 0 0\n", "header line 3: not text"),
+    "binaryheader.ply": (
+        b"ply\nformat ascii 1.0\n\xff\xfe\x00\x01\nelement vertex 1\nend_header\n0 0 0\n",
+        "header line 3: not text",
+    ),
     "garbage.ply": (b"ply\n" + bytes(range(256)) * 4, "not a PLY file"),
     "noend.ply": (b"ply\nformat ascii 1.0\nelement vertex 1\n", "not a PLY file"),
-    "asciiwords.ply": (_ascii(["element vertex 2", *XYZ], "0 0 0\n1 x 1\n"),
-                       r"vertex row 2: not a number in '1 x 1'"),
-    "asciicols.ply": (_ascii(["element vertex 2", *XYZ], "0 0 0\n1 1\n"),
-                      "vertex row 2 has 2 values, the header declares 3"),
-    "asciiuchar.ply": (_ascii(["element vertex 1", *XYZ, "property uchar red"], "0 0 0 300\n"),
-                       "red = 300 is not a uchar"),
+    "asciiwords.ply": (
+        _ascii(["element vertex 2", *XYZ], "0 0 0\n1 x 1\n"),
+        r"vertex row 2: not a number in '1 x 1'",
+    ),
+    "asciicols.ply": (
+        _ascii(["element vertex 2", *XYZ], "0 0 0\n1 1\n"),
+        "vertex row 2 has 2 values, the header declares 3",
+    ),
+    "asciiuchar.ply": (
+        _ascii(["element vertex 1", *XYZ, "property uchar red"], "0 0 0 300\n"),
+        "red = 300 is not a uchar",
+    ),
     "asciishort.ply": (_ascii(["element vertex 3", *XYZ], "0 0 0\n"), "truncated: vertex has 3"),
     "asciiinf.ply": (_ascii(["element vertex 1", *XYZ], "0 1e999 0\n"), "NaN or infinite"),
-    "asciiface.ply": (_ascii(["element vertex 3", *XYZ, *FACE], "0 0 0\n1 0 0\n0 1 0\n3 0 1\n"),
-                      "face row 1 does not match"),
+    "asciiface.ply": (
+        _ascii(["element vertex 3", *XYZ, *FACE], "0 0 0\n1 0 0\n0 1 0\n3 0 1\n"),
+        "face row 1 does not match",
+    ),
     "empty.ply": (b"", "the file is empty"),
     "words.obj": (b"v 0 0 -0.5\n" * 200 + b"v 0 zero 0\n", r"words\.obj:201: not a number"),
     "short.obj": (b"v 0 0 -0.5\n" * 200 + b"v 0 0\n", "'v' line has 2 numbers"),
@@ -174,8 +218,19 @@ def test_malformed_scan_files_are_one_line_input_errors(tmp_path, name):
 
 def _mutations(data: bytes, rng: np.random.Generator, count: int):
     """Damaged copies of `data`: bytes flipped, cut, inserted, tokens replaced."""
-    tokens = [b"nan", b"inf", b"-1", b"99999999999999999999", b"1e400", b"x", b"", b"list",
-              b"quad", b"\xff\xfe", b"\n"]
+    tokens = [
+        b"nan",
+        b"inf",
+        b"-1",
+        b"99999999999999999999",
+        b"1e400",
+        b"x",
+        b"",
+        b"list",
+        b"quad",
+        b"\xff\xfe",
+        b"\n",
+    ]
     for _ in range(count):
         b = bytearray(data)
         for _ in range(int(rng.integers(1, 4))):
@@ -190,7 +245,7 @@ def _mutations(data: bytes, rng: np.random.Generator, count: int):
             else:
                 head = min(len(b), max(b.find(b"end_header"), 0) + 100)
                 j = int(rng.integers(0, max(1, head)))
-                b[j:j + int(rng.integers(0, 6))] = tokens[int(rng.integers(0, len(tokens)))]
+                b[j : j + int(rng.integers(0, 6))] = tokens[int(rng.integers(0, len(tokens)))]
         yield bytes(b)
 
 
@@ -200,13 +255,20 @@ def test_damaged_files_give_only_input_errors(tmp_path):
     from visemesh.geometry.scans import read_scan
 
     faces = np.random.default_rng(1).integers(0, 200, (40, 3))
-    write_ply(tmp_path / "seed.ply", CLOUD, normals=np.ones((200, 3)) / np.sqrt(3),
-              colors=np.full((200, 3), 9), faces=faces)
+    write_ply(
+        tmp_path / "seed.ply",
+        CLOUD,
+        normals=np.ones((200, 3)) / np.sqrt(3),
+        colors=np.full((200, 3), 9),
+        faces=faces,
+    )
     rows = "\n".join(" ".join(f"{c:.5f}" for c in p) for p in CLOUD)
-    seeds = {"b.ply": (tmp_path / "seed.ply").read_bytes(),
-             "a.ply": _ascii(["element vertex 200", *XYZ, *FACE], rows + "\n3 0 1 2\n"),
-             "m.obj": ("\n".join(f"v {x} {y} {z}" for x, y, z in CLOUD) + "\nf 1 2 3 4\n").encode(),
-             "s.xyz": rows.encode()}
+    seeds = {
+        "b.ply": (tmp_path / "seed.ply").read_bytes(),
+        "a.ply": _ascii(["element vertex 200", *XYZ, *FACE], rows + "\n3 0 1 2\n"),
+        "m.obj": ("\n".join(f"v {x} {y} {z}" for x, y, z in CLOUD) + "\nf 1 2 3 4\n").encode(),
+        "s.xyz": rows.encode(),
+    }
     rng = np.random.default_rng(0)
     for name, data in seeds.items():
         for damaged in _mutations(data, rng, 150):
@@ -227,27 +289,37 @@ def test_ply_with_no_faces_declared_or_float_lists_reads(tmp_path):
     path.write_bytes(_binary([*XYZ, *FACE[:1], FACE[1]]).replace(b"face 1", b"face 0"))
     ply = read_ply(path)
     assert ply.points.shape == (200, 3) and ply.faces.shape == (0, 3)
-    path.write_bytes(_ascii(["element vertex 3", *XYZ, "element face 1",
-                             "property list uchar int vertex_indices",
-                             "property list uchar float texcoord"],
-                            "0 0 0\n1 0 0\n0 1 0\n3 0 1 2 6 0 0 1 0 0 1\n"))
+    path.write_bytes(
+        _ascii(
+            [
+                "element vertex 3",
+                *XYZ,
+                "element face 1",
+                "property list uchar int vertex_indices",
+                "property list uchar float texcoord",
+            ],
+            "0 0 0\n1 0 0\n0 1 0\n3 0 1 2 6 0 0 1 0 0 1\n",
+        )
+    )
     assert read_ply(path).faces.tolist() == [[0, 1, 2]]
 
 
 def test_obj_normals_follow_the_faces_indices_not_the_order(tmp_path):
     """A valid OBJ may list its normals in any order: `f v//vn` says which is whose."""
-    (tmp_path / "m.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n"
-                                    "vn 0 1 0\nvn 0 0 1\nvn 1 0 0\n"
-                                    "f 1//3 2//1 3//2\n")
+    (tmp_path / "m.obj").write_text(
+        "v 0 0 0\nv 1 0 0\nv 0 1 0\nvn 0 1 0\nvn 0 0 1\nvn 1 0 0\nf 1//3 2//1 3//2\n"
+    )
     obj = read_obj(tmp_path / "m.obj")
     assert obj.normals.tolist() == [[1, 0, 0], [0, 1, 0], [0, 0, 1]]
     assert obj.normals.dtype == np.float32
 
 
 def test_obj_normals_by_index_with_texture_coordinates_and_negative_indices(tmp_path):
-    (tmp_path / "m.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 0 1\n"
-                                    "vn 0 0 1\nvn 0 1 0\n"
-                                    "f 1/1/-1 2/2/-2 3/3/-2\n")
+    (tmp_path / "m.obj").write_text(
+        "v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 0 1\n"
+        "vn 0 0 1\nvn 0 1 0\n"
+        "f 1/1/-1 2/2/-2 3/3/-2\n"
+    )
     assert read_obj(tmp_path / "m.obj").normals.tolist() == [[0, 1, 0], [0, 0, 1], [0, 0, 1]]
 
 
@@ -257,7 +329,7 @@ def test_obj_vertex_with_two_normals_takes_their_mean_and_unnamed_vertices_none(
     body = "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nvn 1 0 0\nvn 0 1 0\n"
     (tmp_path / "edge.obj").write_text(body + "f 1//1 2//1 3//1\nf 1//2 3//2 4//2\n")
     n = read_obj(tmp_path / "edge.obj").normals
-    assert np.allclose(n[0], [2 ** -0.5, 2 ** -0.5, 0]) and np.allclose(n[3], [0, 1, 0])
+    assert np.allclose(n[0], [2**-0.5, 2**-0.5, 0]) and np.allclose(n[3], [0, 1, 0])
     (tmp_path / "part.obj").write_text(body + "f 1//1 2//1 3//1\nf 1 3 4\n")
     assert read_obj(tmp_path / "part.obj").normals is None
 

@@ -47,6 +47,7 @@ arrives); chunks already received are kept. A port that drops (a socket closed) 
 the transfer resumed. Each step is retried a bounded number of times without progress, then a
 `DeviceError` says what failed. A scan is returned only complete and verified.
 """
+
 from __future__ import annotations
 
 import logging
@@ -62,7 +63,7 @@ from pipeline import DeviceError
 log = logging.getLogger(__name__)
 
 SYNC = b"\xa5\x5a"
-HEADER = struct.Struct("<BHH")          # type, seq, length
+HEADER = struct.Struct("<BHH")  # type, seq, length
 CRC = struct.Struct("<I")
 MAGIC = b"VMRF"
 PROTOCOL_VERSION = 1
@@ -97,7 +98,7 @@ def take_frame(buf: bytearray) -> tuple[int, int, bytes] | None:
     while True:
         start = buf.find(SYNC)
         if start < 0:
-            del buf[:max(0, len(buf) - 1)]    # keep a last byte that may begin a sync
+            del buf[: max(0, len(buf) - 1)]  # keep a last byte that may begin a sync
             return None
         del buf[:start]
         if len(buf) < 2 + HEADER.size:
@@ -106,13 +107,13 @@ def take_frame(buf: bytearray) -> tuple[int, int, bytes] | None:
         total = 2 + HEADER.size + length + CRC.size
         if len(buf) < total:
             return None
-        head = bytes(buf[2:2 + HEADER.size])
-        payload = bytes(buf[2 + HEADER.size:2 + HEADER.size + length])
+        head = bytes(buf[2 : 2 + HEADER.size])
+        payload = bytes(buf[2 + HEADER.size : 2 + HEADER.size + length])
         (crc,) = CRC.unpack_from(buf, total - CRC.size)
         if zlib.crc32(head + payload) == crc:
             del buf[:total]
             return kind, seq, payload
-        del buf[:2]                           # not a frame after all: resync further on
+        del buf[:2]  # not a frame after all: resync further on
 
 
 def pack_text(text: str) -> bytes:
@@ -122,7 +123,7 @@ def pack_text(text: str) -> bytes:
 
 def unpack_text(buf: bytes, pos: int) -> tuple[str, int]:
     n = buf[pos]
-    return buf[pos + 1:pos + 1 + n].decode("utf-8", "replace"), pos + 1 + n
+    return buf[pos + 1 : pos + 1 + n].decode("utf-8", "replace"), pos + 1 + n
 
 
 def encode_range(counts: np.ndarray, encoding: int) -> bytes:
@@ -132,7 +133,7 @@ def encode_range(counts: np.ndarray, encoding: int) -> bytes:
         return counts.tobytes()
     if encoding == ENCODING_DELTA_ZLIB:
         rows = counts.astype(np.int32)
-        delta = np.diff(rows, axis=1, prepend=0).astype("<i2")    # wraps mod 2**16: lossless
+        delta = np.diff(rows, axis=1, prepend=0).astype("<i2")  # wraps mod 2**16: lossless
         return zlib.compress(delta.tobytes(), 6)
     raise ValueError(f"unknown range encoding {encoding}")
 
@@ -202,11 +203,14 @@ def grid_normals(counts: np.ndarray, info: ScanInfo) -> np.ndarray:
             edge[:] = False
             edge[:, 0] = True
             vb &= ~edge
-        out = np.where(vf[..., None] & vb[..., None], (fwd + bwd) / 2,
-                       np.where(vf[..., None], fwd, np.where(vb[..., None], bwd, 0.0)))
+        out = np.where(
+            vf[..., None] & vb[..., None],
+            (fwd + bwd) / 2,
+            np.where(vf[..., None], fwd, np.where(vb[..., None], bwd, 0.0)),
+        )
         return out
 
-    n = np.cross(diff(1), -diff(0))        # columns go +x, rows go -y
+    n = np.cross(diff(1), -diff(0))  # columns go +x, rows go -y
     n = n[valid]
     view = -pts[valid]
     bad = np.linalg.norm(n, axis=1) < 1e-12
@@ -253,11 +257,11 @@ class Scan:
 
     pose: str
     info: ScanInfo
-    counts: np.ndarray          # (height, width) uint16 depth counts, 0 = no return
+    counts: np.ndarray  # (height, width) uint16 depth counts, 0 = no return
     points: int
     crc32: int
-    retries: int                # recoveries this transfer needed
-    seconds: float              # wall time of the transfer
+    retries: int  # recoveries this transfer needed
+    seconds: float  # wall time of the transfer
     stream_bytes: int
 
 
@@ -270,8 +274,9 @@ class RangeFinder:
     retries   : attempts per step without progress before giving up.
     """
 
-    def __init__(self, port: str, baudrate: int = 921600, timeout_s: float = 1.0,
-                 retries: int = 5) -> None:
+    def __init__(
+        self, port: str, baudrate: int = 921600, timeout_s: float = 1.0, retries: int = 5
+    ) -> None:
         self.url = port
         self.baudrate = baudrate
         self.timeout_s = timeout_s
@@ -284,19 +289,27 @@ class RangeFinder:
 
     def open(self) -> RangeFinder:
         import serial
+
         try:
-            port = serial.serial_for_url(self.url, baudrate=self.baudrate, timeout=self.timeout_s,
-                                         write_timeout=self.timeout_s, do_not_open=True)
+            port = serial.serial_for_url(
+                self.url,
+                baudrate=self.baudrate,
+                timeout=self.timeout_s,
+                write_timeout=self.timeout_s,
+                do_not_open=True,
+            )
             port.open()
         except (serial.SerialException, OSError, ValueError) as exc:
             reason = str(exc).split(":")[-1].strip() or type(exc).__name__
-            raise DeviceError(f"{self.url}: nothing answers at this port ({reason}); plug in and "
-                              f"power the range finder, or set [capture] port in session.toml "
-                              f"(a device path or a pyserial URL)") from None
+            raise DeviceError(
+                f"{self.url}: nothing answers at this port ({reason}); plug in and "
+                f"power the range finder, or set [capture] port in session.toml "
+                f"(a device path or a pyserial URL)"
+            ) from None
         self._serial = port
         try:
             port.reset_input_buffer()
-        except Exception:       # noqa: BLE001 - not every URL handler supports it
+        except Exception:  # noqa: BLE001 - not every URL handler supports it
             pass
         return self
 
@@ -322,6 +335,7 @@ class RangeFinder:
 
     def _send(self, kind: int, payload: bytes = b"") -> int:
         import serial
+
         self._seq = (self._seq + 1) & 0xFFFF
         try:
             self._serial.write(encode_frame(kind, self._seq, payload))
@@ -332,6 +346,7 @@ class RangeFinder:
 
     def _read_exact(self, n: int, deadline: float) -> bytes:
         import serial
+
         buf = bytearray()
         while len(buf) < n:
             if time.monotonic() > deadline:
@@ -378,7 +393,7 @@ class RangeFinder:
                 while True:
                     rkind, rseq, body = self._read_frame()
                     if rseq != seq and rkind != ERROR:
-                        continue                 # a stale reply to an earlier attempt
+                        continue  # a stale reply to an earlier attempt
                     break
             except FrameError as exc:
                 last = str(exc)
@@ -390,23 +405,30 @@ class RangeFinder:
                 continue
             if rkind == ERROR:
                 code, msg = body[0], body[1:].decode("utf-8", "replace")
-                raise DeviceError(f"{self.url}: the range finder refused {what}: {msg} "
-                                  f"(error {code})")
+                raise DeviceError(
+                    f"{self.url}: the range finder refused {what}: {msg} (error {code})"
+                )
             if rkind != want:
-                raise DeviceError(f"{self.url}: unexpected reply 0x{rkind:02x} to {what}; "
-                                  f"is this a VMRF range finder? check [capture] port")
+                raise DeviceError(
+                    f"{self.url}: unexpected reply 0x{rkind:02x} to {what}; "
+                    f"is this a VMRF range finder? check [capture] port"
+                )
             return body
-        raise DeviceError(f"{self.url}: the range finder stopped answering ({what}: {last}, "
-                          f"{self.retries + 1} tries of {self.timeout_s:g} s); check its cable "
-                          f"and power")
+        raise DeviceError(
+            f"{self.url}: the range finder stopped answering ({what}: {last}, "
+            f"{self.retries + 1} tries of {self.timeout_s:g} s); check its cable "
+            f"and power"
+        )
 
     def _reopen_or_fail(self, what: str, exc: Exception) -> None:
         try:
             self._reopen()
         except DeviceError:
-            raise DeviceError(f"{self.url}: the range finder disconnected during {what} "
-                              f"({exc}) and did not come back; reconnect it and capture "
-                              f"again") from None
+            raise DeviceError(
+                f"{self.url}: the range finder disconnected during {what} "
+                f"({exc}) and did not come back; reconnect it and capture "
+                f"again"
+            ) from None
 
     # -- the protocol -----------------------------------------------------------------------
 
@@ -423,64 +445,85 @@ class RangeFinder:
                     last = f"{last}; bytes came back but no valid VMRF frame"
                 continue
             except ConnectionError as exc:
-                raise DeviceError(f"{self.url}: the port closed while identifying ({exc}); "
-                                  f"check the device and [capture] port") from None
+                raise DeviceError(
+                    f"{self.url}: the port closed while identifying ({exc}); "
+                    f"check the device and [capture] port"
+                ) from None
             if kind != IDENT_OK or not body.startswith(MAGIC):
-                raise DeviceError(f"{self.url}: the device here is not a VMRF range finder "
-                                  f"(answered frame type 0x{kind:02x} to IDENT); check "
-                                  f"[capture] port")
+                raise DeviceError(
+                    f"{self.url}: the device here is not a VMRF range finder "
+                    f"(answered frame type 0x{kind:02x} to IDENT); check "
+                    f"[capture] port"
+                )
             version = body[4]
             if version != PROTOCOL_VERSION:
-                raise DeviceError(f"{self.url}: range finder speaks protocol {version}, this "
-                                  f"driver speaks {PROTOCOL_VERSION}; update visemesh or the "
-                                  f"device firmware")
+                raise DeviceError(
+                    f"{self.url}: range finder speaks protocol {version}, this "
+                    f"driver speaks {PROTOCOL_VERSION}; update visemesh or the "
+                    f"device firmware"
+                )
             model, pos = unpack_text(body, 5)
             serial_no, pos = unpack_text(body, pos)
             firmware, pos = unpack_text(body, pos)
             max_w, max_h = struct.unpack_from("<HH", body, pos)
             return Identity(model, serial_no, firmware, version, max_w, max_h)
         if "valid VMRF" in last:
-            raise DeviceError(f"{self.url}: the device here is not a VMRF range finder ({last}); "
-                              f"check [capture] port")
-        raise DeviceError(f"{self.url}: nothing answers at this port (no reply to IDENT in "
-                          f"{self.retries + 1} tries of {self.timeout_s:g} s); power the range "
-                          f"finder on and check [capture] port")
+            raise DeviceError(
+                f"{self.url}: the device here is not a VMRF range finder ({last}); "
+                f"check [capture] port"
+            )
+        raise DeviceError(
+            f"{self.url}: nothing answers at this port (no reply to IDENT in "
+            f"{self.retries + 1} tries of {self.timeout_s:g} s); power the range "
+            f"finder on and check [capture] port"
+        )
 
     def set_resolution(self, width: int, height: int) -> tuple[int, int]:
-        body = self._request(SET_RES, struct.pack("<HH", width, height), RES_OK,
-                             f"SET_RES {width}x{height}")
+        body = self._request(
+            SET_RES, struct.pack("<HH", width, height), RES_OK, f"SET_RES {width}x{height}"
+        )
         return struct.unpack("<HH", body[:4])
 
     def scan(self, pose: str) -> Scan:
         """Trigger a scan of ``pose`` and transfer it; returns only a complete, verified scan."""
         t0 = time.monotonic()
         body = self._request(SCAN, pack_text(pose), SCAN_OK, f"SCAN {pose!r}")
-        info = ScanInfo(*SCAN_OK_FMT.unpack(body[:SCAN_OK_FMT.size]))
+        info = ScanInfo(*SCAN_OK_FMT.unpack(body[: SCAN_OK_FMT.size]))
         stream, end, retries = self._transfer(info, pose)
         _, chunks, points, crc = end
         try:
             counts = decode_range(stream, info.encoding, info.width, info.height)
         except ValueError as exc:
-            raise DeviceError(f"{self.url}: scan {pose!r} arrived but does not decode ({exc}); "
-                              f"capture again") from None
+            raise DeviceError(
+                f"{self.url}: scan {pose!r} arrived but does not decode ({exc}); capture again"
+            ) from None
         got_points, got_crc = scan_check(counts)
         if got_crc != crc or got_points != points:
-            raise DeviceError(f"{self.url}: scan {pose!r} failed its end check (crc "
-                              f"{got_crc:08x} vs {crc:08x}, {got_points} vs {points} points); "
-                              f"capture again")
+            raise DeviceError(
+                f"{self.url}: scan {pose!r} failed its end check (crc "
+                f"{got_crc:08x} vs {crc:08x}, {got_points} vs {points} points); "
+                f"capture again"
+            )
         try:
             self._send(DONE, struct.pack("<I", info.scan_id))
         except ConnectionError:
             pass
-        return Scan(pose=pose, info=info, counts=counts, points=points, crc32=crc,
-                    retries=retries, seconds=time.monotonic() - t0,
-                    stream_bytes=info.stream_bytes)
+        return Scan(
+            pose=pose,
+            info=info,
+            counts=counts,
+            points=points,
+            crc32=crc,
+            retries=retries,
+            seconds=time.monotonic() - t0,
+            stream_bytes=info.stream_bytes,
+        )
 
     def _transfer(self, info: ScanInfo, pose: str) -> tuple[bytes, tuple, int]:
         chunks: dict[int, bytes] = {}
         expected = 0
         retries = 0
-        stalled = 0          # consecutive failures without a new chunk
+        stalled = 0  # consecutive failures without a new chunk
         resync = False
         end = None
         request = True
@@ -488,14 +531,18 @@ class RangeFinder:
         while end is None:
             if stalled > self.retries:
                 if "CRC" in last or "out of order" in last:
-                    raise DeviceError(f"{self.url}: scan {pose!r} still corrupt at chunk "
-                                      f"{expected} of {info.chunks} after {self.retries} "
-                                      f"retries ({last}); check the cable, lower the baud rate "
-                                      f"or capture again")
-                raise DeviceError(f"{self.url}: the range finder stopped answering at chunk "
-                                  f"{expected} of {info.chunks} of scan {pose!r} ({last}, "
-                                  f"{self.retries} retries of {self.timeout_s:g} s); check its "
-                                  f"cable and power")
+                    raise DeviceError(
+                        f"{self.url}: scan {pose!r} still corrupt at chunk "
+                        f"{expected} of {info.chunks} after {self.retries} "
+                        f"retries ({last}); check the cable, lower the baud rate "
+                        f"or capture again"
+                    )
+                raise DeviceError(
+                    f"{self.url}: the range finder stopped answering at chunk "
+                    f"{expected} of {info.chunks} of scan {pose!r} ({last}, "
+                    f"{self.retries} retries of {self.timeout_s:g} s); check its "
+                    f"cable and power"
+                )
             try:
                 if request:
                     self._send(SEND, SEND_FMT.pack(info.scan_id, expected))
@@ -512,13 +559,13 @@ class RangeFinder:
                     if scan_id != info.scan_id:
                         continue
                     if index == expected:
-                        chunks[index] = body[DATA_HEAD.size:]
+                        chunks[index] = body[DATA_HEAD.size :]
                         expected += 1
                         stalled = 0
                         resync = False
                         continue
                     if resync or index < expected:
-                        continue          # in-flight frames from before the resume request
+                        continue  # in-flight frames from before the resume request
                     last = f"chunk {index} out of order (expected {expected})"
                 elif kind == END and not resync:
                     values = END_FMT.unpack_from(body)
@@ -528,8 +575,9 @@ class RangeFinder:
                     last = f"END after {expected} of {info.chunks} chunks"
                 elif kind == ERROR:
                     msg = body[1:].decode("utf-8", "replace")
-                    raise DeviceError(f"{self.url}: the range finder aborted scan {pose!r}: "
-                                      f"{msg}; capture again")
+                    raise DeviceError(
+                        f"{self.url}: the range finder aborted scan {pose!r}: {msg}; capture again"
+                    )
                 else:
                     continue
             # Something went wrong: ask again from the first chunk we lack.
@@ -540,10 +588,12 @@ class RangeFinder:
             request = True
             try:
                 self._serial.reset_input_buffer()
-            except Exception:       # noqa: BLE001
+            except Exception:  # noqa: BLE001
                 pass
         stream = b"".join(chunks[i] for i in range(info.chunks))
         if len(stream) != info.stream_bytes:
-            raise DeviceError(f"{self.url}: scan {pose!r} stream is {len(stream)} bytes, the "
-                              f"device announced {info.stream_bytes}; capture again")
+            raise DeviceError(
+                f"{self.url}: scan {pose!r} stream is {len(stream)} bytes, the "
+                f"device announced {info.stream_bytes}; capture again"
+            )
         return stream, end, retries

@@ -6,6 +6,7 @@ threads and processes of this machine), identifies the VMRF/1 range finder
 back-projects the range image to points in the scanner frame (scanner at the origin looking
 down -z); `take_record` is what the session keeps of the take.
 """
+
 from __future__ import annotations
 
 import fcntl
@@ -20,23 +21,27 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import DeviceError
-
 from visemesh.devices.rangefinder import RangeFinder, Scan, grid_normals, range_to_points
 from visemesh.params_check import check_params
 
 
 @dataclass(frozen=True)
 class Params:
-    width: int = 256                 # range grid the device is asked for, pixels
+    width: int = 256  # range grid the device is asked for, pixels
     height: int = 304
     baudrate: int = 921600
-    timeout_s: float = 1.0           # longest silence tolerated on any protocol step
-    retries: int = 5                 # attempts per step without progress
+    timeout_s: float = 1.0  # longest silence tolerated on any protocol step
+    retries: int = 5  # attempts per step without progress
 
     def __post_init__(self) -> None:
         # the protocol sends the resolution as two unsigned 16-bit numbers
-        check_params(self, counts=("baudrate",), non_negative=("retries",),
-                     positive=("timeout_s",), ranges={"width": (1, 65535), "height": (1, 65535)})
+        check_params(
+            self,
+            counts=("baudrate",),
+            non_negative=("retries",),
+            positive=("timeout_s",),
+            ranges={"width": (1, 65535), "height": (1, 65535)},
+        )
 
 
 # One device per port: the mapped capture items may run in parallel, in threads of this process
@@ -52,7 +57,7 @@ def port_lock_path(port: str) -> Path:
     """The lock file of a port: in the temp folder, named by a hash of the resolved port."""
     name = port
     if "://" not in port:
-        name = os.path.realpath(port)       # /dev/serial/by-id/... and /dev/ttyUSB0 are one
+        name = os.path.realpath(port)  # /dev/serial/by-id/... and /dev/ttyUSB0 are one
     digest = hashlib.sha1(name.encode("utf-8")).hexdigest()[:16]
     return Path(tempfile.gettempdir()) / f"visemesh-port-{digest}.lock"
 
@@ -75,7 +80,8 @@ def port_lock(port: str, wait_s: float = PORT_WAIT_S):
                     raise DeviceError(
                         f"{port}: still in use by another capture after {wait_s:.0f} s (lock "
                         f"{path}); wait for it to finish or stop the process that holds "
-                        f"the port") from None
+                        f"the port"
+                    ) from None
                 time.sleep(_POLL_S)
         try:
             yield
@@ -86,13 +92,18 @@ def port_lock(port: str, wait_s: float = PORT_WAIT_S):
 def scan_from_device(port: str, pose: str, params: Params) -> tuple[Scan, dict]:
     """Identify the range finder at ``port`` and scan ``pose``: (verified scan, identity dict)."""
     with port_lock(port):
-        with RangeFinder(port, baudrate=params.baudrate, timeout_s=params.timeout_s,
-                         retries=params.retries) as device:
+        with RangeFinder(
+            port, baudrate=params.baudrate, timeout_s=params.timeout_s, retries=params.retries
+        ) as device:
             identity = device.identify()
             device.set_resolution(params.width, params.height)
             scan = device.scan(pose)
-    return scan, {"model": identity.model, "serial": identity.serial,
-                  "firmware": identity.firmware, "protocol": identity.protocol}
+    return scan, {
+        "model": identity.model,
+        "serial": identity.serial,
+        "firmware": identity.firmware,
+        "protocol": identity.protocol,
+    }
 
 
 def scan_cloud(scan: Scan) -> tuple[np.ndarray, np.ndarray]:
@@ -106,9 +117,22 @@ def take_record(scan: Scan, identity: dict, pose: str, params: Params, points: i
     its settings and the scan's checksum. No port and no clock: the same take gives the same
     bytes."""
     info = scan.info
-    return {"position_m": [0.0, 0.0, 0.0], "source": "serial", "device": identity,
-            "settings": {"width": info.width, "height": info.height, "fx": info.fx,
-                         "fy": info.fy, "cx": info.cx, "cy": info.cy,
-                         "depth_unit_m": info.depth_unit_m, "encoding": info.encoding,
-                         "baudrate": params.baudrate, "pose": pose},
-            "points": int(points), "scan_crc32": f"{scan.crc32:08x}"}
+    return {
+        "position_m": [0.0, 0.0, 0.0],
+        "source": "serial",
+        "device": identity,
+        "settings": {
+            "width": info.width,
+            "height": info.height,
+            "fx": info.fx,
+            "fy": info.fy,
+            "cx": info.cx,
+            "cy": info.cy,
+            "depth_unit_m": info.depth_unit_m,
+            "encoding": info.encoding,
+            "baudrate": params.baudrate,
+            "pose": pose,
+        },
+        "points": int(points),
+        "scan_crc32": f"{scan.crc32:08x}",
+    }

@@ -5,6 +5,7 @@ probability (Kriegel et al. 2009 LoOP); thinning keeps one point per grid cell, 
 the cell's centre; normals are MeshLab's PCA normals made consistent with the scanner position.
 Every pymeshlab call runs on one thread (`on_meshlab_thread`). Points are (n, 3) metres.
 """
+
 from __future__ import annotations
 
 import functools
@@ -17,7 +18,6 @@ from typing import Any, TypeVar
 import numpy as np
 
 from pipeline import InputError
-
 from visemesh.formats import Points
 from visemesh.geometry.scans import orient_normals
 from visemesh.params_check import check_params
@@ -29,18 +29,21 @@ T = TypeVar("T")
 class Params:
     neighbours: int = 16
     std_ratio: float = 2.5
-    loop_probability: float = 0.95      # MeshLab outlier probability threshold
+    loop_probability: float = 0.95  # MeshLab outlier probability threshold
     loop_neighbours: int = 24
-    spacing_m: float = 0.0              # thinning grid; 0: none below max_points
-    max_points: int = 80000             # a denser scan thinned to about this many (0: never)
+    spacing_m: float = 0.0  # thinning grid; 0: none below max_points
+    max_points: int = 80000  # a denser scan thinned to about this many (0: never)
     normal_neighbours: int = 12
     min_points: int = 1000
 
     def __post_init__(self) -> None:
-        check_params(self, counts=("neighbours", "loop_neighbours", "normal_neighbours",
-                                   "min_points"),
-                     non_negative=("spacing_m", "max_points"), positive=("std_ratio",),
-                     fractions=("loop_probability",))
+        check_params(
+            self,
+            counts=("neighbours", "loop_neighbours", "normal_neighbours", "min_points"),
+            non_negative=("spacing_m", "max_points"),
+            positive=("std_ratio",),
+            fractions=("loop_probability",),
+        )
 
 
 def check_scan(points: Points, name: str, min_points: int) -> None:
@@ -48,16 +51,22 @@ def check_scan(points: Points, name: str, min_points: int) -> None:
     if points.ndim != 2 or points.shape[1] != 3:
         raise InputError(f"{name}: points must be (n, 3), got {points.shape}")
     if len(points) < min_points:
-        raise InputError(f"{name}: {len(points)} points, at least {min_points} needed; rescan "
-                         f"or check the export")
+        raise InputError(
+            f"{name}: {len(points)} points, at least {min_points} needed; rescan "
+            f"or check the export"
+        )
     finite = np.isfinite(points).all(axis=1)
     if not finite.all():
-        raise InputError(f"{name}: {int((~finite).sum())} points are NaN or infinite; "
-                         f"re-export the scan without invalid samples")
+        raise InputError(
+            f"{name}: {int((~finite).sum())} points are NaN or infinite; "
+            f"re-export the scan without invalid samples"
+        )
     span = np.percentile(points, 95, axis=0) - np.percentile(points, 5, axis=0)
     if span.max() > 2.0:
-        raise InputError(f"{name}: the scan spans {span.max():.1f} units; a face in metres spans "
-                         f"about 0.2 (is it in millimetres? multiply by 0.001)")
+        raise InputError(
+            f"{name}: the scan spans {span.max():.1f} units; a face in metres spans "
+            f"about 0.2 (is it in millimetres? multiply by 0.001)"
+        )
 
 
 def statistical_outliers(points: Points, neighbours: int, std_ratio: float) -> np.ndarray:
@@ -66,6 +75,7 @@ def statistical_outliers(points: Points, neighbours: int, std_ratio: float) -> n
     points : (n, 3) float64 metres.
     """
     from scipy.spatial import cKDTree
+
     d, _ = cKDTree(points).query(points, k=neighbours + 1)
     mean = d[:, 1:].mean(axis=1)
     return mean > mean.mean() + std_ratio * mean.std()
@@ -83,6 +93,7 @@ def on_meshlab_thread(func: Callable[..., T]) -> Callable[..., T]:
         if threading.current_thread().name.startswith("meshlab"):
             return func(*args, **kwargs)
         return _MESHLAB_THREAD.submit(func, *args, **kwargs).result()
+
     return call
 
 
@@ -90,6 +101,7 @@ def on_meshlab_thread(func: Callable[..., T]) -> Callable[..., T]:
 def loop_outliers(points: Points, probability: float, neighbours: int) -> np.ndarray:
     """(n,) bool: MeshLab's local outlier probability above `probability`."""
     import pymeshlab
+
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.ascontiguousarray(points, np.float64)))
     ms.compute_selection_point_cloud_outliers(propthreshold=probability, knearest=neighbours)
@@ -119,7 +131,7 @@ def thin(points: Points, spacing_m: float) -> np.ndarray:
     cell = grid_cells(points, spacing_m)
     offset = (points - points.min(axis=0)) / spacing_m
     off_centre = np.linalg.norm(offset - np.floor(offset) - 0.5, axis=1)
-    order = np.lexsort((np.arange(len(points)), off_centre, cell))   # ties: the first point
+    order = np.lexsort((np.arange(len(points)), off_centre, cell))  # ties: the first point
     _, first = np.unique(cell[order], return_index=True)
     return np.sort(order[first])
 
@@ -139,10 +151,12 @@ def spacing_for(points: Points, max_points: int) -> float:
 def oriented_normals(points: Points, viewpoint_m: np.ndarray, neighbours: int) -> np.ndarray:
     """(n, 3) float32 unit normals, each with a positive component toward the viewpoint."""
     import pymeshlab
+
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.ascontiguousarray(points, np.float64)))
-    ms.compute_normal_for_point_clouds(k=neighbours, smoothiter=0, flipflag=True,
-                                       viewpos=np.asarray(viewpoint_m, np.float64))
+    ms.compute_normal_for_point_clouds(
+        k=neighbours, smoothiter=0, flipflag=True, viewpos=np.asarray(viewpoint_m, np.float64)
+    )
     n = np.asarray(ms.current_mesh().vertex_normal_matrix(), np.float64)
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-20)
     return orient_normals(points, n, viewpoint_m).astype(np.float32)
@@ -163,12 +177,20 @@ def clean(points: Points, viewpoint_m: np.ndarray, params: Params, name: str = "
     bad = stat | loop
     inliers = points[~bad]
     if len(inliers) < params.min_points:
-        raise InputError(f"{name}: only {len(inliers)} of {n_in} points survive outlier "
-                         f"removal; check the scan or raise cleanup.std_ratio")
+        raise InputError(
+            f"{name}: only {len(inliers)} of {n_in} points survive outlier "
+            f"removal; check the scan or raise cleanup.std_ratio"
+        )
     kept = inliers if first else inliers[thin(inliers, spacing)]
     normals = oriented_normals(kept, viewpoint_m, params.normal_neighbours)
-    report = {"points_in": int(n_in), "outliers_statistical": int(stat.sum()),
-              "outliers_loop": int(loop.sum()), "outliers_removed": int(bad.sum()),
-              "thinned_away": int(first or len(inliers) - len(kept)), "kept": int(len(kept)),
-              "spacing_m": round(spacing, 7), "viewpoint_m": [float(v) for v in viewpoint_m]}
+    report = {
+        "points_in": int(n_in),
+        "outliers_statistical": int(stat.sum()),
+        "outliers_loop": int(loop.sum()),
+        "outliers_removed": int(bad.sum()),
+        "thinned_away": int(first or len(inliers) - len(kept)),
+        "kept": int(len(kept)),
+        "spacing_m": round(spacing, 7),
+        "viewpoint_m": [float(v) for v in viewpoint_m],
+    }
     return kept, normals, report

@@ -1,11 +1,10 @@
-"""The head's own frame (right, up, forward) from a fitted mesh's landmarks.
-"""
+"""The head's own frame (right, up, forward) from a fitted mesh's landmarks."""
+
 from __future__ import annotations
 
 import numpy as np
 
 from visemesh.formats import Points
-
 
 # a head whose forward or up is further than this from the convention's +z, +y is filmed in
 # its own frame (a depth camera's scans: +y down, the face toward -z): render's camera and

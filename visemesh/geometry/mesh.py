@@ -2,6 +2,7 @@
 
 Arrays in metres unless said: vertices (n, 3) float64, faces (m, 3) int.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -9,8 +10,9 @@ import numpy as np
 from visemesh.formats import Faces, Points
 
 
-def umeyama(src: Points, dst: Points, with_scale: bool = True,
-            weights: np.ndarray | None = None) -> tuple[float, np.ndarray, np.ndarray]:
+def umeyama(
+    src: Points, dst: Points, with_scale: bool = True, weights: np.ndarray | None = None
+) -> tuple[float, np.ndarray, np.ndarray]:
     """Least-squares similarity dst ~ s R src + t (Umeyama 1991).
 
     src, dst : (k, 3) float64, corresponding points.  Returns (s, R (3, 3), t (3,)).
@@ -25,15 +27,16 @@ def umeyama(src: Points, dst: Points, with_scale: bool = True,
     if np.linalg.det(u) * np.linalg.det(vt) < 0:
         d[2, 2] = -1.0
     rot = u @ d @ vt
-    var = (w * (a ** 2).sum(1)).sum()
+    var = (w * (a**2).sum(1)).sum()
     s = float(np.trace(np.diag(sig) @ d) / var) if with_scale else 1.0
     return s, rot, mu_d - s * rot @ mu_s
 
 
 def vertex_normals(vertices: Points, faces: Faces) -> np.ndarray:
     """Area-weighted unit vertex normals, (n, 3) float64."""
-    fn = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]],
-                  vertices[faces[:, 2]] - vertices[faces[:, 0]])
+    fn = np.cross(
+        vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]]
+    )
     vn = np.zeros_like(vertices)
     for k in range(3):
         np.add.at(vn, faces[:, k], fn)
@@ -55,8 +58,9 @@ def boundary_vertices(faces: Faces, n: int) -> np.ndarray:
     return out
 
 
-def closest_points_on_mesh(points: Points, vertices: Points, faces: Faces,
-                           candidates: int = 12) -> tuple[np.ndarray, np.ndarray]:
+def closest_points_on_mesh(
+    points: Points, vertices: Points, faces: Faces, candidates: int = 12
+) -> tuple[np.ndarray, np.ndarray]:
     """Closest point of a triangle mesh to each query point.
 
     points : (q, 3), vertices (n, 3), faces (m, 3). Triangles are searched among the
@@ -71,6 +75,7 @@ def mesh_query(vertices: Points, faces: Faces, candidates: int = 12):
     """`closest_points_on_mesh` for one mesh queried many times: its triangles and their
     centroids' k-d tree are built once. Returns a function points -> (distance, closest)."""
     from scipy.spatial import cKDTree
+
     tri = vertices[faces]
     tree = cKDTree(tri.mean(axis=1))
     k = min(candidates, len(faces))
@@ -107,7 +112,7 @@ def _closest_on_triangles(p, a, b, c):
     denom = np.where(np.abs(denom) < 1e-30, 1e-30, denom)
     v = vb / denom
     w = vc / denom
-    out = a + ab * v[:, None] + ac * w[:, None]          # interior
+    out = a + ab * v[:, None] + ac * w[:, None]  # interior
     # edges and vertices, in reverse priority so the right region wins
     with np.errstate(divide="ignore", invalid="ignore"):
         t_bc = (d4 - d3) / ((d4 - d3) + (d5 - d6))

@@ -2,18 +2,19 @@
 and optional perspective-correct depth. Used to bake textures, build depth buffers and
 rasterise the UV atlas.
 """
+
 from __future__ import annotations
 
 import numpy as np
 
 from visemesh.parallel import thread_map
 
+CHUNK = 1 << 20  # candidate pixels per rasterisation chunk: bounds memory
 
-CHUNK = 1 << 20          # candidate pixels per rasterisation chunk: bounds memory
 
-
-def rasterise(xy: np.ndarray, width: int, height: int, depth: np.ndarray | None = None
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+def rasterise(
+    xy: np.ndarray, width: int, height: int, depth: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
     """Every pixel centre inside every triangle, vectorised.
 
     xy    : (m, 3, 2) float triangle corners in pixels, pixel centres at integers.
@@ -45,13 +46,16 @@ def rasterise(xy: np.ndarray, width: int, height: int, depth: np.ndarray | None 
     # Chunks of whole triangles so that no chunk holds much more than CHUNK candidates;
     # independent, so they run on the cores side by side.
     ends = np.cumsum(counts[tris])
-    cuts = np.unique(np.r_[np.searchsorted(ends, np.arange(CHUNK, ends[-1], CHUNK)) + 1,
-                           len(tris)]) if len(tris) else np.zeros(0, np.int64)
+    cuts = (
+        np.unique(np.r_[np.searchsorted(ends, np.arange(CHUNK, ends[-1], CHUNK)) + 1, len(tris)])
+        if len(tris)
+        else np.zeros(0, np.int64)
+    )
     spans = list(zip(np.r_[0, cuts[:-1]].tolist(), cuts.tolist()))
     dep = None if depth is None else np.asarray(depth, np.float32)
 
     def one(span: tuple[int, int]) -> tuple:
-        sel = tris[span[0]:span[1]]
+        sel = tris[span[0] : span[1]]
         c = counts[sel]
         tri = np.repeat(sel, c)
         k = np.arange(len(tri), dtype=np.int64) - np.repeat(np.cumsum(c) - c, c)
@@ -73,8 +77,15 @@ def rasterise(xy: np.ndarray, width: int, height: int, depth: np.ndarray | None 
     parts = thread_map(one, spans)
     if not parts:
         empty = np.zeros(0, np.int64)
-        return (empty, empty.astype(np.int32), np.zeros((0, 3), np.float32),
-                None if depth is None else np.zeros(0, np.float32))
-    return (np.concatenate([q[0] for q in parts]), np.concatenate([q[1] for q in parts]),
-            np.concatenate([q[2] for q in parts]),
-            None if depth is None else np.concatenate([q[3] for q in parts]))
+        return (
+            empty,
+            empty.astype(np.int32),
+            np.zeros((0, 3), np.float32),
+            None if depth is None else np.zeros(0, np.float32),
+        )
+    return (
+        np.concatenate([q[0] for q in parts]),
+        np.concatenate([q[1] for q in parts]),
+        np.concatenate([q[2] for q in parts]),
+        None if depth is None else np.concatenate([q[3] for q in parts]),
+    )

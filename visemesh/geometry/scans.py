@@ -7,18 +7,18 @@ metres: set ``[capture] units``). Normals, where the file has them, are turned t
 scanner position the session gives (``[capture] scanner_position_m``).
 `read_landmarks` reads the iBUG-68 landmarks a session gives for a scan.
 """
+
 from __future__ import annotations
 
 import json
-
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from pipeline import InputError
-
-from visemesh.formats import Normals, Points, read_obj, read_ply
+from visemesh.formats import Normals, Points, read_ply
+from visemesh.geometry.obj import read_obj
 
 UNITS_M = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 # A face scan spans ~0.1-0.4 m; a bounding-box diagonal above this is not metres.
@@ -49,18 +49,23 @@ def read_xyz(path: Path) -> tuple[Points, Normals | None]:
             continue
         fields = line.replace(",", " ").split()
         if len(fields) not in (3, 6):
-            raise InputError(f"{path}:{lineno}: {len(fields)} columns, expected 3 (x y z) or 6 "
-                             f"(x y z nx ny nz); fix that line or re-export the scan")
+            raise InputError(
+                f"{path}:{lineno}: {len(fields)} columns, expected 3 (x y z) or 6 "
+                f"(x y z nx ny nz); fix that line or re-export the scan"
+            )
         if width is None:
             width = len(fields)
         elif len(fields) != width:
-            raise InputError(f"{path}:{lineno}: {len(fields)} columns where earlier lines have "
-                             f"{width}; every line needs the same columns")
+            raise InputError(
+                f"{path}:{lineno}: {len(fields)} columns where earlier lines have "
+                f"{width}; every line needs the same columns"
+            )
         try:
             rows.append([float(f) for f in fields])
         except ValueError:
-            raise InputError(f"{path}:{lineno}: not a number in {line[:60]!r}; XYZ lines hold "
-                             f"numbers only") from None
+            raise InputError(
+                f"{path}:{lineno}: not a number in {line[:60]!r}; XYZ lines hold numbers only"
+            ) from None
     if not rows:
         raise InputError(f"{path}: no points (empty file); re-export the scan")
     table = np.array(rows, dtype=np.float64)
@@ -68,8 +73,7 @@ def read_xyz(path: Path) -> tuple[Points, Normals | None]:
     return table[:, :3], normals
 
 
-READERS = {".ply": "ply", ".obj": "obj", ".xyz": "xyz", ".txt": "xyz", ".asc": "xyz",
-           ".pts": "xyz"}
+READERS = {".ply": "ply", ".obj": "obj", ".xyz": "xyz", ".txt": "xyz", ".asc": "xyz", ".pts": "xyz"}
 
 
 def read_scan(path: Path, units: str = "m") -> ImportedScan:
@@ -79,12 +83,15 @@ def read_scan(path: Path, units: str = "m") -> ImportedScan:
     """
     path = Path(path)
     if units not in UNITS_M:
-        raise InputError(f"[capture] units = {units!r} is not a unit; use one of "
-                         f"{', '.join(UNITS_M)}")
+        raise InputError(
+            f"[capture] units = {units!r} is not a unit; use one of {', '.join(UNITS_M)}"
+        )
     kind = READERS.get(path.suffix.lower())
     if kind is None:
-        raise InputError(f"{path}: unknown scan format {path.suffix!r}; use PLY, OBJ or XYZ "
-                         f"({', '.join(sorted(READERS))})")
+        raise InputError(
+            f"{path}: unknown scan format {path.suffix!r}; use PLY, OBJ or XYZ "
+            f"({', '.join(sorted(READERS))})"
+        )
     if not path.is_file():
         raise InputError(f"{path}: no such scan file; check [capture] scans in session.toml")
     if path.stat().st_size == 0:
@@ -100,8 +107,9 @@ def read_scan(path: Path, units: str = "m") -> ImportedScan:
     return ImportedScan(*validate(points, normals, path, units), format=kind)
 
 
-def check_scanner_outside(points: Points, normals: Normals | None, position: np.ndarray,
-                          path: Path | str) -> None:
+def check_scanner_outside(
+    points: Points, normals: Normals | None, position: np.ndarray, path: Path | str
+) -> None:
     """InputError when the scanner position lies inside the scan's bounding box: a scanner sees
     a face from outside it, and from inside every normal turns inward (a scan exported about
     its own centre, the session's position left at its default, failed as "the fit
@@ -115,15 +123,18 @@ def check_scanner_outside(points: Points, normals: Normals | None, position: np.
     if normals is not None and np.linalg.norm(normals.mean(axis=0)) > 0.3:
         facing = normals.mean(axis=0) / np.linalg.norm(normals.mean(axis=0))
     guess = centre + 0.6 * facing
-    box = ", ".join(f"{a} {l:.3f}..{h:.3f}" for a, l, h in zip("xyz", lo, hi))
-    raise InputError(f"{path}: the scanner position {[round(float(c), 3) for c in position]} "
-                     f"lies inside the scan ({box} m); set [capture] scanner_position_m to "
-                     f"where the scanner stood, e.g. "
-                     f"{[round(float(c), 2) for c in guess]} (0.6 m in front of the face)")
+    box = ", ".join(f"{a} {low:.3f}..{high:.3f}" for a, low, high in zip("xyz", lo, hi))
+    raise InputError(
+        f"{path}: the scanner position {[round(float(c), 3) for c in position]} "
+        f"lies inside the scan ({box} m); set [capture] scanner_position_m to "
+        f"where the scanner stood, e.g. "
+        f"{[round(float(c), 2) for c in guess]} (0.6 m in front of the face)"
+    )
 
 
-def validate(points: np.ndarray, normals: np.ndarray | None, path: Path | str,
-             units: str = "m") -> tuple[Points, Normals | None]:
+def validate(
+    points: np.ndarray, normals: np.ndarray | None, path: Path | str, units: str = "m"
+) -> tuple[Points, Normals | None]:
     """Check a cloud and scale it to metres: (points (n, 3) float64, normals or None)."""
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3:
@@ -133,27 +144,38 @@ def validate(points: np.ndarray, normals: np.ndarray | None, path: Path | str,
     bad = ~np.isfinite(points).all(axis=1)
     if bad.any():
         first = int(np.flatnonzero(bad)[0])
-        raise InputError(f"{path}: {int(bad.sum())} points have NaN or infinite coordinates "
-                         f"(first: point {first}); remove them or re-export the scan")
+        raise InputError(
+            f"{path}: {int(bad.sum())} points have NaN or infinite coordinates "
+            f"(first: point {first}); remove them or re-export the scan"
+        )
     if len(points) < MIN_POINTS:
-        raise InputError(f"{path}: only {len(points)} points, at least {MIN_POINTS} expected "
-                         f"for a face scan; export the whole scan, not a selection")
+        raise InputError(
+            f"{path}: only {len(points)} points, at least {MIN_POINTS} expected "
+            f"for a face scan; export the whole scan, not a selection"
+        )
     points = points * UNITS_M[units]
-    with np.errstate(over="ignore"):        # coordinates near 1e308: inf, refused below
+    with np.errstate(over="ignore"):  # coordinates near 1e308: inf, refused below
         diagonal = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
     if diagonal > MAX_FACE_DIAGONAL_M:
-        hint = ("the coordinates look like millimetres: set [capture] units = \"mm\""
-                if 100 < diagonal < 3000 else
-                "check the scan's unit and set [capture] units (m, cm or mm)")
-        raise InputError(f"{path}: the scan spans {diagonal:.4g} m, far too large for a face "
-                         f"(~0.3 m); {hint}")
+        hint = (
+            'the coordinates look like millimetres: set [capture] units = "mm"'
+            if 100 < diagonal < 3000
+            else "check the scan's unit and set [capture] units (m, cm or mm)"
+        )
+        raise InputError(
+            f"{path}: the scan spans {diagonal:.4g} m, far too large for a face (~0.3 m); {hint}"
+        )
     if normals is not None:
         normals = np.asarray(normals, np.float32)
-        with np.errstate(over="ignore"):    # an absurd normal's length is inf: unusable
+        with np.errstate(over="ignore"):  # an absurd normal's length is inf: unusable
             length = np.linalg.norm(normals, axis=1)
-        if (normals.shape != points.shape or not np.isfinite(normals).all()
-                or not np.isfinite(length).all() or (length == 0).any()):
-            normals = None          # unusable normals: cleanup estimates its own
+        if (
+            normals.shape != points.shape
+            or not np.isfinite(normals).all()
+            or not np.isfinite(length).all()
+            or (length == 0).any()
+        ):
+            normals = None  # unusable normals: cleanup estimates its own
         else:
             normals = normals / length[:, None]
     return points, normals
@@ -175,8 +197,9 @@ def scanner_position(path: Path | None) -> np.ndarray:
         pos = json.loads(Path(path).read_text(encoding="utf-8"))["position_m"]
         pos = np.asarray(pos, np.float64).reshape(3)
     except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise InputError(f"{path}: no valid position_m ({exc}); expected "
-                         f'{{"position_m": [x, y, z], ...}}') from None
+        raise InputError(
+            f'{path}: no valid position_m ({exc}); expected {{"position_m": [x, y, z], ...}}'
+        ) from None
     return pos
 
 
@@ -189,20 +212,28 @@ def read_landmarks(path: Path | None, scale: float = 1.0) -> dict:
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError) as exc:
-        raise InputError(f"{path}: cannot read the landmarks ({exc}); write JSON like "
-                         f'{{"scheme": "ibug68", "points": {{"48": [x, y, z]}}}}') from None
+        raise InputError(
+            f"{path}: cannot read the landmarks ({exc}); write JSON like "
+            f'{{"scheme": "ibug68", "points": {{"48": [x, y, z]}}}}'
+        ) from None
     if not isinstance(data, dict) or data.get("scheme") != "ibug68":
-        raise InputError(f"{path}: landmarks scheme must be \"ibug68\", got "
-                         f"{data.get('scheme') if isinstance(data, dict) else data!r}")
+        raise InputError(
+            f'{path}: landmarks scheme must be "ibug68", got '
+            f"{data.get('scheme') if isinstance(data, dict) else data!r}"
+        )
     points = data.get("points", {})
     out = {}
     for key in sorted(points, key=lambda k: int(k) if str(k).isdigit() else -1):
         value = points[key]
         if not (str(key).isdigit() and 0 <= int(key) < 68):
             raise InputError(f"{path}: landmark {key!r} is not an iBUG-68 index 0..67")
-        if (not isinstance(value, list) or len(value) != 3
-                or not all(isinstance(c, (int, float)) and np.isfinite(c) for c in value)):
-            raise InputError(f"{path}: landmark {key} must be [x, y, z] finite numbers, "
-                             f"got {value!r}")
+        if (
+            not isinstance(value, list)
+            or len(value) != 3
+            or not all(isinstance(c, (int, float)) and np.isfinite(c) for c in value)
+        ):
+            raise InputError(
+                f"{path}: landmark {key} must be [x, y, z] finite numbers, got {value!r}"
+            )
         out[str(int(key))] = [float(c) * scale for c in value]
     return {"scheme": "ibug68", "points": out}

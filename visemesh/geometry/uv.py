@@ -6,6 +6,7 @@ the fit's sub-millimetre creases and scan noise otherwise make xatlas's normal-d
 split the face into hundreds of tiny charts that bake and filter badly. UVs are (k, 2) float32 in
 [0, 1], v up (OpenGL); vertex_of_uv (k,) is the mesh vertex of each UV vertex.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -17,24 +18,34 @@ from visemesh.params_check import check_params
 
 @dataclass(frozen=True)
 class Params:
-    padding_px_per_512: float = 2.0     # padding = max(1, round(this * texture_px / 512))
-    smoothing_iterations: int = 10      # Taubin lambda/mu passes on the layout's copy of the mesh
-    max_chart_area: float = 0.0         # xatlas ChartOptions.max_chart_area (0 = no limit)
-    max_iterations: int = 1             # ChartOptions.max_iterations
-    max_cost: float = 8.0               # ChartOptions.max_cost (xatlas default 2): larger charts
-    normal_deviation_weight: float = 0.5    # ChartOptions (xatlas default 2)
+    padding_px_per_512: float = 2.0  # padding = max(1, round(this * texture_px / 512))
+    smoothing_iterations: int = 10  # Taubin lambda/mu passes on the layout's copy of the mesh
+    max_chart_area: float = 0.0  # xatlas ChartOptions.max_chart_area (0 = no limit)
+    max_iterations: int = 1  # ChartOptions.max_iterations
+    max_cost: float = 8.0  # ChartOptions.max_cost (xatlas default 2): larger charts
+    normal_deviation_weight: float = 0.5  # ChartOptions (xatlas default 2)
 
     def __post_init__(self) -> None:
         # xatlas takes the iteration count as unsigned: a negative one is a TypeError there
-        check_params(self, counts=("max_iterations",),
-                     non_negative=("padding_px_per_512", "smoothing_iterations",
-                                   "max_chart_area", "max_cost", "normal_deviation_weight"))
+        check_params(
+            self,
+            counts=("max_iterations",),
+            non_negative=(
+                "padding_px_per_512",
+                "smoothing_iterations",
+                "max_chart_area",
+                "max_cost",
+                "normal_deviation_weight",
+            ),
+        )
 
 
-def taubin_smooth(vertices: np.ndarray, faces: np.ndarray, iterations: int,
-                  lam: float = 0.5, mu: float = -0.53) -> np.ndarray:
+def taubin_smooth(
+    vertices: np.ndarray, faces: np.ndarray, iterations: int, lam: float = 0.5, mu: float = -0.53
+) -> np.ndarray:
     """Taubin (1995) lambda/mu smoothing with uniform weights: (n, 3) -> (n, 3) float64."""
     import scipy.sparse as sp
+
     x = np.asarray(vertices, np.float64).copy()
     if iterations <= 0:
         return x
@@ -50,20 +61,27 @@ def taubin_smooth(vertices: np.ndarray, faces: np.ndarray, iterations: int,
     return x
 
 
-def build_atlas(vertices: np.ndarray, faces: np.ndarray, texture_px: int,
-                padding_px: int, params: Params = Params()):
+def build_atlas(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    texture_px: int,
+    padding_px: int,
+    params: Params = Params(),
+):
     """xatlas on one mesh. vertices (n, 3) metres, faces (m, 3).
 
     Returns (uv (k, 2) float32 in [0, 1] v up, faces_uv (m, 3) int32, vertex_of_uv (k,) int32,
     info dict).
     """
     import xatlas
+
     atlas = xatlas.Atlas()
     smooth = taubin_smooth(vertices, faces, params.smoothing_iterations)
     # xatlas's chart-growing costs and epsilons are absolute: in metres a face is so small that
     # it splits into ~400 charts; in decimetres it makes sensible ones.
-    atlas.add_mesh(np.ascontiguousarray(smooth * 10.0, np.float32),
-                   np.ascontiguousarray(faces, np.uint32))
+    atlas.add_mesh(
+        np.ascontiguousarray(smooth * 10.0, np.float32), np.ascontiguousarray(faces, np.uint32)
+    )
     chart = xatlas.ChartOptions()
     chart.max_iterations = params.max_iterations
     chart.max_chart_area = params.max_chart_area
@@ -77,11 +95,19 @@ def build_atlas(vertices: np.ndarray, faces: np.ndarray, texture_px: int,
     pack.bruteForce = False
     atlas.generate(chart, pack)
     vmapping, indices, uvs = atlas[0]
-    info = {"charts": int(atlas.chart_count), "atlas_px": [int(atlas.width), int(atlas.height)],
-            "utilization": round(float(np.mean(atlas.utilization)), 4), "padding_px": int(padding_px),
-            "smoothing_iterations": params.smoothing_iterations}
-    return (np.asarray(uvs, np.float32), np.asarray(indices, np.int32),
-            np.asarray(vmapping, np.int32), info)
+    info = {
+        "charts": int(atlas.chart_count),
+        "atlas_px": [int(atlas.width), int(atlas.height)],
+        "utilization": round(float(np.mean(atlas.utilization)), 4),
+        "padding_px": int(padding_px),
+        "smoothing_iterations": params.smoothing_iterations,
+    }
+    return (
+        np.asarray(uvs, np.float32),
+        np.asarray(indices, np.int32),
+        np.asarray(vmapping, np.int32),
+        info,
+    )
 
 
 def split_at_seams(vertices: np.ndarray, vertex_of_uv: np.ndarray) -> np.ndarray:

@@ -8,27 +8,32 @@
 Each is built from the start shape, its edges and their weights, and `solve(alpha, diag_w,
 rhs_w)` returns the positions (n, 3) minimising stiffness alpha^2 plus the weighted data terms.
 """
+
 from __future__ import annotations
 
 import numpy as np
 
 from visemesh.formats import Points
 
+
 class _Membrane:
     """x = unknown positions (n, 3); stiffness on edge-vector change from the start shape."""
 
     def __init__(self, start: Points, edges: np.ndarray, edge_w: np.ndarray):
         import scipy.sparse as sp
+
         n, r = len(start), len(edges)
-        m = sp.csr_matrix((np.tile([1.0, -1.0], r), (np.repeat(np.arange(r), 2), edges.ravel())),
-                          (r, n))
+        m = sp.csr_matrix(
+            (np.tile([1.0, -1.0], r), (np.repeat(np.arange(r), 2), edges.ravel())), (r, n)
+        )
         self.start = start
         self.lap = (m.T @ sp.diags(edge_w) @ m).tocsc()
 
     def solve(self, alpha: float, diag_w: np.ndarray, rhs_w: np.ndarray) -> Points:
         import scipy.sparse as sp
         import scipy.sparse.linalg as spla
-        lap = (alpha ** 2) * self.lap
+
+        lap = (alpha**2) * self.lap
         a = lap + sp.diags(diag_w)
         lu = spla.splu(a.tocsc(), permc_spec="COLAMD")
         return lu.solve(lap @ self.start + rhs_w)
@@ -39,9 +44,11 @@ class _Affine:
 
     def __init__(self, start: Points, edges: np.ndarray, edge_w: np.ndarray):
         import scipy.sparse as sp
+
         n, r = len(start), len(edges)
-        m = sp.csr_matrix((np.tile([1.0, -1.0], r), (np.repeat(np.arange(r), 2), edges.ravel())),
-                          (r, n))
+        m = sp.csr_matrix(
+            (np.tile([1.0, -1.0], r), (np.repeat(np.arange(r), 2), edges.ravel())), (r, n)
+        )
         mg = sp.kron(sp.diags(np.sqrt(edge_w)) @ m, sp.eye(4)).tocsr()
         self.k = (mg.T @ mg).tocsc()
         self.vh = np.hstack([start, np.ones((n, 1))])
@@ -50,8 +57,9 @@ class _Affine:
     def solve(self, alpha: float, diag_w: np.ndarray, rhs_w: np.ndarray) -> Points:
         import scipy.sparse as sp
         import scipy.sparse.linalg as spla
+
         n, vh = self.n, self.vh
-        k = (alpha ** 2) * self.k
+        k = (alpha**2) * self.k
         blocks = diag_w[:, None, None] * vh[:, :, None] * vh[:, None, :]
         rows = np.repeat(np.arange(4 * n).reshape(n, 4), 4, axis=1).ravel()
         cols = np.tile(np.arange(4 * n).reshape(n, 4), (1, 4)).ravel()

@@ -7,6 +7,7 @@
 `fit_viseme` places the interior (`visemesh.registration.interior`) and measures the fit
 (`visemesh.registration.report`). The method is described in stages/fit.py's docstring.
 """
+
 from __future__ import annotations
 
 import logging
@@ -21,23 +22,40 @@ from visemesh.registration.generic_face import SKIN
 from visemesh.registration.interior import place_interior
 from visemesh.registration.jaw import open_jaw, stretch_to_corners
 from visemesh.registration.lip_features import scan_lip_landmarks, template_features
-from visemesh.registration.lips import (landmark_patches, lip_edge_height, lip_landmark_prior,
-                                        loop_sides, onto_scan)
+from visemesh.registration.lips import (
+    landmark_patches,
+    lip_edge_height,
+    lip_landmark_prior,
+    loop_sides,
+    onto_scan,
+)
 from visemesh.registration.mouth_view import mouth_interior_points
 from visemesh.registration.nonrigid import nonrigid_icp, scan_border
 from visemesh.registration.params import Params
-from visemesh.registration.regions import (ACROSS_OPENING, INNER_LIP, JAW_LANDMARKS, LIP_LANDMARKS,
-                                           STABLE_LANDMARKS, TEMPLATE_AXES, skin_mouth_loop,
-                                           skin_submesh, template_regions)
+from visemesh.registration.regions import (
+    ACROSS_OPENING,
+    INNER_LIP,
+    JAW_LANDMARKS,
+    LIP_LANDMARKS,
+    STABLE_LANDMARKS,
+    TEMPLATE_AXES,
+    skin_mouth_loop,
+    skin_submesh,
+    template_regions,
+)
 from visemesh.registration.report import collapsed_fraction, fit_errors
-from visemesh.registration.rigid import (apply_similarity, initial_alignment, similarity_icp,
-                                         upper_face_axes)
+from visemesh.registration.rigid import (
+    apply_similarity,
+    initial_alignment,
+    similarity_icp,
+    upper_face_axes,
+)
 
 # `fit_skin` works on arrays and has no ctx: it logs its timings here
 log = logging.getLogger(__name__)
 
-STABLE_APART_M = 0.02      # the scan's geometry lost the head where its start puts the given
-                           # brow, eye and nose landmarks this far off (rms)
+STABLE_APART_M = 0.02  # the scan's geometry lost the head where its start puts the given
+# brow, eye and nose landmarks this far off (rms)
 
 
 def _check_points(points: np.ndarray, name: str) -> None:
@@ -45,9 +63,15 @@ def _check_points(points: np.ndarray, name: str) -> None:
         raise InputError(f"{name}: points must be finite (n, 3), got {points.shape}")
 
 
-def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
-             scan_landmarks: dict[int, np.ndarray], scanner_m: np.ndarray,
-             neutral: Points | None, params: Params) -> tuple[Points, dict]:
+def fit_skin(
+    template: dict,
+    scan: Points,
+    scan_normals: np.ndarray,
+    scan_landmarks: dict[int, np.ndarray],
+    scanner_m: np.ndarray,
+    neutral: Points | None,
+    params: Params,
+) -> tuple[Points, dict]:
     """Fit the template's skin to one scan.
 
     template       : template.npz arrays (vertices metres, faces, part, landmarks).
@@ -58,8 +82,10 @@ def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
     """
     _check_points(scan, "clean_scan")
     if len(scan) < params.min_scan_points:
-        raise InputError(f"clean_scan: {len(scan)} points, at least {params.min_scan_points} "
-                         f"needed for a fit; rescan or lower fit.min_scan_points")
+        raise InputError(
+            f"clean_scan: {len(scan)} points, at least {params.min_scan_points} "
+            f"needed for a fit; rescan or lower fit.min_scan_points"
+        )
     t0 = time.perf_counter()
     ids, faces = skin_submesh(template)
     lm_all = np.asarray(template["landmarks"])
@@ -77,18 +103,35 @@ def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
         # lips, and they ended 14 mm off (4.6 from the geometry's start; 3.8 with no
         # landmarks at all). The landmarks' start is kept where the geometry's is far from
         # them: that is the geometry losing the head.
-        s, rot, t, how = initial_alignment(tmpl, lm_skin, scan,
-                                           scan_landmarks if lips_complete else {}, scanner_m,
-                                           regions.upper, params.icp_iterations)
+        s, rot, t, how = initial_alignment(
+            tmpl,
+            lm_skin,
+            scan,
+            scan_landmarks if lips_complete else {},
+            scanner_m,
+            regions.upper,
+            params.icp_iterations,
+        )
         stable = [i for i in STABLE_LANDMARKS if i in scan_landmarks and lm_skin[i] >= 0]
         if not lips_complete and len(stable) >= 4:
             given = np.array([scan_landmarks[i] for i in stable])
-            apart = np.sqrt(np.mean(np.sum(
-                (apply_similarity(s, rot, t, tmpl[lm_skin[stable]]) - given) ** 2, axis=1)))
+            apart = np.sqrt(
+                np.mean(
+                    np.sum(
+                        (apply_similarity(s, rot, t, tmpl[lm_skin[stable]]) - given) ** 2, axis=1
+                    )
+                )
+            )
             if apart > STABLE_APART_M:
-                s, rot, t, how = initial_alignment(tmpl, lm_skin, scan, scan_landmarks,
-                                                   scanner_m, regions.upper,
-                                                   params.icp_iterations)
+                s, rot, t, how = initial_alignment(
+                    tmpl,
+                    lm_skin,
+                    scan,
+                    scan_landmarks,
+                    scanner_m,
+                    regions.upper,
+                    params.icp_iterations,
+                )
                 how += f" (the scan's geometry put them {apart * 1e3:.0f} mm off)"
         start = apply_similarity(s, rot, t, tmpl)
     else:
@@ -97,11 +140,13 @@ def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
         s, rot, t = 1.0, np.eye(3), np.zeros(3)
         how = "from the neutral fit"
         if len(stable) >= 4:
-            s, rot, t = umeyama(base[lm_skin[stable]],
-                                np.array([scan_landmarks[i] for i in stable]), False)
+            s, rot, t = umeyama(
+                base[lm_skin[stable]], np.array([scan_landmarks[i] for i in stable]), False
+            )
             how += f", landmarks ({len(stable)} stable)"
-        s, rot, t = similarity_icp(base[regions.upper], scan, False, params.icp_iterations,
-                                   s, rot, t)
+        s, rot, t = similarity_icp(
+            base[regions.upper], scan, False, params.icp_iterations, s, rot, t
+        )
         how += " + rigid ICP on the upper face"
         start = apply_similarity(s, rot, t, base)
     found_ids, found_pos, found = np.zeros(0, np.int64), np.zeros((0, 3)), {}
@@ -114,35 +159,51 @@ def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
         # (not on the neutral: the template's corners are not the person's, and the rest of
         # the visemes start from the neutral's)
         found_ids, found_pos, found = scan_lip_landmarks(
-            scan, start, lm0, feats, *axes, window,
-            stretch_columns=neutral is not None and params.corner_stretch)
+            scan,
+            start,
+            lm0,
+            feats,
+            *axes,
+            window,
+            stretch_columns=neutral is not None and params.corner_stretch,
+        )
         # a lip landmark given wins over the profile's (a sparse set: corners and midpoints)
         given_lips = [i for i in LIP_LANDMARKS if i in scan_landmarks]
         keep = ~np.isin(found_ids, lm0[given_lips])
         found_ids, found_pos = found_ids[keep], found_pos[keep]
         found = {k: p for k, p in found.items() if k not in {f"ibug_{i}" for i in given_lips}}
-        report["profile_landmarks"] = {k: [round(float(c), 6) for c in p]
-                                       for k, p in found.items()}
+        report["profile_landmarks"] = {k: [round(float(c), 6) for c in p] for k, p in found.items()}
     loop = skin_mouth_loop(template, ids)
-    if neutral is not None and params.jaw_start and loop is not None \
-            and (params.jaw_start_with_landmarks or not lips_complete):
+    if (
+        neutral is not None
+        and params.jaw_start
+        and loop is not None
+        and (params.jaw_start_with_landmarks or not lips_complete)
+    ):
         # Started closed, the lower lip's rows next to the opening can find the upper teeth
         # nearer than their own lip (the demo's E: 3.7 mm up on them, 0.5 with this turn).
         # The turn goes to the lower inner-lip midpoint the profile found (the opening's
         # bottom or the meeting line), else, and always when lip landmarks are given (they
         # pull the lips open themselves), to the chin's surface.
         target = None if 66 in scan_landmarks else found.get("ibug_66")
-        start, report["jaw_start_deg"] = open_jaw(start, tmpl, faces, lm_skin, loop,
-                                                  regions, scan, scan_normals, target)
-        how += (f", jaw turned {report['jaw_start_deg']:.1f} deg to the scan's "
-                f"{'lower inner lip' if target is not None else 'chin'}")
-    if neutral is not None and params.corner_stretch and "ibug_48" in found \
-            and "ibug_54" in found:
+        start, report["jaw_start_deg"] = open_jaw(
+            start, tmpl, faces, lm_skin, loop, regions, scan, scan_normals, target
+        )
+        how += (
+            f", jaw turned {report['jaw_start_deg']:.1f} deg to the scan's "
+            f"{'lower inner lip' if target is not None else 'chin'}"
+        )
+    if neutral is not None and params.corner_stretch and "ibug_48" in found and "ibug_54" in found:
         start, report["corner_stretch"] = stretch_to_corners(
-            start, lm_skin, regions, found["ibug_48"], found["ibug_54"], axes)
+            start, lm_skin, regions, found["ibug_48"], found["ibug_54"], axes
+        )
         how += ", lips stretched sideways to the corners found"
-    report["alignment"] = {"method": how, "scale": s, "rotation": rot.tolist(),
-                           "translation_m": t.tolist()}
+    report["alignment"] = {
+        "method": how,
+        "scale": s,
+        "rotation": rot.tolist(),
+        "translation_m": t.tolist(),
+    }
     t1 = time.perf_counter()
     known = sorted(i for i in scan_landmarks if 0 <= i < 68 and lm_skin[i] >= 0)
     lm_ids = np.r_[np.array([lm_skin[i] for i in known], np.int64), found_ids]
@@ -150,26 +211,41 @@ def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
     lm_w = np.r_[np.ones(len(known)), np.full(len(found_ids), params.profile_weight)]
     jaw_rows = [r for r, i in enumerate(known) if i in JAW_LANDMARKS]
     if jaw_rows and params.jaw_patch_share > 0 and params.jaw_patch_sigma_mm > 0:
-        lm_ids, lm_pos, lm_w = landmark_patches(tmpl, start, lm_ids, lm_pos, lm_w, jaw_rows,
-                                                params.jaw_patch_share,
-                                                params.jaw_patch_sigma_mm * 1e-3,
-                                                boundary_vertices(faces, len(tmpl)))
+        lm_ids, lm_pos, lm_w = landmark_patches(
+            tmpl,
+            start,
+            lm_ids,
+            lm_pos,
+            lm_w,
+            jaw_rows,
+            params.jaw_patch_share,
+            params.jaw_patch_sigma_mm * 1e-3,
+            boundary_vertices(faces, len(tmpl)),
+        )
     border = scan_border(scan, params.border_neighbours, scan_normals)
     if all(i in known for i in LIP_LANDMARKS):
         rows = [known.index(i) for i in LIP_LANDMARKS]
         lateral = np.cross(axes[1], axes[0])
-        prior = lip_landmark_prior(lm_pos[rows], start[lm_skin[list(LIP_LANDMARKS)]],
-                                   lateral / np.linalg.norm(lateral), params)
+        prior = lip_landmark_prior(
+            lm_pos[rows],
+            start[lm_skin[list(LIP_LANDMARKS)]],
+            lateral / np.linalg.norm(lateral),
+            params,
+        )
         report["lip_landmark_prior_mean_mm"] = round(
-            float(np.linalg.norm(prior - lm_pos[rows], axis=1).mean() * 1e3), 3)
+            float(np.linalg.norm(prior - lm_pos[rows], axis=1).mean() * 1e3), 3
+        )
         lm_pos[rows] = prior
 
     def opening(i: int) -> float:
         """How far apart the given inner-lip landmark i and its partner across the mouth are
         (0 for a landmark with no partner given)."""
         pair = ACROSS_OPENING.get(i)
-        return float(np.linalg.norm(scan_landmarks[i] - scan_landmarks[pair])) \
-            if pair in scan_landmarks else 0.0
+        return (
+            float(np.linalg.norm(scan_landmarks[i] - scan_landmarks[pair]))
+            if pair in scan_landmarks
+            else 0.0
+        )
 
     if params.lip_edge_share > 0:
         moved = {}
@@ -187,18 +263,34 @@ def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
         apart = params.lips_apart_mm * 1e-3
         on_surface = np.flatnonzero([i not in INNER_LIP or opening(i) > apart for i in known])
         lm_pos[on_surface], report["landmarks_onto_scan"] = onto_scan(
-            lm_pos[on_surface], scan, scan_normals, params.landmarks_onto_scan_mm * 1e-3)
-    inner = np.array([scan_landmarks[i] for i in INNER_LIP]) \
-        if all(i in scan_landmarks for i in INNER_LIP) else None
-    fitted, steps = nonrigid_icp(start, faces, scan, scan_normals, border, lm_ids, lm_pos, lm_w,
-                                 regions.lips, params, scale_m=0.1, mouth_loop=loop,
-                                 head_axes=axes, inner_lip_m=inner,
-                                 # the neutral's mouth is closed: nothing to see past there
-                                 scanner_m=None if neutral is None else scanner_m,
-                                 # which lip each rim vertex is on: the template's rest pose
-                                 # has its lips apart (a fitted closed mouth may not)
-                                 rim_side=None if loop is None
-                                 else loop_sides(tmpl[loop], TEMPLATE_AXES))
+            lm_pos[on_surface], scan, scan_normals, params.landmarks_onto_scan_mm * 1e-3
+        )
+    inner = (
+        np.array([scan_landmarks[i] for i in INNER_LIP])
+        if all(i in scan_landmarks for i in INNER_LIP)
+        else None
+    )
+    fitted, steps = nonrigid_icp(
+        start,
+        faces,
+        scan,
+        scan_normals,
+        border,
+        lm_ids,
+        lm_pos,
+        lm_w,
+        regions.lips,
+        params,
+        scale_m=0.1,
+        mouth_loop=loop,
+        head_axes=axes,
+        inner_lip_m=inner,
+        # the neutral's mouth is closed: nothing to see past there
+        scanner_m=None if neutral is None else scanner_m,
+        # which lip each rim vertex is on: the template's rest pose
+        # has its lips apart (a fitted closed mouth may not)
+        rim_side=None if loop is None else loop_sides(tmpl[loop], TEMPLATE_AXES),
+    )
     t2 = time.perf_counter()
     report["steps"] = steps
     log.info("align %.2f s, non-rigid %.2f s", t1 - t0, t2 - t1)
@@ -206,27 +298,46 @@ def fit_skin(template: dict, scan: Points, scan_normals: np.ndarray,
     return fitted, report
 
 
-def fit_viseme(template: dict, scan: Points, scan_normals: np.ndarray,
-               scan_landmarks: dict[int, np.ndarray], scanner_m: np.ndarray,
-               neutral: Points | None, params: Params, label: str = "fit"):
+def fit_viseme(
+    template: dict,
+    scan: Points,
+    scan_normals: np.ndarray,
+    scan_landmarks: dict[int, np.ndarray],
+    scanner_m: np.ndarray,
+    neutral: Points | None,
+    params: Params,
+    label: str = "fit",
+):
     """Fit one viseme: skin, then interior. Returns (vertices (n, 3) float64, report,
     per-vertex error mm (n,) for the error map)."""
     from scipy.spatial import cKDTree
-    skin, report = fit_skin(template, scan, scan_normals, scan_landmarks, scanner_m, neutral,
-                            params)
+
+    skin, report = fit_skin(
+        template, scan, scan_normals, scan_landmarks, scanner_m, neutral, params
+    )
     ids, faces = skin_submesh(template)
-    start = np.asarray(template["vertices"], np.float64)[ids] if neutral is None \
+    start = (
+        np.asarray(template["vertices"], np.float64)[ids]
+        if neutral is None
         else np.asarray(neutral, np.float64)[ids]
+    )
     full = np.asarray(template["vertices"], np.float64).copy()
     full[ids] = skin
-    full, interior = place_interior(template, full, template.get("mouth_loop"), scan=scan,
-                                    scanner_m=scanner_m, reference=neutral)
+    full, interior = place_interior(
+        template,
+        full,
+        template.get("mouth_loop"),
+        scan=scan,
+        scanner_m=scanner_m,
+        reference=neutral,
+    )
     tmpl_skin = np.asarray(template["vertices"], np.float64)[ids]
     lm = np.asarray(template["landmarks"])
     remap = -np.ones(len(template["part"]), np.int64)
     remap[ids] = np.arange(len(ids))
-    regions = template_regions(tmpl_skin, np.maximum(remap[np.maximum(lm, 0)], 0),
-                               params.lip_radius_mm * 1e-3)
+    regions = template_regions(
+        tmpl_skin, np.maximum(remap[np.maximum(lm, 0)], 0), params.lip_radius_mm * 1e-3
+    )
     loop = skin_mouth_loop(template, ids)
     inside = None
     inner = None
@@ -239,15 +350,23 @@ def fit_viseme(template: dict, scan: Points, scan_normals: np.ndarray,
     errors, d = fit_errors(scan, skin, faces, regions.lip_eval, inside, inner)
     uncovered = errors["uncovered_points"] / len(scan)
     if errors["face"] is None or errors["face"]["mean_mm"] > 2.0 or uncovered > 0.6:
-        raise InputError(f"{label}: the fit diverged (mean scan distance "
-                         f"{errors['face']['mean_mm'] if errors['face'] else 'n/a'} mm over the "
-                         f"face, {uncovered:.0%} of the scan farther than 10 mm); check that the "
-                         f"scan is a frontal face in metres, or give landmarks")
+        raise InputError(
+            f"{label}: the fit diverged (mean scan distance "
+            f"{errors['face']['mean_mm'] if errors['face'] else 'n/a'} mm over the "
+            f"face, {uncovered:.0%} of the scan farther than 10 mm); check that the "
+            f"scan is a frontal face in metres, or give landmarks"
+        )
     collapsed = collapsed_fraction(start, skin, faces)
     on_skin = (d < 0.010) if inside is None else (d < 0.010) & ~inside
     _, vi = cKDTree(skin).query(scan[on_skin])
     verr = np.zeros(len(skin))
     np.maximum.at(verr, vi, d[on_skin] * 1e3)
-    report.update({"errors": errors, "collapsed_triangles": collapsed, "interior": interior,
-                   "landmarks_used": sorted(int(k) for k in scan_landmarks)})
+    report.update(
+        {
+            "errors": errors,
+            "collapsed_triangles": collapsed,
+            "interior": interior,
+            "landmarks_used": sorted(int(k) for k in scan_landmarks),
+        }
+    )
     return full, report, verr, faces, skin

@@ -15,22 +15,29 @@ onto each scan. It is made here from a few analytic shape terms (no data file sh
 Frame: metres, +y up, +z out of the face (the face looks toward +z), origin near the nose tip
 base; the subject's right is -x (iBUG point 0, the right jaw, has x < 0).
 """
+
 from __future__ import annotations
 
 import numpy as np
 
-# Part codes (template contract, DESIGN.md / issue 4).
+# Part codes (the template contract, docs/design.md).
 SKIN, UPPER_TEETH, LOWER_TEETH, TONGUE, CAVITY = 0, 1, 2, 3, 4
-PART_NAMES = {SKIN: "skin", UPPER_TEETH: "upper_teeth", LOWER_TEETH: "lower_teeth",
-              TONGUE: "tongue", CAVITY: "cavity"}
+PART_NAMES = {
+    SKIN: "skin",
+    UPPER_TEETH: "upper_teeth",
+    LOWER_TEETH: "lower_teeth",
+    TONGUE: "tongue",
+    CAVITY: "cavity",
+}
 
 MM = 1e-3
-MOUTH_Y_MM = -30.0          # the lip line
+MOUTH_Y_MM = -30.0  # the lip line
 # ICT-FaceKit's neutral head (a model built from real scans): its upper incisors' front lies
 # 5.2 mm behind the upper inner lip's midpoint (iBUG 62). The generic face had them 1.5 mm in
 # front of it, and every viseme whose scan saw no teeth (rounded or closed lips) kept them there.
 INCISORS_BEHIND_LIP_MM = 5.2
-MOUTH_INNER_X_MM = 22.0     # half-length of the lip opening (inner corners)
+MOUTH_INNER_X_MM = 22.0  # half-length of the lip opening (inner corners)
+
 
 def _jaw_point(i: int) -> tuple[float, float]:
     """Jaw-line point i (0 right ear level .. 8 chin .. 16 left), on the face oval, inset 4 %."""
@@ -49,22 +56,64 @@ def _jaw_point(i: int) -> tuple[float, float]:
 # of the slit and 65-67 on the lower edge; `generic_face` picks the vertex on the right side.
 LANDMARKS_XY_MM: dict[int, tuple[float, float]] = {
     **{i: _jaw_point(i) for i in range(17)},
-    17: (-55, 52), 18: (-46, 57), 19: (-36, 59), 20: (-25, 58), 21: (-13, 55),
-    22: (13, 55), 23: (25, 58), 24: (36, 59), 25: (46, 57), 26: (55, 52),
-    27: (0, 38), 28: (0, 26), 29: (0, 14), 30: (0, 2),
-    31: (-14, -8), 32: (-7, -10), 33: (0, -11), 34: (7, -10), 35: (14, -8),
-    36: (-45, 40), 37: (-38, 44), 38: (-27, 44), 39: (-18, 40), 40: (-27, 37), 41: (-38, 37),
-    42: (18, 40), 43: (27, 44), 44: (38, 44), 45: (45, 40), 46: (38, 37), 47: (27, 37),
-    48: (-25, -30), 49: (-17, -24), 50: (-7, -21), 51: (0, -22), 52: (7, -21), 53: (17, -24),
-    54: (25, -30), 55: (17, -37), 56: (7, -40), 57: (0, -41), 58: (-7, -40), 59: (-17, -37),
-    60: (-22, -30), 61: (-10, -30), 62: (0, -30), 63: (10, -30),
-    64: (22, -30), 65: (10, -30), 66: (0, -30), 67: (-10, -30),
+    17: (-55, 52),
+    18: (-46, 57),
+    19: (-36, 59),
+    20: (-25, 58),
+    21: (-13, 55),
+    22: (13, 55),
+    23: (25, 58),
+    24: (36, 59),
+    25: (46, 57),
+    26: (55, 52),
+    27: (0, 38),
+    28: (0, 26),
+    29: (0, 14),
+    30: (0, 2),
+    31: (-14, -8),
+    32: (-7, -10),
+    33: (0, -11),
+    34: (7, -10),
+    35: (14, -8),
+    36: (-45, 40),
+    37: (-38, 44),
+    38: (-27, 44),
+    39: (-18, 40),
+    40: (-27, 37),
+    41: (-38, 37),
+    42: (18, 40),
+    43: (27, 44),
+    44: (38, 44),
+    45: (45, 40),
+    46: (38, 37),
+    47: (27, 37),
+    48: (-25, -30),
+    49: (-17, -24),
+    50: (-7, -21),
+    51: (0, -22),
+    52: (7, -21),
+    53: (17, -24),
+    54: (25, -30),
+    55: (17, -37),
+    56: (7, -40),
+    57: (0, -41),
+    58: (-7, -40),
+    59: (-17, -37),
+    60: (-22, -30),
+    61: (-10, -30),
+    62: (0, -30),
+    63: (10, -30),
+    64: (22, -30),
+    65: (10, -30),
+    66: (0, -30),
+    67: (-10, -30),
 }
 LOWER_INNER_LIP = (65, 66, 67)
 
 
-def _graded(lo: float, hi: float, fine_lo: float, fine_hi: float, h_fine: float,
-            h_coarse: float) -> np.ndarray:
+def _graded(
+    lo: float, hi: float, fine_lo: float, fine_hi: float, h_fine: float, h_coarse: float
+) -> np.ndarray:
     """Sorted coordinates: uniform step h_fine in [fine_lo, fine_hi], growing to h_coarse outside."""
     fine = np.arange(fine_lo, fine_hi + h_fine / 2, h_fine)
     out = [fine]
@@ -79,31 +128,35 @@ def _graded(lo: float, hi: float, fine_lo: float, fine_hi: float, h_fine: float,
 
 
 def _bump(x: np.ndarray, y: np.ndarray, cx: float, cy: float, sx: float, sy: float) -> np.ndarray:
-    return np.exp(-((x - cx) / sx) ** 2 - ((y - cy) / sy) ** 2)
+    return np.exp(-(((x - cx) / sx) ** 2) - ((y - cy) / sy) ** 2)
 
 
 def skin_height_mm(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Depth z (mm, +z out of the face) of the generic skin at frontal position (x, y) mm."""
     r = 88.0
-    z = np.sqrt(np.maximum(r * r - x * x, 0.0)) - r                      # cheek-to-cheek curve
-    z -= np.where(y > 20, (y - 20) ** 2 / 260.0, 0.0)                    # forehead slopes back
-    z -= np.where(y < -20, (y + 20) ** 2 / 230.0, 0.0)                   # chin and jaw slope back
+    z = np.sqrt(np.maximum(r * r - x * x, 0.0)) - r  # cheek-to-cheek curve
+    z -= np.where(y > 20, (y - 20) ** 2 / 260.0, 0.0)  # forehead slopes back
+    z -= np.where(y < -20, (y + 20) ** 2 / 230.0, 0.0)  # chin and jaw slope back
     # Nose: a ridge from the nasion to the tip, widening toward the nostrils.
-    t = np.clip((38.0 - y) / 38.0, 0.0, 1.0)                             # 0 nasion .. 1 tip
-    height = 6.0 + 16.0 * t ** 1.4
-    width = 7.0 + 9.0 * t ** 2
-    below = np.clip((y - 2.0) / 11.0 + 1.0, 0.0, 1.0)                    # tip -> subnasale
-    z += np.where(y <= 38, height, 6.0 * np.exp(-((y - 38.0) / 10.0) ** 2)) \
-        * np.exp(-(x / width) ** 2) * np.where(y < 2.0, below ** 2, 1.0) * (y > -12)
-    z += 5.0 * _bump(x, y, 0, -3, 16, 7) * (y > -12)                      # nostril wings
-    z -= 9.0 * (_bump(x, y, -32, 40, 16, 10) + _bump(x, y, 32, 40, 16, 10))   # eye sockets
-    z += 4.0 * (_bump(x, y, -30, 55, 22, 6) + _bump(x, y, 30, 55, 22, 6))     # brow ridges
-    z += 4.0 * (_bump(x, y, -42, 8, 16, 16) + _bump(x, y, 42, 8, 16, 16))     # cheekbones
-    z += 6.0 * _bump(x, y, 0, -18, 20, 10)                                # upper-lip / maxilla
-    z += 5.0 * _bump(x, y, 0, -26, 20, 4.0)                               # upper lip red
-    z += 4.5 * _bump(x, y, 0, -35, 19, 4.5)                               # lower lip red
-    z -= 3.0 * _bump(x, y, 0, -47, 18, 4.5)                               # mentolabial sulcus
-    z += 6.0 * _bump(x, y, 0, -60, 16, 9)                                 # chin
+    t = np.clip((38.0 - y) / 38.0, 0.0, 1.0)  # 0 nasion .. 1 tip
+    height = 6.0 + 16.0 * t**1.4
+    width = 7.0 + 9.0 * t**2
+    below = np.clip((y - 2.0) / 11.0 + 1.0, 0.0, 1.0)  # tip -> subnasale
+    z += (
+        np.where(y <= 38, height, 6.0 * np.exp(-(((y - 38.0) / 10.0) ** 2)))
+        * np.exp(-((x / width) ** 2))
+        * np.where(y < 2.0, below**2, 1.0)
+        * (y > -12)
+    )
+    z += 5.0 * _bump(x, y, 0, -3, 16, 7) * (y > -12)  # nostril wings
+    z -= 9.0 * (_bump(x, y, -32, 40, 16, 10) + _bump(x, y, 32, 40, 16, 10))  # eye sockets
+    z += 4.0 * (_bump(x, y, -30, 55, 22, 6) + _bump(x, y, 30, 55, 22, 6))  # brow ridges
+    z += 4.0 * (_bump(x, y, -42, 8, 16, 16) + _bump(x, y, 42, 8, 16, 16))  # cheekbones
+    z += 6.0 * _bump(x, y, 0, -18, 20, 10)  # upper-lip / maxilla
+    z += 5.0 * _bump(x, y, 0, -26, 20, 4.0)  # upper lip red
+    z += 4.5 * _bump(x, y, 0, -35, 19, 4.5)  # lower lip red
+    z -= 3.0 * _bump(x, y, 0, -47, 18, 4.5)  # mentolabial sulcus
+    z += 6.0 * _bump(x, y, 0, -60, 16, 9)  # chin
     return z
 
 
@@ -115,8 +168,9 @@ def _face_outline(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return ((x / a) ** 2 + ((y - yc) / b) ** 2) <= 1.0
 
 
-def _smooth_outline(verts: np.ndarray, tri: np.ndarray, keep: set, iterations: int = 15,
-                    step: float = 0.5) -> None:
+def _smooth_outline(
+    verts: np.ndarray, tri: np.ndarray, keep: set, iterations: int = 15, step: float = 0.5
+) -> None:
     """In place: Laplacian smoothing of the mesh's outer rim along itself (verts (n, 3) mm).
 
     A pass is undone where it would flip a triangle seen from +z, so the rim stays a simple
@@ -136,7 +190,10 @@ def _smooth_outline(verts: np.ndarray, tri: np.ndarray, keep: set, iterations: i
 
     def signed_area(v):
         a, b, cc = v[tri[:, 0], :2], v[tri[:, 1], :2], v[tri[:, 2], :2]
-        return (b[:, 0] - a[:, 0]) * (cc[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (cc[:, 0] - a[:, 0])
+        return (b[:, 0] - a[:, 0]) * (cc[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (
+            cc[:, 0] - a[:, 0]
+        )
+
     sign = np.sign(signed_area(verts))
     for _ in range(iterations):
         new = verts.copy()
@@ -152,15 +209,17 @@ def _smooth_outline(verts: np.ndarray, tri: np.ndarray, keep: set, iterations: i
 def _skin(h_fine_mm: float, h_coarse_mm: float):
     xs = _graded(-76, 76, -36, 36, h_fine_mm, h_coarse_mm)
     xs = np.unique(np.round(np.concatenate([xs, [0.0]]), 6))
-    ys = _graded(-84, 91, MOUTH_Y_MM - 16 * h_fine_mm, MOUTH_Y_MM + 18 * h_fine_mm, h_fine_mm, h_coarse_mm)
+    ys = _graded(
+        -84, 91, MOUTH_Y_MM - 16 * h_fine_mm, MOUTH_Y_MM + 18 * h_fine_mm, h_fine_mm, h_coarse_mm
+    )
     if not np.any(np.isclose(ys, MOUTH_Y_MM)):
         raise AssertionError("the grid must contain the lip line")
-    gx, gy = np.meshgrid(xs, ys, indexing="ij")          # (nx, ny)
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")  # (nx, ny)
     inside = _face_outline(gx, gy)
     nx, ny = gx.shape
     index = -np.ones((nx, ny), np.int64)
     index[inside] = np.arange(inside.sum())
-    a, b = index[:-1, :-1], index[1:, :-1]               # quad corners, CCW seen from +z
+    a, b = index[:-1, :-1], index[1:, :-1]  # quad corners, CCW seen from +z
     c, d = index[1:, 1:], index[:-1, 1:]
     keep = (a >= 0) & (b >= 0) & (c >= 0) & (d >= 0)
     # The lip slit: grid vertices strictly between the inner corners on the lip line get a
@@ -179,12 +238,18 @@ def _skin(h_fine_mm: float, h_coarse_mm: float):
     # Split each quad along the diagonal that keeps the mesh symmetric about x = 0.
     qx = gx[:-1, :-1][keep]
     flip = qx < 0
-    tri = np.concatenate([
-        np.where(flip[:, None], quads[:, [0, 1, 3]], quads[:, [0, 1, 2]]),
-        np.where(flip[:, None], quads[:, [1, 2, 3]], quads[:, [0, 2, 3]]),
-    ])
-    pts_xy = np.concatenate([np.stack([gx[inside], gy[inside]], 1),
-                             np.stack([xs[slit_i], np.full(len(slit_i), ys[jline])], 1)])
+    tri = np.concatenate(
+        [
+            np.where(flip[:, None], quads[:, [0, 1, 3]], quads[:, [0, 1, 2]]),
+            np.where(flip[:, None], quads[:, [1, 2, 3]], quads[:, [0, 2, 3]]),
+        ]
+    )
+    pts_xy = np.concatenate(
+        [
+            np.stack([gx[inside], gy[inside]], 1),
+            np.stack([xs[slit_i], np.full(len(slit_i), ys[jline])], 1),
+        ]
+    )
     z = skin_height_mm(pts_xy[:, 0], pts_xy[:, 1])
     verts = np.column_stack([pts_xy, z])
     # Open the lips a little (the template's mouth is relaxed, 2 mm at the centre) and curl the
@@ -199,7 +264,9 @@ def _skin(h_fine_mm: float, h_coarse_mm: float):
     # Smooth the outline: the oval cut from the grid is a staircase, and a staircase rim renders
     # as a ragged border wherever the face's edge is seen. Rim vertices move toward the mean of
     # their two rim neighbours (in x, y; z from the height field), the interior stays.
-    _smooth_outline(verts, tri, set(upper_ids.tolist()) | set((n_base + np.arange(len(slit_i))).tolist()))
+    _smooth_outline(
+        verts, tri, set(upper_ids.tolist()) | set((n_base + np.arange(len(slit_i))).tolist())
+    )
     # Drop vertices no triangle uses (outline corners) and renumber.
     used = np.zeros(len(verts), bool)
     used[tri.ravel()] = True
@@ -218,10 +285,13 @@ def _sweep(path: np.ndarray, profile: np.ndarray, closed_profile: bool = True):
     tangent = np.gradient(path, axis=0)
     tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
     up = np.array([0.0, 1.0, 0.0])
-    normal = np.cross(up, tangent)                     # horizontal, into the arch (-z at its front)
+    normal = np.cross(up, tangent)  # horizontal, into the arch (-z at its front)
     normal /= np.linalg.norm(normal, axis=1, keepdims=True)
-    verts = (path[:, None, :] + profile[None, :, 0, None] * normal[:, None, :]
-             + profile[None, :, 1, None] * up).reshape(-1, 3)
+    verts = (
+        path[:, None, :]
+        + profile[None, :, 0, None] * normal[:, None, :]
+        + profile[None, :, 1, None] * up
+    ).reshape(-1, 3)
     faces = []
     kk = k if closed_profile else k - 1
     for i in range(p - 1):
@@ -232,7 +302,7 @@ def _sweep(path: np.ndarray, profile: np.ndarray, closed_profile: bool = True):
     if closed_profile:
         for row in (0, p - 1):
             centre = len(verts)
-            verts = np.vstack([verts, verts[row * k:(row + 1) * k].mean(axis=0)])
+            verts = np.vstack([verts, verts[row * k : (row + 1) * k].mean(axis=0)])
             for j in range(k):
                 a, b = row * k + j, row * k + (j + 1) % k
                 faces.append((centre, b, a) if row == 0 else (centre, a, b))
@@ -255,8 +325,9 @@ def _teeth(upper: bool, inner_lip_z: float):
     h = 9.0 if upper else 8.0
     # Profile: (offset into the arch, height); the crown rises from the biting edge to the gum.
     s = 1.0 if upper else -1.0
-    profile = np.array([[0.0, 0.0], [0.8, s * 3.0], [1.2, s * h], [-4.5, s * h], [-5.5, s * 3.0],
-                        [-4.0, 0.0]])
+    profile = np.array(
+        [[0.0, 0.0], [0.8, s * 3.0], [1.2, s * h], [-4.5, s * h], [-5.5, s * 3.0], [-4.0, 0.0]]
+    )
     crown_front = inner_lip_z - INCISORS_BEHIND_LIP_MM - (0.0 if upper else 2.0)
     path = _arch(21.0 if upper else 19.0, crown_front + profile[:, 0].min(), 26.0, y, 15)
     return _sweep(path, profile)
@@ -268,8 +339,12 @@ def _tongue(inner_lip_z: float):
     v = np.linspace(0, 1, n_v)
     uu, vv = np.meshgrid(u, v, indexing="ij")
     x = 17.0 * uu * (1 - 0.35 * vv)
-    z = inner_lip_z - INCISORS_BEHIND_LIP_MM - 10.5 - 34.0 * vv   # tip behind the lower row
-    y = MOUTH_Y_MM - 7.0 + 5.0 * np.sqrt(np.clip(1 - uu ** 2, 0, 1)) * (0.6 + 0.4 * np.sin(np.pi * vv))
+    z = inner_lip_z - INCISORS_BEHIND_LIP_MM - 10.5 - 34.0 * vv  # tip behind the lower row
+    y = (
+        MOUTH_Y_MM
+        - 7.0
+        + 5.0 * np.sqrt(np.clip(1 - uu**2, 0, 1)) * (0.6 + 0.4 * np.sin(np.pi * vv))
+    )
     top = np.column_stack([x.ravel(), y.ravel(), z.ravel()])
     bottom = top.copy()
     bottom[:, 1] = MOUTH_Y_MM - 7.5
@@ -279,7 +354,12 @@ def _tongue(inner_lip_z: float):
     for i in range(n_u - 1):
         for j in range(n_v - 1):
             a, b, c, d = i * n_v + j, (i + 1) * n_v + j, (i + 1) * n_v + j + 1, i * n_v + j + 1
-            faces += [(a, d, c), (a, c, b), (off + a, off + b, off + c), (off + a, off + c, off + d)]
+            faces += [
+                (a, d, c),
+                (a, c, b),
+                (off + a, off + b, off + c),
+                (off + a, off + c, off + d),
+            ]
     return verts, np.array(faces, np.int64)
 
 
@@ -296,9 +376,12 @@ def _cavity(skin: np.ndarray, rim: np.ndarray, rings: int = 5):
         scale = np.array([1.0 - 0.25 * s, 1.0, 1.0])
         ring = centre + (loop - centre) * scale
         # widen vertically as it goes back (the oral cavity is taller than the lip opening)
-        ring[:, 1] = centre[1] + (loop[:, 1] - centre[1]) * (1 - s) \
-            + np.sign(loop[:, 1] - centre[1] + 1e-9) * 14.0 * np.sin(np.pi * s / 2) \
+        ring[:, 1] = (
+            centre[1]
+            + (loop[:, 1] - centre[1]) * (1 - s)
+            + np.sign(loop[:, 1] - centre[1] + 1e-9) * 14.0 * np.sin(np.pi * s / 2)
             - 4.0 * s
+        )
         ring[:, 2] = centre[2] - 45.0 * s
         ids = n0 + sum(len(v) for v in verts) + np.arange(k)
         verts.append(ring)
@@ -331,15 +414,20 @@ def generic_face(h_fine_mm: float = 1.25, h_coarse_mm: float = 4.0) -> dict[str,
     skin, tri, upper_ids, lower_ids, xy = _skin(h_fine_mm, h_coarse_mm)
     # Inner-lip loop: corners are the slit's end vertices on the lip line (shared by both lips).
     n_skin = len(skin)
-    line = np.where(np.isclose(xy[:, 1], MOUTH_Y_MM) & (np.abs(xy[:, 0]) >= MOUTH_INNER_X_MM - 1e-6))[0]
+    line = np.where(
+        np.isclose(xy[:, 1], MOUTH_Y_MM) & (np.abs(xy[:, 0]) >= MOUTH_INNER_X_MM - 1e-6)
+    )[0]
     right_corner = line[np.argmax(np.where(xy[line, 0] < 0, xy[line, 0], -np.inf))]
     left_corner = line[np.argmin(np.where(xy[line, 0] > 0, xy[line, 0], np.inf))]
     order = np.argsort(skin[upper_ids, 0])
     loop = np.concatenate([[right_corner], upper_ids[order], [left_corner], lower_ids[order][::-1]])
-    inner_lip_z = float(skin[upper_ids[np.argmin(np.abs(xy[upper_ids, 0]))], 2])   # iBUG 62
+    inner_lip_z = float(skin[upper_ids[np.argmin(np.abs(xy[upper_ids, 0]))], 2])  # iBUG 62
     parts = [(skin, tri, SKIN)]
-    for part, (v, f) in ((UPPER_TEETH, _teeth(True, inner_lip_z)),
-                         (LOWER_TEETH, _teeth(False, inner_lip_z)), (TONGUE, _tongue(inner_lip_z))):
+    for part, (v, f) in (
+        (UPPER_TEETH, _teeth(True, inner_lip_z)),
+        (LOWER_TEETH, _teeth(False, inner_lip_z)),
+        (TONGUE, _tongue(inner_lip_z)),
+    ):
         parts.append((v, f, part))
     cav_v, cav_f = _cavity(skin, loop)
     verts = [skin]
@@ -370,6 +458,10 @@ def generic_face(h_fine_mm: float = 1.25, h_coarse_mm: float = 4.0) -> dict[str,
             # outer-lip points below the line belong to the lower lip's vertices
             d = d + np.where((xy[:n_skin, 1] < MOUTH_Y_MM) != (ly < MOUTH_Y_MM), 1e6, 0.0)
         landmarks[i] = int(np.argmin(d))
-    return {"vertices": vertices.astype(np.float64), "faces": np.vstack(faces).astype(np.int32),
-            "part": np.concatenate(part), "landmarks": landmarks,
-            "mouth_loop": loop.astype(np.int32)}
+    return {
+        "vertices": vertices.astype(np.float64),
+        "faces": np.vstack(faces).astype(np.int32),
+        "part": np.concatenate(part),
+        "landmarks": landmarks,
+        "mouth_loop": loop.astype(np.int32),
+    }

@@ -43,6 +43,7 @@ Pure functions only; `visemesh.registration.fit` calls `place_interior`. The sca
 `visemesh.registration.interior_scan`, the view geometry `visemesh.registration.mouth_view`,
 the hinge `visemesh.registration.jaw`.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -56,10 +57,15 @@ from visemesh.registration.mouth_view import behind_skin, in_front_of_skin
 from visemesh.registration.regions import head_and_jaw_regions, skin_submesh
 
 
-def place_interior(template: dict, fitted_skin_full: Points, mouth_loop: np.ndarray | None,
-                   clearance_m: float = 0.0008, scan: Points | None = None,
-                   scanner_m: np.ndarray | None = None,
-                   reference: Points | None = None) -> tuple[Points, dict]:
+def place_interior(
+    template: dict,
+    fitted_skin_full: Points,
+    mouth_loop: np.ndarray | None,
+    clearance_m: float = 0.0008,
+    scan: Points | None = None,
+    scanner_m: np.ndarray | None = None,
+    reference: Points | None = None,
+) -> tuple[Points, dict]:
     """Move the interior parts of `template` to follow the fitted skin.
 
     template         : template.npz arrays (vertices, faces, part, landmarks).
@@ -93,12 +99,12 @@ def place_interior(template: dict, fitted_skin_full: Points, mouth_loop: np.ndar
     if not np.any(part != SKIN):
         return out, report
     upper, jaw = head_and_jaw_regions(tv, part, lm)
-    s_h, r_h, t_h = umeyama(tv[upper], out[upper])          # template -> this fit
+    s_h, r_h, t_h = umeyama(tv[upper], out[upper])  # template -> this fit
     up = r_h @ np.array([0.0, 1.0, 0.0])
-    axis = r_h @ np.array([0.0, 0.0, 1.0])                 # the head's forward
+    axis = r_h @ np.array([0.0, 0.0, 1.0])  # the head's forward
     if reference is None:
         rest = tv
-        head = lambda x: s_h * x @ r_h.T + t_h           # noqa: E731
+        head = lambda x: s_h * x @ r_h.T + t_h  # noqa: E731
         # Each row keeps the template's height under its lip: the upper row under the upper
         # inner lip (iBUG 62), the lower row and tongue under the lower one (66). The upper
         # row also keeps its depth behind that lip: placed by the upper face alone, the demo
@@ -106,24 +112,24 @@ def place_interior(template: dict, fitted_skin_full: Points, mouth_loop: np.ndar
         # and skull sit differently from person to person), and the visemes whose scans see
         # no teeth kept it there. (The lower row's depth from its lip as well cost DD and kk
         # 1.9 and 3.6 dB of fidelity: dropped.)
-        along = lambda d: float(d @ up) * up + float(d @ axis) * axis   # noqa: E731
+        along = lambda d: float(d @ up) * up + float(d @ axis) * axis  # noqa: E731
         upper_drop = along(out[lm[62]] - head(tv[lm[62]]))
         lower_drop = float((out[lm[66]] - head(tv[lm[66]])) @ up) * up
-        headf = lambda x: head(x) + upper_drop            # noqa: E731
-        jawf = lambda x: head(x) + lower_drop             # noqa: E731
+        headf = lambda x: head(x) + upper_drop  # noqa: E731
+        jawf = lambda x: head(x) + lower_drop  # noqa: E731
         report["jaw_deg"] = 0.0
     else:
         rest = np.asarray(reference, np.float64)
-        s_r, r_r, t_r = umeyama(tv[upper], rest[upper])      # template -> neutral fit
-        s_m, r_m, t_m = umeyama(rest[upper], out[upper])     # neutral fit -> this fit
-        headf = lambda x: s_m * x @ r_m.T + t_m           # noqa: E731
+        s_r, r_r, t_r = umeyama(tv[upper], rest[upper])  # template -> neutral fit
+        s_m, r_m, t_m = umeyama(rest[upper], out[upper])  # neutral fit -> this fit
+        headf = lambda x: s_m * x @ r_m.T + t_m  # noqa: E731
         pivot, side = jaw_pivot(rest, lm, s_r, r_r)
         skin_ids, skin_sub_f = skin_submesh(template)
-        back = (out[skin_ids] - t_m) @ r_m / s_m        # this skin, in the neutral's frame
+        back = (out[skin_ids] - t_m) @ r_m / s_m  # this skin, in the neutral's frame
         distance_to_skin = mesh_query(back, skin_sub_f)
         theta = jaw_angle(rest[jaw], lambda x: distance_to_skin(x)[0], pivot, side)
         turn = hinge(theta, pivot, side)
-        jawf = lambda x: headf(turn(x))                   # noqa: E731
+        jawf = lambda x: headf(turn(x))  # noqa: E731
         report["jaw_deg"] = round(float(np.degrees(theta)), 3)
     for code, move in ((UPPER_TEETH, headf), (LOWER_TEETH, jawf), (TONGUE, jawf)):
         m = part == code
@@ -137,7 +143,7 @@ def place_interior(template: dict, fitted_skin_full: Points, mouth_loop: np.ndar
         w = 1.0 / np.maximum(d, 1e-4) ** 2
         w /= w.sum(1, keepdims=True)
         dmin = d.min(1)
-        fade = np.clip(dmin / 0.02, 0.0, 1.0)[:, None]   # 0 at the lips, 1 from 20 mm back
+        fade = np.clip(dmin / 0.02, 0.0, 1.0)[:, None]  # 0 at the lips, 1 from 20 mm back
         lm_v = tv[lm]
         up_t = lm_v[27] - lm_v[8]
         up_t /= np.linalg.norm(up_t)
@@ -151,11 +157,17 @@ def place_interior(template: dict, fitted_skin_full: Points, mouth_loop: np.ndar
             out[cav] = rigid + (1 - fade) * lip_shift
     skin_f = template["faces"][np.all(part[template["faces"]] == SKIN, axis=1)]
     if scan is not None and mouth_loop is not None and len(mouth_loop) > 2:
-        out, report["scan"] = fit_to_scan(out, np.asarray(template["faces"]), part,
-                                          np.asarray(mouth_loop), np.asarray(scan, np.float64),
-                                          axis, up, np.zeros(3) if scanner_m is None
-                                          else np.asarray(scanner_m, np.float64),
-                                          upper_lip=int(lm[62]) if lm[62] >= 0 else None)
+        out, report["scan"] = fit_to_scan(
+            out,
+            np.asarray(template["faces"]),
+            part,
+            np.asarray(mouth_loop),
+            np.asarray(scan, np.float64),
+            axis,
+            up,
+            np.zeros(3) if scanner_m is None else np.asarray(scanner_m, np.float64),
+            upper_lip=int(lm[62]) if lm[62] >= 0 else None,
+        )
     # No teeth or tongue in front of the lips: push each back along the head's -z (the tongue
     # too: on the demo it stood 6-59 vertices out through the lower lip and chin, in every
     # viseme, the neutral's included).
@@ -168,11 +180,12 @@ def place_interior(template: dict, fitted_skin_full: Points, mouth_loop: np.ndar
         out[m] -= push * axis
         report["pushed_back_m"][str(code)] = push
         # The push runs along the view axis, so the skin in front of each tooth is the same.
-        covered = np.isfinite(front)       # in the opening, teeth may show: that is not poking
+        covered = np.isfinite(front)  # in the opening, teeth may show: that is not poking
         report["poking_vertices"] += int(np.sum(covered & (out[m] @ axis > front - 1e-6)))
     # Nor the cavity, vertex by vertex (it bends): bound to the lips, its pouch followed the
     # demo oh's rounded lips out through the skin under their corners (four dark specks in
     # every frame near oh) and FF's tucked lower lip (39 vertices, 2.5 mm out).
-    out, report["cavity_pushed_back"] = behind_skin(out, np.where(part == CAVITY)[0], skin_f,
-                                                     axis, up, clearance_m)
+    out, report["cavity_pushed_back"] = behind_skin(
+        out, np.where(part == CAVITY)[0], skin_f, axis, up, clearance_m
+    )
     return out, report

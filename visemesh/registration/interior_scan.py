@@ -6,6 +6,7 @@ from the crowns seen under the upper lip (`align_upper_row`, `align_arch`); the 
 the depth of the back of the mouth. See `visemesh.registration.interior` for the placement as
 a whole.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -17,42 +18,50 @@ from visemesh.registration.mouth_view import front_hit, mouth_points, opening_po
 from visemesh.rendering.plots import inside_polygon
 
 # Scan fitting of the interior (`fit_to_scan`), metres.
-MATCH_START_M, MATCH_END_M = 0.008, 0.003   # ICP match radius, first and last round
-MAX_SHIFT_M = 0.012       # total rigid shift of one part
-MIN_POINTS = 6            # a part moves only when at least this many points cover it
+MATCH_START_M, MATCH_END_M = 0.008, 0.003  # ICP match radius, first and last round
+MAX_SHIFT_M = 0.012  # total rigid shift of one part
+MIN_POINTS = 6  # a part moves only when at least this many points cover it
 CAVITY_BEHIND_M = 0.0015  # the cavity stays this far behind the teeth and tongue
 # The upper row's depth from the scan (`align_upper_row`), metres.
-BAND_M = 0.005             # its front is read in a band this tall under the upper inner lip ...
+BAND_M = 0.005  # its front is read in a band this tall under the upper inner lip ...
 BAND_HALF_WIDTH_M = 0.008  # ... and this far either side of the midline
-ROW_BEHIND_LIP_M = 0.025   # a band front further behind the lip is the back of the mouth seen
-                           # past a hidden row (rounded lips), not the row
-ROW_BACK_M = 0.006         # ... and so is one further than this behind the row's own front
-                           # (the demo's crowns were 0.6-2.7 mm behind it; ou's wall, 8.7)
+ROW_BEHIND_LIP_M = 0.025  # a band front further behind the lip is the back of the mouth seen
+# past a hidden row (rounded lips), not the row
+ROW_BACK_M = 0.006  # ... and so is one further than this behind the row's own front
+# (the demo's crowns were 0.6-2.7 mm behind it; ou's wall, 8.7)
 # The upper row's arch from the scan (`align_arch`), metres.
-ARCH_BIN_M = 0.003         # columns across the opening
-ARCH_BACK_M = 0.004        # a column's front further behind the row is the mouth seen past it
-MAX_ARCH_M = 0.012         # ... and one further in front is not the row either
+ARCH_BIN_M = 0.003  # columns across the opening
+ARCH_BACK_M = 0.004  # a column's front further behind the row is the mouth seen past it
+MAX_ARCH_M = 0.012  # ... and one further in front is not the row either
 ARCH_MIN_COLUMNS = 5
-ARCH_TOLERANCE_M = 0.001   # a column this near the profile is never dropped as an outlier
-ARCH_REACH_M = 0.005       # the profile's end slopes carried this far past the outer columns
+ARCH_TOLERANCE_M = 0.001  # a column this near the profile is never dropped as an outlier
+ARCH_REACH_M = 0.005  # the profile's end slopes carried this far past the outer columns
 # The rigid parts' shift from what the scanner saw past them (`visibility_shift`), metres.
 VISIBILITY_PARTS = (UPPER_TEETH, TONGUE, LOWER_TEETH)
 SEEN_TOLERANCE_M = 0.0015  # a scan point this near a part's surface on its ray is the part
 SEARCH_M, SEARCH_STEP_M = 0.010, 0.001
 COARSE_STEPS = 2
-SHIFT_COST = 0.2           # scan points per millimetre of shift
-UPPER_HEIGHT_COST = 3.0    # ... times this for the upper row's height: its height under the
-                           # lip is better known than its depth behind it (on the demo the
-                           # scan's depth steps moved it 0.6-2.7 mm, its height was within 0.2
-                           # mm), so rays past its edge move it back before they move it up
-MIN_SEEN_POINTS = 10       # fewer scan points on a part's surface do not count as seeing it
-RASTER_M = 0.00025         # the view's raster, fine against the 1 mm steps
+SHIFT_COST = 0.2  # scan points per millimetre of shift
+UPPER_HEIGHT_COST = 3.0  # ... times this for the upper row's height: its height under the
+# lip is better known than its depth behind it (on the demo the
+# scan's depth steps moved it 0.6-2.7 mm, its height was within 0.2
+# mm), so rays past its edge move it back before they move it up
+MIN_SEEN_POINTS = 10  # fewer scan points on a part's surface do not count as seeing it
+RASTER_M = 0.00025  # the view's raster, fine against the 1 mm steps
 
 
-def fit_to_scan(vertices: Points, faces: np.ndarray, part: np.ndarray, loop: np.ndarray,
-                scan: Points, head_axis: np.ndarray, head_up: np.ndarray,
-                scanner_m: np.ndarray, rounds: int = 6,
-                upper_lip: int | None = None) -> tuple[Points, dict]:
+def fit_to_scan(
+    vertices: Points,
+    faces: np.ndarray,
+    part: np.ndarray,
+    loop: np.ndarray,
+    scan: Points,
+    head_axis: np.ndarray,
+    head_up: np.ndarray,
+    scanner_m: np.ndarray,
+    rounds: int = 6,
+    upper_lip: int | None = None,
+) -> tuple[Points, dict]:
     """Move teeth, tongue and cavity to the depths the scan saw through the mouth opening.
 
     vertices : (n, 3) metres, interior already placed rigidly; faces (m, 3); part (n,) codes;
@@ -64,6 +73,7 @@ def fit_to_scan(vertices: Points, faces: np.ndarray, part: np.ndarray, loop: np.
     and the parts move along the ray through the mouth's centre. Returns (vertices, report).
     """
     from scipy.spatial import cKDTree
+
     out = np.array(vertices, np.float64, copy=True)
     centre = np.asarray(scanner_m, np.float64)
     mouth = out[loop].mean(axis=0)
@@ -79,9 +89,10 @@ def fit_to_scan(vertices: Points, faces: np.ndarray, part: np.ndarray, loop: np.
     report = {"mouth_points": int(len(pts)), "shift_m": {}, "cavity_vertices_moved": 0}
     if len(pts) < MIN_POINTS:
         return out, report
-    face_part = part[faces].max(axis=1)        # a cavity face on the lip loop is cavity
-    rigid_f = faces[np.isin(face_part, (UPPER_TEETH, LOWER_TEETH, TONGUE))
-                    & (part[faces].min(axis=1) > SKIN)]
+    face_part = part[faces].max(axis=1)  # a cavity face on the lip loop is cavity
+    rigid_f = faces[
+        np.isin(face_part, (UPPER_TEETH, LOWER_TEETH, TONGUE)) & (part[faces].min(axis=1) > SKIN)
+    ]
     codes = (UPPER_TEETH, LOWER_TEETH, TONGUE)
     total = {code: np.zeros(3) for code in codes}
     fwd = head_axis - (head_axis @ head_up) * head_up
@@ -89,10 +100,18 @@ def fit_to_scan(vertices: Points, faces: np.ndarray, part: np.ndarray, loop: np.
     skin_f = faces[np.all(part[faces] == SKIN, axis=1)]
     unseen = set()
     for code in VISIBILITY_PARTS:
-        shift, vis = visibility_shift(out, faces[np.all(part[faces] == code, axis=1)], skin_f,
-                                      pts, axis, up, head_up, fwd, **view,
-                                      height_cost=UPPER_HEIGHT_COST if code == UPPER_TEETH
-                                      else 1.0)
+        shift, vis = visibility_shift(
+            out,
+            faces[np.all(part[faces] == code, axis=1)],
+            skin_f,
+            pts,
+            axis,
+            up,
+            head_up,
+            fwd,
+            **view,
+            height_cost=UPPER_HEIGHT_COST if code == UPPER_TEETH else 1.0,
+        )
         out[part == code] += shift
         total[code] = shift
         report.setdefault("visibility", {})[str(code)] = vis
@@ -104,8 +123,17 @@ def fit_to_scan(vertices: Points, faces: np.ndarray, part: np.ndarray, loop: np.
             unseen.add(code)
     # Samples on the rigid parts' triangles (corners, centre and three inner points): their
     # vertices alone are centimetres apart along the dental arch.
-    bary = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1 / 3, 1 / 3, 1 / 3],
-                     [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1 / 6, 2 / 3]])
+    bary = np.array(
+        [
+            [1, 0, 0],
+            [0, 1, 0],
+            [0, 0, 1],
+            [1 / 3, 1 / 3, 1 / 3],
+            [2 / 3, 1 / 6, 1 / 6],
+            [1 / 6, 2 / 3, 1 / 6],
+            [1 / 6, 1 / 6, 2 / 3],
+        ]
+    )
     sample_part = np.repeat(part[rigid_f[:, 0]], len(bary))
     dist = np.full(len(pts), np.inf)
     for radius in np.linspace(MATCH_START_M, MATCH_END_M, rounds):
@@ -131,10 +159,12 @@ def fit_to_scan(vertices: Points, faces: np.ndarray, part: np.ndarray, loop: np.
             total[code] = shift
     report["shift_m"] = {str(k): [round(float(c), 6) for c in v] for k, v in total.items()}
     if upper_lip is not None:
-        out, report["upper_depth_m"] = align_upper_row(out, part, pts, upper_lip, head_up, axis,
-                                                       up, **view)
-        out, report["upper_arch"] = align_arch(out, faces, part, pts, upper_lip, head_up, axis,
-                                               up, **view)
+        out, report["upper_depth_m"] = align_upper_row(
+            out, part, pts, upper_lip, head_up, axis, up, **view
+        )
+        out, report["upper_arch"] = align_arch(
+            out, faces, part, pts, upper_lip, head_up, axis, up, **view
+        )
     # The cavity: the points that no tooth or tongue explains are the back of the mouth.
     samples = np.einsum("sj,mjk->msk", bary, out[rigid_f]).reshape(-1, 3)
     dist, _ = cKDTree(samples).query(pts)
@@ -167,9 +197,16 @@ def fit_to_scan(vertices: Points, faces: np.ndarray, part: np.ndarray, loop: np.
     return out, report
 
 
-def _nearest_distance(vertices: Points, faces: np.ndarray, lo: np.ndarray, shape: tuple[int, int],
-                      axis: np.ndarray, up: np.ndarray, centre: np.ndarray | None = None,
-                      scale_m: float = 1.0) -> np.ndarray:
+def _nearest_distance(
+    vertices: Points,
+    faces: np.ndarray,
+    lo: np.ndarray,
+    shape: tuple[int, int],
+    axis: np.ndarray,
+    up: np.ndarray,
+    centre: np.ndarray | None = None,
+    scale_m: float = 1.0,
+) -> np.ndarray:
     """The distance along -`axis` (from the viewer) of the nearest of `faces` over each pixel
     of a RASTER_M grid whose first pixel sits at view coordinates `lo` (2,) (`view_coords`:
     a pinhole at `centre`, or orthographic); (h, w) float64, inf where no face covers it."""
@@ -194,10 +231,19 @@ def _grid(xy: np.ndarray) -> tuple[np.ndarray, tuple[int, int]]:
     return lo, (int(h), int(w))
 
 
-def visibility_shift(vertices: Points, part_faces: np.ndarray, skin_faces: np.ndarray,
-                     pts: Points, axis: np.ndarray, up: np.ndarray, head_up: np.ndarray,
-                     head_fwd: np.ndarray, centre: np.ndarray, scale_m: float,
-                     height_cost: float = 1.0) -> tuple[np.ndarray, dict]:
+def visibility_shift(
+    vertices: Points,
+    part_faces: np.ndarray,
+    skin_faces: np.ndarray,
+    pts: Points,
+    axis: np.ndarray,
+    up: np.ndarray,
+    head_up: np.ndarray,
+    head_fwd: np.ndarray,
+    centre: np.ndarray,
+    scale_m: float,
+    height_cost: float = 1.0,
+) -> tuple[np.ndarray, dict]:
     """The shift (3,) of one rigid part (its faces `part_faces`) that agrees best with what the
     scanner saw through the mouth opening (`pts`, (p, 3) metres).
 
@@ -230,8 +276,9 @@ def visibility_shift(vertices: Points, part_faces: np.ndarray, skin_faces: np.nd
     front_side = np.cross(head_up, head_fwd)
     qv = view_coords(vertices[mine], head_fwd, head_up)
     lo_s, (h_s, w_s) = _grid(qv)
-    skin_depth = _nearest_distance(vertices, skin_faces, lo_s, (h_s, w_s), head_fwd,
-                                   head_up).reshape(-1)
+    skin_depth = _nearest_distance(
+        vertices, skin_faces, lo_s, (h_s, w_s), head_fwd, head_up
+    ).reshape(-1)
     dist_v = -(vertices[mine] @ head_fwd)
 
     def lookup(image, lo_px, shape, xy, shift2):
@@ -243,12 +290,12 @@ def visibility_shift(vertices: Points, part_faces: np.ndarray, skin_faces: np.nd
         over = lookup(skin_depth, lo_s, (h_s, w_s), qv, (t @ front_side, t @ head_up))
         return int(np.sum(dist_v - t @ head_fwd < over))
 
-    allowed = in_front(np.zeros(3))     # the placement may start with a vertex in the lip
+    allowed = in_front(np.zeros(3))  # the placement may start with a vertex in the lip
 
     def score(a, b):
         t = a * head_up + b * head_fwd
         if in_front(t) > allowed:
-            return None                    # more of it would stand in front of the skin
+            return None  # more of it would stand in front of the skin
         hit = lookup(part_depth, lo, (h, w), q, (-(t @ side), -(t @ up))) - t @ axis
         through = int(np.sum(hit < dist_p - SEEN_TOLERANCE_M))
         seen = int(np.sum(np.abs(hit - dist_p) <= SEEN_TOLERANCE_M))
@@ -264,23 +311,40 @@ def visibility_shift(vertices: Points, part_faces: np.ndarray, skin_faces: np.nd
     for grid in ([(a, b) for a in coarse for b in coarse], None):
         if grid is None:
             fine = np.arange(-COARSE_STEPS, COARSE_STEPS + 1) * SEARCH_STEP_M
-            grid = [(np.clip(centre_ab[0] + a, -SEARCH_M, SEARCH_M),
-                     np.clip(centre_ab[1] + b, -SEARCH_M, SEARCH_M)) for a in fine for b in fine]
+            grid = [
+                (
+                    np.clip(centre_ab[0] + a, -SEARCH_M, SEARCH_M),
+                    np.clip(centre_ab[1] + b, -SEARCH_M, SEARCH_M),
+                )
+                for a in fine
+                for b in fine
+            ]
         for a, b in grid:
             r = score(a, b)
             if r is not None and (best is None or r[0] < best[0]):
                 best, centre_ab = r, (a, b)
     start = score(0.0, 0.0)
-    report = {"shift_m": [round(float(c), 6) for c in best[1]], "rays_through": best[2],
-              "seen": best[3]}
+    report = {
+        "shift_m": [round(float(c), 6) for c in best[1]],
+        "rays_through": best[2],
+        "seen": best[3],
+    }
     if start is not None:
         report["rays_through_before"], report["seen_before"] = start[2], start[3]
     return best[1], report
 
 
-def align_upper_row(vertices: Points, part: np.ndarray, pts: Points, upper_lip: int,
-                    head_up: np.ndarray, axis: np.ndarray, up: np.ndarray, centre: np.ndarray,
-                    scale_m: float) -> tuple[Points, float | None]:
+def align_upper_row(
+    vertices: Points,
+    part: np.ndarray,
+    pts: Points,
+    upper_lip: int,
+    head_up: np.ndarray,
+    axis: np.ndarray,
+    up: np.ndarray,
+    centre: np.ndarray,
+    scale_m: float,
+) -> tuple[Points, float | None]:
     """Move the upper teeth along the scanner's ray to the depth of the crowns it saw.
 
     vertices (n, 3) metres; part (n,) codes; pts (p, 3) the scan points seen through the
@@ -300,11 +364,15 @@ def align_upper_row(vertices: Points, part: np.ndarray, pts: Points, upper_lip: 
     out = np.array(vertices, np.float64, copy=True)
     q = view_coords(pts, axis, up, centre, scale_m)
     lip2 = view_coords(out[[upper_lip]], axis, up, centre, scale_m)[0]
-    sel = (np.abs(q[:, 0] - lip2[0]) < BAND_HALF_WIDTH_M) & (q[:, 1] < lip2[1]) \
+    sel = (
+        (np.abs(q[:, 0] - lip2[0]) < BAND_HALF_WIDTH_M)
+        & (q[:, 1] < lip2[1])
         & (q[:, 1] > lip2[1] - BAND_M)
+    )
     m = np.flatnonzero(part == UPPER_TEETH)
-    cols = np.abs(view_coords(out[m], axis, up, centre, scale_m)[:, 0] - lip2[0]) \
-        < BAND_HALF_WIDTH_M
+    cols = (
+        np.abs(view_coords(out[m], axis, up, centre, scale_m)[:, 0] - lip2[0]) < BAND_HALF_WIDTH_M
+    )
     if sel.sum() < MIN_POINTS or not cols.any():
         return out, None
     front = float(np.sort(pts[sel] @ axis)[-3:].mean())
@@ -332,9 +400,18 @@ def _local_line(x: np.ndarray, y: np.ndarray, i: int, half: int, own: bool) -> f
     return float(slope * x[i] + intercept)
 
 
-def align_arch(vertices: Points, faces: np.ndarray, part: np.ndarray, pts: Points,
-               upper_lip: int, head_up: np.ndarray, axis: np.ndarray, up: np.ndarray,
-               centre: np.ndarray, scale_m: float) -> tuple[Points, dict | None]:
+def align_arch(
+    vertices: Points,
+    faces: np.ndarray,
+    part: np.ndarray,
+    pts: Points,
+    upper_lip: int,
+    head_up: np.ndarray,
+    axis: np.ndarray,
+    up: np.ndarray,
+    centre: np.ndarray,
+    scale_m: float,
+) -> tuple[Points, dict | None]:
     """Bend the upper row's sides forward or back to the crowns the scanner saw along the arch.
 
     Arguments as `align_upper_row` (faces (m, 3) the template's). `align_upper_row` sets the
@@ -380,8 +457,9 @@ def align_arch(vertices: Points, faces: np.ndarray, part: np.ndarray, pts: Point
     cols, diffs = np.array(cols)[order], np.array(diffs)[order]
     # A column whose front is a lip corner or the back of the mouth stands out of the line
     # through its neighbours: dropped.
-    residual = np.abs(diffs - np.array([_local_line(cols, diffs, i, 3, own=False)
-                                        for i in range(len(cols))]))
+    residual = np.abs(
+        diffs - np.array([_local_line(cols, diffs, i, 3, own=False) for i in range(len(cols))])
+    )
     keep = residual <= max(3.0 * 1.4826 * float(np.median(residual)), ARCH_TOLERANCE_M)
     if keep.sum() < ARCH_MIN_COLUMNS:
         return out, None
@@ -398,11 +476,18 @@ def align_arch(vertices: Points, faces: np.ndarray, part: np.ndarray, pts: Point
     hi_slope = (smooth[-1] - smooth[-2]) / max(cols[-1] - cols[-2], 1e-6)
 
     def profile(xv):
-        return (np.interp(xv, cols, smooth) - lo_slope * np.clip(cols[0] - xv, 0.0, ARCH_REACH_M)
-                + hi_slope * np.clip(xv - cols[-1], 0.0, ARCH_REACH_M))
+        return (
+            np.interp(xv, cols, smooth)
+            - lo_slope * np.clip(cols[0] - xv, 0.0, ARCH_REACH_M)
+            + hi_slope * np.clip(xv - cols[-1], 0.0, ARCH_REACH_M)
+        )
+
     xv = view_coords(out[m], axis, up, centre, scale_m)[:, 0] - lip2[0]
     flat = axis - (axis @ head_up) * head_up
     out[m] += profile(xv)[:, None] * (flat / (flat @ axis))[None, :]
     ends = profile(np.array([cols.min(), 0.0, cols.max()]))
-    return out, {"columns": int(len(cols)), "dropped": dropped,
-                 "move_m": [round(float(e), 6) for e in ends]}
+    return out, {
+        "columns": int(len(cols)),
+        "dropped": dropped,
+        "move_m": [round(float(e), 6) for e in ends],
+    }

@@ -5,6 +5,7 @@ shared by the interior's placement and the fit's start; how much each skin verte
 jaw (`jaw_weights`, harmonic: `harmonic_weights`); the start turned to the opening found
 (`open_jaw`) and stretched sideways to the mouth's corners found (`stretch_to_corners`).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -17,19 +18,20 @@ from visemesh.registration.regions import Regions, head_and_jaw_regions
 # The jaw's hinge: the condyles sit level with the top of the jaw line (iBUG 0 and 16), just in
 # front of the ears, about 8 cm behind the lips.
 JAW_PIVOT_BEHIND_LIPS_M = 0.080
-JAW_MIN_DEG, JAW_MAX_DEG = -3.0, 35.0    # the hinge angles searched: at rest the teeth meet
+JAW_MIN_DEG, JAW_MAX_DEG = -3.0, 35.0  # the hinge angles searched: at rest the teeth meet
 
 
 def hinge(theta: float, pivot: np.ndarray, side: np.ndarray):
     """The rotation by theta (radians) about the unit axis `side` through `pivot`, as a
     function (m, 3) -> (m, 3)."""
     k = np.array([[0.0, -side[2], side[1]], [side[2], 0.0, -side[0]], [-side[1], side[0], 0.0]])
-    rot = np.eye(3) + np.sin(theta) * k + (1.0 - np.cos(theta)) * (k @ k)   # Rodrigues
+    rot = np.eye(3) + np.sin(theta) * k + (1.0 - np.cos(theta)) * (k @ k)  # Rodrigues
     return lambda x: pivot + (x - pivot) @ rot.T
 
 
-def jaw_pivot(rest: Points, lm: np.ndarray, s_r: float, r_r: np.ndarray
-              ) -> tuple[np.ndarray, np.ndarray]:
+def jaw_pivot(
+    rest: Points, lm: np.ndarray, s_r: float, r_r: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """(pivot (3,), side (3,) unit): the jaw's hinge for a fit `rest` (n, 3) of the template,
     whose iBUG landmarks are vertices `lm` (68,) and which the similarity (s_r, r_r) takes
     from the template's frame: level with iBUG 0/16 and JAW_PIVOT_BEHIND_LIPS_M behind the
@@ -52,6 +54,7 @@ def jaw_angle(chin: Points, distance, pivot: np.ndarray, side: np.ndarray) -> fl
     but the surface itself is where the scan put it. A grid of whole degrees, then tenths around
     the best, minimising the trimmed mean squared distance.
     """
+
     def cost(theta):
         d = distance(hinge(theta, pivot, side)(chin))
         return float(np.mean(np.sort(d)[: max(1, int(0.8 * len(d)))] ** 2))
@@ -67,9 +70,11 @@ def harmonic_weights(n: int, faces: Faces, zero: np.ndarray, one: np.ndarray) ->
     ids `zero`, 1 on `one` and smooth elsewhere (a uniform-Laplacian Dirichlet problem)."""
     import scipy.sparse as sp
     import scipy.sparse.linalg as spla
+
     e = edges_of(faces)
-    adj = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])),
-                        (n, n)).tocsr()
+    adj = sp.coo_matrix(
+        (np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), (n, n)
+    ).tocsr()
     lap = (sp.diags(np.asarray(adj.sum(axis=1)).ravel()) - adj).tocsr()
     w = np.zeros(n)
     w[one] = 1.0
@@ -84,8 +89,9 @@ def harmonic_weights(n: int, faces: Faces, zero: np.ndarray, one: np.ndarray) ->
     return np.clip(w, 0.0, 1.0)
 
 
-def jaw_weights(tmpl: Points, faces: Faces, lm_skin: np.ndarray, loop: np.ndarray,
-                regions: Regions) -> np.ndarray:
+def jaw_weights(
+    tmpl: Points, faces: Faces, lm_skin: np.ndarray, loop: np.ndarray, regions: Regions
+) -> np.ndarray:
     """(n,) in [0, 1]: how much each skin vertex of the template follows the jaw.
 
     1 on the lower half of the inner-lip loop (between iBUG 60 and 64, through 66), on the
@@ -93,8 +99,9 @@ def jaw_weights(tmpl: Points, faces: Faces, lm_skin: np.ndarray, loop: np.ndarra
     so the mouth corners and cheeks take a share and nothing tears at the corners.
     """
     lm = np.maximum(lm_skin, 0)
-    pos = {k: int(np.argmin(np.linalg.norm(tmpl[loop] - tmpl[lm[k]], axis=1)))
-           for k in (60, 64, 66)}
+    pos = {
+        k: int(np.argmin(np.linalg.norm(tmpl[loop] - tmpl[lm[k]], axis=1))) for k in (60, 64, 66)
+    }
     a, b = sorted((pos[60], pos[64]))
     arc = np.arange(a + 1, b)
     other = np.r_[np.arange(b + 1, len(loop)), np.arange(0, a)]
@@ -108,9 +115,17 @@ def jaw_weights(tmpl: Points, faces: Faces, lm_skin: np.ndarray, loop: np.ndarra
     return harmonic_weights(len(tmpl), faces, zero, np.setdiff1d(one, zero))
 
 
-def open_jaw(start: Points, tmpl: Points, faces: Faces, lm_skin: np.ndarray,
-             loop: np.ndarray, regions: Regions, scan: Points, scan_normals: np.ndarray,
-             lower_inner_lip: np.ndarray | None = None) -> tuple[Points, float]:
+def open_jaw(
+    start: Points,
+    tmpl: Points,
+    faces: Faces,
+    lm_skin: np.ndarray,
+    loop: np.ndarray,
+    regions: Regions,
+    scan: Points,
+    scan_normals: np.ndarray,
+    lower_inner_lip: np.ndarray | None = None,
+) -> tuple[Points, float]:
     """The neutral fit `start` (n, 3) (already aligned on this viseme's upper face) with its
     jaw turned, applied by `jaw_weights`: the hinge angle that takes the start's lower inner-lip
     midpoint (iBUG 66) nearest to `lower_inner_lip` (3,) where the scan's profile found it
@@ -126,10 +141,12 @@ def open_jaw(start: Points, tmpl: Points, faces: Faces, lm_skin: np.ndarray,
         # the opening's bottom edge found on the scan (lip_features): the angle that takes the
         # start's lower inner-lip midpoint (iBUG 66) nearest to it
         target = np.asarray(lower_inner_lip, np.float64)[None]
-        theta = jaw_angle(start[[lm[66]]], lambda x: np.linalg.norm(x - target, axis=1),
-                          pivot, side)
+        theta = jaw_angle(
+            start[[lm[66]]], lambda x: np.linalg.norm(x - target, axis=1), pivot, side
+        )
     else:
         from scipy.spatial import cKDTree
+
         _, chin = head_and_jaw_regions(tmpl, np.full(len(tmpl), SKIN), lm)
         tree = cKDTree(scan)
 
@@ -146,9 +163,14 @@ def open_jaw(start: Points, tmpl: Points, faces: Faces, lm_skin: np.ndarray,
     return start + w[:, None] * (moved - start), float(np.degrees(theta))
 
 
-def stretch_to_corners(start: Points, lm_skin: np.ndarray, regions: Regions,
-                       right: np.ndarray, left: np.ndarray,
-                       axes: tuple[np.ndarray, np.ndarray]) -> tuple[Points, float]:
+def stretch_to_corners(
+    start: Points,
+    lm_skin: np.ndarray,
+    regions: Regions,
+    right: np.ndarray,
+    left: np.ndarray,
+    axes: tuple[np.ndarray, np.ndarray],
+) -> tuple[Points, float]:
     """The start `start` (n, 3) with the mouth stretched sideways so that its corners (iBUG 48,
     54: skin vertices lm_skin[48], lm_skin[54]) reach those found on the scan, `right` (48) and
     `left` (54) (3,) each; axes (forward, up) of the head.
@@ -169,7 +191,6 @@ def stretch_to_corners(start: Points, lm_skin: np.ndarray, regions: Regions,
     start_right, start_left = u[lm_skin[48]], u[lm_skin[54]]
     found_right, found_left = float(right @ lateral), float(left @ lateral)
     factor = (found_left - found_right) / (start_left - start_right)
-    stretched = (0.5 * (found_right + found_left)
-                 + (u - 0.5 * (start_right + start_left)) * factor)
+    stretched = 0.5 * (found_right + found_left) + (u - 0.5 * (start_right + start_left)) * factor
     w = regions.lips * regions.lips * (3 - 2 * regions.lips)
     return start + (w * (stretched - u))[:, None] * lateral, round(float(factor), 4)

@@ -28,6 +28,7 @@ corners), lips tucked out of the scanner's sight, a wide opening's corners above
 The profiles themselves are read by `visemesh.registration.lip_profiles`. Pure functions
 only; `visemesh.registration.fit` calls `template_features` and `scan_lip_landmarks`.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -35,29 +36,38 @@ from dataclasses import dataclass
 import numpy as np
 
 from visemesh.formats import Faces, Points
-from visemesh.registration.lip_profiles import (GAP_BEHIND_M, ProfileFrame, drop_hidden,
-                                                fill_missing, predicted_heights,
-                                                profile_features, read_profile, surface_points)
+from visemesh.registration.lip_profiles import (
+    GAP_BEHIND_M,
+    ProfileFrame,
+    drop_hidden,
+    fill_missing,
+    predicted_heights,
+    profile_features,
+    read_profile,
+    surface_points,
+)
 
-PIXEL_M = 0.0005             # the front depth image's pixel
-CREASE_REACH_M = 0.004       # a crease's hollowness is measured against the front this far away
-CREASE_MIN_M = 0.0004        # the lips' line ends where it is less hollow than this
-CREASE_FRACTION = 0.4        # ... or than this share of its depth near the midline (closed)
+PIXEL_M = 0.0005  # the front depth image's pixel
+CREASE_REACH_M = 0.004  # a crease's hollowness is measured against the front this far away
+CREASE_MIN_M = 0.0004  # the lips' line ends where it is less hollow than this
+CREASE_FRACTION = 0.4  # ... or than this share of its depth near the midline (closed)
 CREASE_REFERENCE_COLUMNS = 10  # ... measured over this many columns from the midline
-OPENING_MIN_M = 0.002        # an opening is followed as one while it is this hollow
-OPENING_SKIP_M = 0.008       # ... or while it is again within this far (`_opening_ahead`)
-CREASE_OPENING_M = 0.003     # an opening less tall than this on the midline is followed as a
-                             # crease (ICT's FF, its lower lip tucked a step behind the upper
-                             # with no height between: as an opening its corners came out 2.5
-                             # mm too wide, past CREASE_MIN_M alone)
+OPENING_MIN_M = 0.002  # an opening is followed as one while it is this hollow
+OPENING_SKIP_M = 0.008  # ... or while it is again within this far (`_opening_ahead`)
+CREASE_OPENING_M = 0.003  # an opening less tall than this on the midline is followed as a
+# crease (ICT's FF, its lower lip tucked a step behind the upper
+# with no height between: as an opening its corners came out 2.5
+# mm too wide, past CREASE_MIN_M alone)
 
 
-def front_depth_image(points: Points, frame: ProfileFrame, half_width_m: float, v_top: float,
-                      v_bottom: float) -> np.ndarray:
+def front_depth_image(
+    points: Points, frame: ProfileFrame, half_width_m: float, v_top: float, v_bottom: float
+) -> np.ndarray:
     """(rows, cols) the front-most depth per PIXEL_M pixel seen along frame.forward, row 0 at
     v_top, column 0 at u = -half_width_m; pixels far behind their 2.5 mm neighbourhood's front
     (what the scanner saw through gaps) and empty ones take the nearest kept pixel's depth."""
     from scipy.ndimage import distance_transform_edt, maximum_filter
+
     u, v, d = frame.to_profile(points)
     rows = int(np.ceil((v_top - v_bottom) / PIXEL_M))
     cols = int(np.ceil(2 * half_width_m / PIXEL_M))
@@ -136,8 +146,9 @@ def _meeting_point(edges: list, col: int, step: int) -> tuple[int, int] | None:
     return int(round(kt * c_meet + bt)), int(round(c_meet))
 
 
-def lip_line_ends(depth_image: np.ndarray, row: int, centre_col: int, opening_m: float = 0.0
-                  ) -> tuple[tuple[int, int], tuple[int, int]] | None:
+def lip_line_ends(
+    depth_image: np.ndarray, row: int, centre_col: int, opening_m: float = 0.0
+) -> tuple[tuple[int, int], tuple[int, int]] | None:
     """((row, col) at -u, (row, col) at +u): where the lips' line ends on either side.
 
     The line (the lips' meeting crease, or the opening) is followed outward from `row` at
@@ -150,6 +161,7 @@ def lip_line_ends(depth_image: np.ndarray, row: int, centre_col: int, opening_m:
     far away, so its middle does not look flat) until it narrows into a crease; where no crease
     goes on, the corner is where the opening's edges meet (`_meeting_point`)."""
     from scipy.ndimage import gaussian_filter
+
     img = gaussian_filter(depth_image, 1.0)
     crease = hollowness(img, CREASE_REACH_M)
     wide = hollowness(img, max(0.7 * opening_m, CREASE_REACH_M)) if opening_m > 0 else None
@@ -196,20 +208,29 @@ def lip_line_ends(depth_image: np.ndarray, row: int, centre_col: int, opening_m:
                 break
             col += step
         else:
-            return None          # ran off the image: no end found
+            return None  # ran off the image: no end found
         if len(path) < 5:
             return None
         if meeting is not None and len(path) - path_at_switch < 5:
             # no crease beyond the opening: where its edges meet (kept on the image)
-            ends.append((meeting[0] if 0 <= meeting[0] < rows else r,
-                         min(max(meeting[1], 0), img.shape[1] - 1)))
+            ends.append(
+                (
+                    meeting[0] if 0 <= meeting[0] < rows else r,
+                    min(max(meeting[1], 0), img.shape[1] - 1),
+                )
+            )
         else:
             ends.append(path[-4])
     return ends[0], ends[1]
 
 
-def mouth_corners(points: Points, frame: ProfileFrame, v_line: float, opening_m: float = 0.0,
-                  half_width_m: float = 0.045) -> tuple[np.ndarray, np.ndarray] | None:
+def mouth_corners(
+    points: Points,
+    frame: ProfileFrame,
+    v_line: float,
+    opening_m: float = 0.0,
+    half_width_m: float = 0.045,
+) -> tuple[np.ndarray, np.ndarray] | None:
     """(point at -u, point at +u) (3,) each: the ends of the lips' line (`lip_line_ends`) on a
     point set, starting on the midline at height v_line (the middle of an opening `opening_m`
     tall, or the lips' meeting line); None where no end is found."""
@@ -221,13 +242,23 @@ def mouth_corners(points: Points, frame: ProfileFrame, v_line: float, opening_m:
     ends = lip_line_ends(img, row, int(half_width_m / PIXEL_M), opening_m)
     if ends is None:
         return None
-    return tuple(frame.origin + (c * PIXEL_M - half_width_m + PIXEL_M / 2) * frame.side
-                 + (top - (r + 0.5) * PIXEL_M) * frame.up + img[r, c] * frame.forward
-                 for r, c in ends)
+    return tuple(
+        frame.origin
+        + (c * PIXEL_M - half_width_m + PIXEL_M / 2) * frame.side
+        + (top - (r + 0.5) * PIXEL_M) * frame.up
+        + img[r, c] * frame.forward
+        for r, c in ends
+    )
 
 
-def symmetry_offset(points: Points, frame: ProfileFrame, v_top: float, v_bottom: float,
-                    half_width_m: float = 0.03, search_m: float = 0.012) -> float:
+def symmetry_offset(
+    points: Points,
+    frame: ProfileFrame,
+    v_top: float,
+    v_bottom: float,
+    half_width_m: float = 0.03,
+    search_m: float = 0.012,
+) -> float:
     """How far along frame.side the face's symmetry plane lies from frame.origin: the shift
     (metres, within +- search_m, 0.5 mm steps) that makes the front depth image between
     heights v_top > v_bottom most alike to its mirror image (mean absolute difference over
@@ -245,8 +276,8 @@ def symmetry_offset(points: Points, frame: ProfileFrame, v_top: float, v_bottom:
     best, best_err = 0, np.inf
     for k in range(-int(search_m / PIXEL_M), int(search_m / PIXEL_M) + 1):
         c = centre + k
-        left = img[:, c - half:c][:, ::-1]
-        right = img[:, c + 1:c + 1 + half]
+        left = img[:, c - half : c][:, ::-1]
+        right = img[:, c + 1 : c + 1 + half]
         if left.shape != right.shape or left.shape[1] < half:
             continue
         err = float(np.mean(np.abs(left - right)))
@@ -266,9 +297,9 @@ SURFACE_FEATURES = ("subnasale", "upper_lip", "lower_lip", "sulcus", "chin")
 # The outer lip landmarks (the vermilion borders) lie between a lip's bulge and the hollow
 # beyond it, where no feature of the profile marks them: at the template's share of the way.
 OUTER_BETWEEN = (("subnasale", "upper_lip"), ("lower_lip", "sulcus"))
-MIN_CORNER_M = 0.008         # a mouth corner found nearer the midline than this is a failure
+MIN_CORNER_M = 0.008  # a mouth corner found nearer the midline than this is a failure
 MIN_SYMMETRY_SHIFT_M = 0.001  # the symmetry plane moves from the start's only by more than this
-INNER_SLACK_M = 0.002        # the inner lip off the midline: within this of the midline's span
+INNER_SLACK_M = 0.002  # the inner lip off the midline: within this of the midline's span
 
 
 @dataclass(frozen=True)
@@ -295,13 +326,15 @@ def _jump_bins(column: tuple) -> int:
     return 1 if column == COLUMNS[0] else 2
 
 
-def template_features(vertices: Points, faces: Faces, lm: np.ndarray, window_m: float
-                      ) -> TemplateFeatures:
+def template_features(
+    vertices: Points, faces: Faces, lm: np.ndarray, window_m: float
+) -> TemplateFeatures:
     """The features `profile_features` finds on a template's sampled surface along each of
     COLUMNS, for a template in the house frame (+y up, +z toward the viewer) with iBUG landmark
     vertices `lm` (68,)."""
-    nose = ProfileFrame(np.asarray(vertices[lm[30]], np.float64), np.eye(3)[0], np.eye(3)[1],
-                     np.eye(3)[2])
+    nose = ProfileFrame(
+        np.asarray(vertices[lm[30]], np.float64), np.eye(3)[0], np.eye(3)[1], np.eye(3)[2]
+    )
     surface = surface_points(vertices, faces)
     offsets, vertex, share = [], [], []
     for column in COLUMNS:
@@ -317,24 +350,36 @@ def template_features(vertices: Points, faces: Faces, lm: np.ndarray, window_m: 
                 h = float((vertices[lm[i]] - frame.origin) @ frame.up)
                 shares[i] = (h - height[a]) / (height[b] - height[a])
         offsets.append(offset)
-        vertex.append({name: int(np.argmin(np.linalg.norm(vertices - p, axis=1)))
-                       for name, p in found.items() if name in SURFACE_FEATURES})
+        vertex.append(
+            {
+                name: int(np.argmin(np.linalg.norm(vertices - p, axis=1)))
+                for name, p in found.items()
+                if name in SURFACE_FEATURES
+            }
+        )
         share.append(shares)
     return TemplateFeatures(tuple(offsets), tuple(vertex), tuple(share))
 
 
-def _column_predictions(vertices: Points, lm: np.ndarray, column: tuple, frame: ProfileFrame
-                        ) -> dict[str, float]:
+def _column_predictions(
+    vertices: Points, lm: np.ndarray, column: tuple, frame: ProfileFrame
+) -> dict[str, float]:
     """The upper lip's height on a column where the column's own landmarks put it (off the
     midline, 51 and 62 would put it too high or low where the lips curve)."""
     h = [float((vertices[lm[i]] - frame.origin) @ frame.up) for i in column[::2]]
     return {"upper_lip": 0.5 * (h[0] + h[1])}
 
 
-def scan_lip_landmarks(scan: Points, start: Points, lm: np.ndarray, features: TemplateFeatures,
-                       forward: np.ndarray, up: np.ndarray, window_m: float,
-                       stretch_columns: bool = False
-                       ) -> tuple[np.ndarray, Points, dict[str, np.ndarray]]:
+def scan_lip_landmarks(
+    scan: Points,
+    start: Points,
+    lm: np.ndarray,
+    features: TemplateFeatures,
+    forward: np.ndarray,
+    up: np.ndarray,
+    window_m: float,
+    stretch_columns: bool = False,
+) -> tuple[np.ndarray, Points, dict[str, np.ndarray]]:
     """Landmarks for the fit from the scan's profiles along COLUMNS and the lips' line.
 
     scan (N, 3); start (n, 3) the fit's starting skin, aligned to the scan, with iBUG vertices
@@ -352,8 +397,7 @@ def scan_lip_landmarks(scan: Points, start: Points, lm: np.ndarray, features: Te
     """
     nose = ProfileFrame(np.asarray(start[lm[30]], np.float64), np.cross(up, forward), up, forward)
     heights = predicted_heights(start, lm, nose)
-    nose = _column_frame(nose, symmetry_offset(scan, nose, heights["subnasale"],
-                                               heights["chin"]))
+    nose = _column_frame(nose, symmetry_offset(scan, nose, heights["subnasale"], heights["chin"]))
     ids, pos, found = [], [], {}
 
     def pull(name, vid, point):
@@ -363,8 +407,9 @@ def scan_lip_landmarks(scan: Points, start: Points, lm: np.ndarray, features: Te
 
     midline_heights = None
     corners = None
-    from_lip_height = set()    # the midline's borders (0 upper, 1 lower) placed by the lip's
-                               # height from the opening's edge
+    stretch = (1.0, 1.0)  # each side's corner against the start's: set with `corners`
+    from_lip_height = set()  # the midline's borders (0 upper, 1 lower) placed by the lip's
+    # height from the opening's edge
     for k, column in enumerate(COLUMNS):
         offset = features.offset[k]
         if k > 0 and corners is not None and stretch_columns:
@@ -373,22 +418,30 @@ def scan_lip_landmarks(scan: Points, start: Points, lm: np.ndarray, features: Te
         frame = _column_frame(nose, offset)
         predicted = predicted_heights(start, lm, frame)
         predicted.update(_column_predictions(start, lm, column, frame))
-        predicted.update({name: float((start[i] - frame.origin) @ up)
-                          for name, i in features.vertex[k].items()})
+        predicted.update(
+            {name: float((start[i] - frame.origin) @ up) for name, i in features.vertex[k].items()}
+        )
         v, depth, found_vd = read_profile(scan, frame, predicted, window_m, _jump_bins(column))
         height = {name: vd[0] for name, vd in found_vd.items()}
         if k == 0:
             midline_heights = height
             inner = [height[n] for n in ("opening_top", "opening_bottom", "stomion") if n in height]
             if not inner:
-                break        # the midline found no lips: the side lines would guess
+                break  # the midline found no lips: the side lines would guess
             inner_span = (max(inner) + INNER_SLACK_M, min(inner) - INNER_SLACK_M)
-            inner_front = max(found_vd[n][1] for n in ("opening_top", "opening_bottom",
-                                                       "stomion") if n in found_vd)
+            inner_front = max(
+                found_vd[n][1]
+                for n in ("opening_top", "opening_bottom", "stomion")
+                if n in found_vd
+            )
         for name, vd in found_vd.items():
-            if (k > 0 and name in ("opening_top", "opening_bottom", "stomion")
-                    and not (inner_span[1] <= vd[0] <= inner_span[0]
-                             and vd[1] <= inner_front + INNER_SLACK_M)):
+            if (
+                k > 0
+                and name in ("opening_top", "opening_bottom", "stomion")
+                and not (
+                    inner_span[1] <= vd[0] <= inner_span[0] and vd[1] <= inner_front + INNER_SLACK_M
+                )
+            ):
                 # the lips' line off the midline stays near the midline's height, and the lips
                 # curve back from the midline, not forward
                 continue
@@ -413,12 +466,13 @@ def scan_lip_landmarks(scan: Points, start: Points, lm: np.ndarray, features: Te
 
         for i, (a, b), edge in zip(column[:2], OUTER_BETWEEN, ("opening_top", "opening_bottom")):
             if k > 0 and a == "subnasale":
-                continue     # off the midline the hollow above the upper lip is the nostril's
+                continue  # off the midline the hollow above the upper lip is the nostril's
             inner = column[2] if edge == "opening_top" else column[3]
             if i in features.share[k] and a in height and b in height:
-                on_profile(f"ibug_{i}", i,
-                           height[a] + features.share[k][i] * (height[b] - height[a]))
-            elif edge in found_vd and f"ibug_{inner}" in found:     # (kept: near the midline's)
+                on_profile(
+                    f"ibug_{i}", i, height[a] + features.share[k][i] * (height[b] - height[a])
+                )
+            elif edge in found_vd and f"ibug_{inner}" in found:  # (kept: near the midline's)
                 # No bulge and hollow about the border (a lip rolled in, as FF's lower lip under
                 # the upper teeth), but the opening's edge is this lip's inner edge: the border
                 # lies the start's lip height from it. The lips' red keeps its height across
@@ -430,17 +484,23 @@ def scan_lip_landmarks(scan: Points, start: Points, lm: np.ndarray, features: Te
             elif k > 0 and column.index(i) in from_lip_height:
                 # nothing on this line either: it moves as the midline's border moved
                 m = COLUMNS[0][column.index(i)]
-                on_profile(f"ibug_{i}", i, float((start[lm[i]] - frame.origin) @ up)
-                           + float((found[f"ibug_{m}"] - start[lm[m]]) @ up))
+                on_profile(
+                    f"ibug_{i}",
+                    i,
+                    float((start[lm[i]] - frame.origin) @ up)
+                    + float((found[f"ibug_{m}"] - start[lm[m]]) @ up),
+                )
         if k == 0:
             corners = found_corners(scan, nose, midline_heights)
             if corners is not None:
                 right_is_minus = float((start[lm[48]] - nose.origin) @ nose.side) < 0
                 right, left = corners if right_is_minus else corners[::-1]
                 # each side's corner found over the start's, from the midline
-                stretch = tuple(float((c - nose.origin) @ nose.side)
-                                / float((start[lm[i]] - nose.origin) @ nose.side)
-                                for c, i in ((right, 48), (left, 54)))
+                stretch = tuple(
+                    float((c - nose.origin) @ nose.side)
+                    / float((start[lm[i]] - nose.origin) @ nose.side)
+                    for c, i in ((right, 48), (left, 54))
+                )
     if corners is not None:
         pull("ibug_48", lm[48], right)
         pull("ibug_54", lm[54], left)
@@ -450,16 +510,20 @@ def scan_lip_landmarks(scan: Points, start: Points, lm: np.ndarray, features: Te
     return np.array(ids, np.int64), np.array(pos, np.float64).reshape(-1, 3), found
 
 
-def found_corners(scan: Points, nose: ProfileFrame, height: dict[str, float]
-                  ) -> tuple[np.ndarray, np.ndarray] | None:
+def found_corners(
+    scan: Points, nose: ProfileFrame, height: dict[str, float]
+) -> tuple[np.ndarray, np.ndarray] | None:
     """The mouth's corners on the scan (`mouth_corners`) from the lips' line or opening that the
     midline profile found (`height`: its features' heights), or None: none found, or one nearer
     the midline than MIN_CORNER_M or than half the other's distance (a failure, not a mouth)."""
     if "opening_top" in height and "opening_bottom" in height:
         opening = height["opening_top"] - height["opening_bottom"]
-        corners = mouth_corners(scan, nose,
-                                0.5 * (height["opening_top"] + height["opening_bottom"]),
-                                opening if opening >= CREASE_OPENING_M else 0.0)
+        corners = mouth_corners(
+            scan,
+            nose,
+            0.5 * (height["opening_top"] + height["opening_bottom"]),
+            opening if opening >= CREASE_OPENING_M else 0.0,
+        )
     elif "stomion" in height:
         corners = mouth_corners(scan, nose, height["stomion"])
     else:

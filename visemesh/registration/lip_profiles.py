@@ -8,6 +8,7 @@ the caller gives (it computes no axes of its own). `midline_profile` samples the
 (`predicted_heights`); `profile_features` does all of it for one frame. `surface_points`
 samples a template's surface so that the same detector reads it.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -16,11 +17,11 @@ import numpy as np
 
 from visemesh.formats import Faces, Points
 
-BAND_HALF_WIDTH_M = 0.0025   # the profile's band about the symmetry plane
-BIN_M = 0.0005               # profile sampling along the head's up axis
-GAP_BEHIND_M = 0.003         # a bin this far behind the front on both sides saw no front
-JUMP_M = 0.0025              # a step this deep between neighbouring bins leaves the surface
-MIN_PROMINENCE_M = 0.00015   # a bulge or hollow less marked than this is not a feature
+BAND_HALF_WIDTH_M = 0.0025  # the profile's band about the symmetry plane
+BIN_M = 0.0005  # profile sampling along the head's up axis
+GAP_BEHIND_M = 0.003  # a bin this far behind the front on both sides saw no front
+JUMP_M = 0.0025  # a step this deep between neighbouring bins leaves the surface
+MIN_PROMINENCE_M = 0.00015  # a bulge or hollow less marked than this is not a feature
 
 
 @dataclass(frozen=True)
@@ -40,8 +41,9 @@ class ProfileFrame:
         return self.origin + v * self.up + depth * self.forward
 
 
-def midline_profile(points: Points, frame: ProfileFrame, v_top: float, v_bottom: float
-                    ) -> tuple[np.ndarray, np.ndarray]:
+def midline_profile(
+    points: Points, frame: ProfileFrame, v_top: float, v_bottom: float
+) -> tuple[np.ndarray, np.ndarray]:
     """(v (m,), depth (m,)): the front-most depth of the points within BAND_HALF_WIDTH_M of the
     symmetry plane, per BIN_M of height from v_top down to v_bottom (NaN where no point)."""
     u, v, d = frame.to_profile(points)
@@ -70,16 +72,15 @@ def drop_hidden(depth: np.ndarray, reach_bins: int = 2) -> np.ndarray:
     above = np.full(n, -np.inf)
     below = np.full(n, -np.inf)
     for k in range(1, reach_bins + 1):
-        above = np.fmax(above, pad[reach_bins - k: reach_bins - k + n])
-        below = np.fmax(below, pad[reach_bins + k: reach_bins + k + n])
+        above = np.fmax(above, pad[reach_bins - k : reach_bins - k + n])
+        below = np.fmax(below, pad[reach_bins + k : reach_bins + k + n])
     out = depth.copy()
     out[(above - depth > GAP_BEHIND_M) & (below - depth > GAP_BEHIND_M)] = np.nan
     # then the spikes, among what is left (beside what lies behind, the surface stands out)
     ok = np.flatnonzero(np.isfinite(out))
     if len(ok) >= 3:
         d, near = out[ok], np.diff(ok) <= reach_bins
-        alone = ((d[1:-1] - d[:-2] > JUMP_M) & (d[1:-1] - d[2:] > JUMP_M)
-                 & near[:-1] & near[1:])
+        alone = (d[1:-1] - d[:-2] > JUMP_M) & (d[1:-1] - d[2:] > JUMP_M) & near[:-1] & near[1:]
         out[ok[1:-1][alone]] = np.nan
     return out
 
@@ -116,8 +117,9 @@ def _extremum(v, d, sign, v_hi, v_lo, line=None):
     return int(sel[i])
 
 
-def surface_runs(depth: np.ndarray, max_missing: int = 3, jump_bins: int = 2
-                 ) -> list[tuple[int, int]]:
+def surface_runs(
+    depth: np.ndarray, max_missing: int = 3, jump_bins: int = 2
+) -> list[tuple[int, int]]:
     """[(first bin, last bin)] of the profile's pieces of continuous surface, top to bottom: a
     piece ends at a step deeper than JUMP_M per bin between valid bins (jump_bins JUMP_M at
     most, `_jump_bins`) or after more than max_missing empty bins in a row (the mouth's
@@ -136,8 +138,13 @@ def surface_runs(depth: np.ndarray, max_missing: int = 3, jump_bins: int = 2
     return list(zip(starts.tolist(), ends.tolist()))
 
 
-def find_features(v: np.ndarray, depth: np.ndarray, predicted: dict[str, float],
-                  window_m: float, jump_bins: int = 2) -> dict[str, tuple[float, float]]:
+def find_features(
+    v: np.ndarray,
+    depth: np.ndarray,
+    predicted: dict[str, float],
+    window_m: float,
+    jump_bins: int = 2,
+) -> dict[str, tuple[float, float]]:
     """{feature: (v, depth)} down the midline profile (v (m,) heights, decreasing; depth (m,)
     toward the viewer, NaN where empty), near the predicted heights.
 
@@ -173,7 +180,7 @@ def find_features(v: np.ndarray, depth: np.ndarray, predicted: dict[str, float],
         return out
     # the upper lip's piece (its bulge may sit in an empty bin the smoothing filled)
     k = int(np.argmin([0 if a <= ul <= b else min(abs(ul - a), abs(ul - b)) for a, b in runs]))
-    below = [r for r in runs[k + 1:] if v[r[0]] > v[runs[k][1]] - 4 * window_m]
+    below = [r for r in runs[k + 1 :] if v[r[0]] > v[runs[k][1]] - 4 * window_m]
     lower = None
     if below:
         # the lower face: the longest piece; the pieces right above it that are not behind the
@@ -184,7 +191,7 @@ def find_features(v: np.ndarray, depth: np.ndarray, predicted: dict[str, float],
         v1, d1 = v[below[lower][0]], d[below[lower][0]]
         while lower > 0:
             a, b = below[lower - 1]
-            seg = np.flatnonzero(np.isfinite(d[a:b + 1])) + a
+            seg = np.flatnonzero(np.isfinite(d[a : b + 1])) + a
             line = d0 + (d1 - d0) * (v[seg] - v0) / (v1 - v0)
             if np.median(d[seg] - line) < -JUMP_M:
                 break
@@ -202,8 +209,10 @@ def find_features(v: np.ndarray, depth: np.ndarray, predicted: dict[str, float],
     ll = keep("lower_lip", _extremum(v, filled, 1, v[edge] - BIN_M, v[edge] - 1.5 * window_m))
     if ll is None:
         return out
-    chin = keep("chin", _extremum(v, filled, 1, v[ll] - window_m, v[low],
-                                  (v[ll], filled[ll], v[low], filled[low])))
+    chin = keep(
+        "chin",
+        _extremum(v, filled, 1, v[ll] - window_m, v[low], (v[ll], filled[ll], v[low], filled[low])),
+    )
     if chin is not None:
         keep("sulcus", _extremum(v, filled, -1, v[ll], v[chin]))
     return out
@@ -228,12 +237,20 @@ def predicted_heights(vertices: Points, lm: np.ndarray, frame: ProfileFrame) -> 
     from, as heights along frame.up: the subnasale at 33, the upper lip halfway between its
     outer and inner midpoints (51, 62), the chin three quarters of the way from 57 to 8."""
     h = {i: float((vertices[lm[i]] - frame.origin) @ frame.up) for i in (33, 51, 57, 62, 8)}
-    return {"subnasale": h[33], "upper_lip": 0.5 * (h[51] + h[62]),
-            "chin": h[57] + 0.75 * (h[8] - h[57])}
+    return {
+        "subnasale": h[33],
+        "upper_lip": 0.5 * (h[51] + h[62]),
+        "chin": h[57] + 0.75 * (h[8] - h[57]),
+    }
 
 
-def read_profile(points: Points, frame: ProfileFrame, predicted: dict[str, float],
-                 window_m: float, jump_bins: int = 2):
+def read_profile(
+    points: Points,
+    frame: ProfileFrame,
+    predicted: dict[str, float],
+    window_m: float,
+    jump_bins: int = 2,
+):
     """(v, depth, {feature: (v, depth)}): the midline profile of `frame` from above the
     predicted subnasale to below the chin, and the features `find_features` finds on it."""
     top = predicted["subnasale"] + 2 * window_m
@@ -242,11 +259,18 @@ def read_profile(points: Points, frame: ProfileFrame, predicted: dict[str, float
     return v, depth, find_features(v, depth, predicted, window_m, jump_bins)
 
 
-def profile_features(points: Points, frame: ProfileFrame, predicted: dict[str, float],
-                     window_m: float, jump_bins: int = 2) -> dict[str, np.ndarray]:
+def profile_features(
+    points: Points,
+    frame: ProfileFrame,
+    predicted: dict[str, float],
+    window_m: float,
+    jump_bins: int = 2,
+) -> dict[str, np.ndarray]:
     """{feature: (3,) point} found on a point set's midline profile (`find_features`)."""
-    return {k: frame.from_profile(*vd)
-            for k, vd in read_profile(points, frame, predicted, window_m, jump_bins)[2].items()}
+    return {
+        k: frame.from_profile(*vd)
+        for k, vd in read_profile(points, frame, predicted, window_m, jump_bins)[2].items()
+    }
 
 
 # --------------------------------------------------------------------------- the mouth's corners

@@ -6,6 +6,7 @@ Given landmarks spread over a patch (`landmark_patches`), their independent erro
 loop's two arcs (`loop_sides`) and the lips' inner edges where the scanner saw them
 (`lip_edges_in_view`).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -14,16 +15,23 @@ from visemesh.formats import Points
 from visemesh.registration.params import Params
 from visemesh.registration.regions import INNER_LIP, LIP_LANDMARKS, LIP_MIRROR, OUTER_LIP
 
-COLUMN_HALF_WIDTH_M = 0.0015   # `lip_edges_in_view`: its image columns at least this wide
-GAP_M = 0.002                  # ... an empty stretch this long in one ends the lip
-BEYOND_M = 0.001               # ... and so does one this long seen past it
-EDGE_REACH_M = 0.0025      # an open lip's edge found further from a given 62 or 66 is not its own
+COLUMN_HALF_WIDTH_M = 0.0015  # `lip_edges_in_view`: its image columns at least this wide
+GAP_M = 0.002  # ... an empty stretch this long in one ends the lip
+BEYOND_M = 0.001  # ... and so does one this long seen past it
+EDGE_REACH_M = 0.0025  # an open lip's edge found further from a given 62 or 66 is not its own
 
 
-def landmark_patches(template: Points, start: Points, ids: np.ndarray, targets: Points,
-                     weights: np.ndarray, rows: list[int], share: float, sigma_m: float,
-                     among: np.ndarray | None = None
-                     ) -> tuple[np.ndarray, Points, np.ndarray]:
+def landmark_patches(
+    template: Points,
+    start: Points,
+    ids: np.ndarray,
+    targets: Points,
+    weights: np.ndarray,
+    rows: list[int],
+    share: float,
+    sigma_m: float,
+    among: np.ndarray | None = None,
+) -> tuple[np.ndarray, Points, np.ndarray]:
     """Landmark terms `rows` of (ids (k,), targets (k, 3), weights (k,)) spread over the
     vertices about their own: `share` of each one's weight goes to the vertices `among` (n,)
     bool (None: all) within 2.5 sigma_m of it on the template (Gaussian weights), each to the
@@ -52,8 +60,9 @@ def landmark_patches(template: Points, start: Points, ids: np.ndarray, targets: 
     return np.concatenate(add_ids), np.concatenate(add_pos), np.concatenate(add_w)
 
 
-def lip_landmark_prior(given: Points, reference: Points, lateral: np.ndarray,
-                       params: Params) -> Points:
+def lip_landmark_prior(
+    given: Points, reference: Points, lateral: np.ndarray, params: Params
+) -> Points:
     """The 20 given lip landmarks (iBUG 48-67, (20, 3)) with their independent errors reduced.
 
     Across the surface only the landmarks say where the lips' contours lie, and the landmark
@@ -83,17 +92,20 @@ def lip_landmark_prior(given: Points, reference: Points, lateral: np.ndarray,
     partner = d[[at[partner_of.get(i, i)] for i in LIP_LANDMARKS]]
     tolerance = params.lip_prior_tolerance_mm * 1e-3
     out = d.copy()
-    for share, prediction in ((np.where(corners, 0.0, params.lip_contour_smoothing), neighbours),
-                              (np.full(len(d), params.lip_symmetry), mirrored),
-                              (np.where(corners, params.lip_corner_pairing, 0.0), partner)):
+    for share, prediction in (
+        (np.where(corners, 0.0, params.lip_contour_smoothing), neighbours),
+        (np.full(len(d), params.lip_symmetry), mirrored),
+        (np.where(corners, params.lip_corner_pairing, 0.0), partner),
+    ):
         gap = prediction - d
         weight = share / (1 + (np.linalg.norm(gap, axis=1) / tolerance) ** 2)
         out += weight[:, None] * gap
     return reference + out
 
 
-def lip_edge_height(landmark: np.ndarray, scan: Points, axes: tuple[np.ndarray, np.ndarray],
-                    sign: float) -> float | None:
+def lip_edge_height(
+    landmark: np.ndarray, scan: Points, axes: tuple[np.ndarray, np.ndarray], sign: float
+) -> float | None:
     """How far (metres, along the head's up axis, axes = (forward, up)) the edge of an open
     mouth's lip lies from a midline inner-lip `landmark`: the lowest (sign -1, the upper lip) or
     highest (sign +1, the lower lip) scan point in a column 3 mm wide and 5 mm deep about it,
@@ -103,8 +115,7 @@ def lip_edge_height(landmark: np.ndarray, scan: Points, axes: tuple[np.ndarray, 
     fwd, up = axes
     side = np.cross(up, fwd)
     rel = scan - landmark
-    band = ((np.abs(rel @ side) < 0.0015) & (np.abs(rel @ fwd) < 0.0025)
-            & (np.abs(rel @ up) < 0.005))
+    band = (np.abs(rel @ side) < 0.0015) & (np.abs(rel @ fwd) < 0.0025) & (np.abs(rel @ up) < 0.005)
     if band.sum() < 3:
         return None
     height = rel[band] @ up
@@ -114,8 +125,9 @@ def lip_edge_height(landmark: np.ndarray, scan: Points, axes: tuple[np.ndarray, 
     return edge if abs(edge) <= EDGE_REACH_M else None
 
 
-def onto_scan(points: Points, scan: Points, scan_normals: np.ndarray, max_m: float,
-              k: int = 4) -> tuple[Points, int]:
+def onto_scan(
+    points: Points, scan: Points, scan_normals: np.ndarray, max_m: float, k: int = 4
+) -> tuple[Points, int]:
     """`points` (m, 3) moved along the scan's normal onto its local surface (the plane of the
     k nearest scan points), where all k lie within max_m and their normals agree (not across
     a crease or a fold).
@@ -125,6 +137,7 @@ def onto_scan(points: Points, scan: Points, scan_normals: np.ndarray, max_m: flo
     1.5 mm perturbation, 0.6 mm of it along the normal). Returns (points, how many moved).
     """
     from scipy.spatial import cKDTree
+
     d, idx = cKDTree(scan).query(points, k=k)
     q = scan[idx].mean(axis=1)
     nq = scan_normals[idx].sum(axis=1)
@@ -155,9 +168,17 @@ def loop_sides(loop_xyz: Points, axes: tuple[np.ndarray, np.ndarray]) -> np.ndar
     return side
 
 
-def lip_edges_in_view(scan: Points, scanner: np.ndarray, axes: tuple[np.ndarray, np.ndarray],
-                      rim: Points, side: np.ndarray, spacing_rad: float, window: float,
-                      jump: float, unit: float = 1.0) -> tuple[np.ndarray, Points]:
+def lip_edges_in_view(
+    scan: Points,
+    scanner: np.ndarray,
+    axes: tuple[np.ndarray, np.ndarray],
+    rim: Points,
+    side: np.ndarray,
+    spacing_rad: float,
+    window: float,
+    jump: float,
+    unit: float = 1.0,
+) -> tuple[np.ndarray, Points]:
     """Where the scanner saw each lip's inner edge, for the rim vertices `rim` (m, 3) of the
     lip-opening loop: side (m,) +1 upper lip, -1 lower lip, 0 none (`loop_sides`); axes
     (forward, up) of the head; spacing_rad the scan's spacing as seen from the scanner.
@@ -185,9 +206,9 @@ def lip_edges_in_view(scan: Points, scanner: np.ndarray, axes: tuple[np.ndarray,
     lateral = np.cross(up, fwd)
     rel, rim_rel = scan - scanner, rim - scanner
     dist, rim_dist = np.linalg.norm(rel, axis=1), np.linalg.norm(rim_rel, axis=1)
-    ahead = np.maximum(-(rel @ fwd), 1e-12)          # the scanner looks along -forward
+    ahead = np.maximum(-(rel @ fwd), 1e-12)  # the scanner looks along -forward
     rim_ahead = np.maximum(-(rim_rel @ fwd), 1e-12)
-    ref = float(np.median(rim_ahead))                 # image plane at the rim's distance
+    ref = float(np.median(rim_ahead))  # image plane at the rim's distance
     a, b = (rel @ lateral) / ahead * ref, (rel @ up) / ahead * ref
     ra, rb = (rim_rel @ lateral) / rim_ahead * ref, (rim_rel @ up) / rim_ahead * ref
     spacing = spacing_rad * ref
@@ -197,21 +218,25 @@ def lip_edges_in_view(scan: Points, scanner: np.ndarray, axes: tuple[np.ndarray,
     half_width = max(COLUMN_HALF_WIDTH_M / unit, 1.5 * spacing)
     gap = max(GAP_M / unit, 2.5 * spacing)
     narrow, beyond = spacing, max(BEYOND_M / unit, spacing)
-    near = np.flatnonzero((a > ra.min() - window) & (a < ra.max() + window)
-                          & (b > rb.min() - window) & (b < rb.max() + window))
+    near = np.flatnonzero(
+        (a > ra.min() - window)
+        & (a < ra.max() + window)
+        & (b > rb.min() - window)
+        & (b < rb.max() + window)
+    )
     a, b, dist = a[near], b[near], dist[near]
     found, points = [], []
     for j in np.flatnonzero(side != 0):
         along = a - ra[j]
-        rise_all = -side[j] * (b - rb[j])               # toward the opening
+        rise_all = -side[j] * (b - rb[j])  # toward the opening
         col = np.flatnonzero((np.abs(along) < half_width) & (np.abs(rise_all) < window))
         if len(col) < 4:
             continue
-        col = col[np.argsort(rise_all[col])]          # from the lip's own side
+        col = col[np.argsort(rise_all[col])]  # from the lip's own side
         rise = rise_all[col]
         on_lip = np.flatnonzero(np.abs(dist[col] - rim_dist[j]) <= 2 * jump)
         if len(on_lip) == 0 or rise[on_lip[0]] > rise[0] + window / 2:
-            continue                # the window starts in the opening, not on the lip
+            continue  # the window starts in the opening, not on the lip
         first = int(on_lip[0])
         surface, last, edge, nearer, deeper = dist[col[first]], first, -1, 0, 0
         front = [first]
@@ -226,7 +251,7 @@ def lip_edges_in_view(scan: Points, scanner: np.ndarray, axes: tuple[np.ndarray,
                     break
                 continue
             if d < surface - jump:
-                nearer += 1         # two in a row: something in front of the lip
+                nearer += 1  # two in a row: something in front of the lip
                 if nearer == 2:
                     break
                 continue
@@ -238,7 +263,7 @@ def lip_edges_in_view(scan: Points, scanner: np.ndarray, axes: tuple[np.ndarray,
             front.append(k)
         else:
             if window - rise[last] > gap:
-                edge = last         # the rest of the window holds no more of the lip
+                edge = last  # the rest of the window holds no more of the lip
         if edge <= first:
             continue
         front = np.array(front)

@@ -6,6 +6,7 @@ triangle over a point (`front_hit`, `skin_front_depth`); the opening's polygon
 `mouth_interior_points` along the head's axis for the skin's fit); vertices pushed behind the
 skin (`behind_skin`, `in_front_of_skin`).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -15,12 +16,17 @@ from visemesh.rendering.plots import inside_polygon
 
 # What the scanner saw through the opening (`mouth_points`), metres.
 
-LIP_MARGIN_M = 0.0008     # scan points this close to the inner-lip loop (in 2D) are lip, not mouth
-BEHIND_LIPS_M = 0.0015    # mouth points lie at least this far behind the nearby lip loop
+LIP_MARGIN_M = 0.0008  # scan points this close to the inner-lip loop (in 2D) are lip, not mouth
+BEHIND_LIPS_M = 0.0015  # mouth points lie at least this far behind the nearby lip loop
 
 
-def view_coords(points: Points, axis: np.ndarray, up: np.ndarray,
-                centre: np.ndarray | None = None, scale_m: float = 1.0) -> np.ndarray:
+def view_coords(
+    points: Points,
+    axis: np.ndarray,
+    up: np.ndarray,
+    centre: np.ndarray | None = None,
+    scale_m: float = 1.0,
+) -> np.ndarray:
     """Image-plane coordinates (n, 2) of points seen along -`axis`.
 
     centre None: orthographic (metres across the axis). Given (3,), a pinhole there: the
@@ -37,9 +43,15 @@ def view_coords(points: Points, axis: np.ndarray, up: np.ndarray,
     return (rel @ to2) * (scale_m / dist)[:, None]
 
 
-def front_hit(vertices: Points, faces: np.ndarray, query: Points, axis: np.ndarray,
-              up: np.ndarray, centre: np.ndarray | None = None, scale_m: float = 1.0
-              ) -> tuple[np.ndarray, np.ndarray]:
+def front_hit(
+    vertices: Points,
+    faces: np.ndarray,
+    query: Points,
+    axis: np.ndarray,
+    up: np.ndarray,
+    centre: np.ndarray | None = None,
+    scale_m: float = 1.0,
+) -> tuple[np.ndarray, np.ndarray]:
     """The front-most triangle of `faces` over each query point, seen along `axis`.
 
     vertices : (n, 3) metres; faces : (m, 3) int; query : (q, 3) metres (only their position
@@ -49,6 +61,7 @@ def front_hit(vertices: Points, faces: np.ndarray, query: Points, axis: np.ndarr
     point; face (q,) int64 index into `faces`, -1 where none).
     """
     from scipy.spatial import cKDTree
+
     depth = np.full(len(query), -np.inf)
     hit = np.full(len(query), -1, np.int64)
     if len(faces) == 0 or len(query) == 0:
@@ -72,16 +85,18 @@ def front_hit(vertices: Points, faces: np.ndarray, query: Points, axis: np.ndarr
         l2 = (v0[:, 0] * v2[:, 1] - v2[:, 0] * v0[:, 1]) / den
         inside = ok & (l1 >= 0) & (l2 >= 0) & (l1 + l2 <= 1)
         if inside.any():
-            z = (tri[c] @ axis)
-            zq = np.where(inside, z[:, 0] + l1 * (z[:, 1] - z[:, 0]) + l2 * (z[:, 2] - z[:, 0]),
-                          -np.inf)
+            z = tri[c] @ axis
+            zq = np.where(
+                inside, z[:, 0] + l1 * (z[:, 1] - z[:, 0]) + l2 * (z[:, 2] - z[:, 0]), -np.inf
+            )
             k = int(np.argmax(zq))
             depth[qi], hit[qi] = zq[k], c[k]
     return depth, hit
 
 
-def skin_front_depth(skin_v: Points, skin_f: np.ndarray, query: Points, axis: np.ndarray,
-                     up: np.ndarray) -> np.ndarray:
+def skin_front_depth(
+    skin_v: Points, skin_f: np.ndarray, query: Points, axis: np.ndarray, up: np.ndarray
+) -> np.ndarray:
     """Height along `axis` of the front-most skin triangle covering each query point when
     seen along `axis` (-inf where no triangle covers it: the mouth opening)."""
     return front_hit(skin_v, skin_f, query, axis, up)[0]
@@ -92,14 +107,21 @@ def opening_polygon(loop2: np.ndarray) -> np.ndarray:
     image plane. The opening of a viseme is close to convex, and the hull does not lose the
     opening where a fit leaves a few lower-lip vertices stuck to the upper lip."""
     from scipy.spatial import ConvexHull
+
     try:
         return loop2[ConvexHull(loop2).vertices]
-    except Exception:           # degenerate (a closed mouth: the loop is a line)
+    except Exception:  # degenerate (a closed mouth: the loop is a line)
         return loop2
 
 
-def mouth_points(scan: Points, loop_xyz: Points, axis: np.ndarray, up: np.ndarray,
-                 centre: np.ndarray | None = None, scale_m: float = 1.0) -> np.ndarray:
+def mouth_points(
+    scan: Points,
+    loop_xyz: Points,
+    axis: np.ndarray,
+    up: np.ndarray,
+    centre: np.ndarray | None = None,
+    scale_m: float = 1.0,
+) -> np.ndarray:
     """Which scan points the scanner saw through the mouth opening, (N,) bool.
 
     scan : (N, 3) metres; loop_xyz : (k, 3) the fitted inner-lip loop, in order; centre,
@@ -108,6 +130,7 @@ def mouth_points(scan: Points, loop_xyz: Points, axis: np.ndarray, up: np.ndarra
     BEHIND_LIPS_M behind the nearest loop vertices (not the lips' own inner surface).
     """
     from scipy.spatial import cKDTree
+
     poly = opening_polygon(view_coords(loop_xyz, axis, up, centre, scale_m))
     q = view_coords(scan, axis, up, centre, scale_m)
     inside = inside_polygon(poly, q)
@@ -117,8 +140,9 @@ def mouth_points(scan: Points, loop_xyz: Points, axis: np.ndarray, up: np.ndarra
     a, b = poly, np.roll(poly, -1, axis=0)
     ab = b - a
     qi = q[inside]
-    t = np.clip(((qi[:, None] - a[None]) * ab[None]).sum(2) / np.maximum((ab ** 2).sum(1), 1e-18),
-                0, 1)
+    t = np.clip(
+        ((qi[:, None] - a[None]) * ab[None]).sum(2) / np.maximum((ab**2).sum(1), 1e-18), 0, 1
+    )
     dist = np.linalg.norm(qi[:, None] - (a[None] + t[..., None] * ab[None]), axis=2).min(1)
     loop2 = view_coords(loop_xyz, axis, up, centre, scale_m)
     _, near = cKDTree(loop2).query(qi, k=min(4, len(loop2)))
@@ -129,8 +153,14 @@ def mouth_points(scan: Points, loop_xyz: Points, axis: np.ndarray, up: np.ndarra
     return out
 
 
-def behind_skin(vertices: Points, ids: np.ndarray, skin_f: np.ndarray, axis: np.ndarray,
-                up: np.ndarray, clearance_m: float) -> tuple[Points, int]:
+def behind_skin(
+    vertices: Points,
+    ids: np.ndarray,
+    skin_f: np.ndarray,
+    axis: np.ndarray,
+    up: np.ndarray,
+    clearance_m: float,
+) -> tuple[Points, int]:
     """Move each of the vertices `ids` that stands in front of the skin (faces `skin_f`), seen
     along `axis` (unit (3,); `up` the view's up), back along it until it lies clearance_m
     behind the skin over it; vertices no skin covers (in the mouth's opening) stay. Returns
@@ -143,8 +173,14 @@ def behind_skin(vertices: Points, ids: np.ndarray, skin_f: np.ndarray, axis: np.
     return out, int(np.sum(excess > 0))
 
 
-def in_front_of_skin(vertices: Points, ids: np.ndarray, skin_f: np.ndarray, axis: np.ndarray,
-                     up: np.ndarray, clearance_m: float) -> tuple[np.ndarray, np.ndarray]:
+def in_front_of_skin(
+    vertices: Points,
+    ids: np.ndarray,
+    skin_f: np.ndarray,
+    axis: np.ndarray,
+    up: np.ndarray,
+    clearance_m: float,
+) -> tuple[np.ndarray, np.ndarray]:
     """(front, excess), (k,) each, for the vertices `ids`: the skin's front over each seen
     along `axis` (-inf where none covers it), and how far the vertex stands in front of the
     place clearance_m behind it (0 where no skin covers it)."""
@@ -153,8 +189,9 @@ def in_front_of_skin(vertices: Points, ids: np.ndarray, skin_f: np.ndarray, axis
     return front, excess
 
 
-def mouth_interior_points(scan: Points, loop_xyz: Points, forward: np.ndarray,
-                          up: np.ndarray, margin_m: float = 0.0015) -> np.ndarray:
+def mouth_interior_points(
+    scan: Points, loop_xyz: Points, forward: np.ndarray, up: np.ndarray, margin_m: float = 0.0015
+) -> np.ndarray:
     """(N,) bool: scan points the scanner saw through the mouth opening.
 
     scan (N, 3) and loop_xyz (k, 3) the fitted inner-lip loop in order, metres; forward, up (3,)
@@ -175,8 +212,9 @@ def mouth_interior_points(scan: Points, loop_xyz: Points, forward: np.ndarray,
     if inside.any():
         a, ab = poly, np.roll(poly, -1, axis=0) - poly
         qi = q[inside]
-        t = np.clip(((qi[:, None] - a[None]) * ab[None]).sum(2)
-                    / np.maximum((ab ** 2).sum(1), 1e-18), 0, 1)
+        t = np.clip(
+            ((qi[:, None] - a[None]) * ab[None]).sum(2) / np.maximum((ab**2).sum(1), 1e-18), 0, 1
+        )
         dist = np.linalg.norm(qi[:, None] - (a[None] + t[..., None] * ab[None]), axis=2).min(1)
         out[np.flatnonzero(inside)[dist > margin_m]] = True
     return out

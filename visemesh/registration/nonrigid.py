@@ -6,6 +6,7 @@ of a deformation model (`visemesh.registration.deformation`). `FreeSpace` pulls 
 where the scanner saw past them behind the lip's edge. See the fit stage's docstring
 (stages/fit.py) for the method as a whole.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -18,8 +19,10 @@ from visemesh.registration.lips import lip_edges_in_view
 from visemesh.registration.mouth_view import mouth_interior_points
 from visemesh.registration.params import Params
 
-def scan_border(points: Points, neighbours: int = 12, normals: np.ndarray | None = None
-                ) -> np.ndarray:
+
+def scan_border(
+    points: Points, neighbours: int = 12, normals: np.ndarray | None = None
+) -> np.ndarray:
     """(n,) bool: points on a border of the scanned surface (a hole, the lip opening, the edge).
 
     A point whose k nearest neighbours' centroid lies far to one side of it (more than a third
@@ -30,6 +33,7 @@ def scan_border(points: Points, neighbours: int = 12, normals: np.ndarray | None
     fit, its data faded there, diverged.
     """
     from scipy.spatial import cKDTree
+
     tree = cKDTree(points)
     d, idx = tree.query(points, k=neighbours + 1)
     off = points[idx[:, 1:]].mean(axis=1) - points
@@ -38,8 +42,8 @@ def scan_border(points: Points, neighbours: int = 12, normals: np.ndarray | None
     return np.linalg.norm(off, axis=1) > 0.33 * d[:, 1:].mean(axis=1)
 
 
-MIN_SEEN_PAST = 3   # scan points on a vertex's ray, all further, for it to stand in free space
-RAY_POINTS = 8      # ... looked at, at most
+MIN_SEEN_PAST = 3  # scan points on a vertex's ray, all further, for it to stand in free space
+RAY_POINTS = 8  # ... looked at, at most
 
 
 class FreeSpace:
@@ -59,9 +63,17 @@ class FreeSpace:
     normalised units); scanner (3,); up (3,) the head's up.
     """
 
-    def __init__(self, scan: Points, scanner: np.ndarray, up: np.ndarray, tolerance: float,
-                 reach: float, k: int = 24):
+    def __init__(
+        self,
+        scan: Points,
+        scanner: np.ndarray,
+        up: np.ndarray,
+        tolerance: float,
+        reach: float,
+        k: int = 24,
+    ):
         from scipy.spatial import cKDTree
+
         rel = scan - scanner
         self.dist = np.linalg.norm(rel, axis=1)
         self.dirs = rel / self.dist[:, None]
@@ -69,11 +81,12 @@ class FreeSpace:
         self.scanner, self.up, self.tolerance, self.k = scanner, up, tolerance, k
         self.reach = reach
         spacing, _ = self.tree.query(self.dirs[:: max(1, len(scan) // 2000)], k=2)
-        self.spacing = float(np.median(spacing[:, 1]))        # between rays, as directions
-        self.radius = 1.5 * self.spacing                      # a ray's own scan points
+        self.spacing = float(np.median(spacing[:, 1]))  # between rays, as directions
+        self.radius = 1.5 * self.spacing  # a ray's own scan points
 
-    def tuck(self, x: Points, side: np.ndarray, interior: np.ndarray | None = None
-             ) -> tuple[np.ndarray, Points]:
+    def tuck(
+        self, x: Points, side: np.ndarray, interior: np.ndarray | None = None
+    ) -> tuple[np.ndarray, Points]:
         """x (m, 3) lip vertices, side (m,) -1 lower lip, +1 upper lip; interior (N,) bool the
         scan points known to lie in the mouth, or None. Returns (indices into x of those in
         free space with an edge to go behind, their targets (t, 3)).
@@ -99,8 +112,13 @@ class FreeSpace:
         pick = np.full(len(ids), -1, np.int64)
         # Most lie next to the edge; the rest look as far as `reach` (the scan points within it,
         # from the spacing, with a margin).
-        wide = int(np.clip(1.5 * np.pi * (self.reach / max(float(dist.mean()), 1e-9)
-                                          / self.spacing) ** 2, self.k + 1, 16 * self.k))
+        wide = int(
+            np.clip(
+                1.5 * np.pi * (self.reach / max(float(dist.mean()), 1e-9) / self.spacing) ** 2,
+                self.k + 1,
+                16 * self.k,
+            )
+        )
         for k in (self.k, wide):
             todo = np.flatnonzero(pick < 0)
             if len(todo) == 0:
@@ -111,7 +129,7 @@ class FreeSpace:
             front = own_side & (self.dist[rows] <= dist[v, None] + self.tolerance)
             if interior is not None:
                 front &= ~interior[rows]
-            found = front.any(axis=1)                  # neighbours come nearest first
+            found = front.any(axis=1)  # neighbours come nearest first
             pick[todo[found]] = rows[found, np.argmax(front[found], axis=1)]
         ids, pick = ids[pick >= 0], pick[pick >= 0]
         # Only next to an edge: the stiffness brings the rest of a strip along.
@@ -121,13 +139,24 @@ class FreeSpace:
         return ids, self.scanner + self.dirs[pick] * reach[:, None]
 
 
-def nonrigid_icp(start: Points, faces: Faces, scan: Points, scan_normals: np.ndarray,
-                 scan_is_border: np.ndarray, landmark_ids: np.ndarray, landmark_pos: Points,
-                 landmark_w: np.ndarray, lip_weight: np.ndarray, params: Params,
-                 scale_m: float, mouth_loop: np.ndarray | None = None,
-                 head_axes: tuple[np.ndarray, np.ndarray] | None = None,
-                 scanner_m: np.ndarray | None = None, inner_lip_m: Points | None = None,
-                 rim_side: np.ndarray | None = None) -> tuple[Points, list[dict]]:
+def nonrigid_icp(
+    start: Points,
+    faces: Faces,
+    scan: Points,
+    scan_normals: np.ndarray,
+    scan_is_border: np.ndarray,
+    landmark_ids: np.ndarray,
+    landmark_pos: Points,
+    landmark_w: np.ndarray,
+    lip_weight: np.ndarray,
+    params: Params,
+    scale_m: float,
+    mouth_loop: np.ndarray | None = None,
+    head_axes: tuple[np.ndarray, np.ndarray] | None = None,
+    scanner_m: np.ndarray | None = None,
+    inner_lip_m: Points | None = None,
+    rim_side: np.ndarray | None = None,
+) -> tuple[Points, list[dict]]:
     """Deform `start` (n, 3) onto the scan; see the module docstring.
 
     Coordinates are divided by `scale_m` internally (about the face size) so that the stiffness
@@ -144,8 +173,11 @@ def nonrigid_icp(start: Points, faces: Faces, scan: Points, scan_normals: np.nda
     and a per-step log.
     """
     from scipy.spatial import cKDTree
+
     if params.method not in FIT_METHODS:
-        raise InputError(f"fit: unknown method {params.method!r}; methods are {sorted(FIT_METHODS)}")
+        raise InputError(
+            f"fit: unknown method {params.method!r}; methods are {sorted(FIT_METHODS)}"
+        )
     c = start.mean(axis=0)
     x0 = (start - c) / scale_m
     p = (scan - c) / scale_m
@@ -172,8 +204,9 @@ def nonrigid_icp(start: Points, faces: Faces, scan: Points, scan_normals: np.nda
         near_mouth = np.linalg.norm(p - mc, axis=1) < 0.045 / scale_m
         if inner_lip_m is not None:
             cand = np.where(near_mouth)[0]
-            given_mouth[cand[mouth_interior_points(p[cand] * scale_m + c, inner_lip_m,
-                                                   *head_axes)]] = True
+            given_mouth[
+                cand[mouth_interior_points(p[cand] * scale_m + c, inner_lip_m, *head_axes)]
+            ] = True
     cos_max = np.cos(np.radians(params.max_normal_angle_deg))
     # Data weight by distance to the scan's border: matches fade in over border_fade_mm instead
     # of switching on and off between neighbouring vertices (which left the template's rim
@@ -188,9 +221,13 @@ def nonrigid_icp(start: Points, faces: Faces, scan: Points, scan_normals: np.nda
     if scanner_m is not None and params.free_space_weight > 0:
         lips = np.flatnonzero(lip_weight > 0)
         up = head_axes[1] if head_axes is not None else np.array([0.0, 1.0, 0.0])
-        free = FreeSpace(p, (np.asarray(scanner_m, np.float64) - c) / scale_m, up,
-                         params.free_space_mm * 1e-3 / scale_m,
-                         params.free_space_reach_mm * 1e-3 / scale_m)
+        free = FreeSpace(
+            p,
+            (np.asarray(scanner_m, np.float64) - c) / scale_m,
+            up,
+            params.free_space_mm * 1e-3 / scale_m,
+            params.free_space_reach_mm * 1e-3 / scale_m,
+        )
         # which lip each vertex belongs to: its side of the mouth's centre in the start
         centre = x0[mouth_loop].mean(axis=0) if track_mouth else x0[lips].mean(axis=0)
         lip_side = np.where((x0[lips] - centre) @ up > 0, 1.0, -1.0)
@@ -202,7 +239,7 @@ def nonrigid_icp(start: Points, faces: Faces, scan: Points, scan_normals: np.nda
     log = []
     for k, alpha in enumerate(params.stiffness):
         frac = k / max(steps - 1, 1)
-        thr = (params.max_distance_mm + (params.final_distance_mm - params.max_distance_mm) * frac)
+        thr = params.max_distance_mm + (params.final_distance_mm - params.max_distance_mm) * frac
         thr = thr * 1e-3 / scale_m
         for it in range(params.iterations_per_step):
             vn = vertex_normals(x, faces)
@@ -210,8 +247,13 @@ def nonrigid_icp(start: Points, faces: Faces, scan: Points, scan_normals: np.nda
                 # once per stiffness step: within one the loop moves a fraction of a millimetre
                 cand = np.where(near_mouth)[0]
                 inmouth[:] = given_mouth
-                inmouth[cand[mouth_interior_points(p[cand] * scale_m, x[mouth_loop] * scale_m,
-                                                   *head_axes)]] = True
+                inmouth[
+                    cand[
+                        mouth_interior_points(
+                            p[cand] * scale_m, x[mouth_loop] * scale_m, *head_axes
+                        )
+                    ]
+                ] = True
             kq = params.data_neighbours
             d, idx = tree.query(x, k=kq)
             if kq > 1:
@@ -255,11 +297,18 @@ def nonrigid_icp(start: Points, faces: Faces, scan: Points, scan_normals: np.nda
                 rhs[lips[ids_fs]] = w_fs * target_fs
                 tucked = len(ids_fs)
             if rim_side is not None:
-                if it == 0:     # once per stiffness step, as the interior above
+                if it == 0:  # once per stiffness step, as the interior above
                     rim_ids, rim_edge = lip_edges_in_view(
-                        p, free.scanner, head_axes, x[mouth_loop], rim_side, free.spacing,
+                        p,
+                        free.scanner,
+                        head_axes,
+                        x[mouth_loop],
+                        rim_side,
+                        free.spacing,
                         params.rim_edge_window_mm * 1e-3 / scale_m,
-                        params.rim_edge_jump_mm * 1e-3 / scale_m, scale_m)
+                        params.rim_edge_jump_mm * 1e-3 / scale_m,
+                        scale_m,
+                    )
                 diag[mouth_loop[rim_ids]] += params.rim_edge_weight
                 rhs[mouth_loop[rim_ids]] += params.rim_edge_weight * rim_edge
                 on_edge = len(rim_ids)
@@ -267,7 +316,13 @@ def nonrigid_icp(start: Points, faces: Faces, scan: Points, scan_normals: np.nda
             np.add.at(diag, landmark_ids, params.landmark_weight * landmark_w)
             np.add.at(rhs, landmark_ids, params.landmark_weight * landmark_w[:, None] * lm_pos)
             x = model.solve(alpha, diag + 1e-8, rhs)
-        log.append({"stiffness": alpha, "matched": int(ok.sum()), "tucked": tucked,
-                    "rim_on_edge": on_edge,
-                    "mean_distance_mm": float(d[ok].mean() * scale_m * 1e3) if ok.any() else None})
+        log.append(
+            {
+                "stiffness": alpha,
+                "matched": int(ok.sum()),
+                "tucked": tucked,
+                "rim_on_edge": on_edge,
+                "mean_distance_mm": float(d[ok].mean() * scale_m * 1e3) if ok.any() else None,
+            }
+        )
     return x * scale_m + c, log

@@ -6,6 +6,7 @@ iBUG-68 index groups the fit uses (`JAW_LANDMARKS`, `STABLE_LANDMARKS`, `LIP_LAN
 the upper face, the lips' falloff; `head_and_jaw_regions`: what moves with the head and with
 the jaw), and the skin sub-mesh with its inner-lip loop (`skin_submesh`, `skin_mouth_loop`).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -18,15 +19,27 @@ from visemesh.registration.generic_face import SKIN
 # the template's own frame: it faces +z with +y up (upper_face_axes carries these to each fit)
 TEMPLATE_AXES = (np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0]))
 # iBUG-68 groups used by the fit
-JAW_LANDMARKS = tuple(range(0, 17))    # the jaw line: on the template's outline
-STABLE_LANDMARKS = tuple(range(17, 48))          # brows, nose, eyes: do not move with the mouth
+JAW_LANDMARKS = tuple(range(0, 17))  # the jaw line: on the template's outline
+STABLE_LANDMARKS = tuple(range(17, 48))  # brows, nose, eyes: do not move with the mouth
 LIP_LANDMARKS = tuple(range(48, 68))
 INNER_LIP = tuple(range(60, 68))
 OUTER_LIP = tuple(range(48, 60))
 # each inner-lip landmark's partner across the mouth's opening (upper <-> lower lip)
 ACROSS_OPENING = {61: 67, 62: 66, 63: 65, 65: 63, 66: 62, 67: 61}
-_MIRROR_PAIRS = ((48, 54), (49, 53), (50, 52), (59, 55), (58, 56), (60, 64), (61, 63), (67, 65),
-                 (51, 51), (57, 57), (62, 62), (66, 66))
+_MIRROR_PAIRS = (
+    (48, 54),
+    (49, 53),
+    (50, 52),
+    (59, 55),
+    (58, 56),
+    (60, 64),
+    (61, 63),
+    (67, 65),
+    (51, 51),
+    (57, 57),
+    (62, 62),
+    (66, 66),
+)
 LIP_MIRROR = {**dict(_MIRROR_PAIRS), **{b: a for a, b in _MIRROR_PAIRS}}
 
 
@@ -34,13 +47,14 @@ LIP_MIRROR = {**dict(_MIRROR_PAIRS), **{b: a for a, b in _MIRROR_PAIRS}}
 class Regions:
     """Vertex sets of the template's skin, found from its landmarks (any template)."""
 
-    upper: np.ndarray       # (n,) bool: above the nose base: rigid across visemes
-    lips: np.ndarray        # (n,) float in [0, 1]: 1 on the lips, falling to 0 at lip_radius
-    lip_eval: np.ndarray    # (n,) bool: the lip region used for the lip error figures
+    upper: np.ndarray  # (n,) bool: above the nose base: rigid across visemes
+    lips: np.ndarray  # (n,) float in [0, 1]: 1 on the lips, falling to 0 at lip_radius
+    lip_eval: np.ndarray  # (n,) bool: the lip region used for the lip error figures
 
 
 def template_regions(vertices: Points, landmarks: np.ndarray, lip_radius_m: float) -> Regions:
     from scipy.spatial import cKDTree
+
     lm = vertices[landmarks]
     up = lm[27] - lm[8]
     up /= np.linalg.norm(up)
@@ -96,6 +110,10 @@ def head_and_jaw_regions(template_vertices: Points, part: np.ndarray, landmarks:
     # lower lip and the chin point: nearer the lip the skin moves with the lips as much as with
     # the jaw (on the demo subject, fitting the whole lip-to-chin patch found half the true
     # opening angle).
-    jaw = skin & (h < h_chin + 0.25 * (h_lip - h_chin)) & (h > h_chin - 0.004) \
+    jaw = (
+        skin
+        & (h < h_chin + 0.25 * (h_lip - h_chin))
+        & (h > h_chin - 0.004)
         & (lateral < 1.2 * half_mouth)
+    )
     return upper, jaw

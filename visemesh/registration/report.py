@@ -1,4 +1,5 @@
 """How well a fit matches its scan: distances, collapsed triangles, the error map."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -9,9 +10,15 @@ from visemesh.formats import Faces, Points
 from visemesh.geometry.mesh import boundary_vertices, closest_points_on_mesh, vertex_normals
 from visemesh.rendering.plots import figure, save_png
 
-def fit_errors(scan: Points, vertices: Points, faces: Faces, lip_vertices: np.ndarray,
-               interior: np.ndarray | None = None,
-               interior_surface: tuple[Points, Faces] | None = None) -> tuple[dict, np.ndarray]:
+
+def fit_errors(
+    scan: Points,
+    vertices: Points,
+    faces: Faces,
+    lip_vertices: np.ndarray,
+    interior: np.ndarray | None = None,
+    interior_surface: tuple[Points, Faces] | None = None,
+) -> tuple[dict, np.ndarray]:
     """Scan-to-surface distances in mm over the face and over the lips (scan points whose
     closest mesh point is nearest to a lip-region vertex).
 
@@ -25,6 +32,7 @@ def fit_errors(scan: Points, vertices: Points, faces: Faces, lip_vertices: np.nd
     surface (offset more than 45 degrees from the normal). Those measure where the template
     ends, not how well it fits. Returns (errors dict, distance (N,) metres)."""
     from scipy.spatial import cKDTree
+
     d, closest = closest_points_on_mesh(scan, vertices, faces)
     _, near_v = cKDTree(vertices).query(closest)
     rim = boundary_vertices(faces, len(vertices))
@@ -38,12 +46,24 @@ def fit_errors(scan: Points, vertices: Points, faces: Faces, lip_vertices: np.nd
 
     def stats(x):
         x = x * 1e3
-        return ({"mean_mm": round(float(x.mean()), 4), "p95_mm": round(float(np.percentile(x, 95)), 4),
-                 "max_mm": round(float(x.max()), 4), "points": int(len(x))} if len(x) else None)
-    out = {"face": stats(d[covered]), "lips": stats(d[lips]),
-           "uncovered_points": int((d >= 0.010).sum()),
-           "beyond_rim_points": int((beyond & (d < 0.010) & ~inside).sum()),
-           "mouth_interior_points": int(inside.sum())}
+        return (
+            {
+                "mean_mm": round(float(x.mean()), 4),
+                "p95_mm": round(float(np.percentile(x, 95)), 4),
+                "max_mm": round(float(x.max()), 4),
+                "points": int(len(x)),
+            }
+            if len(x)
+            else None
+        )
+
+    out = {
+        "face": stats(d[covered]),
+        "lips": stats(d[lips]),
+        "uncovered_points": int((d >= 0.010).sum()),
+        "beyond_rim_points": int((beyond & (d < 0.010) & ~inside).sum()),
+        "mouth_interior_points": int(inside.sum()),
+    }
     if interior_surface is not None and inside.any() and len(interior_surface[1]):
         di, _ = closest_points_on_mesh(scan[inside], *interior_surface)
         out["mouth_interior"] = stats(di)
@@ -52,19 +72,29 @@ def fit_errors(scan: Points, vertices: Points, faces: Faces, lip_vertices: np.nd
 
 def collapsed_fraction(start: Points, fitted: Points, faces: Faces) -> float:
     def area(v):
-        return np.linalg.norm(np.cross(v[faces[:, 1]] - v[faces[:, 0]],
-                                       v[faces[:, 2]] - v[faces[:, 0]]), axis=1)
+        return np.linalg.norm(
+            np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]]), axis=1
+        )
+
     return float(np.mean(area(fitted) < 0.1 * area(start)))
 
 
-def error_png(path: Path, vertices: Points, faces: Faces, vertex_error_mm: np.ndarray,
-              title: str) -> None:
+def error_png(
+    path: Path, vertices: Points, faces: Faces, vertex_error_mm: np.ndarray, title: str
+) -> None:
     """Front view of the mesh coloured by error (mm), deterministic bytes (no metadata)."""
     fig = figure(4, 4.6)
     ax = fig.subplots()
-    tpc = ax.tripcolor(vertices[:, 0] * 1e3, vertices[:, 1] * 1e3, faces,
-                       np.clip(vertex_error_mm, 0, 3), shading="gouraud", cmap="magma",
-                       vmin=0, vmax=3)
+    tpc = ax.tripcolor(
+        vertices[:, 0] * 1e3,
+        vertices[:, 1] * 1e3,
+        faces,
+        np.clip(vertex_error_mm, 0, 3),
+        shading="gouraud",
+        cmap="magma",
+        vmin=0,
+        vmax=3,
+    )
     ax.set_aspect("equal")
     ax.set_title(title, fontsize=9)
     ax.set_xlabel("x mm")

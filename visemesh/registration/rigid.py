@@ -6,6 +6,7 @@ similarity ICP (`similarity_icp`); and the head's axes carried by the upper face
 (`upper_face_axes`: the template's +z and +y through a Umeyama fit of its upper face onto a
 fit's, not the landmark-built frame of `visemesh.geometry.head_frame`).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -14,8 +15,10 @@ from visemesh.formats import Points
 from visemesh.geometry.mesh import umeyama
 from visemesh.registration.regions import STABLE_LANDMARKS, TEMPLATE_AXES
 
-def upper_face_axes(template_skin: Points, fitted_skin: Points, upper: np.ndarray
-                    ) -> tuple[np.ndarray, np.ndarray]:
+
+def upper_face_axes(
+    template_skin: Points, fitted_skin: Points, upper: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """(forward, up) unit (3,): the template's +z and +y carried by the rotation that takes its
     upper face (`upper` (n,) bool) onto the fitted one."""
     _, rot, _ = umeyama(template_skin[upper], fitted_skin[upper], True)
@@ -27,9 +30,17 @@ def apply_similarity(s: float, rot: np.ndarray, t: np.ndarray, x: Points) -> Poi
     return s * x @ rot.T + t
 
 
-def similarity_icp(src: Points, target: Points, with_scale: bool, iterations: int,
-                   s: float = 1.0, rot: np.ndarray | None = None,
-                   t: np.ndarray | None = None, trim: float = 0.8, tree=None):
+def similarity_icp(
+    src: Points,
+    target: Points,
+    with_scale: bool,
+    iterations: int,
+    s: float = 1.0,
+    rot: np.ndarray | None = None,
+    t: np.ndarray | None = None,
+    trim: float = 0.8,
+    tree=None,
+):
     """Trimmed ICP for a similarity transform: src (k, 3) onto target points (n, 3).
 
     Each iteration keeps the `trim` fraction of closest pairs (robust to the parts of the scan
@@ -37,6 +48,7 @@ def similarity_icp(src: Points, target: Points, with_scale: bool, iterations: in
     Returns (s, R, t).
     """
     from scipy.spatial import cKDTree
+
     rot = np.eye(3) if rot is None else rot
     t = np.zeros(3) if t is None else t
     tree = cKDTree(target) if tree is None else tree
@@ -66,13 +78,23 @@ def tilt(pitch_deg: float, roll_deg: float) -> np.ndarray:
 # degrees diverged from them), so neither is tried. A quarter and a half turn: a scan whose up
 # is not +y (a depth camera's frame, +y down and the face at +z; one with +x up), which
 # diverged.
-START_TILTS_DEG = ((0.0, 0.0), (-20.0, 0.0), (-10.0, 0.0), (10.0, 0.0), (20.0, 0.0),
-                   (0.0, -10.0), (0.0, 10.0), (0.0, 90.0), (0.0, -90.0), (0.0, 180.0))
+START_TILTS_DEG = (
+    (0.0, 0.0),
+    (-20.0, 0.0),
+    (-10.0, 0.0),
+    (10.0, 0.0),
+    (20.0, 0.0),
+    (0.0, -10.0),
+    (0.0, 10.0),
+    (0.0, 90.0),
+    (0.0, -90.0),
+    (0.0, 180.0),
+)
 
 
-START_ICP_ITERATIONS = 15      # each start's rigid ICP, scored
-START_VERTICES = 600           # ... on about this many of the skin's vertices
-START_MARGIN = 0.05            # a tilted start is taken where it fits this much closer
+START_ICP_ITERATIONS = 15  # each start's rigid ICP, scored
+START_VERTICES = 600  # ... on about this many of the skin's vertices
+START_MARGIN = 0.05  # a tilted start is taken where it fits this much closer
 
 
 def nose_tip_along(scan: Points, forward: np.ndarray) -> np.ndarray:
@@ -84,17 +106,24 @@ def nose_tip_along(scan: Points, forward: np.ndarray) -> np.ndarray:
     if not near.any():
         near[:] = True
     depth = (scan - centre) @ forward
-    return scan[near][np.argsort(depth[near])[-max(5, near.sum() // 500):]].mean(axis=0)
+    return scan[near][np.argsort(depth[near])[-max(5, near.sum() // 500) :]].mean(axis=0)
 
 
-def initial_alignment(template_skin: Points, tmpl_landmarks: np.ndarray, scan: Points,
-                      scan_landmarks: dict[int, np.ndarray], scanner_m: np.ndarray,
-                      upper: np.ndarray, icp_iterations: int):
+def initial_alignment(
+    template_skin: Points,
+    tmpl_landmarks: np.ndarray,
+    scan: Points,
+    scan_landmarks: dict[int, np.ndarray],
+    scanner_m: np.ndarray,
+    upper: np.ndarray,
+    icp_iterations: int,
+):
     """Similarity from the template's frame to the scan's (neutral viseme).
 
     Returns (s, R, t, how) with how naming the method used.
     """
     from scipy.spatial import cKDTree
+
     tree = cKDTree(scan)
     stable = [i for i in STABLE_LANDMARKS if i in scan_landmarks and tmpl_landmarks[i] >= 0]
     if len(stable) >= 4:
@@ -112,8 +141,13 @@ def initial_alignment(template_skin: Points, tmpl_landmarks: np.ndarray, scan: P
         guess = np.array([0.0, 1.0, 0.0] if abs(view[1]) < 0.9 else [0.0, 0.0, 1.0])
         y = guess - (guess @ view) * view
         y /= np.linalg.norm(y)
-        rot, angles = tilted_start(template_skin, tmpl_landmarks[30], scan, tree,
-                                   np.column_stack([np.cross(y, view), y, view]))
+        rot, angles = tilted_start(
+            template_skin,
+            tmpl_landmarks[30],
+            scan,
+            tree,
+            np.column_stack([np.cross(y, view), y, view]),
+        )
         s = 1.0
         t = nose_tip_along(scan, rot[:, 2]) - rot @ template_skin[tmpl_landmarks[30]]
         how = "scanner direction + nose tip"
@@ -121,13 +155,15 @@ def initial_alignment(template_skin: Points, tmpl_landmarks: np.ndarray, scan: P
             how += f", turned {angles[1]:+.0f} deg about the view (the scan's up is not its +y)"
         elif any(angles):
             how += f", tilted {angles[0]:+.0f} deg back, {angles[1]:+.0f} sideways"
-    s, rot, t = similarity_icp(template_skin[upper], scan, True, icp_iterations, s, rot, t,
-                               tree=tree)
+    s, rot, t = similarity_icp(
+        template_skin[upper], scan, True, icp_iterations, s, rot, t, tree=tree
+    )
     return s, rot, t, how + " + ICP"
 
 
-def tilted_start(template_skin: Points, tip_vertex: int, scan: Points, tree,
-                 facing: np.ndarray) -> tuple[np.ndarray, tuple[float, float]]:
+def tilted_start(
+    template_skin: Points, tip_vertex: int, scan: Points, tree, facing: np.ndarray
+) -> tuple[np.ndarray, tuple[float, float]]:
     """The start's rotation and its tilt (pitch, roll; degrees): `facing` (the template turned
     toward the scanner), or that tilted by one of START_TILTS_DEG where the skin, its nose tip
     on the scan's as the tilt would show it, then fits the scan closer by START_MARGIN after a
@@ -138,8 +174,9 @@ def tilted_start(template_skin: Points, tip_vertex: int, scan: Points, tree,
     for angles in START_TILTS_DEG:
         rot = facing @ tilt(*angles)
         t = nose_tip_along(scan, rot[:, 2]) - rot @ template_skin[tip_vertex]
-        fit = similarity_icp(template_skin[some], scan, False, START_ICP_ITERATIONS, 1.0, rot,
-                             t, tree=tree)
+        fit = similarity_icp(
+            template_skin[some], scan, False, START_ICP_ITERATIONS, 1.0, rot, t, tree=tree
+        )
         d, _ = tree.query(apply_similarity(*fit, template_skin[some]))
         scores[angles] = float(d[d <= np.quantile(d, 0.8)].mean())
     best = min(scores, key=scores.get)

@@ -6,6 +6,7 @@ fix, without every landmark the fit needs (`REQUIRED_LANDMARKS`), with an edge s
 than two triangles, or without a lip opening (a boundary loop through the inner-lip landmarks
 62 and 66: `boundary_loops`, `validate_template`).
 """
+
 from __future__ import annotations
 
 import json
@@ -14,7 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import InputError
-from visemesh.formats import read_obj, read_ply
+from visemesh.formats import read_ply
+from visemesh.geometry.obj import read_obj
 from visemesh.registration.generic_face import SKIN
 
 #              inner lip as ICT-FaceKit's; 3: the generic face's upper incisors 2 mm below its
@@ -52,33 +54,44 @@ def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
     return loops
 
 
-def validate_template(vertices: np.ndarray, faces: np.ndarray, landmarks: np.ndarray,
-                      name: str) -> np.ndarray:
+def validate_template(
+    vertices: np.ndarray, faces: np.ndarray, landmarks: np.ndarray, name: str
+) -> np.ndarray:
     """Check a user template; return its mouth loop. Raises InputError naming `name`."""
     if len(vertices) < 100 or len(faces) < 100:
-        raise InputError(f"{name}: {len(vertices)} vertices, {len(faces)} triangles; a face "
-                         f"template needs at least 100 of each")
+        raise InputError(
+            f"{name}: {len(vertices)} vertices, {len(faces)} triangles; a face "
+            f"template needs at least 100 of each"
+        )
     if faces.min() < 0 or faces.max() >= len(vertices):
-        raise InputError(f"{name}: a face indexes vertex {int(faces.max())}, the mesh has "
-                         f"{len(vertices)}; re-export the mesh")
+        raise InputError(
+            f"{name}: a face indexes vertex {int(faces.max())}, the mesh has "
+            f"{len(vertices)}; re-export the mesh"
+        )
     missing = [i for i in REQUIRED_LANDMARKS if landmarks[i] < 0]
     if missing:
-        raise InputError(f"{name}: landmarks {missing} (iBUG-68) are missing; the fit needs "
-                         f"{list(REQUIRED_LANDMARKS)}; add them to the landmarks JSON")
+        raise InputError(
+            f"{name}: landmarks {missing} (iBUG-68) are missing; the fit needs "
+            f"{list(REQUIRED_LANDMARKS)}; add them to the landmarks JSON"
+        )
     e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
     # edges as codes a * n + b: the same order as unique rows, without their slow sort
     n = len(vertices)
     u, c = np.unique(e[:, 0].astype(np.int64) * n + e[:, 1], return_counts=True)
     if np.any(c > 2):
         a, b = divmod(int(u[np.argmax(c > 2)]), n)
-        raise InputError(f"{name}: {int((c > 2).sum())} non-manifold edges (e.g. {a}-{b} is "
-                         f"shared by more than two triangles); repair the mesh (MeshLab: "
-                         f"Repair non-manifold edges)")
+        raise InputError(
+            f"{name}: {int((c > 2).sum())} non-manifold edges (e.g. {a}-{b} is "
+            f"shared by more than two triangles); repair the mesh (MeshLab: "
+            f"Repair non-manifold edges)"
+        )
     for loop in boundary_loops(faces):
         if landmarks[62] in loop and landmarks[66] in loop:
             return loop
-    raise InputError(f"{name}: no lip opening: landmarks 62 and 66 (inner lips) must lie on one "
-                     f"boundary loop between the lips; cut the mesh between the lips")
+    raise InputError(
+        f"{name}: no lip opening: landmarks 62 and 66 (inner lips) must lie on one "
+        f"boundary loop between the lips; cut the mesh between the lips"
+    )
 
 
 def load_user_template(mesh_path: Path, landmarks_path: Path | None) -> dict[str, np.ndarray]:
@@ -97,16 +110,25 @@ def load_user_template(mesh_path: Path, landmarks_path: Path | None) -> dict[str
     else:
         raise InputError(f"{mesh_path}: unknown mesh format {mesh_path.suffix!r}; use .obj or .ply")
     if landmarks_path is None:
-        raise InputError(f"{mesh_path}: a user template needs [template] landmarks = a JSON of "
-                         f"iBUG-68 vertex indices")
+        raise InputError(
+            f"{mesh_path}: a user template needs [template] landmarks = a JSON of "
+            f"iBUG-68 vertex indices"
+        )
     lm = read_template_landmarks(Path(landmarks_path), len(v))
     extent = float(np.ptp(v, axis=0).max()) if len(v) else 0.0
     if extent > 2.0:
-        raise InputError(f"{mesh_path}: the mesh spans {extent:.1f} units; a face in metres spans "
-                         f"about 0.2; scale it (millimetres: multiply by 0.001)")
+        raise InputError(
+            f"{mesh_path}: the mesh spans {extent:.1f} units; a face in metres spans "
+            f"about 0.2; scale it (millimetres: multiply by 0.001)"
+        )
     loop = validate_template(v, f, lm, str(mesh_path))
-    return {"vertices": v, "faces": f.astype(np.int32), "part": np.full(len(v), SKIN, np.uint8),
-            "landmarks": lm, "mouth_loop": loop.astype(np.int32)}
+    return {
+        "vertices": v,
+        "faces": f.astype(np.int32),
+        "part": np.full(len(v), SKIN, np.uint8),
+        "landmarks": lm,
+        "mouth_loop": loop.astype(np.int32),
+    }
 
 
 def read_template_landmarks(path: Path, n_vertices: int) -> np.ndarray:
@@ -116,22 +138,26 @@ def read_template_landmarks(path: Path, n_vertices: int) -> np.ndarray:
     try:
         data = json.loads(Path(path).read_text(encoding="utf-8"))
     except (OSError, ValueError) as exc:
-        raise InputError(f"{path}: cannot read template landmarks ({exc}); write JSON like "
-                         f"{expected}") from None
+        raise InputError(
+            f"{path}: cannot read template landmarks ({exc}); write JSON like {expected}"
+        ) from None
     points = data.get("points") if isinstance(data, dict) else None
     if not isinstance(points, dict) or data.get("scheme", "ibug68") != "ibug68":
         raise InputError(f"{path}: template landmarks must be an object like {expected}")
     lm = -np.ones(68, np.int32)
     for key, index in points.items():
         if not (key.isdecimal() and int(key) <= 67):
-            raise InputError(f"{path}: landmark {key!r} is not an iBUG-68 index 0..67; write "
-                             f"JSON like {expected}")
+            raise InputError(
+                f"{path}: landmark {key!r} is not an iBUG-68 index 0..67; write "
+                f"JSON like {expected}"
+            )
         # -1 is the template.npz contract's "none"
-        if (not isinstance(index, int) or isinstance(index, bool)
-                or not -1 <= index < n_vertices):
-            raise InputError(f"{path}: landmark {key} is {index!r}, not a vertex index "
-                             f"0..{n_vertices - 1} of the mesh; use the mesh's vertex numbers "
-                             f"(from 0)")
+        if not isinstance(index, int) or isinstance(index, bool) or not -1 <= index < n_vertices:
+            raise InputError(
+                f"{path}: landmark {key} is {index!r}, not a vertex index "
+                f"0..{n_vertices - 1} of the mesh; use the mesh's vertex numbers "
+                f"(from 0)"
+            )
         lm[int(key)] = index
     return lm
 
@@ -142,6 +168,8 @@ def template_path(spec: Path | str | None) -> Path | None:
     if spec is None or str(spec) == BUILTIN:
         return None
     if str(spec).startswith("builtin:"):
-        raise InputError(f"session [template] mesh = {str(spec)!r} is not a built-in; use "
-                         f"{BUILTIN!r} or an OBJ/PLY mesh")
+        raise InputError(
+            f"session [template] mesh = {str(spec)!r} is not a built-in; use "
+            f"{BUILTIN!r} or an OBJ/PLY mesh"
+        )
     return Path(spec)

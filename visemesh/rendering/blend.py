@@ -6,22 +6,23 @@ texel, in linear light (``blend_space = "encoded"`` blends the sRGB-encoded valu
 paper's plain RGB blend). `blend_textures` is the CPU reference of the shader's blend
 (`visemesh.rendering.scene`).
 """
+
 from __future__ import annotations
 
 import numpy as np
 
 from pipeline import InputError
-
 from visemesh.formats import Image, Points
 from visemesh.texture.images import srgb_decode, srgb_encode
 
-
-MAX_ACTIVE = 16            # textures one frame may blend (sampler units in the shader)
-WEIGHT_EPS = 1e-6          # weights below this are treated as 0 (timeline rounding)
+MAX_ACTIVE = 16  # textures one frame may blend (sampler units in the shader)
+WEIGHT_EPS = 1e-6  # weights below this are treated as 0 (timeline rounding)
 BLEND_SPACES = ("linear", "encoded")
 
 
-def active_visemes(weights: np.ndarray, max_active: int = MAX_ACTIVE) -> tuple[np.ndarray, np.ndarray]:
+def active_visemes(
+    weights: np.ndarray, max_active: int = MAX_ACTIVE
+) -> tuple[np.ndarray, np.ndarray]:
     """The visemes a frame blends: indices (ascending) and their weights, renormalised to 1.
 
     weights : (n_visemes,) non-negative, summing to 1.  Weights below `WEIGHT_EPS` are dropped;
@@ -31,7 +32,7 @@ def active_visemes(weights: np.ndarray, max_active: int = MAX_ACTIVE) -> tuple[n
     w = np.asarray(weights, dtype=np.float64)
     idx = np.flatnonzero(w > WEIGHT_EPS)
     if len(idx) > max_active:
-        order = np.lexsort((idx, -w[idx]))      # by weight descending, then index
+        order = np.lexsort((idx, -w[idx]))  # by weight descending, then index
         idx = np.sort(idx[order[:max_active]])
     if len(idx) == 0:
         raise InputError("a frame has no positive weight; timeline rows must sum to 1")
@@ -51,8 +52,9 @@ def blend_vertices(vertices: np.ndarray, indices: np.ndarray, weights: np.ndarra
     return out.astype(np.float32)
 
 
-def blend_textures(textures: np.ndarray, indices: np.ndarray, weights: np.ndarray,
-                   blend_space: str = "linear") -> Image:
+def blend_textures(
+    textures: np.ndarray, indices: np.ndarray, weights: np.ndarray, blend_space: str = "linear"
+) -> Image:
     """The CPU reference of the shader's texture blend (tests, notebooks).
 
     textures : (n_visemes, h, w, 3) float32, linear.  Returns (h, w, 3) float32 linear.

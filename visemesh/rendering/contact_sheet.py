@@ -3,6 +3,7 @@
 Thumbnails by box filtering (any ratio, through cumulative sums), captions drawn with Pillow's
 built-in font, so the bytes do not depend on the fonts of the machine.
 """
+
 from __future__ import annotations
 
 import math

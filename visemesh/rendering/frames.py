@@ -3,6 +3,7 @@
 PNGs are compressed by OpenImageIO (which releases the GIL) with zlib level 1 and the "up"
 filter; the bytes come back in frame order, so they do not depend on the threads.
 """
+
 from __future__ import annotations
 
 import os
@@ -18,17 +19,20 @@ from visemesh.rendering import gl
 from visemesh.rendering.scene import iter_frames
 from visemesh.texture.images import write_image
 
-
-PNG_FILTER_UP = 0x20          # libpng's PNG_FILTER_UP, OIIO's "png:filter"
-ENCODE_THREADS = 0            # frame-encoding threads per process; 0 = one per CPU
+PNG_FILTER_UP = 0x20  # libpng's PNG_FILTER_UP, OIIO's "png:filter"
+ENCODE_THREADS = 0  # frame-encoding threads per process; 0 = one per CPU
 
 
 def encode_frame(image: np.ndarray, frame_format: str) -> bytes:
     """A frame as PNG (8-bit sRGB, lossless) or EXR (half, linear) bytes, by OpenImageIO."""
     import OpenImageIO as oiio
+
     h, w, c = image.shape
     # OIIO writes files, not memory; a per-thread scratch file keeps workers independent.
-    path = Path(tempfile.gettempdir()) / f"visemesh-frame-{os.getpid()}-{threading.get_ident()}.{frame_format}"
+    path = (
+        Path(tempfile.gettempdir())
+        / f"visemesh-frame-{os.getpid()}-{threading.get_ident()}.{frame_format}"
+    )
     if frame_format == "png":
         spec = oiio.ImageSpec(w, h, c, oiio.UINT8)
         spec.attribute("oiio:ColorSpace", "sRGB")
@@ -40,7 +44,7 @@ def encode_frame(image: np.ndarray, frame_format: str) -> bytes:
     else:
         spec = oiio.ImageSpec(w, h, c, oiio.HALF)
         spec.attribute("compression", "zip")
-        spec.attribute("DateTime", "")     # else OpenEXR stamps the time: not reproducible
+        spec.attribute("DateTime", "")  # else OpenEXR stamps the time: not reproducible
     write_image(path, np.ascontiguousarray(image), spec)
     try:
         return path.read_bytes()
@@ -57,8 +61,10 @@ def encoder_pool() -> ThreadPoolExecutor:
     global _encoders
     with _encoders_lock:
         if _encoders is None:
-            _encoders = ThreadPoolExecutor(max_workers=ENCODE_THREADS or os.cpu_count() or 2,
-                                           thread_name_prefix="visemesh-encode")
+            _encoders = ThreadPoolExecutor(
+                max_workers=ENCODE_THREADS or os.cpu_count() or 2,
+                thread_name_prefix="visemesh-encode",
+            )
         return _encoders
 
 
@@ -70,5 +76,7 @@ def render_encode_chunk(work: dict[str, Any]) -> dict[str, Any]:
     """
     fmt = work["scene"]["frame_format"]
     pool = encoder_pool()
-    pending = [pool.submit(encode_frame, f, fmt) for f in iter_frames(work["scene"], work["weights"])]
+    pending = [
+        pool.submit(encode_frame, f, fmt) for f in iter_frames(work["scene"], work["weights"])
+    ]
     return {"frames": [p.result() for p in pending], "renderer": gl.renderer_name()}

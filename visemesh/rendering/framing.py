@@ -2,6 +2,7 @@
 
 Cameras are dicts in camera.json's convention (OpenCV intrinsics, x_cam = R @ X + t, metres).
 """
+
 from __future__ import annotations
 
 import math
@@ -12,9 +13,14 @@ import numpy as np
 from visemesh.formats import Points
 
 
-def framing_camera(vertices: Points, part: np.ndarray | None, size: tuple[int, int],
-                   fov_y_deg: float, margin: float, axes: np.ndarray | None = None
-                   ) -> dict[str, Any]:
+def framing_camera(
+    vertices: Points,
+    part: np.ndarray | None,
+    size: tuple[int, int],
+    fov_y_deg: float,
+    margin: float,
+    axes: np.ndarray | None = None,
+) -> dict[str, Any]:
     """A pinhole camera on the scanner's side (+z) looking down -z at the face's skin.
 
     vertices : (n, 3) metres, the neutral mesh.  part : (n,) uint8 codes (0 = skin) or None.
@@ -26,7 +32,7 @@ def framing_camera(vertices: Points, part: np.ndarray | None, size: tuple[int, i
     width, height = size
     skin = vertices if part is None or not np.any(part == 0) else vertices[part == 0]
     if axes is not None:
-        skin = skin @ np.asarray(axes, np.float64).T      # in the head's frame
+        skin = skin @ np.asarray(axes, np.float64).T  # in the head's frame
     lo, hi = skin.min(axis=0), skin.max(axis=0)
     centre = (lo + hi) / 2
     f = (height / 2) / math.tan(math.radians(fov_y_deg) / 2)
@@ -34,15 +40,26 @@ def framing_camera(vertices: Points, part: np.ndarray | None, size: tuple[int, i
     half = max((hi[1] - lo[1]) / 2, (hi[0] - lo[0]) / 2 * height / width) * margin
     distance = half * f / (height / 2) + (hi[2] - centre[2])
     eye = np.array([centre[0], centre[1], hi[2] + distance - (hi[2] - centre[2])])
-    rotation = np.diag([1.0, -1.0, -1.0])       # camera x = X, y down = -Y, forward = -Z
+    rotation = np.diag([1.0, -1.0, -1.0])  # camera x = X, y down = -Y, forward = -Z
     if axes is not None:
         eye = np.asarray(axes, np.float64).T @ eye
         rotation = rotation @ np.asarray(axes, np.float64)
     translation = -rotation @ eye
-    return {"width": int(width), "height": int(height), "fx": f, "fy": f,
-            "cx": (width - 1) / 2, "cy": (height - 1) / 2,
-            "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0, "k3": 0.0,
-            "rotation": rotation.tolist(), "translation": translation.tolist()}
+    return {
+        "width": int(width),
+        "height": int(height),
+        "fx": f,
+        "fy": f,
+        "cx": (width - 1) / 2,
+        "cy": (height - 1) / 2,
+        "k1": 0.0,
+        "k2": 0.0,
+        "p1": 0.0,
+        "p2": 0.0,
+        "k3": 0.0,
+        "rotation": rotation.tolist(),
+        "translation": translation.tolist(),
+    }
 
 
 def camera_mvp(camera: dict[str, Any], near_m: float, far_m: float) -> np.ndarray:
@@ -59,11 +76,14 @@ def camera_mvp(camera: dict[str, Any], near_m: float, far_m: float) -> np.ndarra
     view[:3, :3] = np.diag([1.0, -1.0, -1.0]) @ np.asarray(camera["rotation"], dtype=np.float64)
     view[:3, 3] = np.diag([1.0, -1.0, -1.0]) @ np.asarray(camera["translation"], dtype=np.float64)
     n, f = near_m, far_m
-    proj = np.array([
-        [2 * fx / w, 0.0, 1 - 2 * (cx + 0.5) / w, 0.0],
-        [0.0, 2 * fy / h, 2 * (cy + 0.5) / h - 1, 0.0],
-        [0.0, 0.0, -(f + n) / (f - n), -2 * f * n / (f - n)],
-        [0.0, 0.0, -1.0, 0.0]])
+    proj = np.array(
+        [
+            [2 * fx / w, 0.0, 1 - 2 * (cx + 0.5) / w, 0.0],
+            [0.0, 2 * fy / h, 2 * (cy + 0.5) / h - 1, 0.0],
+            [0.0, 0.0, -(f + n) / (f - n), -2 * f * n / (f - n)],
+            [0.0, 0.0, -1.0, 0.0],
+        ]
+    )
     return proj @ view
 
 

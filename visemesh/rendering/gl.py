@@ -9,6 +9,7 @@ Mesa's llvmpipe renders on the CPU; where a GPU is present its EGL driver is use
 When no context can be made the error is one line that names the Debian packages providing EGL
 and the Mesa drivers (libegl1, libgl1, libgl1-mesa-dri).
 """
+
 from __future__ import annotations
 
 import logging
@@ -21,8 +22,8 @@ from pipeline import DeviceError
 
 log = logging.getLogger(__name__)
 
-GL_VERSION = 410          # sampler arrays indexed in loops need GLSL 4.x
-CACHE_ENTRIES = 2         # scenes kept per thread; older ones release their GPU memory
+GL_VERSION = 410  # sampler arrays indexed in loops need GLSL 4.x
+CACHE_ENTRIES = 2  # scenes kept per thread; older ones release their GPU memory
 INSTALL_HINT = "apt-get install -y libegl1 libgl1 libgl1-mesa-dri"
 
 _local = threading.local()
@@ -36,11 +37,14 @@ def create_context(device_index: int = 0) -> Any:
     try:
         import moderngl
     except ImportError as exc:  # pragma: no cover - moderngl is a declared dependency
-        raise DeviceError(f"moderngl cannot be imported ({exc}); reinstall visemesh's "
-                          f"dependencies (pip install -e .)") from None
+        raise DeviceError(
+            f"moderngl cannot be imported ({exc}); reinstall visemesh's "
+            f"dependencies (pip install -e .)"
+        ) from None
     try:
-        return moderngl.create_context(standalone=True, backend="egl", require=GL_VERSION,
-                                       device_index=device_index)
+        return moderngl.create_context(
+            standalone=True, backend="egl", require=GL_VERSION, device_index=device_index
+        )
     except Exception as exc:  # glcontext raises plain Exceptions with the loader's message
         raise DeviceError(describe_failure(str(exc))) from None
 
@@ -50,16 +54,24 @@ def describe_failure(message: str) -> str:
     text = " ".join(message.split()) or "unknown error"
     low = text.lower()
     if "libegl" in low or "egl.so" in low:
-        return (f"no EGL library for headless OpenGL ({text}); install it: {INSTALL_HINT} "
-                f"(package libegl1)")
+        return (
+            f"no EGL library for headless OpenGL ({text}); install it: {INSTALL_HINT} "
+            f"(package libegl1)"
+        )
     if "libgl" in low or "dri" in low or "swrast" in low or "driver" in low:
-        return (f"no OpenGL driver for EGL ({text}); install Mesa's drivers: {INSTALL_HINT} "
-                f"(package libgl1-mesa-dri)")
+        return (
+            f"no OpenGL driver for EGL ({text}); install Mesa's drivers: {INSTALL_HINT} "
+            f"(package libgl1-mesa-dri)"
+        )
     if "version" in low or "require" in low:
-        return (f"the OpenGL driver is older than {GL_VERSION // 100}.{GL_VERSION % 100 // 10} "
-                f"({text}); install a current Mesa: {INSTALL_HINT}")
-    return (f"cannot create a headless OpenGL context with EGL ({text}); install EGL and "
-            f"Mesa's drivers: {INSTALL_HINT}")
+        return (
+            f"the OpenGL driver is older than {GL_VERSION // 100}.{GL_VERSION % 100 // 10} "
+            f"({text}); install a current Mesa: {INSTALL_HINT}"
+        )
+    return (
+        f"cannot create a headless OpenGL context with EGL ({text}); install EGL and "
+        f"Mesa's drivers: {INSTALL_HINT}"
+    )
 
 
 def context() -> Any:

@@ -7,6 +7,7 @@ glTF vertices are the atlas's UV vertices (a seam splits a mesh vertex); texture
 are flipped to glTF's top-left origin. The GLB writer is our own (JSON chunk + one binary
 buffer), so the bytes depend only on the inputs.
 """
+
 from __future__ import annotations
 
 import json
@@ -17,19 +18,18 @@ from typing import Any
 import numpy as np
 
 from pipeline import InputError
-
-from visemesh.formats import Faces, Points, UV
+from visemesh.formats import UV, Faces, Points
 from visemesh.geometry.mesh import vertex_normals as unit_vertex_normals
 from visemesh.params_check import check_params
 
-FLOAT, UINT16, UINT32 = 5126, 5123, 5125               # glTF componentType
-ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER = 34962, 34963       # glTF bufferView target
+FLOAT, UINT16, UINT32 = 5126, 5123, 5125  # glTF componentType
+ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER = 34962, 34963  # glTF bufferView target
 
 
 @dataclass(frozen=True)
 class Params:
-    unlit: bool = True               # KHR_materials_unlit: show the texture as photographed
-    centre: bool = True              # move the face's centre to the origin
+    unlit: bool = True  # KHR_materials_unlit: show the texture as photographed
+    centre: bool = True  # move the face's centre to the origin
 
     def __post_init__(self) -> None:
         check_params(self)
@@ -44,11 +44,19 @@ def vertex_normals(vertices: Points, faces: Faces) -> np.ndarray:
     return n.astype(np.float32)
 
 
-def build_gltf(vertices: np.ndarray, neutral_index: int, uv: UV, faces_uv: Faces,
-               vertex_of_uv: np.ndarray, weights: np.ndarray, fps: float,
-               visemes: tuple[str, ...], texture_png: bytes | None,
-               params: Params = Params(), axes: np.ndarray | None = None
-               ) -> tuple[dict[str, Any], bytes]:
+def build_gltf(
+    vertices: np.ndarray,
+    neutral_index: int,
+    uv: UV,
+    faces_uv: Faces,
+    vertex_of_uv: np.ndarray,
+    weights: np.ndarray,
+    fps: float,
+    visemes: tuple[str, ...],
+    texture_png: bytes | None,
+    params: Params = Params(),
+    axes: np.ndarray | None = None,
+) -> tuple[dict[str, Any], bytes]:
     """The glTF JSON and its binary buffer.
 
     vertices : (n_visemes, n, 3) float32 metres.  uv : (k, 2) in [0, 1], v up.
@@ -75,10 +83,15 @@ def build_gltf(vertices: np.ndarray, neutral_index: int, uv: UV, faces_uv: Faces
         views.append(entry)
         return len(views) - 1
 
-    def accessor(array: np.ndarray, kind: str, component: int, target: int | None,
-                 bounds: bool = False) -> int:
-        entry: dict[str, Any] = {"bufferView": view(array.tobytes(), target), "componentType": component,
-                                 "count": int(len(array)), "type": kind}
+    def accessor(
+        array: np.ndarray, kind: str, component: int, target: int | None, bounds: bool = False
+    ) -> int:
+        entry: dict[str, Any] = {
+            "bufferView": view(array.tobytes(), target),
+            "componentType": component,
+            "count": int(len(array)),
+            "type": kind,
+        }
         if bounds:
             flat = array.reshape(len(array), -1)
             entry["min"] = [float(x) for x in flat.min(0)]
@@ -88,22 +101,33 @@ def build_gltf(vertices: np.ndarray, neutral_index: int, uv: UV, faces_uv: Faces
 
     tri = np.asarray(faces_uv)
     index_type = (np.uint16, UINT16) if len(uv) < 65535 else (np.uint32, UINT32)
-    indices = accessor(np.ascontiguousarray(tri.astype(index_type[0]).ravel()), "SCALAR",
-                       index_type[1], ELEMENT_ARRAY_BUFFER)
+    indices = accessor(
+        np.ascontiguousarray(tri.astype(index_type[0]).ravel()),
+        "SCALAR",
+        index_type[1],
+        ELEMENT_ARRAY_BUFFER,
+    )
     position = accessor(np.ascontiguousarray(base, dtype="<f4"), "VEC3", FLOAT, ARRAY_BUFFER, True)
     normal = accessor(vertex_normals(base, tri), "VEC3", FLOAT, ARRAY_BUFFER)
-    texcoord = np.column_stack([uv[:, 0], 1.0 - uv[:, 1]]).astype("<f4")   # glTF: origin top-left
+    texcoord = np.column_stack([uv[:, 0], 1.0 - uv[:, 1]]).astype("<f4")  # glTF: origin top-left
     texcoord_acc = accessor(np.ascontiguousarray(texcoord), "VEC2", FLOAT, ARRAY_BUFFER)
     targets = []
     for i in range(len(visemes)):
         delta = np.ascontiguousarray(vertices[i][vou] - base, dtype="<f4")
         targets.append({"POSITION": accessor(delta, "VEC3", FLOAT, ARRAY_BUFFER, True)})
 
-    primitive: dict[str, Any] = {"attributes": {"POSITION": position, "NORMAL": normal,
-                                                "TEXCOORD_0": texcoord_acc},
-                                 "indices": indices, "mode": 4, "targets": targets, "material": 0}
-    material: dict[str, Any] = {"name": "face", "doubleSided": True,
-                                "pbrMetallicRoughness": {"metallicFactor": 0.0, "roughnessFactor": 1.0}}
+    primitive: dict[str, Any] = {
+        "attributes": {"POSITION": position, "NORMAL": normal, "TEXCOORD_0": texcoord_acc},
+        "indices": indices,
+        "mode": 4,
+        "targets": targets,
+        "material": 0,
+    }
+    material: dict[str, Any] = {
+        "name": "face",
+        "doubleSided": True,
+        "pbrMetallicRoughness": {"metallicFactor": 0.0, "roughnessFactor": 1.0},
+    }
     gltf: dict[str, Any] = {"asset": {"version": "2.0", "generator": "visemesh export"}}
     extensions = []
     if params.unlit:
@@ -115,11 +139,16 @@ def build_gltf(vertices: np.ndarray, neutral_index: int, uv: UV, faces_uv: Faces
         gltf["samplers"] = [{"magFilter": 9729, "minFilter": 9987, "wrapS": 33071, "wrapT": 33071}]
         gltf["textures"] = [{"source": 0, "sampler": 0}]
         material["pbrMetallicRoughness"]["baseColorTexture"] = {"index": 0}
-    mesh = {"name": "face", "primitives": [primitive], "weights": [0.0] * len(visemes),
-            "extras": {"targetNames": list(visemes)}}
+    mesh = {
+        "name": "face",
+        "primitives": [primitive],
+        "weights": [0.0] * len(visemes),
+        "extras": {"targetNames": list(visemes)},
+    }
     node: dict[str, Any] = {"name": "face", "mesh": 0}
     if axes is not None:
         from scipy.spatial.transform import Rotation
+
         turn = np.asarray(axes, np.float64)
         node["rotation"] = [round(float(q), 9) for q in Rotation.from_matrix(turn).as_quat()]
         node["translation"] = [float(c) for c in -turn @ centre]
@@ -131,9 +160,13 @@ def build_gltf(vertices: np.ndarray, neutral_index: int, uv: UV, faces_uv: Faces
         times = (np.arange(len(w)) / float(fps)).astype("<f4")
         t_acc = accessor(times, "SCALAR", FLOAT, None, True)
         w_acc = accessor(np.ascontiguousarray(w.ravel()), "SCALAR", FLOAT, None)
-        gltf["animations"] = [{"name": "speech",
-                               "samplers": [{"input": t_acc, "output": w_acc, "interpolation": "LINEAR"}],
-                               "channels": [{"sampler": 0, "target": {"node": 0, "path": "weights"}}]}]
+        gltf["animations"] = [
+            {
+                "name": "speech",
+                "samplers": [{"input": t_acc, "output": w_acc, "interpolation": "LINEAR"}],
+                "channels": [{"sampler": 0, "target": {"node": 0, "path": "weights"}}],
+            }
+        ]
     if extensions:
         gltf["extensionsUsed"] = extensions
     while len(blob) % 4:
@@ -150,9 +183,13 @@ def glb_bytes(gltf: dict[str, Any], blob: bytes) -> bytes:
     text += b" " * (-len(text) % 4)
     blob = blob + b"\0" * (-len(blob) % 4)
     total = 12 + 8 + len(text) + 8 + len(blob)
-    return (struct.pack("<4sII", b"glTF", 2, total)
-            + struct.pack("<I4s", len(text), b"JSON") + text
-            + struct.pack("<I4s", len(blob), b"BIN\0") + blob)
+    return (
+        struct.pack("<4sII", b"glTF", 2, total)
+        + struct.pack("<I4s", len(text), b"JSON")
+        + text
+        + struct.pack("<I4s", len(blob), b"BIN\0")
+        + blob
+    )
 
 
 def read_glb(data: bytes) -> tuple[dict[str, Any], bytes]:
@@ -161,6 +198,6 @@ def read_glb(data: bytes) -> tuple[dict[str, Any], bytes]:
     if magic != b"glTF" or version != 2 or total != len(data):
         raise InputError("not a glTF 2.0 binary (bad header)")
     n, kind = struct.unpack_from("<I4s", data, 12)
-    gltf = json.loads(data[20:20 + n])
+    gltf = json.loads(data[20 : 20 + n])
     m, _ = struct.unpack_from("<I4s", data, 20 + n)
-    return gltf, data[28 + n:28 + n + m]
+    return gltf, data[28 + n : 28 + n + m]

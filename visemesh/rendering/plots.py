@@ -8,6 +8,7 @@ figures are `matplotlib.figure.Figure` objects of their own rather than pyplot's
 It is imported on first use, not with the stage modules: `import matplotlib.figure` takes
 0.6-1 s on the 2-core development machine, which most commands never need.
 """
+
 from __future__ import annotations
 
 import importlib

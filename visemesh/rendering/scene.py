@@ -8,6 +8,7 @@ only the K visemes active in the frame; sRGB-stored textures are decoded to line
 sampler before filtering, so blending stays in linear light. The mesh is rasterised unlit with
 multisampling into an sRGB framebuffer whose resolve averages in linear light.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -18,14 +19,12 @@ from typing import Any
 import numpy as np
 
 from pipeline import InputError
-
-from visemesh.formats import Faces, Image, Points, UV
+from visemesh.formats import UV, Faces, Image, Points
+from visemesh.params_check import check_params
 from visemesh.rendering import gl
 from visemesh.rendering.blend import BLEND_SPACES, active_visemes, blend_vertices
 from visemesh.rendering.framing import camera_mvp, depth_range
 from visemesh.texture.images import srgb_decode, srgb_encode
-from visemesh.params_check import check_params
-
 
 GL_SRGB8_ALPHA8 = 0x8C43
 GL_FRAMEBUFFER_SRGB = 0x8DB9
@@ -35,19 +34,27 @@ FRAME_FORMATS = ("png", "exr")
 
 @dataclass(frozen=True)
 class Params:
-    fov_y_deg: float = 20.0          # vertical field of view of the framing camera
-    margin: float = 1.15             # frame height / face height
-    samples: int = 4                 # multisampling; 0 or 1 = off
-    blend_space: str = "linear"      # linear | encoded (the paper's plain RGB blend)
-    texture_format: str = "srgb8"    # srgb8 (fast, 8-bit sRGB) | float16 (HDR, exact)
-    frame_format: str = "png"        # png (sRGB 8-bit) | exr (linear half float)
-    background_srgb: float = 0.0     # grey level of the background, sRGB in [0, 1]
+    fov_y_deg: float = 20.0  # vertical field of view of the framing camera
+    margin: float = 1.15  # frame height / face height
+    samples: int = 4  # multisampling; 0 or 1 = off
+    blend_space: str = "linear"  # linear | encoded (the paper's plain RGB blend)
+    texture_format: str = "srgb8"  # srgb8 (fast, 8-bit sRGB) | float16 (HDR, exact)
+    frame_format: str = "png"  # png (sRGB 8-bit) | exr (linear half float)
+    background_srgb: float = 0.0  # grey level of the background, sRGB in [0, 1]
 
     def __post_init__(self) -> None:
-        check_params(self, non_negative=("samples",), positive=("margin",),
-                     fractions=("background_srgb",), ranges={"fov_y_deg": (1, 179)},
-                     choices={"blend_space": BLEND_SPACES, "texture_format": TEXTURE_FORMATS,
-                              "frame_format": FRAME_FORMATS})
+        check_params(
+            self,
+            non_negative=("samples",),
+            positive=("margin",),
+            fractions=("background_srgb",),
+            ranges={"fov_y_deg": (1, 179)},
+            choices={
+                "blend_space": BLEND_SPACES,
+                "texture_format": TEXTURE_FORMATS,
+                "frame_format": FRAME_FORMATS,
+            },
+        )
 
 
 VERTEX_SHADER = """
@@ -117,8 +124,9 @@ class Scene:
         mip = scene["textures"][0].shape[0] > 1.5 * self.size[1] if scene["textures"] else False
         for tex in scene["textures"]:
             if tex.dtype == np.uint8:
-                t = ctx.texture(tex.shape[1::-1], 4, np.ascontiguousarray(tex),
-                                internal_format=GL_SRGB8_ALPHA8)
+                t = ctx.texture(
+                    tex.shape[1::-1], 4, np.ascontiguousarray(tex), internal_format=GL_SRGB8_ALPHA8
+                )
             else:
                 t = ctx.texture(tex.shape[1::-1], 4, np.ascontiguousarray(tex), dtype="f2")
             if mip:
@@ -141,14 +149,19 @@ class Scene:
                 return ctx.texture(self.size, 4, dtype="f4")
             return ctx.texture(self.size, 4, internal_format=GL_SRGB8_ALPHA8)
 
-        colours = [colour_target(), colour_target()]     # two resolve targets: the pipeline
+        colours = [colour_target(), colour_target()]  # two resolve targets: the pipeline
         if samples:
             # sRGB multisample buffer: the resolve averages samples in linear light.
             if self.exr:
                 colour_ms = ctx.renderbuffer(self.size, 4, samples=samples, dtype="f4")
             else:
-                colour_ms = ctx.texture(self.size, 4, samples=samples, renderbuffer=True,
-                                        internal_format=GL_SRGB8_ALPHA8)
+                colour_ms = ctx.texture(
+                    self.size,
+                    4,
+                    samples=samples,
+                    renderbuffer=True,
+                    internal_format=GL_SRGB8_ALPHA8,
+                )
             depth = ctx.depth_renderbuffer(self.size, samples=samples)
             self.fbo_ms = ctx.framebuffer([colour_ms], depth)
             self.targets = [ctx.framebuffer([c]) for c in colours]
@@ -159,19 +172,25 @@ class Scene:
             self.targets = [ctx.framebuffer([c], depth) for c in colours]
             self._owned += [depth]
         self._owned += [*colours, *self.targets]
-        self.bound: list[int] = []        # texture index bound to each unit
-        self.drawn = 0                    # frames drawn; frame j sits in targets[j % 2]
+        self.bound: list[int] = []  # texture index bound to each unit
+        self.drawn = 0  # frames drawn; frame j sits in targets[j % 2]
         bg = float(srgb_decode(scene["background_srgb"]))
         self.clear = (bg, bg, bg, 1.0)
 
     def program(self, k: int) -> tuple[Any, Any]:
         if k not in self.programs:
-            prog = self.ctx.program(vertex_shader=VERTEX_SHADER,
-                                    fragment_shader=FRAGMENT_SHADER % {"k": k, "encoded": int(self.encoded)})
+            prog = self.ctx.program(
+                vertex_shader=VERTEX_SHADER,
+                fragment_shader=FRAGMENT_SHADER % {"k": k, "encoded": int(self.encoded)},
+            )
             prog["tex"].value = list(range(k)) if k > 1 else 0
             prog["mvp"].write(self.mvp)
-            vao = self.ctx.vertex_array(prog, [(self.pos, "3f", "in_pos"), (self.uv, "2f", "in_uv")],
-                                        index_buffer=self.ibo, index_element_size=4)
+            vao = self.ctx.vertex_array(
+                prog,
+                [(self.pos, "3f", "in_pos"), (self.uv, "2f", "in_uv")],
+                index_buffer=self.ibo,
+                index_element_size=4,
+            )
             self.programs[k] = (prog, vao)
             self._owned += [prog, vao]
         return self.programs[k]
@@ -195,7 +214,7 @@ class Scene:
         for unit, i in enumerate(indices.tolist()):
             if unit >= len(self.bound) or self.bound[unit] != i:
                 self.textures[i].use(location=unit)
-                self.bound[unit:unit + 1] = [i]
+                self.bound[unit : unit + 1] = [i]
         target = self.targets[self.drawn % 2]
         fbo = self.fbo_ms or target
         fbo.use()
@@ -215,8 +234,9 @@ class Scene:
             data = np.frombuffer(target.read(components=3, alignment=1), dtype=np.uint8)
         return data.reshape(self.size[1], self.size[0], 3)[::-1].copy()
 
-    def render(self, positions: Points, mvp: np.ndarray, indices: np.ndarray,
-               weights: np.ndarray) -> np.ndarray:
+    def render(
+        self, positions: Points, mvp: np.ndarray, indices: np.ndarray, weights: np.ndarray
+    ) -> np.ndarray:
         """One frame, unpipelined (tests, notebooks); ``mvp`` must be the scene's."""
         self.begin()
         self.draw(positions, indices, weights)
@@ -247,7 +267,9 @@ def prepare_textures(textures: list[Image], texture_format: str) -> list[np.ndar
     "float16": (h, w, 4) float16 linear, values above 1 kept.
     """
     if texture_format not in TEXTURE_FORMATS:
-        raise InputError(f"texture_format {texture_format!r} is unknown; use one of {TEXTURE_FORMATS}")
+        raise InputError(
+            f"texture_format {texture_format!r} is unknown; use one of {TEXTURE_FORMATS}"
+        )
     out = []
     for tex in textures:
         rgb = np.asarray(tex, dtype=np.float32)[::-1]
@@ -262,26 +284,42 @@ def prepare_textures(textures: list[Image], texture_format: str) -> list[np.ndar
     return out
 
 
-def make_scene(vertices: np.ndarray, uv: UV, faces_uv: Faces, vertex_of_uv: np.ndarray,
-               textures: list[np.ndarray], camera: dict[str, Any], size: tuple[int, int],
-               params: Params) -> dict[str, Any]:
+def make_scene(
+    vertices: np.ndarray,
+    uv: UV,
+    faces_uv: Faces,
+    vertex_of_uv: np.ndarray,
+    textures: list[np.ndarray],
+    camera: dict[str, Any],
+    size: tuple[int, int],
+    params: Params,
+) -> dict[str, Any]:
     """The plain-data description of a scene that travels to workers (arrays, no paths).
 
     vertices : (n_visemes, n, 3) float32 metres.  textures : from `prepare_textures`.
     """
     if params.blend_space not in BLEND_SPACES:
-        raise InputError(f"render.blend_space {params.blend_space!r} is unknown; use one of {BLEND_SPACES}")
+        raise InputError(
+            f"render.blend_space {params.blend_space!r} is unknown; use one of {BLEND_SPACES}"
+        )
     if params.frame_format not in FRAME_FORMATS:
-        raise InputError(f"render.frame_format {params.frame_format!r} is unknown; use one of {FRAME_FORMATS}")
+        raise InputError(
+            f"render.frame_format {params.frame_format!r} is unknown; use one of {FRAME_FORMATS}"
+        )
     near, far = depth_range(vertices, camera)
-    scene = {"vertices": np.ascontiguousarray(vertices, dtype=np.float32),
-             "uv": np.ascontiguousarray(uv, dtype=np.float32),
-             "faces_uv": np.ascontiguousarray(faces_uv, dtype=np.int32),
-             "vertex_of_uv": np.ascontiguousarray(vertex_of_uv, dtype=np.int64),
-             "textures": textures, "size": (int(size[0]), int(size[1])),
-             "mvp": camera_mvp(camera, near, far), "samples": int(params.samples),
-             "blend_space": params.blend_space, "frame_format": params.frame_format,
-             "background_srgb": float(params.background_srgb)}
+    scene = {
+        "vertices": np.ascontiguousarray(vertices, dtype=np.float32),
+        "uv": np.ascontiguousarray(uv, dtype=np.float32),
+        "faces_uv": np.ascontiguousarray(faces_uv, dtype=np.int32),
+        "vertex_of_uv": np.ascontiguousarray(vertex_of_uv, dtype=np.int64),
+        "textures": textures,
+        "size": (int(size[0]), int(size[1])),
+        "mvp": camera_mvp(camera, near, far),
+        "samples": int(params.samples),
+        "blend_space": params.blend_space,
+        "frame_format": params.frame_format,
+        "background_srgb": float(params.background_srgb),
+    }
     scene["key"] = scene_key(scene)
     return scene
 

@@ -7,6 +7,7 @@ own length. RGB -> YUV uses the BT.709 matrix, tagged in the stream, so players 
 to BT.601 and shift the skin tones. The bytes depend only on the frames, the audio and the
 parameters: x264 runs on one thread without its AVX-512 code.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -17,11 +18,9 @@ from typing import Any
 import numpy as np
 
 from pipeline import InputError
-
+from visemesh.params_check import check_params
 from visemesh.speech.audio import read_audio
 from visemesh.texture.images import read_png
-from visemesh.params_check import check_params
-
 
 # libx264's threads, fixed: with several threads the bytes can depend on the scheduling (a
 # loaded machine gave other bytes now and then), and a count that followed the machine's
@@ -40,15 +39,31 @@ AAC_RATES = (96000, 88200, 64000, 48000, 44100, 32000, 24000, 22050, 16000, 1200
 
 @dataclass(frozen=True)
 class Params:
-    crf: int = 18                    # x264 constant rate factor: 18 ~ visually lossless
-    preset: str = "medium"           # x264 speed/size trade-off
+    crf: int = 18  # x264 constant rate factor: 18 ~ visually lossless
+    preset: str = "medium"  # x264 speed/size trade-off
     audio_kbps: int = 128
 
     def __post_init__(self) -> None:
         # x264's range for 8-bit video, and its presets (x264 --help)
-        check_params(self, counts=("audio_kbps",), ranges={"crf": (0, 51)},
-                     choices={"preset": ("ultrafast", "superfast", "veryfast", "faster", "fast",
-                                         "medium", "slow", "slower", "veryslow", "placebo")})
+        check_params(
+            self,
+            counts=("audio_kbps",),
+            ranges={"crf": (0, 51)},
+            choices={
+                "preset": (
+                    "ultrafast",
+                    "superfast",
+                    "veryfast",
+                    "faster",
+                    "fast",
+                    "medium",
+                    "slow",
+                    "slower",
+                    "veryslow",
+                    "placebo",
+                )
+            },
+        )
 
 
 def encoder_audio(path: Path) -> tuple[np.ndarray, int, str]:
@@ -72,8 +87,10 @@ def frame_files(folder: Path) -> list[Path]:
     expected = [f"frame_{i:05d}.png" for i in range(len(files))]
     if [f.name for f in files] != expected:
         missing = sorted(set(expected) - {f.name for f in files})[:3]
-        raise InputError(f"{folder}: frames are not numbered 0..{len(files) - 1} (missing "
-                         f"{missing}); re-run render")
+        raise InputError(
+            f"{folder}: frames are not numbered 0..{len(files) - 1} (missing "
+            f"{missing}); re-run render"
+        )
     return files
 
 
@@ -91,30 +108,41 @@ def x264_cpu_flags() -> int | None:
     import ctypes
 
     import av
+
     libs = Path(av.__file__).resolve().parent.parent / "av.libs"
     for lib in sorted(libs.glob("libx264*.so*")):
-        detect = ctypes.CDLL(str(lib)).x264_cpu_detect      # the library libavcodec loaded
+        detect = ctypes.CDLL(str(lib)).x264_cpu_detect  # the library libavcodec loaded
         detect.restype = ctypes.c_uint32
         return int(detect()) & ~X264_CPU_AVX512
     return None
 
 
-def encode_video(out_path: Path, frames: list[np.ndarray] | Any, fps: int,
-                 audio: np.ndarray | None, rate: int, layout: str, params: Params) -> dict[str, Any]:
+def encode_video(
+    out_path: Path,
+    frames: list[np.ndarray] | Any,
+    fps: int,
+    audio: np.ndarray | None,
+    rate: int,
+    layout: str,
+    params: Params,
+) -> dict[str, Any]:
     """Write an H.264 + AAC MP4.
 
     frames : iterable of (h, w, 3) uint8 sRGB frames (h, w even).  fps : frames per second.
     audio  : (channels, n) float32 or None (`encoder_audio`).  Returns a summary for the report.
     """
     import av
+
     frames = iter(frames)
     first = next(frames, None)
     if first is None:
         raise InputError("no frames to encode; the timeline has zero frames")
     h, w = first.shape[:2]
     if h % 2 or w % 2:
-        raise InputError(f"frames are {w}x{h}; yuv420p needs even sizes: set render.size to "
-                         f"even numbers, e.g. [{w + w % 2}, {h + h % 2}]")
+        raise InputError(
+            f"frames are {w}x{h}; yuv420p needs even sizes: set render.size to "
+            f"even numbers, e.g. [{w + w % 2}, {h + h % 2}]"
+        )
     options = {"movflags": "+faststart"}
     n = 0
     with av.open(str(out_path), mode="w", format="mp4", options=options) as container:
@@ -135,8 +163,9 @@ def encode_video(out_path: Path, frames: list[np.ndarray] | Any, fps: int,
             astream.bit_rate = params.audio_kbps * 1000
         for img in _chain(first, frames):
             if img.shape[:2] != (h, w):
-                raise InputError(f"frame {n} is {img.shape[1]}x{img.shape[0]}, frame 0 is {w}x{h}; "
-                                 f"re-run render")
+                raise InputError(
+                    f"frame {n} is {img.shape[1]}x{img.shape[0]}, frame 0 is {w}x{h}; re-run render"
+                )
             frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(img[..., :3]), format="rgb24")
             frame = frame.reformat(format="yuv420p", dst_colorspace="ITU709")
             frame.pts = n
@@ -147,9 +176,15 @@ def encode_video(out_path: Path, frames: list[np.ndarray] | Any, fps: int,
         n_samples = 0
         if astream is not None:
             n_samples = _encode_audio(container, astream, audio, rate)
-    return {"frames": n, "fps": fps, "size": [w, h], "video_s": n / fps,
-            "audio_s": (n_samples / rate) if audio is not None else None,
-            "video_codec": "h264 (libx264, yuv420p)", "audio_codec": "aac" if audio is not None else None}
+    return {
+        "frames": n,
+        "fps": fps,
+        "size": [w, h],
+        "video_s": n / fps,
+        "audio_s": (n_samples / rate) if audio is not None else None,
+        "video_codec": "h264 (libx264, yuv420p)",
+        "audio_codec": "aac" if audio is not None else None,
+    }
 
 
 def _chain(first: np.ndarray, rest: Any):
@@ -160,11 +195,12 @@ def _chain(first: np.ndarray, rest: Any):
 def _encode_audio(container: Any, stream: Any, audio: np.ndarray, rate: int) -> int:
     """Feed planar float audio through a resampler into the AAC encoder; returns input samples."""
     import av
+
     layout = stream.layout.name
     resampler = av.AudioResampler(format="fltp", layout=layout, rate=stream.rate)
     chunk = 4096
     for start in range(0, audio.shape[1], chunk):
-        part = np.ascontiguousarray(audio[:, start:start + chunk])
+        part = np.ascontiguousarray(audio[:, start : start + chunk])
         frame = av.AudioFrame.from_ndarray(part, format="fltp", layout=layout)
         frame.sample_rate = rate
         frame.pts = start
@@ -181,15 +217,22 @@ def probe(path: Path) -> dict[str, Any]:
     """What a player sees in an MP4: per stream codec, start time and duration in seconds, and
     the number of video frames (decoded).  For tests and the report."""
     import av
+
     out: dict[str, Any] = {}
     with av.open(str(path)) as c:
         for s in c.streams:
-            info = {"codec": s.codec_context.name, "start_s": float(s.start_time * s.time_base)
-                    if s.start_time is not None else None,
-                    "duration_s": float(s.duration * s.time_base) if s.duration else None}
+            info = {
+                "codec": s.codec_context.name,
+                "start_s": float(s.start_time * s.time_base) if s.start_time is not None else None,
+                "duration_s": float(s.duration * s.time_base) if s.duration else None,
+            }
             if s.type == "video":
-                info.update(pix_fmt=s.codec_context.pix_fmt, width=s.codec_context.width,
-                            height=s.codec_context.height, profile=s.codec_context.profile)
+                info.update(
+                    pix_fmt=s.codec_context.pix_fmt,
+                    width=s.codec_context.width,
+                    height=s.codec_context.height,
+                    profile=s.codec_context.profile,
+                )
             out[s.type] = info
         if "video" in out:
             c.seek(0)

@@ -8,28 +8,51 @@ spread evenly (`spread`). `chunk_warnings` says where the result is weaker than 
 `contiguous` makes the phones gap-free. Phones are ``{"start_s", "end_s", "phone", "word"}``
 dicts, ARPAbet without stress, ``"sil"`` for silence.
 """
+
 from __future__ import annotations
 
 import math
 from collections import Counter
 from collections.abc import Mapping
-from typing import Protocol
+from dataclasses import dataclass
 
 import numpy as np
 
+from visemesh.params_check import check_params
 from visemesh.speech.lexicon import FILLERS, pronounce, tokenise
-from visemesh.speech.phonemes import SILENCE
-from visemesh.speech.recogniser import (BEAMS, WORD_BEAMS, make_decoder, phone_pass, recognise,
-                                        set_beam, word_pass)
+from visemesh.speech.phonemes import PHONE_SETS, SILENCE
+from visemesh.speech.recogniser import (
+    BEAMS,
+    WORD_BEAMS,
+    make_decoder,
+    phone_pass,
+    recognise,
+    set_beam,
+    word_pass,
+)
 from visemesh.speech.voice import RATE, VAD_FRAME_S, chunk_bounds, find_pauses, speech_frames
 
+METHODS = ("auto", "labels", "align", "recognise")
+LABEL_PHONE_SETS = ("auto",) + PHONE_SETS
 
-class SegmentParams(Protocol):
-    """What `align` and `segment_audio` read of the segment stage's ``Params``."""
 
-    max_chunk_s: float            # longest stretch aligned in one go
-    min_pause_s: float            # a pause at least this long may split the recording
-    vad_aggressiveness: int       # WebRTC VAD mode 0 (lenient) - 3 (strict)
+@dataclass(frozen=True)
+class Params:
+    method: str = "auto"  # auto | labels | align | recognise
+    phone_set: str = "auto"  # labels: auto | arpabet | ipa | xsampa
+    max_chunk_s: float = 12.0  # longest stretch aligned in one go
+    min_pause_s: float = 0.2  # a pause at least this long may split the recording
+    vad_aggressiveness: int = 2  # WebRTC VAD mode 0 (lenient) - 3 (strict)
+
+    def __post_init__(self) -> None:
+        check_params(
+            self,
+            positive=("max_chunk_s",),
+            non_negative=("min_pause_s",),
+            ranges={"vad_aggressiveness": (0, 3)},  # WebRTC VAD's modes
+            choices={"method": METHODS, "phone_set": LABEL_PHONE_SETS},
+        )
+
 
 def spread(words: list[str], lookup, start_s: float, end_s: float) -> list[dict]:
     """The fallback: the words' phones spread evenly over [start_s, end_s]."""
@@ -37,12 +60,15 @@ def spread(words: list[str], lookup, start_s: float, end_s: float) -> list[dict]
     if not seq:
         return []
     step = (end_s - start_s) / len(seq)
-    return [{"start_s": start_s + i * step, "end_s": start_s + (i + 1) * step, "phone": p,
-             "word": w} for i, (p, w) in enumerate(seq)]
+    return [
+        {"start_s": start_s + i * step, "end_s": start_s + (i + 1) * step, "phone": p, "word": w}
+        for i, (p, w) in enumerate(seq)
+    ]
 
 
-def word_gaps(timed: list[tuple[str, float, float]],
-              min_pause_s: float) -> list[tuple[float, float]]:
+def word_gaps(
+    timed: list[tuple[str, float, float]], min_pause_s: float
+) -> list[tuple[float, float]]:
     """Pauses between consecutive aligned words at least ``min_pause_s`` long, (start_s, end_s).
 
     Cutting there, rather than at the voice activity detector's pauses, never puts a word's
@@ -52,8 +78,12 @@ def word_gaps(timed: list[tuple[str, float, float]],
     return [(a[2], b[1]) for a, b in zip(timed, timed[1:]) if b[1] - a[2] >= min_pause_s]
 
 
-def assign_words(words: list[str], timed: list[tuple[str, float, float]] | None,
-                 bounds: list[tuple[float, float]], weights: list[float]) -> list[list[str]]:
+def assign_words(
+    words: list[str],
+    timed: list[tuple[str, float, float]] | None,
+    bounds: list[tuple[float, float]],
+    weights: list[float],
+) -> list[list[str]]:
     """Which words each chunk holds: by the midpoint of each word's first-pass time, or
     (no first pass) in proportion to ``weights`` (the chunks' speech durations).
 
@@ -70,22 +100,28 @@ def assign_words(words: list[str], timed: list[tuple[str, float, float]] | None,
         if k == len(timed):
             out = [[] for _ in bounds]
             for word, middle in zip(words, middles):
-                index = next((i for i, (a, b) in enumerate(bounds) if a <= middle < b),
-                             len(bounds) - 1)
+                index = next(
+                    (i for i, (a, b) in enumerate(bounds) if a <= middle < b), len(bounds) - 1
+                )
                 out[index].append(word)
             return out
     total = sum(weights) or 1.0
     edges = np.round(np.cumsum([0.0] + list(weights)) / total * len(words)).astype(int)
-    return [words[edges[i]:edges[i + 1]] for i in range(len(bounds))]
+    return [words[edges[i] : edges[i + 1]] for i in range(len(bounds))]
 
 
-def align(pcm: np.ndarray, words: list[str], params: SegmentParams,
-          speech: np.ndarray | None = None,
-          added: dict[str, str] | None = None, decoder=None) -> tuple[list[dict], dict]:
+def align(
+    pcm: np.ndarray,
+    words: list[str],
+    params: Params,
+    speech: np.ndarray | None = None,
+    added: dict[str, str] | None = None,
+    decoder=None,
+) -> tuple[list[dict], dict]:
     """Forced alignment of a whole recording: (phones, report).
 
     pcm    : (n,) int16 at 16 kHz.  words : `tokenise`d transcript.
-    params : the segment stage's Params (`SegmentParams`).
+    params : the segment stage's Params.
     speech : VAD frames (30 ms) if already computed.
     added  : pronunciations for words CMUdict lacks (`pronounce`); guessed ones may be skipped.
     decoder: a decoder from `make_decoder` to reuse (its model takes a while to load).
@@ -116,27 +152,31 @@ def align(pcm: np.ndarray, words: list[str], params: SegmentParams,
         for beam in WORD_BEAMS:
             set_beam(decoder, beam)
             # The grammar (twice the cost) only once the plain alignment failed at every beam.
-            timed = word_pass(decoder, pcm, words,
-                              optional if beam == WORD_BEAMS[-1] else frozenset())
+            timed = word_pass(
+                decoder, pcm, words, optional if beam == WORD_BEAMS[-1] else frozenset()
+            )
             if timed is not None:
                 break
         if timed is not None:
-            bounds = chunk_bounds(duration, word_gaps(timed, params.min_pause_s),
-                                  params.max_chunk_s)
+            bounds = chunk_bounds(
+                duration, word_gaps(timed, params.min_pause_s), params.max_chunk_s
+            )
             groups = assign_words(words, timed, bounds, [])
             how_split = "whole recording"
         else:
             if speech is None:
                 speech = speech_frames(pcm, params.vad_aggressiveness)
-            bounds = chunk_bounds(duration, find_pauses(speech, 0.03, params.min_pause_s),
-                                  params.max_chunk_s)
-            weights = [float(speech[int(a / 0.03):int(b / 0.03)].sum()) for a, b in bounds]
+            bounds = chunk_bounds(
+                duration, find_pauses(speech, 0.03, params.min_pause_s), params.max_chunk_s
+            )
+            weights = [float(speech[int(a / 0.03) : int(b / 0.03)].sum()) for a, b in bounds]
             groups = assign_words(words, None, bounds, weights)
             how_split = "proportional split"
             warnings.append(
                 f"the {duration:.2f} s recording found no word alignment as a whole at any beam, "
                 f"so it was cut at the voice detector's pauses with the words shared out in "
-                f"proportion to the speech in each part; the audio may not match the transcript")
+                f"proportion to the speech in each part; the audio may not match the transcript"
+            )
     phones, chunks = [], []
     i = 0
     while i < len(bounds):
@@ -148,11 +188,12 @@ def align(pcm: np.ndarray, words: list[str], params: SegmentParams,
             if not group:
                 result, how = [], "silence"
                 break
-            piece = pcm[int(round(start * RATE)):int(round(end * RATE))]
+            piece = pcm[int(round(start * RATE)) : int(round(end * RATE))]
             for beam in BEAMS:
                 set_beam(decoder, beam)
-                result = phone_pass(decoder, piece, group,
-                                    optional if beam == BEAMS[-1] else frozenset())
+                result = phone_pass(
+                    decoder, piece, group, optional if beam == BEAMS[-1] else frozenset()
+                )
                 if result is not None:
                     how = f"aligned (beam {beam:g})"
                     break
@@ -164,14 +205,22 @@ def align(pcm: np.ndarray, words: list[str], params: SegmentParams,
             group += groups[j]
         if result is None:
             result, how = spread(group, decoder.lookup_word, start, end), "spread evenly"
-            result = [dict(p, start_s=p["start_s"] - start, end_s=p["end_s"] - start)
-                      for p in result]
+            result = [
+                dict(p, start_s=p["start_s"] - start, end_s=p["end_s"] - start) for p in result
+            ]
         phones += [dict(p, start_s=p["start_s"] + start, end_s=p["end_s"] + start) for p in result]
-        row = {"start_s": round(start, 3), "end_s": round(end, 3), "words": len(group),
-               "result": how}
+        row = {
+            "start_s": round(start, 3),
+            "end_s": round(end, 3),
+            "words": len(group),
+            "result": how,
+        }
         # Optional words the grammar let drop out (a filler not voiced, a wrong guess).
-        found = Counter(p["word"] for k, p in enumerate(result)
-                        if p["word"] and (k == 0 or result[k - 1]["word"] != p["word"]))
+        found = Counter(
+            p["word"]
+            for k, p in enumerate(result)
+            if p["word"] and (k == 0 or result[k - 1]["word"] != p["word"])
+        )
         skipped = list((Counter(group) - found).elements())
         if skipped and how.startswith("aligned"):
             row["skipped"] = sorted(skipped)
@@ -195,19 +244,25 @@ def chunk_warnings(row: dict, words: list[str], added: Mapping[str, str]) -> lis
     out = []
     if row["result"] == "spread evenly":
         shown = " ".join(words[:6]) + (" ..." if len(words) > 6 else "")
-        out.append(f"{where}: its {len(words)} words ({shown!r}) found no alignment at any "
-                   f"beam, so their phones are spread evenly over it; the audio may not match "
-                   f"the transcript (another take, noise, words missing or added)")
+        out.append(
+            f"{where}: its {len(words)} words ({shown!r}) found no alignment at any "
+            f"beam, so their phones are spread evenly over it; the audio may not match "
+            f"the transcript (another take, noise, words missing or added)"
+        )
     elif row["result"] == f"aligned (beam {BEAMS[-1]:g})":
-        out.append(f"{where}: aligned only at the widest beam ({BEAMS[-1]:g}): the audio fits "
-                   f"the speech model badly (noise, a damaged recording or words not spoken); "
-                   f"check its phones")
+        out.append(
+            f"{where}: aligned only at the widest beam ({BEAMS[-1]:g}): the audio fits "
+            f"the speech model badly (noise, a damaged recording or words not spoken); "
+            f"check its phones"
+        )
     lost = [w for w in row.get("skipped", []) if w not in FILLERS]
     for word in sorted(set(lost)):
         how = f"pronounced {added[word]!r}" if word in added else "as the dictionary has it"
-        out.append(f"{where}: {word!r} ({how}) did not fit the audio and was left out, so its "
-                   f"mouth shapes are missing; give its pronunciation in "
-                   f"[speech.pronunciations] or check the transcript")
+        out.append(
+            f"{where}: {word!r} ({how}) did not fit the audio and was left out, so its "
+            f"mouth shapes are missing; give its pronunciation in "
+            f"[speech.pronunciations] or check the transcript"
+        )
     return out
 
 
@@ -231,13 +286,23 @@ def _push(out: list[dict], start: float, end: float, phone: str, word: str | Non
     if out and phone == SILENCE and out[-1]["phone"] == SILENCE:
         out[-1]["end_s"] = round(end, 6)
     else:
-        out.append({"start_s": round(start, 6), "end_s": round(end, 6), "phone": phone,
-                    "word": None if phone == SILENCE else word})
+        out.append(
+            {
+                "start_s": round(start, 6),
+                "end_s": round(end, 6),
+                "phone": phone,
+                "word": None if phone == SILENCE else word,
+            }
+        )
 
 
-def segment_audio(pcm: np.ndarray, params: SegmentParams, transcript: str | None = None,
-                  pronunciations: dict | None = None,
-                  source: str = "the recording") -> tuple[list[dict], dict]:
+def segment_audio(
+    pcm: np.ndarray,
+    params: Params,
+    transcript: str | None = None,
+    pronunciations: dict | None = None,
+    source: str = "the recording",
+) -> tuple[list[dict], dict]:
     """Automatic segmentation of 16 kHz mono speech: (phones, report).
 
     pcm        : (n,) int16 at 16 kHz.
@@ -255,36 +320,47 @@ def segment_audio(pcm: np.ndarray, params: SegmentParams, transcript: str | None
         words = tokenise(transcript)
         method = "align"
         if not speech.any() and words:
-            warnings.append(f"no speech found in {source}, yet the transcript has {len(words)} "
-                            f"words: where they are placed is a guess; check that the recording "
-                            f"goes with the transcript")
+            warnings.append(
+                f"no speech found in {source}, yet the transcript has {len(words)} "
+                f"words: where they are placed is a guess; check that the recording "
+                f"goes with the transcript"
+            )
     else:
         duration = len(pcm) / RATE
-        bounds = chunk_bounds(duration, find_pauses(speech, VAD_FRAME_S, params.min_pause_s),
-                              params.max_chunk_s)
+        bounds = chunk_bounds(
+            duration, find_pauses(speech, VAD_FRAME_S, params.min_pause_s), params.max_chunk_s
+        )
         words = []
         if speech.any():
             recogniser = make_decoder(with_lm=True)
             for a, b in bounds:
-                if speech[int(a / VAD_FRAME_S):int(math.ceil(b / VAD_FRAME_S))].any():
-                    words += recognise(recogniser, pcm[int(a * RATE):int(b * RATE)])
+                if speech[int(a / VAD_FRAME_S) : int(math.ceil(b / VAD_FRAME_S))].any():
+                    words += recognise(recogniser, pcm[int(a * RATE) : int(b * RATE)])
         method = "recognise+align"
         if not speech.any():
             warnings.append(f"no speech found in {source}; the face stays at rest")
         elif not words:
-            warnings.append(f"no words recognised in {source}, though {speech_s:.2f} s of it "
-                            f"sounds like speech to the voice detector (noise, music or a "
-                            f"damaged recording?); the face stays at rest; give a transcript of "
-                            f"the words spoken")
+            warnings.append(
+                f"no words recognised in {source}, though {speech_s:.2f} s of it "
+                f"sounds like speech to the voice detector (noise, music or a "
+                f"damaged recording?); the face stays at rest; give a transcript of "
+                f"the words spoken"
+            )
     decoder = make_decoder()
     added, oov = pronounce(words, decoder.lookup_word, pronunciations or {})
     for word, row in sorted(oov.items()):
         if row["source"] == "none (AH)":
-            warnings.append(f"{word!r} is in no dictionary and eSpeak NG gives it no phones, so "
-                            f"it is aligned as AH; give its pronunciation in "
-                            f"[speech.pronunciations]")
+            warnings.append(
+                f"{word!r} is in no dictionary and eSpeak NG gives it no phones, so "
+                f"it is aligned as AH; give its pronunciation in "
+                f"[speech.pronunciations]"
+            )
     phones, report = align(pcm, words, params, speech, added, decoder)
-    report.update(method=method, words=len(words), out_of_dictionary=oov,
-                  recognised=" ".join(words) if transcript is None else None,
-                  warnings=warnings + report["warnings"])
+    report.update(
+        method=method,
+        words=len(words),
+        out_of_dictionary=oov,
+        recognised=" ".join(words) if transcript is None else None,
+        warnings=warnings + report["warnings"],
+    )
     return phones, report

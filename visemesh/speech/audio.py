@@ -9,6 +9,7 @@ InputError naming the file.
 `check_audio` says the same about a file without decoding it all: the stages' ``check``
 functions use it to refuse a bad recording before anything runs.
 """
+
 from __future__ import annotations
 
 import wave
@@ -84,7 +85,7 @@ def check_audio(path: Path | None, key: str = "[speech] audio") -> AudioInfo:
                     raise InputError(f"{path}: the audio is empty (no samples); {FIX}")
                 return AudioInfo(frames / rate, rate, channels, exact=True)
     except _NOT_WAV:
-        pass                                    # not PCM WAV: let FFmpeg judge it
+        pass  # not PCM WAV: let FFmpeg judge it
     except OSError as exc:
         raise InputError(f"{path}: cannot read the audio ({exc.strerror})") from None
     return _check_av(path)
@@ -98,8 +99,10 @@ def check_samples(samples: np.ndarray, rate: int, path: Path) -> None:
     finite = np.isfinite(samples)
     if not finite.all():
         first = int(np.argmin(finite.all(axis=1) if samples.ndim == 2 else finite))
-        raise InputError(f"{path}: sample {first} (at {first / rate:.3f} s) is not a finite "
-                         f"number (NaN or infinity); {FIX} from the original")
+        raise InputError(
+            f"{path}: sample {first} (at {first / rate:.3f} s) is not a finite "
+            f"number (NaN or infinity); {FIX} from the original"
+        )
 
 
 # --- WAV -------------------------------------------------------------------------------------
@@ -121,18 +124,20 @@ def _read_wav(path: Path) -> tuple[np.ndarray, int] | None:
             raw = w.readframes(frames)
             if len(raw) < frames * width * channels:
                 if not _unknown_size(w):
-                    raise InputError(_truncated(path, frames, rate,
-                                                len(raw) // (width * channels)))
-                raw = raw[:len(raw) - len(raw) % (width * channels)]
+                    raise InputError(_truncated(path, frames, rate, len(raw) // (width * channels)))
+                raw = raw[: len(raw) - len(raw) % (width * channels)]
     except _NOT_WAV:
         return None
     except OSError as exc:
         raise InputError(f"{path}: cannot read the audio ({exc.strerror})") from None
     if width == 3:
         b = np.frombuffer(raw, np.uint8).reshape(-1, 3)
-        ints = (b[:, 0].astype(np.int32) | (b[:, 1].astype(np.int32) << 8)
-                | (b[:, 2].astype(np.int8).astype(np.int32) << 16))
-        data = ints / 2.0 ** 23
+        ints = (
+            b[:, 0].astype(np.int32)
+            | (b[:, 1].astype(np.int32) << 8)
+            | (b[:, 2].astype(np.int8).astype(np.int32) << 16)
+        )
+        data = ints / 2.0**23
     elif width == 1:
         data = (np.frombuffer(raw, np.uint8).astype(np.float64) - 128) / 128
     else:
@@ -148,7 +153,7 @@ def _wav_frames_present(w: wave.Wave_read) -> int:
     """How many whole frames the file really holds: a binary search on whether frame k can be
     read (about 32 seeks, however long the file)."""
     size = w.getsampwidth() * w.getnchannels()
-    low, high = 0, w.getnframes()           # frames [0, low) are there; frame high is not
+    low, high = 0, w.getnframes()  # frames [0, low) are there; frame high is not
     while low < high:
         middle = (low + high + 1) // 2
         w.setpos(middle - 1)
@@ -160,8 +165,10 @@ def _wav_frames_present(w: wave.Wave_read) -> int:
 
 
 def _truncated(path: Path, frames: int, rate: int, present: int) -> str:
-    return (f"{path}: truncated: the WAV header promises {frames / rate:.3f} s of audio, the "
-            f"file holds {present / rate:.3f} s (an interrupted recording or copy); {FIX}")
+    return (
+        f"{path}: truncated: the WAV header promises {frames / rate:.3f} s of audio, the "
+        f"file holds {present / rate:.3f} s (an interrupted recording or copy); {FIX}"
+    )
 
 
 def _one_line(exc: Exception) -> str:
@@ -170,40 +177,50 @@ def _one_line(exc: Exception) -> str:
 
 def _check_rate(rate: int, path: Path) -> None:
     if not MIN_RATE_HZ <= rate <= MAX_RATE_HZ:
-        raise InputError(f"{path}: sample rate {rate} Hz is implausible (expected "
-                         f"{MIN_RATE_HZ}-{MAX_RATE_HZ} Hz), so the header is damaged; {FIX}")
+        raise InputError(
+            f"{path}: sample rate {rate} Hz is implausible (expected "
+            f"{MIN_RATE_HZ}-{MAX_RATE_HZ} Hz), so the header is damaged; {FIX}"
+        )
 
 
 # --- anything FFmpeg decodes -----------------------------------------------------------------
 
+
 def _open_av(path: Path):
     import av
+
     if path.is_file() and path.stat().st_size == 0:
         raise InputError(f"{path}: the file is empty (0 bytes); {FIX}")
     try:
         container = av.open(str(path))
     except (av.error.FFmpegError, OSError, ValueError) as exc:
-        raise InputError(f"{path}: cannot decode the audio ({_one_line(exc)}); give a WAV, "
-                         f"FLAC or MP3 file that ffmpeg can play") from None
+        raise InputError(
+            f"{path}: cannot decode the audio ({_one_line(exc)}); give a WAV, "
+            f"FLAC or MP3 file that ffmpeg can play"
+        ) from None
     if not container.streams.audio:
         container.close()
         raise InputError(f"{path}: no audio stream; give a speech recording (WAV, FLAC, MP3)")
-    if container.streams.audio[0].codec_context is None:     # a codec FFmpeg has no decoder for
+    if container.streams.audio[0].codec_context is None:  # a codec FFmpeg has no decoder for
         container.close()
-        raise InputError(f"{path}: its audio codec is unknown (a damaged header or an unusual "
-                         f"format); {FIX}")
+        raise InputError(
+            f"{path}: its audio codec is unknown (a damaged header or an unusual format); {FIX}"
+        )
     return container
 
 
 def _read_av(path: Path) -> tuple[np.ndarray, int]:
     import av
+
     with _open_av(path) as container:
         stream = container.streams.audio[0]
         try:
             frames = [f.to_ndarray() for f in container.decode(stream)]
         except (av.error.FFmpegError, OSError, ValueError) as exc:
-            raise InputError(f"{path}: cannot decode the audio ({_one_line(exc)}); give a "
-                             f"WAV, FLAC or MP3 file that ffmpeg can play") from None
+            raise InputError(
+                f"{path}: cannot decode the audio ({_one_line(exc)}); give a "
+                f"WAV, FLAC or MP3 file that ffmpeg can play"
+            ) from None
         rate, channels = stream.rate, stream.channels
     if not frames:
         raise InputError(f"{path}: the audio stream is empty; record or export it again")
@@ -213,8 +230,13 @@ def _read_av(path: Path) -> tuple[np.ndarray, int]:
 def _planar(frames: list[np.ndarray], channels: int) -> np.ndarray:
     """Decoded frames as (n, channels) float32, integers scaled by 2 ** (bits - 1) as WAV's."""
     # Planar frames are (channels, n), packed ones (1, n * channels).
-    data = np.concatenate([f.reshape(channels, -1) if f.shape[0] == channels
-                           else f.reshape(-1, channels).T for f in frames], axis=1).T
+    data = np.concatenate(
+        [
+            f.reshape(channels, -1) if f.shape[0] == channels else f.reshape(-1, channels).T
+            for f in frames
+        ],
+        axis=1,
+    ).T
     if data.dtype.kind == "i":
         data = data / -float(np.iinfo(data.dtype).min)
     return data.astype(np.float32)
@@ -222,6 +244,7 @@ def _planar(frames: list[np.ndarray], channels: int) -> np.ndarray:
 
 def _check_av(path: Path) -> AudioInfo:
     import av
+
     with _open_av(path) as container:
         stream = container.streams.audio[0]
         rate, channels = stream.rate, stream.channels
@@ -235,8 +258,10 @@ def _check_av(path: Path) -> AudioInfo:
                     complete = False
                     break
         except (av.error.FFmpegError, OSError, ValueError) as exc:
-            raise InputError(f"{path}: cannot decode the audio ({_one_line(exc)}); give a "
-                             f"WAV, FLAC or MP3 file that ffmpeg can play") from None
+            raise InputError(
+                f"{path}: cannot decode the audio ({_one_line(exc)}); give a "
+                f"WAV, FLAC or MP3 file that ffmpeg can play"
+            ) from None
         if complete:
             duration = decoded / rate
         elif stream.duration is not None:

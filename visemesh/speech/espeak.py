@@ -20,6 +20,7 @@ name is a pause. Within one process the engine keeps state between utterances (i
 the same text may differ after other text), so a caller that needs the same bytes every time
 synthesises in a fresh process.
 """
+
 from __future__ import annotations
 
 import ctypes
@@ -29,7 +30,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline import InputError
-
 from visemesh.speech.phonemes import SILENCE, ipa_to_arpabet
 
 _AUDIO_OUTPUT_SYNCHRONOUS = 2
@@ -49,14 +49,21 @@ _STATE: dict = {}
 class _Event(ctypes.Structure):
     """speak_lib.h's espeak_EVENT; ``id`` is the union (number, name pointer, char[8])."""
 
-    _fields_ = [("type", ctypes.c_int), ("unique_identifier", ctypes.c_uint),
-                ("text_position", ctypes.c_int), ("length", ctypes.c_int),
-                ("audio_position", ctypes.c_int), ("sample", ctypes.c_int),
-                ("user_data", ctypes.c_void_p), ("id", ctypes.c_char * 8)]
+    _fields_ = [
+        ("type", ctypes.c_int),
+        ("unique_identifier", ctypes.c_uint),
+        ("text_position", ctypes.c_int),
+        ("length", ctypes.c_int),
+        ("audio_position", ctypes.c_int),
+        ("sample", ctypes.c_int),
+        ("user_data", ctypes.c_void_p),
+        ("id", ctypes.c_char * 8),
+    ]
 
 
-_CALLBACK = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.POINTER(ctypes.c_short), ctypes.c_int,
-                             ctypes.POINTER(_Event))
+_CALLBACK = ctypes.CFUNCTYPE(
+    ctypes.c_int, ctypes.POINTER(ctypes.c_short), ctypes.c_int, ctypes.POINTER(_Event)
+)
 
 
 @dataclass(frozen=True)
@@ -85,19 +92,29 @@ def _engine() -> tuple[ctypes.CDLL, int]:
     """The loaded library and its output sample rate; the caller holds `_LOCK`."""
     if "lib" not in _STATE:
         import espeakng_loader
+
         lib = ctypes.CDLL(espeakng_loader.get_library_path())
         lib.espeak_Initialize.restype = ctypes.c_int
-        lib.espeak_Initialize.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_char_p,
-                                          ctypes.c_int]
+        lib.espeak_Initialize.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_char_p, ctypes.c_int]
         lib.espeak_SetSynthCallback.argtypes = [_CALLBACK]
         lib.espeak_SetVoiceByName.argtypes = [ctypes.c_char_p]
         lib.espeak_SetParameter.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_int]
-        lib.espeak_Synth.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_uint,
-                                     ctypes.c_int, ctypes.c_uint, ctypes.c_uint,
-                                     ctypes.c_void_p, ctypes.c_void_p]
+        lib.espeak_Synth.argtypes = [
+            ctypes.c_void_p,
+            ctypes.c_size_t,
+            ctypes.c_uint,
+            ctypes.c_int,
+            ctypes.c_uint,
+            ctypes.c_uint,
+            ctypes.c_void_p,
+            ctypes.c_void_p,
+        ]
         lib.espeak_TextToPhonemes.restype = ctypes.c_char_p
-        lib.espeak_TextToPhonemes.argtypes = [ctypes.POINTER(ctypes.c_char_p), ctypes.c_int,
-                                              ctypes.c_int]
+        lib.espeak_TextToPhonemes.argtypes = [
+            ctypes.POINTER(ctypes.c_char_p),
+            ctypes.c_int,
+            ctypes.c_int,
+        ]
         path = espeakng_loader.get_data_path().encode()
         # Phoneme events only add events to the callback; the audio is the same without them.
         options = _INITIALIZE_DONT_EXIT | _INITIALIZE_PHONEME_EVENTS | _INITIALIZE_PHONEME_IPA
@@ -134,8 +151,9 @@ def text_to_phonemes(word: str, voice: str = "en-us") -> list[str]:
     return ipa_to_arpabet(" ".join(parts))
 
 
-def synthesize(text: str, words_per_minute: int = 150,
-               voice: str = "en-us") -> tuple[np.ndarray, int]:
+def synthesize(
+    text: str, words_per_minute: int = 150, voice: str = "en-us"
+) -> tuple[np.ndarray, int]:
     """Speak ``text``: (samples (n,) int16 mono, sample rate in Hz).
 
     words_per_minute : eSpeak's rate, 80-450.
@@ -155,8 +173,9 @@ def speak(text: str, words_per_minute: int = 150, voice: str = "en-us") -> Speec
     return Speech(samples, rate, phones, words)
 
 
-def phones_from_events(events: list[tuple[int, int, int, int, str]], text: str,
-                       n_samples: int, rate: int) -> tuple[list[dict], list[dict]]:
+def phones_from_events(
+    events: list[tuple[int, int, int, int, str]], text: str, n_samples: int, rate: int
+) -> tuple[list[dict], list[dict]]:
     """eSpeak events ``(type, text_position, length, sample, name)`` as (phones, words), laid
     out as in `Speech`.
 
@@ -164,22 +183,33 @@ def phones_from_events(events: list[tuple[int, int, int, int, str]], text: str,
     of its word. Each phoneme lasts from its event's sample to the next phoneme's (the last one
     to ``n_samples``). Names that map to several ARPAbet phones share the interval evenly.
     """
-    words = {pos: text[pos - 1:pos - 1 + length]
-             for kind, pos, length, _, _ in events if kind == _EVENT_WORD}
-    starts = [(sample, name, pos) for kind, pos, _, sample, name in events
-              if kind == _EVENT_PHONEME]
+    words = {
+        pos: text[pos - 1 : pos - 1 + length]
+        for kind, pos, length, _, _ in events
+        if kind == _EVENT_WORD
+    }
+    starts = [
+        (sample, name, pos) for kind, pos, _, sample, name in events if kind == _EVENT_PHONEME
+    ]
     phones: list[dict] = []
-    spans: dict[int, list[float]] = {}              # word position -> [start_s, end_s]
+    spans: dict[int, list[float]] = {}  # word position -> [start_s, end_s]
 
     def add(start, end, phone, pos, name):
         if end <= start:
             return
         if phone == SILENCE and phones and phones[-1]["phone"] == SILENCE:
-            phones[-1]["end_s"] = end / rate        # a pause after a pause: one silence
+            phones[-1]["end_s"] = end / rate  # a pause after a pause: one silence
             return
         word = words.get(pos) if phone != SILENCE else None
-        phones.append({"start_s": start / rate, "end_s": end / rate, "phone": phone,
-                       "word": word, "espeak": name})
+        phones.append(
+            {
+                "start_s": start / rate,
+                "end_s": end / rate,
+                "phone": phone,
+                "word": word,
+                "espeak": name,
+            }
+        )
         if word is not None:
             spans.setdefault(pos, [start / rate, end / rate])[1] = end / rate
 
@@ -187,7 +217,7 @@ def phones_from_events(events: list[tuple[int, int, int, int, str]], text: str,
     for i, (sample, name, pos) in enumerate(starts):
         start = max(cursor, min(sample, n_samples))
         end = min(starts[i + 1][0], n_samples) if i + 1 < len(starts) else n_samples
-        add(cursor, start, SILENCE, None, "")      # leading silence before the first event
+        add(cursor, start, SILENCE, None, "")  # leading silence before the first event
         arpabet = ipa_to_arpabet(name) if name else []
         if not arpabet:
             add(start, end, SILENCE, None, name)
@@ -197,13 +227,16 @@ def phones_from_events(events: list[tuple[int, int, int, int, str]], text: str,
                 add(int(a), int(b), phone, pos, name)
         cursor = max(cursor, end)
     add(cursor, n_samples, SILENCE, None, "")
-    spoken = [{"start_s": a, "end_s": b, "word": words[pos]}
-              for pos, (a, b) in sorted(spans.items(), key=lambda kv: kv[1][0])]
+    spoken = [
+        {"start_s": a, "end_s": b, "word": words[pos]}
+        for pos, (a, b) in sorted(spans.items(), key=lambda kv: kv[1][0])
+    ]
     return phones, spoken
 
 
-def _synthesize(text: str, words_per_minute: int,
-                voice: str) -> tuple[np.ndarray, int, list[tuple[int, int, int, int, str]]]:
+def _synthesize(
+    text: str, words_per_minute: int, voice: str
+) -> tuple[np.ndarray, int, list[tuple[int, int, int, int, str]]]:
     """Samples, rate and the events (type, text_position, length, sample, phoneme name)."""
     if not 80 <= int(words_per_minute) <= 450:
         raise InputError(f"words_per_minute must be within 80-450, got {words_per_minute}")
@@ -217,10 +250,12 @@ def _synthesize(text: str, words_per_minute: int,
         while event and event[i].type != _EVENT_LIST_TERMINATED:
             e = event[i]
             # A phoneme event's id is its name: up to 8 UTF-8 bytes, zero-terminated if shorter.
-            name = (bytes(e.id).split(b"\0")[0].decode("utf-8", "replace")
-                    if e.type == _EVENT_PHONEME else "")
-            events.append((int(e.type), int(e.text_position), int(e.length), int(e.sample),
-                           name))
+            name = (
+                bytes(e.id).split(b"\0")[0].decode("utf-8", "replace")
+                if e.type == _EVENT_PHONEME
+                else ""
+            )
+            events.append((int(e.type), int(e.text_position), int(e.length), int(e.sample), name))
             i += 1
         return 0
 

@@ -5,12 +5,12 @@ the words pocketsphinx's dictionary (CMUdict) lacks a pronunciation, from the se
 ``[speech.pronunciations]`` table (`session_pronunciation`) or eSpeak NG's letter-to-sound rules
 (`visemesh.speech.espeak`); `FILLERS` are the words a speaker may barely voice.
 """
+
 from __future__ import annotations
 
 import re
 
 from pipeline import InputError
-
 from visemesh.speech.phonemes import ARPABET, normalise_word, strip_stress
 
 # Fillers a transcript may hold that a speaker barely voices (MFA gives some a single frame).
@@ -50,6 +50,7 @@ def pronounce(words: list[str], lookup, table: dict) -> tuple[dict[str, str], di
             phones, source = session_pronunciation(word, table[word]), "session"
         else:
             from visemesh.speech.espeak import text_to_phonemes
+
             phones, source = text_to_phonemes(word), "espeak-ng"
             if not phones:
                 # Something to align rather than nothing: a neutral vowel, said in the report.
@@ -68,6 +69,8 @@ def session_pronunciation(word: str, given: str | list) -> list[str]:
     phones = [strip_stress(str(p).upper()) for p in phones]
     bad = [p for p in phones if p not in ARPABET]
     if bad or not phones:
-        raise InputError(f"[speech.pronunciations] {word} = {given!r}: {bad or 'empty'} "
-                         f"not ARPAbet; use phones from {' '.join(ARPABET)}")
+        raise InputError(
+            f"[speech.pronunciations] {word} = {given!r}: {bad or 'empty'} "
+            f"not ARPAbet; use phones from {' '.join(ARPABET)}"
+        )
     return phones

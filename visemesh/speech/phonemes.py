@@ -13,6 +13,7 @@ rounded mid oh, close rounded ou); ``preston-blair`` the ten cartoon mouths of P
 (D. Wolf, 2016). A user TOML inventory may name a ``base`` table and override rows in a
 ``[phonemes]`` table (see `viseme_table`).
 """
+
 from __future__ import annotations
 
 import re
@@ -25,64 +26,256 @@ SILENCE = "sil"
 
 # The 39 phones of the CMU Pronouncing Dictionary, the set pocketsphinx's en-us model uses.
 ARPABET: tuple[str, ...] = (
-    "AA", "AE", "AH", "AO", "AW", "AY", "B", "CH", "D", "DH", "EH", "ER", "EY", "F", "G", "HH",
-    "IH", "IY", "JH", "K", "L", "M", "N", "NG", "OW", "OY", "P", "R", "S", "SH", "T", "TH",
-    "UH", "UW", "V", "W", "Y", "Z", "ZH")
+    "AA",
+    "AE",
+    "AH",
+    "AO",
+    "AW",
+    "AY",
+    "B",
+    "CH",
+    "D",
+    "DH",
+    "EH",
+    "ER",
+    "EY",
+    "F",
+    "G",
+    "HH",
+    "IH",
+    "IY",
+    "JH",
+    "K",
+    "L",
+    "M",
+    "N",
+    "NG",
+    "OW",
+    "OY",
+    "P",
+    "R",
+    "S",
+    "SH",
+    "T",
+    "TH",
+    "UH",
+    "UW",
+    "V",
+    "W",
+    "Y",
+    "Z",
+    "ZH",
+)
 PHONES: tuple[str, ...] = (SILENCE,) + ARPABET
 
 # Labels that mean "no speech sound" in the tools we read (Praat, HTK, MFA, pocketsphinx,
 # TIMIT). Spoken noise (MFA "spn") has no phone identity, so it counts as silence too.
-SILENCE_LABELS = frozenset({"", "sil", "sp", "spn", "pau", "h#", "<sil>", "<s>", "</s>",
-                            "[sil]", "#", "_", "silence", "noise", "<noise>", "[noise]", "nsn"})
+SILENCE_LABELS = frozenset(
+    {
+        "",
+        "sil",
+        "sp",
+        "spn",
+        "pau",
+        "h#",
+        "<sil>",
+        "<s>",
+        "</s>",
+        "[sil]",
+        "#",
+        "_",
+        "silence",
+        "noise",
+        "<noise>",
+        "[noise]",
+        "nsn",
+    }
+)
 
 # IPA (General American as transcribed by CMUdict-derived and eSpeak NG en-us output).
 IPA: dict[str, str] = {
-    "ɑ": "AA", "ɒ": "AA", "a": "AA", "æ": "AE", "ʌ": "AH", "ə": "AH", "ɐ": "AH", "ɔ": "AO",
-    "aʊ": "AW", "aɪ": "AY", "b": "B", "tʃ": "CH", "t͡ʃ": "CH", "ʧ": "CH", "d": "D", "ð": "DH",
-    "ɛ": "EH", "e": "EH", "ɝ": "ER", "ɚ": "ER", "ɜ": "ER", "eɪ": "EY", "f": "F", "ɡ": "G",
-    "g": "G", "h": "HH", "ɪ": "IH", "ᵻ": "IH", "i": "IY", "dʒ": "JH", "d͡ʒ": "JH", "ʤ": "JH",
-    "k": "K", "l": "L", "ɫ": "L", "m": "M", "n": "N", "ŋ": "NG", "oʊ": "OW", "əʊ": "OW",
-    "o": "OW", "ɔɪ": "OY", "p": "P", "ɹ": "R", "r": "R", "ɾ": "D", "s": "S", "ʃ": "SH",
-    "t": "T", "θ": "TH", "ʊ": "UH", "u": "UW", "v": "V", "w": "W", "j": "Y", "z": "Z",
-    "ʒ": "ZH", "ʔ": "T", "x": "HH",
+    "ɑ": "AA",
+    "ɒ": "AA",
+    "a": "AA",
+    "æ": "AE",
+    "ʌ": "AH",
+    "ə": "AH",
+    "ɐ": "AH",
+    "ɔ": "AO",
+    "aʊ": "AW",
+    "aɪ": "AY",
+    "b": "B",
+    "tʃ": "CH",
+    "t͡ʃ": "CH",
+    "ʧ": "CH",
+    "d": "D",
+    "ð": "DH",
+    "ɛ": "EH",
+    "e": "EH",
+    "ɝ": "ER",
+    "ɚ": "ER",
+    "ɜ": "ER",
+    "eɪ": "EY",
+    "f": "F",
+    "ɡ": "G",
+    "g": "G",
+    "h": "HH",
+    "ɪ": "IH",
+    "ᵻ": "IH",
+    "i": "IY",
+    "dʒ": "JH",
+    "d͡ʒ": "JH",
+    "ʤ": "JH",
+    "k": "K",
+    "l": "L",
+    "ɫ": "L",
+    "m": "M",
+    "n": "N",
+    "ŋ": "NG",
+    "oʊ": "OW",
+    "əʊ": "OW",
+    "o": "OW",
+    "ɔɪ": "OY",
+    "p": "P",
+    "ɹ": "R",
+    "r": "R",
+    "ɾ": "D",
+    "s": "S",
+    "ʃ": "SH",
+    "t": "T",
+    "θ": "TH",
+    "ʊ": "UH",
+    "u": "UW",
+    "v": "V",
+    "w": "W",
+    "j": "Y",
+    "z": "Z",
+    "ʒ": "ZH",
+    "ʔ": "T",
+    "x": "HH",
 }
-_LONGEST_IPA = max(len(k) for k in IPA)     # characters in the longest IPA symbol
+_LONGEST_IPA = max(len(k) for k in IPA)  # characters in the longest IPA symbol
 # X-SAMPA, the ASCII transliteration of the same symbols.
 XSAMPA: dict[str, str] = {
-    "A": "AA", "Q": "AA", "a": "AA", "{": "AE", "V": "AH", "@": "AH", "6": "AH", "O": "AO",
-    "aU": "AW", "aI": "AY", "b": "B", "tS": "CH", "d": "D", "D": "DH", "E": "EH", "e": "EH",
-    "3`": "ER", "@`": "ER", "3": "ER", "eI": "EY", "f": "F", "g": "G", "h": "HH", "I": "IH",
-    "i": "IY", "dZ": "JH", "k": "K", "l": "L", "5": "L", "m": "M", "n": "N", "N": "NG",
-    "oU": "OW", "@U": "OW", "o": "OW", "OI": "OY", "p": "P", "r\\": "R", "r": "R", "4": "D",
-    "s": "S", "S": "SH", "t": "T", "T": "TH", "U": "UH", "u": "UW", "v": "V", "w": "W",
-    "j": "Y", "z": "Z", "Z": "ZH", "?": "T", "x": "HH",
+    "A": "AA",
+    "Q": "AA",
+    "a": "AA",
+    "{": "AE",
+    "V": "AH",
+    "@": "AH",
+    "6": "AH",
+    "O": "AO",
+    "aU": "AW",
+    "aI": "AY",
+    "b": "B",
+    "tS": "CH",
+    "d": "D",
+    "D": "DH",
+    "E": "EH",
+    "e": "EH",
+    "3`": "ER",
+    "@`": "ER",
+    "3": "ER",
+    "eI": "EY",
+    "f": "F",
+    "g": "G",
+    "h": "HH",
+    "I": "IH",
+    "i": "IY",
+    "dZ": "JH",
+    "k": "K",
+    "l": "L",
+    "5": "L",
+    "m": "M",
+    "n": "N",
+    "N": "NG",
+    "oU": "OW",
+    "@U": "OW",
+    "o": "OW",
+    "OI": "OY",
+    "p": "P",
+    "r\\": "R",
+    "r": "R",
+    "4": "D",
+    "s": "S",
+    "S": "SH",
+    "t": "T",
+    "T": "TH",
+    "U": "UH",
+    "u": "UW",
+    "v": "V",
+    "w": "W",
+    "j": "Y",
+    "z": "Z",
+    "Z": "ZH",
+    "?": "T",
+    "x": "HH",
 }
 PHONE_SETS = ("arpabet", "ipa", "xsampa")
 
 # Marks that change neither the phone nor the viseme: stress, length, syllabicity, ties.
 _IPA_MARKS = "ˈˌːˑ.‿\u0329\u030d\u0361\u035c\u0303\u031a\u02de"
-_XSAMPA_MARKS = "\"%:=."
+_XSAMPA_MARKS = '"%:=.'
 
 # phone -> viseme, one table per built-in inventory (the paper's Table 1, per inventory).
 _MPEG4_GROUPS = {
-    "sil": ["sil"], "PP": ["P", "B", "M"], "FF": ["F", "V"], "TH": ["TH", "DH"],
-    "DD": ["T", "D"], "kk": ["K", "G", "HH"], "CH": ["CH", "JH", "SH", "ZH"],
-    "SS": ["S", "Z"], "nn": ["N", "NG", "L"], "RR": ["R", "ER"],
-    "aa": ["AA", "AE", "AH", "AW", "AY"], "E": ["EH", "EY"], "ih": ["IH", "IY", "Y"],
-    "oh": ["AO", "OW", "OY"], "ou": ["UW", "UH", "W"],
+    "sil": ["sil"],
+    "PP": ["P", "B", "M"],
+    "FF": ["F", "V"],
+    "TH": ["TH", "DH"],
+    "DD": ["T", "D"],
+    "kk": ["K", "G", "HH"],
+    "CH": ["CH", "JH", "SH", "ZH"],
+    "SS": ["S", "Z"],
+    "nn": ["N", "NG", "L"],
+    "RR": ["R", "ER"],
+    "aa": ["AA", "AE", "AH", "AW", "AY"],
+    "E": ["EH", "EY"],
+    "ih": ["IH", "IY", "Y"],
+    "oh": ["AO", "OW", "OY"],
+    "ou": ["UW", "UH", "W"],
 }
 _PRESTON_BLAIR_GROUPS = {
-    "rest": ["sil"], "MBP": ["M", "B", "P"], "FV": ["F", "V"], "L": ["L", "TH", "DH"],
-    "WQ": ["W"], "AI": ["AA", "AE", "AH", "AY", "AW"], "E": ["EH", "EY", "IH", "IY", "ER"],
-    "O": ["AO", "OW", "OY"], "U": ["UH", "UW"],
+    "rest": ["sil"],
+    "MBP": ["M", "B", "P"],
+    "FV": ["F", "V"],
+    "L": ["L", "TH", "DH"],
+    "WQ": ["W"],
+    "AI": ["AA", "AE", "AH", "AY", "AW"],
+    "E": ["EH", "EY", "IH", "IY", "ER"],
+    "O": ["AO", "OW", "OY"],
+    "U": ["UH", "UW"],
     "etc": ["CH", "D", "G", "HH", "JH", "K", "N", "NG", "R", "S", "SH", "T", "Y", "Z", "ZH"],
 }
 _RHUBARB_GROUPS = {
-    "X": ["sil"], "A": ["M", "B", "P"],
-    "B": ["K", "G", "S", "Z", "T", "D", "N", "NG", "CH", "JH", "SH", "ZH", "TH", "DH", "HH",
-          "Y", "IY", "R"],
-    "C": ["EH", "AE", "AH", "EY", "IH"], "D": ["AA", "AW", "AY"], "E": ["AO", "ER", "OY"],
-    "F": ["UW", "UH", "OW", "W"], "G": ["F", "V"], "H": ["L"],
+    "X": ["sil"],
+    "A": ["M", "B", "P"],
+    "B": [
+        "K",
+        "G",
+        "S",
+        "Z",
+        "T",
+        "D",
+        "N",
+        "NG",
+        "CH",
+        "JH",
+        "SH",
+        "ZH",
+        "TH",
+        "DH",
+        "HH",
+        "Y",
+        "IY",
+        "R",
+    ],
+    "C": ["EH", "AE", "AH", "EY", "IH"],
+    "D": ["AA", "AW", "AY"],
+    "E": ["AO", "ER", "OY"],
+    "F": ["UW", "UH", "OW", "W"],
+    "G": ["F", "V"],
+    "H": ["L"],
 }
 
 
@@ -138,8 +331,10 @@ def detect_phone_set(symbols: Sequence[str]) -> str:
         if all(to_arpabet(s, phone_set) is not None for s in symbols):
             return phone_set
     unknown = sorted({s for s in symbols if all(to_arpabet(s, p) is None for p in PHONE_SETS)})
-    raise InputError(f"phone labels {unknown[:10]} are not ARPAbet, IPA or X-SAMPA; "
-                     f"accepted ARPAbet symbols are {' '.join(PHONES)}")
+    raise InputError(
+        f"phone labels {unknown[:10]} are not ARPAbet, IPA or X-SAMPA; "
+        f"accepted ARPAbet symbols are {' '.join(PHONES)}"
+    )
 
 
 def ipa_to_arpabet(text: str) -> list[str]:
@@ -152,7 +347,7 @@ def ipa_to_arpabet(text: str) -> list[str]:
     phones, i = [], 0
     while i < len(clean):
         for size in range(_LONGEST_IPA, 0, -1):
-            phone = IPA.get(clean[i:i + size])
+            phone = IPA.get(clean[i : i + size])
             if phone is not None:
                 phones.append(phone)
                 i += size
@@ -162,9 +357,12 @@ def ipa_to_arpabet(text: str) -> list[str]:
     return phones
 
 
-def viseme_table(inventory: str, visemes: Sequence[str],
-                 base: str | None = None,
-                 overrides: Mapping[str, Sequence[str]] | None = None) -> dict[str, str]:
+def viseme_table(
+    inventory: str,
+    visemes: Sequence[str],
+    base: str | None = None,
+    overrides: Mapping[str, Sequence[str]] | None = None,
+) -> dict[str, str]:
     """phone -> viseme for every internal phone (``PHONES``).
 
     inventory : a built-in name (`TABLES`) or, for a user inventory, its file name (messages).
@@ -176,18 +374,24 @@ def viseme_table(inventory: str, visemes: Sequence[str],
     table = dict(TABLES.get(base or inventory, {}))
     for viseme, phones in sorted((overrides or {}).items()):
         if viseme not in visemes:
-            raise InputError(f"{inventory}: [phonemes] names viseme {viseme!r}, which is not in "
-                             f"visemes {list(visemes)}")
+            raise InputError(
+                f"{inventory}: [phonemes] names viseme {viseme!r}, which is not in "
+                f"visemes {list(visemes)}"
+            )
         for symbol in phones:
             phone = to_arpabet(symbol)
             if phone is None:
-                raise InputError(f"{inventory}: [phonemes] {viseme} lists {symbol!r}, not an "
-                                 f"ARPAbet phone; use one of {' '.join(PHONES)}")
+                raise InputError(
+                    f"{inventory}: [phonemes] {viseme} lists {symbol!r}, not an "
+                    f"ARPAbet phone; use one of {' '.join(PHONES)}"
+                )
             table[phone] = viseme
     missing = [p for p in PHONES if p not in table]
     if missing:
-        raise InputError(f"{inventory}: phones {' '.join(missing)} have no viseme; add them to "
-                         f"[phonemes] or set base = \"mpeg4\"")
+        raise InputError(
+            f"{inventory}: phones {' '.join(missing)} have no viseme; add them to "
+            f'[phonemes] or set base = "mpeg4"'
+        )
     return {p: table[p] for p in PHONES}
 
 

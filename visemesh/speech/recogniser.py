@@ -6,6 +6,7 @@ which guessed words and fillers may be skipped, and `recognise` the language mod
 ``pcm`` is always (n,) int16 at 16 kHz (`visemesh.speech.voice.RATE`); times are in seconds from
 its first sample, on pocketsphinx's 10 ms frames (`FRAME_S`).
 """
+
 from __future__ import annotations
 
 import re
@@ -14,7 +15,7 @@ import numpy as np
 
 from visemesh.speech.phonemes import SILENCE, to_arpabet
 
-FRAME_S = 0.01            # pocketsphinx's frame period (frate 100)
+FRAME_S = 0.01  # pocketsphinx's frame period (frate 100)
 
 
 # Beams from pocketsphinx's default (1e-48) outwards: a wider beam keeps more hypotheses alive
@@ -32,6 +33,7 @@ def make_decoder(with_lm: bool = False, beam: float = BEAMS[0]):
     """A pocketsphinx decoder for the bundled en-us model, quiet, set up as ``pocketsphinx
     align`` does (no bestpath rescoring, which only suits LM search)."""
     from pocketsphinx import Decoder
+
     kwargs = dict(loglevel="FATAL", beam=beam, pbeam=beam, wbeam=min(1.0, beam * 1e20))
     if not with_lm:
         kwargs.update(lm=None, bestpath=False)
@@ -79,9 +81,11 @@ def _fsg_decode(decoder, raw: bytes, words: list[str], optional: set[str]) -> bo
 
 def _segments(decoder) -> list[tuple[str, float, float]]:
     # "(NULL)" marks the grammar's empty transitions (a skipped optional word): not a word.
-    return [(re.sub(r"\(\d+\)$", "", s.word), s.start_frame * FRAME_S,
-             (s.end_frame + 1) * FRAME_S) for s in decoder.seg()
-            if not s.word.startswith(("<", "[", "+", "(NULL)"))]
+    return [
+        (re.sub(r"\(\d+\)$", "", s.word), s.start_frame * FRAME_S, (s.end_frame + 1) * FRAME_S)
+        for s in decoder.seg()
+        if not s.word.startswith(("<", "[", "+", "(NULL)"))
+    ]
 
 
 def _align_text_decode(decoder, raw: bytes, words: list[str]) -> bool:
@@ -93,8 +97,9 @@ def _align_text_decode(decoder, raw: bytes, words: list[str]) -> bool:
     return decoder.hyp() is not None
 
 
-def word_pass(decoder, pcm: np.ndarray, words: list[str],
-              optional: set[str] = frozenset()) -> list[tuple[str, float, float]] | None:
+def word_pass(
+    decoder, pcm: np.ndarray, words: list[str], optional: set[str] = frozenset()
+) -> list[tuple[str, float, float]] | None:
     """Word-level alignment: [(word, start_s, end_s)] without silences, or None.
 
     ``set_align_text`` first (what ``pocketsphinx align`` does, and half the cost of a
@@ -103,13 +108,15 @@ def word_pass(decoder, pcm: np.ndarray, words: list[str],
     """
     raw = pcm.astype("<i2").tobytes()
     if _align_text_decode(decoder, raw, words) or (
-            optional and _fsg_decode(decoder, raw, words, optional)):
+        optional and _fsg_decode(decoder, raw, words, optional)
+    ):
         return _segments(decoder)
     return None
 
 
-def phone_pass(decoder, pcm: np.ndarray, words: list[str],
-               optional: set[str] = frozenset()) -> list[dict] | None:
+def phone_pass(
+    decoder, pcm: np.ndarray, words: list[str], optional: set[str] = frozenset()
+) -> list[dict] | None:
     """Words-then-phones forced alignment of one chunk: phones with times from 0, or None.
 
     First pass: `word_pass`. Second pass: phones and states within the words found
@@ -138,10 +145,14 @@ def phone_pass(decoder, pcm: np.ndarray, words: list[str],
         for phone in word:
             # The model's noise phones (+NSN+, +SPN+) are no ARPAbet phone: silence too.
             label = SILENCE if filler else (to_arpabet(phone.name) or SILENCE)
-            phones.append({"start_s": phone.start * FRAME_S,
-                           "end_s": (phone.start + phone.duration) * FRAME_S,
-                           "phone": label,
-                           "word": None if label == SILENCE else name})
+            phones.append(
+                {
+                    "start_s": phone.start * FRAME_S,
+                    "end_s": (phone.start + phone.duration) * FRAME_S,
+                    "phone": label,
+                    "word": None if label == SILENCE else name,
+                }
+            )
     return phones
 
 
@@ -150,5 +161,8 @@ def recognise(decoder, pcm: np.ndarray) -> list[str]:
     _decode(decoder, pcm.astype("<i2").tobytes())
     if decoder.hyp() is None:
         return []
-    return [re.sub(r"\(\d+\)$", "", s.word) for s in decoder.seg()
-            if not s.word.startswith(("<", "[", "+", "(NULL)"))]
+    return [
+        re.sub(r"\(\d+\)$", "", s.word)
+        for s in decoder.seg()
+        if not s.word.startswith(("<", "[", "+", "(NULL)"))
+    ]

@@ -6,25 +6,30 @@
 `INTERPOLATIONS`) or `dominance_weights` (Cohen and Massaro 1993) gives the weights, an
 (n_frames, n_visemes) float32 array whose rows sum to 1. `plot` draws them over the waveform.
 """
+
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
 
 import numpy as np
 
 from pipeline import InputError
-
+from visemesh.params_check import check_params
 from visemesh.rendering.plots import figure, save_png
 from visemesh.speech.phonemes import PHONES
 
 
-class TimelineParams(Protocol):
-    """What `timeline_weights` reads of the timeline stage's ``Params``."""
+@dataclass(frozen=True)
+class Params:
+    min_segment_frames: float = 1.5  # shorter viseme segments merge into a neighbour
+    dominance_rate_per_s: float = 25.0  # cohen-massaro: exp(-rate * s) outside a segment
 
-    min_segment_frames: float     # shorter viseme segments merge into a neighbour
-    dominance_rate_per_s: float   # cohen-massaro: exp(-rate * s) outside a segment
+    def __post_init__(self) -> None:
+        # 0 frames: no merging.
+        check_params(self, non_negative=("min_segment_frames",), positive=("dominance_rate_per_s",))
+
 
 def ease_sine(u: np.ndarray) -> np.ndarray:
     """The paper's sine interpolation, (1 - cos(pi u)) / 2: slow in, slow out."""
@@ -40,8 +45,12 @@ def ease_cubic(u: np.ndarray) -> np.ndarray:
     return u * u * (3.0 - 2.0 * u)
 
 
-INTERPOLATIONS = {"sine": ease_sine, "linear": ease_linear, "cubic": ease_cubic,
-                  "cohen-massaro": None}
+INTERPOLATIONS = {
+    "sine": ease_sine,
+    "linear": ease_linear,
+    "cubic": ease_cubic,
+    "cohen-massaro": None,
+}
 
 
 def viseme_segments(phones: list[dict], table: dict[str, str]) -> list[dict]:
@@ -49,15 +58,23 @@ def viseme_segments(phones: list[dict], table: dict[str, str]) -> list[dict]:
     out: list[dict] = []
     for p in phones:
         if p["phone"] not in table:
-            raise InputError(f"phones.json: phone {p['phone']!r} at {p['start_s']:.3f} s is not "
-                             f"an internal phone; expected one of {' '.join(PHONES)}")
+            raise InputError(
+                f"phones.json: phone {p['phone']!r} at {p['start_s']:.3f} s is not "
+                f"an internal phone; expected one of {' '.join(PHONES)}"
+            )
         viseme = table[p["phone"]]
         if out and out[-1]["viseme"] == viseme:
             out[-1]["end_s"] = p["end_s"]
             out[-1]["phones"].append(p["phone"])
         else:
-            out.append({"start_s": p["start_s"], "end_s": p["end_s"], "viseme": viseme,
-                        "phones": [p["phone"]]})
+            out.append(
+                {
+                    "start_s": p["start_s"],
+                    "end_s": p["end_s"],
+                    "viseme": viseme,
+                    "phones": [p["phone"]],
+                }
+            )
     return out
 
 
@@ -76,8 +93,13 @@ def merge_short(segments: list[dict], min_s: float) -> list[dict]:
         else:
             j = i - 1 if lengths[i - 1] >= lengths[i + 1] else i + 1
         keep, gone = segs[j], segs[i]
-        keep["start_s"], keep["end_s"] = min(keep["start_s"], gone["start_s"]), max(keep["end_s"], gone["end_s"])
-        keep["phones"] = (gone["phones"] + keep["phones"]) if i < j else (keep["phones"] + gone["phones"])
+        keep["start_s"], keep["end_s"] = (
+            min(keep["start_s"], gone["start_s"]),
+            max(keep["end_s"], gone["end_s"]),
+        )
+        keep["phones"] = (
+            (gone["phones"] + keep["phones"]) if i < j else (keep["phones"] + gone["phones"])
+        )
         del segs[i]
         # The merge may have made two equal visemes neighbours: join them.
         k = 1
@@ -97,8 +119,13 @@ def keyframes(segments: list[dict], fps: float) -> list[dict]:
     keys: list[dict] = []
     for s in segments:
         frame = int(math.ceil(s["start_s"] * fps - 1e-9))
-        key = {"frame": frame, "time_s": round(frame / fps, 6), "viseme": s["viseme"],
-               "phones": s["phones"], "start_s": s["start_s"]}
+        key = {
+            "frame": frame,
+            "time_s": round(frame / fps, 6),
+            "viseme": s["viseme"],
+            "phones": s["phones"],
+            "start_s": s["start_s"],
+        }
         if keys and keys[-1]["frame"] == frame:
             keys[-1] = key
         else:
@@ -126,8 +153,9 @@ def keyframe_weights(keys: list[dict], n_frames: int, visemes: list[str], ease) 
     return weights.astype(np.float32)
 
 
-def dominance_weights(segments: list[dict], n_frames: int, fps: float, visemes: list[str],
-                      rate_per_s: float) -> np.ndarray:
+def dominance_weights(
+    segments: list[dict], n_frames: int, fps: float, visemes: list[str], rate_per_s: float
+) -> np.ndarray:
     """Cohen and Massaro (1993) dominance blending: (n_frames, n_visemes) float32.
 
     Dominance of a segment: 1 on [start, end], exp(-rate * distance to the segment) outside.
@@ -144,16 +172,23 @@ def dominance_weights(segments: list[dict], n_frames: int, fps: float, visemes: 
     return (weights / weights.sum(axis=1, keepdims=True)).astype(np.float32)
 
 
-def timeline_weights(phones: list[dict], table: dict[str, str], visemes: list[str], fps: float,
-                     interpolation: str,
-                     params: TimelineParams) -> tuple[np.ndarray, list[dict], list[dict]]:
+def timeline_weights(
+    phones: list[dict],
+    table: dict[str, str],
+    visemes: list[str],
+    fps: float,
+    interpolation: str = "sine",
+    params: Params = Params(),
+) -> tuple[np.ndarray, list[dict], list[dict]]:
     """The whole method: (weights (n_frames, n_visemes) float32, keyframes, segments).
 
     interpolation : a name from `INTERPOLATIONS`.  params : the timeline stage's Params.
     """
     if interpolation not in INTERPOLATIONS:
-        raise InputError(f"render.interpolation {interpolation!r} is unknown; use one of "
-                         f"{', '.join(INTERPOLATIONS)}")
+        raise InputError(
+            f"render.interpolation {interpolation!r} is unknown; use one of "
+            f"{', '.join(INTERPOLATIONS)}"
+        )
     if fps <= 0:
         raise InputError(f"render.fps must be positive, got {fps}")
     if not phones:
@@ -169,8 +204,13 @@ def timeline_weights(phones: list[dict], table: dict[str, str], visemes: list[st
     return weights, keys, segments
 
 
-def plot(path: Path, weights: np.ndarray, fps: float, visemes: list[str],
-         audio: tuple[np.ndarray, int] | None) -> None:
+def plot(
+    path: Path,
+    weights: np.ndarray,
+    fps: float,
+    visemes: list[str],
+    audio: tuple[np.ndarray, int] | None,
+) -> None:
     """The weights over the waveform, one line per viseme that is ever used."""
     fig = figure(12, 4)
     axis = fig.subplots()

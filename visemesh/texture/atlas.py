@@ -2,6 +2,7 @@
 triangle, with their barycentric coordinates, and which part (skin, teeth, ...) each
 triangle and texel belongs to.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -21,9 +22,9 @@ class AtlasRaster:
     """Which texels of a size x size texture lie in which atlas triangle, and where in it."""
 
     size: int
-    texel: np.ndarray      # (p,) int64 flat index row * size + col, unique, sorted
-    tri: np.ndarray        # (p,) int32 triangle (face) index
-    bary: np.ndarray       # (p, 3) float32 barycentric weights of the triangle's corners
+    texel: np.ndarray  # (p,) int64 flat index row * size + col, unique, sorted
+    tri: np.ndarray  # (p,) int32 triangle (face) index
+    bary: np.ndarray  # (p, 3) float32 barycentric weights of the triangle's corners
 
 
 _RASTER_CACHE: OrderedDict = OrderedDict()
@@ -39,8 +40,13 @@ def rasterise_atlas(uv: np.ndarray, faces_uv: Faces, size: int) -> AtlasRaster:
     uv : (k, 2) float32 in [0, 1], v up.  faces_uv : (m, 3) int32.  size : texels per side.
     Texel (row r, col c) has its centre at u = (c + 0.5) / size, v = 1 - (r + 0.5) / size.
     """
-    key = (hashlib.sha256(np.ascontiguousarray(uv, np.float32).tobytes()
-                          + np.ascontiguousarray(faces_uv, np.int32).tobytes()).hexdigest(), size)
+    key = (
+        hashlib.sha256(
+            np.ascontiguousarray(uv, np.float32).tobytes()
+            + np.ascontiguousarray(faces_uv, np.int32).tobytes()
+        ).hexdigest(),
+        size,
+    )
     with _RASTER_LOCK:
         if key in _RASTER_CACHE:
             _RASTER_CACHE.move_to_end(key)

@@ -3,6 +3,7 @@ into the photo, kept where the camera sees it clear of edges, outline and backdr
 taken from the neutral's texture or filled per part (the method: stages/bake.py, docs/method.md).
 Also the forward model, `render_view`, that makes photos of a textured mesh.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -18,37 +19,51 @@ from visemesh.registration.generic_face import SKIN
 from visemesh.texture.atlas import AtlasRaster, face_parts, rasterise_atlas
 from visemesh.texture.camera import Camera, project, project_xyz
 from visemesh.texture.fill import inpaint_by_part, pull_push
-from visemesh.texture.visibility import (BACKDROP_MAX_COVER, backdrop_pixels, depth_buffer,
-                                         edge_pixels, outline_pixels, widen)
+from visemesh.texture.visibility import (
+    BACKDROP_MAX_COVER,
+    backdrop_pixels,
+    depth_buffer,
+    edge_pixels,
+    outline_pixels,
+    widen,
+)
 
 # Coverage codes, one per texel: seen in this viseme's photo, filled from the neutral's
 # texture, inside the atlas but seen in no photo (inpainted), outside every chart.
 SEEN, FROM_NEUTRAL, INPAINTED, OUTSIDE = 255, 128, 64, 0
-NEUTRAL_OFFSET_MAX = 0.03   # the most (linear, per channel) a neutral texel is shifted to
-                            # meet this photo's light
-TEXEL_CHUNK = 1 << 17   # texels per bake work item: fits in cache with its temporaries
+NEUTRAL_OFFSET_MAX = 0.03  # the most (linear, per channel) a neutral texel is shifted to
+# meet this photo's light
+TEXEL_CHUNK = 1 << 17  # texels per bake work item: fits in cache with its temporaries
 
 
 @dataclass(frozen=True)
 class Params:
     """How `bake_texture` decides which texels a photo sees (the bake stage's parameters)."""
 
-    depth_tolerance_m: float = 0.002     # a texel within this of the depth buffer is visible
-    depth_buffer_px: int = 1024          # longest side of the depth buffer (coarser = faster)
-    min_cos: float = 0.15                # texels seen more obliquely than ~81 deg are not used
-    edge_margin_m: float = 0.0005        # skin texels this near (on the surface) to where the
-    edge_jump_m: float = 0.004           # photo's depth jumps by this much come from the neutral
-    mouth_edge_margin_m: float = 0.002   # teeth, tongue, cavity texels this near: their part's fill
-    outline_margin_m: float = 0.001      # texels this near the mesh's outline in view: unseen,
-                                         # where the photo's backdrop is not found
-    backdrop_from_border: bool = True    # texels on the photo's backdrop (the border's plain
-                                         # colour, reached from the border): unseen
+    depth_tolerance_m: float = 0.002  # a texel within this of the depth buffer is visible
+    depth_buffer_px: int = 1024  # longest side of the depth buffer (coarser = faster)
+    min_cos: float = 0.15  # texels seen more obliquely than ~81 deg are not used
+    edge_margin_m: float = 0.0005  # skin texels this near (on the surface) to where the
+    edge_jump_m: float = 0.004  # photo's depth jumps by this much come from the neutral
+    mouth_edge_margin_m: float = 0.002  # teeth, tongue, cavity texels this near: their part's fill
+    outline_margin_m: float = 0.001  # texels this near the mesh's outline in view: unseen,
+    # where the photo's backdrop is not found
+    backdrop_from_border: bool = True  # texels on the photo's backdrop (the border's plain
+    # colour, reached from the border): unseen
 
     def __post_init__(self) -> None:
-        check_params(self, counts=("depth_buffer_px",),
-                     non_negative=("depth_tolerance_m", "edge_margin_m", "edge_jump_m",
-                                   "mouth_edge_margin_m", "outline_margin_m"),
-                     ranges={"min_cos": (-1, 1)})
+        check_params(
+            self,
+            counts=("depth_buffer_px",),
+            non_negative=(
+                "depth_tolerance_m",
+                "edge_margin_m",
+                "edge_jump_m",
+                "mouth_edge_margin_m",
+                "outline_margin_m",
+            ),
+            ranges={"min_cos": (-1, 1)},
+        )
 
 
 def bilinear(image: Image, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -76,11 +91,20 @@ def bilinear(image: Image, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return top
 
 
-def bake_texture(photo: Image, vertices: Points, faces: Faces, uv: np.ndarray, faces_uv: Faces,
-                 cam: Camera, size: int, neutral: Image | None = None,
-                 params: Params = Params(), neutral_seen: np.ndarray | None = None,
-                 part: np.ndarray | None = None, texel_codes: np.ndarray | None = None
-                 ) -> tuple[Image, np.ndarray]:
+def bake_texture(
+    photo: Image,
+    vertices: Points,
+    faces: Faces,
+    uv: np.ndarray,
+    faces_uv: Faces,
+    cam: Camera,
+    size: int,
+    neutral: Image | None = None,
+    params: Params = Params(),
+    neutral_seen: np.ndarray | None = None,
+    part: np.ndarray | None = None,
+    texel_codes: np.ndarray | None = None,
+) -> tuple[Image, np.ndarray]:
     """Bake a photo into the atlas.
 
     photo    : (h, w, 3) float32 linear, h, w == cam.height, cam.width.
@@ -99,8 +123,10 @@ def bake_texture(photo: Image, vertices: Points, faces: Faces, uv: np.ndarray, f
     faces = np.asarray(faces, np.int64)
     faces_uv = np.asarray(faces_uv, np.int64)
     if len(faces) != len(faces_uv):
-        raise InputError(f"atlas has {len(faces_uv)} triangles, the fitted mesh {len(faces)}; "
-                         f"the atlas must be made from the same template (re-run uv_atlas)")
+        raise InputError(
+            f"atlas has {len(faces_uv)} triangles, the fitted mesh {len(faces)}; "
+            f"the atlas must be made from the same template (re-run uv_atlas)"
+        )
     raster = rasterise_atlas(uv, faces_uv, size)
     v = np.asarray(vertices, np.float64)
     face_part = None if part is None else face_parts(faces, part)
@@ -124,16 +150,19 @@ def bake_texture(photo: Image, vertices: Points, faces: Faces, uv: np.ndarray, f
             unseen = backdrop
     if unseen is None:
         unseen = outline_pixels(zbuf, params.outline_margin_m * px_per_m)
-    edges = (widen(jumps, params.edge_margin_m * px_per_m)
-             | 2 * widen(jumps, params.mouth_edge_margin_m * px_per_m)
-             | 4 * unseen).astype(np.uint8)
+    edges = (
+        widen(jumps, params.edge_margin_m * px_per_m)
+        | 2 * widen(jumps, params.mouth_edge_margin_m * px_per_m)
+        | 4 * unseen
+    ).astype(np.uint8)
     # Obliquity per triangle (they are small): its normal against the direction to the camera,
     # either side, since the depth test already rejects the far side of the head.
     tri_v = v[faces]
     normal = np.cross(tri_v[:, 1] - tri_v[:, 0], tri_v[:, 2] - tri_v[:, 0])
     view = cam.centre - tri_v.mean(axis=1)
     cos = np.abs((normal * view).sum(axis=1)) / np.maximum(
-        np.linalg.norm(normal, axis=1) * np.linalg.norm(view, axis=1), 1e-20)
+        np.linalg.norm(normal, axis=1) * np.linalg.norm(view, axis=1), 1e-20
+    )
     facing = cos >= params.min_cos
     columns = [np.ascontiguousarray(v[:, d], np.float32) for d in range(3)]
     photo = np.ascontiguousarray(photo, np.float32)
@@ -143,8 +172,21 @@ def bake_texture(photo: Image, vertices: Points, faces: Faces, uv: np.ndarray, f
     spans = [(i, min(i + TEXEL_CHUNK, n)) for i in range(0, n, TEXEL_CHUNK)]
 
     def one(span: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-        return _bake_span(raster, span, faces, columns, facing, cam, zbuf, edges, scale, photo,
-                          params.depth_tolerance_m, labels, face_part)
+        return _bake_span(
+            raster,
+            span,
+            faces,
+            columns,
+            facing,
+            cam,
+            zbuf,
+            edges,
+            scale,
+            photo,
+            params.depth_tolerance_m,
+            labels,
+            face_part,
+        )
 
     results = thread_map(one, spans)
     visible = np.concatenate([r[0] for r in results]) if results else np.zeros(0, bool)
@@ -158,7 +200,7 @@ def bake_texture(photo: Image, vertices: Points, faces: Faces, uv: np.ndarray, f
     coverage[seen] = SEEN
     codes = texel_codes
     if codes is None and face_part is not None:
-        codes = face_part[raster.tri]          # texel_parts, from the faces' parts above
+        codes = face_part[raster.tri]  # texel_parts, from the faces' parts above
     skin = np.ones(n, bool) if codes is None else codes == SKIN
     # The mouth's parts seen near an edge are left to their part's fill: the neutral's mouth is
     # closed, so what its photo showed over them is lip.
@@ -184,8 +226,9 @@ def bake_texture(photo: Image, vertices: Points, faces: Faces, uv: np.ndarray, f
         have = np.zeros(size * size, bool)
         have[both] = True
         offset = pull_push(diff.reshape(size, size, 3), have.reshape(size, size)).reshape(-1, 3)
-        texture[take] = flat_neutral[take] + np.clip(offset[take], -NEUTRAL_OFFSET_MAX,
-                                                      NEUTRAL_OFFSET_MAX)
+        texture[take] = flat_neutral[take] + np.clip(
+            offset[take], -NEUTRAL_OFFSET_MAX, NEUTRAL_OFFSET_MAX
+        )
         coverage[take] = FROM_NEUTRAL
     texture = texture.reshape(size, size, 3)
     coverage = coverage.reshape(size, size)
@@ -197,11 +240,21 @@ def bake_texture(photo: Image, vertices: Points, faces: Faces, uv: np.ndarray, f
     return pull_push(texture, known), coverage
 
 
-def _bake_span(raster: AtlasRaster, span: tuple[int, int], faces: np.ndarray,
-               columns: list[np.ndarray], facing: np.ndarray, cam: Camera, zbuf: np.ndarray,
-               edges: np.ndarray, scale: float, photo: Image, tolerance_m: float,
-               labels: np.ndarray | None = None, face_part: np.ndarray | None = None
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _bake_span(
+    raster: AtlasRaster,
+    span: tuple[int, int],
+    faces: np.ndarray,
+    columns: list[np.ndarray],
+    facing: np.ndarray,
+    cam: Camera,
+    zbuf: np.ndarray,
+    edges: np.ndarray,
+    scale: float,
+    photo: Image,
+    tolerance_m: float,
+    labels: np.ndarray | None = None,
+    face_part: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Texels raster[span]: whether each is seen (n,) bool, whether it is seen near an
     occlusion edge (n,) bool, and the colours of the seen ones (seen, 3). Given the depth
     buffer's part `labels` (made from `face_part`), a texel is seen only where the nearest
@@ -210,13 +263,23 @@ def _bake_span(raster: AtlasRaster, span: tuple[int, int], faces: np.ndarray,
     lo, hi = span
     tri = raster.tri[lo:hi]
     b = raster.bary[lo:hi]
-    corner = np.take(faces, tri, axis=0)                             # (n, 3) vertex indices
+    corner = np.take(faces, tri, axis=0)  # (n, 3) vertex indices
     # The texel's 3D point: the same barycentric (s, t) on this viseme's triangle.
-    xyz = [np.take(c, corner[:, 0]) * b[:, 0] + np.take(c, corner[:, 1]) * b[:, 1]
-           + np.take(c, corner[:, 2]) * b[:, 2] for c in columns]
+    xyz = [
+        np.take(c, corner[:, 0]) * b[:, 0]
+        + np.take(c, corner[:, 1]) * b[:, 1]
+        + np.take(c, corner[:, 2]) * b[:, 2]
+        for c in columns
+    ]
     pu, pv, z = project_xyz(*xyz, cam)
-    visible = ((z > 1e-6) & (pu >= -0.5) & (pu <= cam.width - 0.5)
-               & (pv >= -0.5) & (pv <= cam.height - 0.5) & np.take(facing, tri))
+    visible = (
+        (z > 1e-6)
+        & (pu >= -0.5)
+        & (pu <= cam.width - 0.5)
+        & (pv >= -0.5)
+        & (pv <= cam.height - 0.5)
+        & np.take(facing, tri)
+    )
     hd, wd = zbuf.shape
     dx = np.clip(np.rint((pu + 0.5) * scale - 0.5), 0, wd - 1).astype(np.int64)
     dy = np.clip(np.rint((pv + 0.5) * scale - 0.5), 0, hd - 1).astype(np.int64)
@@ -231,8 +294,15 @@ def _bake_span(raster: AtlasRaster, span: tuple[int, int], faces: np.ndarray,
     return visible, near_edge, bilinear(photo, pu[visible], pv[visible])
 
 
-def render_view(vertices: Points, faces: Faces, uv: np.ndarray, faces_uv: Faces,
-                texture: Image, cam: Camera, background: float = 0.0) -> Image:
+def render_view(
+    vertices: Points,
+    faces: Faces,
+    uv: np.ndarray,
+    faces_uv: Faces,
+    texture: Image,
+    cam: Camera,
+    background: float = 0.0,
+) -> Image:
     """The forward model of `bake_texture`: what the camera sees of a textured mesh.
 
     Rasterises the mesh in distorted pixel space with a z-buffer, interpolates UV

@@ -2,6 +2,7 @@
 distortion, pose in the scanner frame) and the projection of scanner-frame points into its
 photo's pixels.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -11,8 +12,21 @@ import numpy as np
 from pipeline import InputError
 from visemesh.formats import Points
 
-CALIBRATION_FIELDS = ("width", "height", "fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3",
-                      "rotation", "translation")
+CALIBRATION_FIELDS = (
+    "width",
+    "height",
+    "fx",
+    "fy",
+    "cx",
+    "cy",
+    "k1",
+    "k2",
+    "p1",
+    "p2",
+    "k3",
+    "rotation",
+    "translation",
+)
 
 
 @dataclass(frozen=True)
@@ -53,30 +67,41 @@ def parse_camera(data: dict, name: str = "camera.json") -> Camera:
         raise InputError(f"{name}: a JSON object expected, got {type(data).__name__}")
     missing = [f for f in CALIBRATION_FIELDS if f not in data]
     if missing:
-        raise InputError(f"{name}: missing calibration fields {missing}; the file needs "
-                         f"{list(CALIBRATION_FIELDS)} (OpenCV intrinsics, distortion and pose)")
+        raise InputError(
+            f"{name}: missing calibration fields {missing}; the file needs "
+            f"{list(CALIBRATION_FIELDS)} (OpenCV intrinsics, distortion and pose)"
+        )
     try:
         values = {f: float(data[f]) for f in CALIBRATION_FIELDS[2:11]}
         width, height = int(data["width"]), int(data["height"])
         rot = np.asarray(data["rotation"], np.float64)
         trans = np.asarray(data["translation"], np.float64)
     except (TypeError, ValueError):
-        raise InputError(f"{name}: calibration fields must be numbers (rotation 3x3, "
-                         f"translation 3)") from None
+        raise InputError(
+            f"{name}: calibration fields must be numbers (rotation 3x3, translation 3)"
+        ) from None
     if rot.shape != (3, 3) or trans.shape != (3,):
-        raise InputError(f"{name}: rotation must be 3x3 and translation 3 numbers, got "
-                         f"{list(rot.shape)} and {list(trans.shape)}")
+        raise InputError(
+            f"{name}: rotation must be 3x3 and translation 3 numbers, got "
+            f"{list(rot.shape)} and {list(trans.shape)}"
+        )
     if not np.allclose(rot @ rot.T, np.eye(3), atol=1e-4) or np.linalg.det(rot) < 0:
-        raise InputError(f"{name}: rotation is not a rotation matrix (R R^T != I or det < 0); "
-                         f"re-export the calibration")
+        raise InputError(
+            f"{name}: rotation is not a rotation matrix (R R^T != I or det < 0); "
+            f"re-export the calibration"
+        )
     if width <= 0 or height <= 0 or values["fx"] <= 0 or values["fy"] <= 0:
         raise InputError(f"{name}: width, height, fx and fy must be positive")
-    return Camera(width=width, height=height, rotation=tuple(map(tuple, rot.tolist())),
-                  translation=tuple(trans.tolist()), **values)
+    return Camera(
+        width=width,
+        height=height,
+        rotation=tuple(map(tuple, rot.tolist())),
+        translation=tuple(trans.tolist()),
+        **values,
+    )
 
 
-def project(points: Points, cam: Camera, dtype: type = np.float64
-            ) -> tuple[np.ndarray, np.ndarray]:
+def project(points: Points, cam: Camera, dtype: type = np.float64) -> tuple[np.ndarray, np.ndarray]:
     """Project scanner-frame points into the photo.
 
     points : (n, 3) float, metres.  dtype : working precision (float32 is enough for texels:
@@ -89,8 +114,9 @@ def project(points: Points, cam: Camera, dtype: type = np.float64
     return np.stack([u, v], axis=1), z
 
 
-def project_xyz(x: np.ndarray, y: np.ndarray, z: np.ndarray, cam: Camera
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def project_xyz(
+    x: np.ndarray, y: np.ndarray, z: np.ndarray, cam: Camera
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """`project` on coordinate columns (n,) each, in their dtype: returns columns u, v, depth.
 
     Columns rather than (n, 3) rows because every step is then a contiguous 1-D operation.

@@ -2,6 +2,7 @@
 its four corner patches, the patches' median colours, automatic detection
 (colour-checker-detection's segmentation), and the chart's reference colours.
 """
+
 from __future__ import annotations
 
 import math
@@ -16,15 +17,24 @@ from visemesh.formats import Image
 # row (k-1) // 6. Corner patches in the order chart_corners_px gives them.
 GRID_COLUMNS, GRID_ROWS = 6, 4
 CORNER_PATCHES = (1, 6, 24, 19)
-CORNER_GRID = np.array([[(k - 1) % GRID_COLUMNS, (k - 1) // GRID_COLUMNS]
-                        for k in CORNER_PATCHES], np.float64)
-INNER_FRACTION = 0.4      # of the patch pitch: well inside a patch (patches are ~85 % of it)
+CORNER_GRID = np.array(
+    [[(k - 1) % GRID_COLUMNS, (k - 1) // GRID_COLUMNS] for k in CORNER_PATCHES], np.float64
+)
+INNER_FRACTION = 0.4  # of the patch pitch: well inside a patch (patches are ~85 % of it)
 SAMPLES_PER_SIDE = 9
 # colour-science's 24-patch charts (a test keeps the list true): `check` knows these names
 # without importing colour-science, which takes seconds; another name is looked up there.
-CHARTS_24 = ("ColorChecker 1976", "ColorChecker 2005", "BabelColor Average",
-             "ColorChecker24 - Before November 2014", "ColorChecker24 - After November 2014",
-             "babel_average", "cc2005", "ccb2014", "cca2014")
+CHARTS_24 = (
+    "ColorChecker 1976",
+    "ColorChecker 2005",
+    "BabelColor Average",
+    "ColorChecker24 - Before November 2014",
+    "ColorChecker24 - After November 2014",
+    "babel_average",
+    "cc2005",
+    "ccb2014",
+    "cca2014",
+)
 
 
 def reference_rgb(chart: str) -> np.ndarray:
@@ -32,16 +42,27 @@ def reference_rgb(chart: str) -> np.ndarray:
     import colour
 
     if chart not in colour.CCS_COLOURCHECKERS:
-        raise InputError(f"session [camera] chart {chart!r} is unknown; use a colour-science "
-                         f"chart name such as 'ColorChecker24 - After November 2014'")
+        raise InputError(
+            f"session [camera] chart {chart!r} is unknown; use a colour-science "
+            f"chart name such as 'ColorChecker24 - After November 2014'"
+        )
     cc = colour.CCS_COLOURCHECKERS[chart]
     xyY = np.array(list(cc.data.values()), np.float64)
     if len(xyY) != 24:
-        raise InputError(f"session [camera] chart {chart!r} has {len(xyY)} patches; "
-                         f"only 24-patch charts are supported")
-    return np.asarray(colour.XYZ_to_RGB(colour.xyY_to_XYZ(xyY), "sRGB", illuminant=cc.illuminant,
-                                        chromatic_adaptation_transform="Bradford",
-                                        apply_cctf_encoding=False), np.float64)
+        raise InputError(
+            f"session [camera] chart {chart!r} has {len(xyY)} patches; "
+            f"only 24-patch charts are supported"
+        )
+    return np.asarray(
+        colour.XYZ_to_RGB(
+            colour.xyY_to_XYZ(xyY),
+            "sRGB",
+            illuminant=cc.illuminant,
+            chromatic_adaptation_transform="Bradford",
+            apply_cctf_encoding=False,
+        ),
+        np.float64,
+    )
 
 
 def homography(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
@@ -58,8 +79,9 @@ def homography(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
 def patch_centres(corners_px: np.ndarray) -> np.ndarray:
     """Pixel centres (24, 2) of patches 1..24 from the centres of patches 1, 6, 24, 19 (4, 2)."""
     h = homography(CORNER_GRID, corners_px)
-    grid = np.array([[k % GRID_COLUMNS, k // GRID_COLUMNS]
-                     for k in range(GRID_COLUMNS * GRID_ROWS)], np.float64)
+    grid = np.array(
+        [[k % GRID_COLUMNS, k // GRID_COLUMNS] for k in range(GRID_COLUMNS * GRID_ROWS)], np.float64
+    )
     return _apply_h(h, grid)
 
 
@@ -68,26 +90,31 @@ def _apply_h(h: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return p[:, :2] / p[:, 2:3]
 
 
-def patch_pixels(corners_px: np.ndarray, width: int, height: int
-                 ) -> tuple[np.ndarray, np.ndarray]:
+def patch_pixels(corners_px: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
     """The pixels each patch is sampled at: columns and rows (24, 81) int, patch order 1..24.
 
     corners_px : (4, 2) float, x = column, y = row: centres of patches 1, 6, 24, 19.
     Raises InputError if a patch leaves a width x height photo.
     """
     h = homography(CORNER_GRID, corners_px)
-    offsets = (np.linspace(-0.5, 0.5, SAMPLES_PER_SIDE) * INNER_FRACTION)
+    offsets = np.linspace(-0.5, 0.5, SAMPLES_PER_SIDE) * INNER_FRACTION
     ox, oy = np.meshgrid(offsets, offsets)
     lattice = np.c_[ox.ravel(), oy.ravel()]
     cols, rows = [], []
     for k in range(24):
-        with np.errstate(all="ignore"):     # corners on one line: no homography, refused below
+        with np.errstate(all="ignore"):  # corners on one line: no homography, refused below
             pts = _apply_h(h, lattice + [k % GRID_COLUMNS, k // GRID_COLUMNS])
-        inside = np.isfinite(pts).all() and np.all(np.rint(pts) >= 0) \
-            and np.rint(pts[:, 0]).max() < width and np.rint(pts[:, 1]).max() < height
+        inside = (
+            np.isfinite(pts).all()
+            and np.all(np.rint(pts) >= 0)
+            and np.rint(pts[:, 0]).max() < width
+            and np.rint(pts[:, 1]).max() < height
+        )
         if not inside:
-            raise InputError(f"chart patch {k + 1} lies outside the photo ({width}x{height}); "
-                             f"check session [camera] chart_corners_px")
+            raise InputError(
+                f"chart patch {k + 1} lies outside the photo ({width}x{height}); "
+                f"check session [camera] chart_corners_px"
+            )
         cols.append(np.rint(pts[:, 0]).astype(int))
         rows.append(np.rint(pts[:, 1]).astype(int))
     return np.array(cols), np.array(rows)
@@ -141,10 +168,10 @@ def detect_chart(display_rgb: Image) -> list[np.ndarray]:
         outer = np.array([[-0.5, -0.5], [5.5, -0.5], [5.5, 3.5], [-0.5, 3.5]])
         h = homography(outer, quad)
         centres = _apply_h(h, CORNER_GRID)
-        for turn in (0, 2):   # the chart and the same chart turned 180 deg
+        for turn in (0, 2):  # the chart and the same chart turned 180 deg
             order = np.roll(centres, -turn, axis=0)
             candidates.append(order)
-            candidates.append(order[[1, 0, 3, 2]])   # mirrored reading, for a flipped image
+            candidates.append(order[[1, 0, 3, 2]])  # mirrored reading, for a flipped image
     return candidates
 
 
@@ -164,21 +191,29 @@ def chart_corners(value: Any) -> np.ndarray | None:
     chart); InputError for anything but 4 [x, y] pairs of finite numbers."""
     if isinstance(value, (list, tuple)) and len(value) == 0:
         return None
-    number = (lambda c: isinstance(c, (int, float)) and not isinstance(c, bool)
-              and math.isfinite(c))
-    if not (isinstance(value, (list, tuple)) and len(value) == 4
-            and all(isinstance(p, (list, tuple)) and len(p) == 2 and all(map(number, p))
-                    for p in value)):
-        raise InputError(f"session [camera] chart_corners_px: 4 [x, y] pairs expected (centres "
-                         f"of patches 1, 6, 24, 19 in the photo's pixels, finite numbers), got "
-                         f"{value!r}; fix them, or write [] to find the chart automatically")
+
+    def number(c) -> bool:
+        return isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c)
+
+    if not (
+        isinstance(value, (list, tuple))
+        and len(value) == 4
+        and all(isinstance(p, (list, tuple)) and len(p) == 2 and all(map(number, p)) for p in value)
+    ):
+        raise InputError(
+            f"session [camera] chart_corners_px: 4 [x, y] pairs expected (centres "
+            f"of patches 1, 6, 24, 19 in the photo's pixels, finite numbers), got "
+            f"{value!r}; fix them, or write [] to find the chart automatically"
+        )
     return np.asarray(value, np.float64)
 
 
 def check_chart(chart: str) -> None:
     """InputError unless ``chart`` names a 24-patch chart colour-science knows."""
     if not isinstance(chart, str):
-        raise InputError(f"session [camera] chart {chart!r} is not a chart name; use e.g. "
-                         f"'ColorChecker24 - After November 2014'")
+        raise InputError(
+            f"session [camera] chart {chart!r} is not a chart name; use e.g. "
+            f"'ColorChecker24 - After November 2014'"
+        )
     if chart not in CHARTS_24:
         reference_rgb(chart)

@@ -8,6 +8,7 @@ Coloration Technology 120, 19-25.
 Finlayson, G. D., Mackiewicz, M., Hurlbert, A. (2015). Color Correction Using Root-Polynomial
 Regression. IEEE Transactions on Image Processing 24(5), 1460-1470.
 """
+
 from __future__ import annotations
 
 from typing import Any
@@ -16,8 +17,13 @@ import numpy as np
 
 from pipeline import InputError
 from visemesh.formats import Image
-from visemesh.texture.chart import (NoChartFound, detect_chart, patch_names, reference_rgb,
-                                    sample_patches)
+from visemesh.texture.chart import (
+    NoChartFound,
+    detect_chart,
+    patch_names,
+    reference_rgb,
+    sample_patches,
+)
 from visemesh.texture.images import srgb_encode
 from visemesh.texture.photos import WORKING_SPACE
 
@@ -38,8 +44,9 @@ CORRECTION_METHODS = {
 MAX_DEGREE = {"Finlayson 2015": 4, "Vandermonde": 7}
 
 
-def fit_correction(measured: np.ndarray, reference: np.ndarray, method: str = "Cheung 2004",
-                   degree: int = 2) -> np.ndarray:
+def fit_correction(
+    measured: np.ndarray, reference: np.ndarray, method: str = "Cheung 2004", degree: int = 2
+) -> np.ndarray:
     """Fit a colour correction from measured to reference patch colours.
 
     measured, reference : (24, 3) float64, linear Rec.709.
@@ -48,10 +55,15 @@ def fit_correction(measured: np.ndarray, reference: np.ndarray, method: str = "C
     import colour
 
     if method not in CORRECTION_METHODS:
-        raise InputError(f"colour method {method!r} is unknown; choose one of "
-                         f"{sorted(CORRECTION_METHODS)}")
-    return np.asarray(colour.characterisation.matrix_colour_correction(
-        measured, reference, method=method, **_colour_kwargs(method, degree)), np.float64)
+        raise InputError(
+            f"colour method {method!r} is unknown; choose one of {sorted(CORRECTION_METHODS)}"
+        )
+    return np.asarray(
+        colour.characterisation.matrix_colour_correction(
+            measured, reference, method=method, **_colour_kwargs(method, degree)
+        ),
+        np.float64,
+    )
 
 
 def polynomial_terms(method: str, degree: int) -> int:
@@ -59,25 +71,31 @@ def polynomial_terms(method: str, degree: int) -> int:
     import colour
 
     if method not in CORRECTION_METHODS:
-        raise InputError(f"colour method {method!r} is unknown; choose one of "
-                         f"{sorted(CORRECTION_METHODS)}")
-    return int(colour.characterisation.polynomial_expansion(
-        np.ones(3), method=method, **_colour_kwargs(method, degree)).shape[-1])
+        raise InputError(
+            f"colour method {method!r} is unknown; choose one of {sorted(CORRECTION_METHODS)}"
+        )
+    return int(
+        colour.characterisation.polynomial_expansion(
+            np.ones(3), method=method, **_colour_kwargs(method, degree)
+        ).shape[-1]
+    )
 
 
-def apply_correction(rgb: np.ndarray, matrix: np.ndarray, method: str = "Cheung 2004",
-                     degree: int = 2) -> np.ndarray:
+def apply_correction(
+    rgb: np.ndarray, matrix: np.ndarray, method: str = "Cheung 2004", degree: int = 2
+) -> np.ndarray:
     """Apply a correction from `fit_correction` to (..., 3) linear RGB; same shape, float32."""
     import colour
 
     out = colour.characterisation.apply_matrix_colour_correction(
-        np.asarray(rgb, np.float64), matrix, method=method, **_colour_kwargs(method, degree))
+        np.asarray(rgb, np.float64), matrix, method=method, **_colour_kwargs(method, degree)
+    )
     return np.asarray(out, np.float32)
 
 
-NEUTRAL_PATCHES = slice(18, 24)      # patches 19..24: white to black
-CLIP_LEVEL = 0.98                    # a channel whose brightest pixel reaches this (linear, of
-                                     # 1.0) may be clipped there
+NEUTRAL_PATCHES = slice(18, 24)  # patches 19..24: white to black
+CLIP_LEVEL = 0.98  # a channel whose brightest pixel reaches this (linear, of
+# 1.0) may be clipped there
 
 
 def clipped_patches(image: Image, measured: np.ndarray) -> np.ndarray:
@@ -91,8 +109,9 @@ def clipped_patches(image: Image, measured: np.ndarray) -> np.ndarray:
     return (np.asarray(measured) >= ceiling * (1.0 - 1e-3)) & at_top
 
 
-def fit_grey_ramp(measured: np.ndarray, reference: np.ndarray,
-                  clipped: np.ndarray | None = None) -> list[tuple[list, list]]:
+def fit_grey_ramp(
+    measured: np.ndarray, reference: np.ndarray, clipped: np.ndarray | None = None
+) -> list[tuple[list, list]]:
     """Per-channel tone curve taking the measured grey ramp onto the reference one.
 
     A camera's response is rarely the encoding it claims (a gamma off, a soft shoulder); a
@@ -114,9 +133,11 @@ def fit_grey_ramp(measured: np.ndarray, reference: np.ndarray,
         keep = np.r_[True, (np.diff(m) > 1e-4)] & np.r_[True, np.diff(r) > 0]
         m, r = m[keep], r[keep]
         if len(m) < 2:
-            raise InputError("chart: the grey patches (19-24) are all alike; the chart is "
-                             "over- or under-exposed or not a ColorChecker: fix the exposure "
-                             "or set params colour.linearise = false")
+            raise InputError(
+                "chart: the grey patches (19-24) are all alike; the chart is "
+                "over- or under-exposed or not a ColorChecker: fix the exposure "
+                "or set params colour.linearise = false"
+            )
         curves.append((m.tolist(), r.tolist()))
     return curves
 
@@ -168,15 +189,23 @@ def find_chart(image: Image, reference: np.ndarray, name: str) -> np.ndarray:
         if err < best_err:
             best, best_err = corners, err
     if best is None:
-        raise NoChartFound(f"{name}: no 24-patch colour chart found; make sure the whole chart "
-                           f"is in the photo, or give its corners in session [camera] "
-                           f"chart_corners_px = [[x, y] of patch 1, 6, 24, 19 centres]")
+        raise NoChartFound(
+            f"{name}: no 24-patch colour chart found; make sure the whole chart "
+            f"is in the photo, or give its corners in session [camera] "
+            f"chart_corners_px = [[x, y] of patch 1, 6, 24, 19 centres]"
+        )
     return best
 
 
-def correct_photo(image: Image, chart: str, method: str, degree: int,
-                  corners_px: np.ndarray | None, name: str = "photo",
-                  linearise: bool = True) -> tuple[Image, dict]:
+def correct_photo(
+    image: Image,
+    chart: str,
+    method: str,
+    degree: int,
+    corners_px: np.ndarray | None,
+    name: str = "photo",
+    linearise: bool = True,
+) -> tuple[Image, dict]:
     """Find the chart, fit the correction and apply it.
 
     image : (h, w, 3) float32 linear Rec.709 (from `read_photo`).
@@ -189,8 +218,10 @@ def correct_photo(image: Image, chart: str, method: str, degree: int,
     else:
         corners = np.asarray(corners_px, np.float64)
         if corners.shape != (4, 2):
-            raise InputError(f"session [camera] chart_corners_px: 4 [x, y] pairs expected "
-                             f"(centres of patches 1, 6, 24, 19), got shape {corners.shape}")
+            raise InputError(
+                f"session [camera] chart_corners_px: 4 [x, y] pairs expected "
+                f"(centres of patches 1, 6, 24, 19), got shape {corners.shape}"
+            )
         found_by = "session chart_corners_px"
     measured = sample_patches(image, corners)
     before = delta_e2000(measured, reference)
@@ -198,10 +229,12 @@ def correct_photo(image: Image, chart: str, method: str, degree: int,
     usable = ~clipped.any(axis=1)
     terms = polynomial_terms(method, degree)
     if usable.sum() < terms:
-        raise InputError(f"{name}: {int((~usable).sum())} of the chart's 24 patches are clipped "
-                         f"(patches {[int(k) + 1 for k in np.flatnonzero(~usable)]}), too many for "
-                         f"colour method {method!r} with {terms} terms; expose the photo less or "
-                         f"choose a lower params colour.degree")
+        raise InputError(
+            f"{name}: {int((~usable).sum())} of the chart's 24 patches are clipped "
+            f"(patches {[int(k) + 1 for k in np.flatnonzero(~usable)]}), too many for "
+            f"colour method {method!r} with {terms} terms; expose the photo less or "
+            f"choose a lower params colour.degree"
+        )
     curves = fit_grey_ramp(measured, reference, clipped) if linearise else None
     if curves is not None:
         ramped = apply_grey_ramp(measured, curves).astype(np.float64)
@@ -220,24 +253,38 @@ def correct_photo(image: Image, chart: str, method: str, degree: int,
         "chart_found_by": found_by,
         "chart_corners_px": np.round(corners, 3).tolist(),
         "matrix": np.round(matrix, 9).tolist(),
-        "grey_ramp": None if curves is None else [
+        "grey_ramp": None
+        if curves is None
+        else [
             {"log_measured": np.round(m, 6).tolist(), "log_reference": np.round(r, 6).tolist()}
-            for m, r in curves],
+            for m, r in curves
+        ],
         "colour_space": WORKING_SPACE,
-        "patches": [{"patch": k + 1, "name": names[k],
-                     "measured_rgb": np.round(measured[k], 6).tolist(),
-                     "reference_rgb": np.round(reference[k], 6).tolist(),
-                     "de2000_before": round(float(before[k]), 4),
-                     "de2000_after": round(float(after[k]), 4),
-                     "clipped_channels": [int(c) for c in np.flatnonzero(clipped[k])]}
-                    for k in range(24)],
+        "patches": [
+            {
+                "patch": k + 1,
+                "name": names[k],
+                "measured_rgb": np.round(measured[k], 6).tolist(),
+                "reference_rgb": np.round(reference[k], 6).tolist(),
+                "de2000_before": round(float(before[k]), 4),
+                "de2000_after": round(float(after[k]), 4),
+                "clipped_channels": [int(c) for c in np.flatnonzero(clipped[k])],
+            }
+            for k in range(24)
+        ],
         "clipped_patches": [int(k) + 1 for k in np.flatnonzero(~usable)],
-        "de2000_before": {"mean": round(float(before.mean()), 4),
-                          "max": round(float(before.max()), 4)},
-        "de2000_after": {"mean": round(float(after[usable].mean()), 4),
-                         "max": round(float(after[usable].max()), 4)},
-        "de2000_after_all": {"mean": round(float(after.mean()), 4),
-                             "max": round(float(after.max()), 4)},
+        "de2000_before": {
+            "mean": round(float(before.mean()), 4),
+            "max": round(float(before.max()), 4),
+        },
+        "de2000_after": {
+            "mean": round(float(after[usable].mean()), 4),
+            "max": round(float(after[usable].max()), 4),
+        },
+        "de2000_after_all": {
+            "mean": round(float(after.mean()), 4),
+            "max": round(float(after.max()), 4),
+        },
     }
     return corrected, report
 
@@ -248,14 +295,28 @@ def apply_report(image: Image, report: dict) -> Image:
     curves = report.get("grey_ramp")
     if curves:
         image = apply_grey_ramp(image, [(c["log_measured"], c["log_reference"]) for c in curves])
-    return apply_correction(image, np.asarray(report["matrix"], np.float64), report["method"],
-                            report["degree"] or 1)
+    return apply_correction(
+        image, np.asarray(report["matrix"], np.float64), report["method"], report["degree"] or 1
+    )
 
 
 def borrowed_report(report: dict, source: str) -> dict:
     """The report of a photo corrected with `report`'s correction, fitted on photo `source`:
     the correction and its fit on that chart, and where it came from."""
-    keep = ("method", "degree", "chart", "matrix", "grey_ramp", "colour_space",
-            "de2000_before", "de2000_after", "de2000_after_all", "clipped_patches")
-    return {**{k: report[k] for k in keep if k in report},
-            "chart_found_by": None, "correction_from": source}
+    keep = (
+        "method",
+        "degree",
+        "chart",
+        "matrix",
+        "grey_ramp",
+        "colour_space",
+        "de2000_before",
+        "de2000_after",
+        "de2000_after_all",
+        "clipped_patches",
+    )
+    return {
+        **{k: report[k] for k in keep if k in report},
+        "chart_found_by": None,
+        "correction_from": source,
+    }

@@ -3,6 +3,7 @@
 
 Gortler, S. J., Grzeszczuk, R., Szeliski, R., Cohen, M. F. (1996). The Lumigraph. SIGGRAPH.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -11,8 +12,8 @@ from visemesh.formats import Image
 from visemesh.registration.generic_face import CAVITY, SKIN
 from visemesh.texture.atlas import AtlasRaster
 
-MIN_PART_SEEN = 0.01    # a mouth part seen clear of edges on fewer than this share of its
-                        # texels takes its colour from its samples near edges too
+MIN_PART_SEEN = 0.01  # a mouth part seen clear of edges on fewer than this share of its
+# texels takes its colour from its samples near edges too
 
 
 def pull_push(image: Image, known: np.ndarray) -> Image:
@@ -31,7 +32,7 @@ def pull_push(image: Image, known: np.ndarray) -> Image:
     colour[:h, :w][~known] = 0
     weight[:h, :w] = known
     levels = [(colour, weight)]
-    while levels[-1][1].shape[0] > 1:        # pull: 2x2 sums, as four strided adds
+    while levels[-1][1].shape[0] > 1:  # pull: 2x2 sums, as four strided adds
         col, wt = levels[-1]
         csum = col[0::2, 0::2] + col[1::2, 0::2] + col[0::2, 1::2] + col[1::2, 1::2]
         wsum = wt[0::2, 0::2] + wt[1::2, 0::2] + wt[0::2, 1::2] + wt[1::2, 1::2]
@@ -39,7 +40,7 @@ def pull_push(image: Image, known: np.ndarray) -> Image:
         csum *= (np.minimum(wsum, 1) / np.maximum(wsum, 1e-12))[..., None]
         levels.append((csum, np.minimum(wsum, 1)))
     filled = levels[-1][0] / np.maximum(levels[-1][1], 1e-12)[..., None]
-    for col, wt in reversed(levels[1:-1]):   # push: fill the holes from the coarser level
+    for col, wt in reversed(levels[1:-1]):  # push: fill the holes from the coarser level
         up = np.repeat(np.repeat(filled, 2, axis=0), 2, axis=1)
         filled = col + up * (1 - wt[..., None])
     # Finest level: only the unknown pixels take a value, straight from the parent cell.
@@ -59,13 +60,17 @@ def part_fill(samples: np.ndarray, code: int) -> np.ndarray:
     """
     if code == CAVITY and len(samples) >= 2:
         luma = samples @ np.array([0.2126, 0.7152, 0.0722])
-        samples = samples[np.argsort(luma, kind="stable")[:len(samples) // 2]]
+        samples = samples[np.argsort(luma, kind="stable")[: len(samples) // 2]]
     return np.median(samples, axis=0)
 
 
-def inpaint_by_part(texture: Image, known: np.ndarray, raster: AtlasRaster,
-                     codes: np.ndarray, weak: np.ndarray | None = None
-                     ) -> tuple[Image, np.ndarray]:
+def inpaint_by_part(
+    texture: Image,
+    known: np.ndarray,
+    raster: AtlasRaster,
+    codes: np.ndarray,
+    weak: np.ndarray | None = None,
+) -> tuple[Image, np.ndarray]:
     """Fill each part's unknown texels from that part's known texels alone.
 
     The atlas packs charts of different parts side by side, so one pull-push over the whole

@@ -4,6 +4,7 @@ EXR files are linear light (docs/design.md); PNG files are 8-bit display preview
 written through OpenImageIO without time stamps, so the same pixels give the same bytes (the
 cache's early cutoff depends on it).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -11,7 +12,6 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import InputError
-
 from visemesh.formats import Image
 
 LINEAR_SPACE = "lin_rec709_scene"
@@ -29,17 +29,19 @@ def srgb_decode(encoded: np.ndarray) -> np.ndarray:
     return np.where(x <= 0.04045, x / 12.92, np.power((x + 0.055) / 1.055, 2.4))
 
 
-def write_exr(path: Path, image: Image, half: bool = False,
-              colour_space: str = LINEAR_SPACE) -> None:
+def write_exr(
+    path: Path, image: Image, half: bool = False, colour_space: str = LINEAR_SPACE
+) -> None:
     """Write (h, w, 3) float linear RGB as OpenEXR (zip compression), no time stamp."""
     import OpenImageIO as oiio
 
     image = np.ascontiguousarray(image, np.float32)
-    spec = oiio.ImageSpec(image.shape[1], image.shape[0], image.shape[2],
-                          "half" if half else "float")
+    spec = oiio.ImageSpec(
+        image.shape[1], image.shape[0], image.shape[2], "half" if half else "float"
+    )
     spec.attribute("oiio:ColorSpace", colour_space)
     spec.attribute("compression", "zip")
-    spec.attribute("DateTime", "")     # else OpenEXR output stamps the time: not reproducible
+    spec.attribute("DateTime", "")  # else OpenEXR output stamps the time: not reproducible
     write_image(path, image, spec)
 
 
@@ -49,7 +51,7 @@ def write_png(path: Path, image: np.ndarray) -> None:
 
     image = np.asarray(image, np.uint8)
     if image.ndim == 2:
-        image = image[..., None]    # OpenImageIO misreads a 2-D buffer (scrambled rows)
+        image = image[..., None]  # OpenImageIO misreads a 2-D buffer (scrambled rows)
     image = np.ascontiguousarray(image)
     channels = image.shape[2]
     spec = oiio.ImageSpec(image.shape[1], image.shape[0], channels, "uint8")

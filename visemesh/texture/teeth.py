@@ -1,13 +1,14 @@
 """The upper teeth's colours pooled over the visemes whose mouths are open, and put back on an
 open viseme's texture (stages teeth and texture: why, in their docstrings).
 """
+
 from __future__ import annotations
 
 import numpy as np
 
 from visemesh.texture.fill import pull_push
 
-OPEN_MIN_M = 0.002    # inner lips further apart than this: the mouth is open
+OPEN_MIN_M = 0.002  # inner lips further apart than this: the mouth is open
 
 
 def mouth_opening_m(vertices: np.ndarray, landmarks: np.ndarray) -> float:
@@ -26,8 +27,9 @@ def pool_texels(textures: list[np.ndarray], texels: np.ndarray) -> np.ndarray:
     return np.median(flat, axis=0).astype(np.float32)
 
 
-def with_pooled_teeth(texture: np.ndarray, teeth: np.ndarray, known: np.ndarray,
-                      in_atlas: np.ndarray) -> tuple[np.ndarray, int]:
+def with_pooled_teeth(
+    texture: np.ndarray, teeth: np.ndarray, known: np.ndarray, in_atlas: np.ndarray
+) -> tuple[np.ndarray, int]:
     """`texture` (size, size, 3) with the texels `known` ((size, size) bool: the upper teeth's)
     taken from `teeth`; the texels outside the atlas's charts (`in_atlas` (size, size) bool:
     False) filled again from the charts (pull-push), so that sampling across a chart's border

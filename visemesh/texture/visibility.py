@@ -1,6 +1,7 @@
 """What a camera sees of a mesh, per pixel: its depth buffer (with the part nearest in each
 pixel), the mesh's outline and occlusion edges in the view, and the photo's plain backdrop.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -9,17 +10,17 @@ from visemesh.formats import Faces, Image, Points
 from visemesh.geometry.raster import rasterise
 from visemesh.texture.camera import Camera, project
 
-BACKDROP_BORDER_PX = 8      # the photo's border this wide is the backdrop's sample
+BACKDROP_BORDER_PX = 8  # the photo's border this wide is the backdrop's sample
 BACKDROP_MAX_SPREAD = 0.25  # a border whose colours spread more than this share of its level
-                            # is no plain backdrop (a room, a crop through the subject): off
-BACKDROP_TOLERANCE = 0.1    # a pixel within this share of the level (+ twice the spread) of
-                            # the border's colour, in every channel, is backdrop
-BACKDROP_MAX_COVER = 0.25   # backdrop over more of the mesh's pixels than this: not used
+# is no plain backdrop (a room, a crop through the subject): off
+BACKDROP_TOLERANCE = 0.1  # a pixel within this share of the level (+ twice the spread) of
+# the border's colour, in every channel, is backdrop
+BACKDROP_MAX_COVER = 0.25  # backdrop over more of the mesh's pixels than this: not used
 
 
-def depth_buffer(vertices: Points, faces: Faces, cam: Camera, max_px: int,
-                 face_part: np.ndarray | None = None
-                 ) -> tuple[np.ndarray, float, np.ndarray | None]:
+def depth_buffer(
+    vertices: Points, faces: Faces, cam: Camera, max_px: int, face_part: np.ndarray | None = None
+) -> tuple[np.ndarray, float, np.ndarray | None]:
     """The camera's nearest depth per pixel of a (possibly coarser) depth image.
 
     face_part : (m,) uint8 part code per face, or None.
@@ -48,6 +49,7 @@ def depth_buffer(vertices: Points, faces: Faces, cam: Camera, max_px: int,
 def widen(mask: np.ndarray, margin_px: float) -> np.ndarray:
     """(h, w) bool: the pixels within `margin_px` (a square's half side) of one of mask's."""
     from scipy import ndimage
+
     size = 2 * int(np.ceil(margin_px)) + 1
     return ndimage.maximum_filter(mask, size=size) if size > 1 else mask
 
@@ -55,6 +57,7 @@ def widen(mask: np.ndarray, margin_px: float) -> np.ndarray:
 def from_border(mask: np.ndarray) -> np.ndarray:
     """(h, w) bool: the pixels of mask's 4-connected regions that touch the image's border."""
     from scipy import ndimage
+
     labels, count = ndimage.label(mask)
     touching = np.zeros(count + 1, bool)
     touching[np.r_[labels[0], labels[-1], labels[:, 0], labels[:, -1]]] = True
@@ -66,6 +69,7 @@ def outline_pixels(zbuf: np.ndarray, margin_px: float) -> np.ndarray:
     """Pixels of a depth buffer (h, w) that the mesh covers within `margin_px` of where it
     ends against the nothing around it (its outline in this view), (h, w) bool."""
     from scipy import ndimage
+
     covered = np.isfinite(zbuf)
     # only the nothing around the mesh: holes in it (the eyes) are not its outline
     around = from_border(~covered)
@@ -87,8 +91,14 @@ def backdrop_pixels(photo: Image, shape: tuple[int, int], scale: float) -> np.nd
     """
     h, w = photo.shape[:2]
     b = BACKDROP_BORDER_PX
-    ring = np.concatenate([photo[:b].reshape(-1, 3), photo[-b:].reshape(-1, 3),
-                           photo[:, :b].reshape(-1, 3), photo[:, -b:].reshape(-1, 3)])
+    ring = np.concatenate(
+        [
+            photo[:b].reshape(-1, 3),
+            photo[-b:].reshape(-1, 3),
+            photo[:, :b].reshape(-1, 3),
+            photo[:, -b:].reshape(-1, 3),
+        ]
+    )
     level = np.median(ring, axis=0)
     spread = float((np.percentile(ring, 90, axis=0) - np.percentile(ring, 10, axis=0)).max())
     top = float(max(level.max(), 1e-3))
@@ -96,7 +106,7 @@ def backdrop_pixels(photo: Image, shape: tuple[int, int], scale: float) -> np.nd
     if spread > BACKDROP_MAX_SPREAD * top:
         return np.zeros(shape, bool)
     tolerance = BACKDROP_TOLERANCE * top + 2.0 * spread
-    near = np.abs(photo[..., 0] - level[0]) <= tolerance      # channel by channel: 6x faster
+    near = np.abs(photo[..., 0] - level[0]) <= tolerance  # channel by channel: 6x faster
     for c in (1, 2):
         near &= np.abs(photo[..., c] - level[c]) <= tolerance
     backdrop = from_border(near)
@@ -105,8 +115,7 @@ def backdrop_pixels(photo: Image, shape: tuple[int, int], scale: float) -> np.nd
     return backdrop[np.ix_(rows, cols)]
 
 
-def edge_pixels(zbuf: np.ndarray, jump_m: float, labels: np.ndarray | None = None
-                ) -> np.ndarray:
+def edge_pixels(zbuf: np.ndarray, jump_m: float, labels: np.ndarray | None = None) -> np.ndarray:
     """The pixels on either side of an occlusion edge of a depth buffer (h, w), (h, w) bool;
     `widen` gives them their margin.
 
@@ -125,7 +134,7 @@ def edge_pixels(zbuf: np.ndarray, jump_m: float, labels: np.ndarray | None = Non
     edge = np.zeros(zbuf.shape, bool)
     for axis in (0, 1):
         a = np.moveaxis(zbuf, axis, 0)
-        with np.errstate(invalid="ignore"):            # inf - inf where both are empty
+        with np.errstate(invalid="ignore"):  # inf - inf where both are empty
             jump = np.isfinite(a[1:]) & np.isfinite(a[:-1]) & (np.abs(a[1:] - a[:-1]) > jump_m)
         if labels is not None:
             lab = np.moveaxis(labels, axis, 0)

@@ -1,4 +1,5 @@
 """The range finder protocol and driver against the emulator: round trips and every fault."""
+
 from __future__ import annotations
 
 import os
@@ -8,9 +9,9 @@ import numpy as np
 import pytest
 
 from pipeline import DeviceError
-from visemesh.devices import rangefinder as rf
 from studio.emulator import Emulator, Fault
-from studio.subject import ScannerGrid
+from studio.scanner import ScannerGrid
+from visemesh.devices import rangefinder as rf
 
 SMALL = ScannerGrid(width=64, height=76, fx=125.0, fy=125.0)
 
@@ -40,7 +41,7 @@ def test_frame_round_trip_and_corrupt_frames_are_skipped():
 @pytest.mark.parametrize("encoding", [rf.ENCODING_RAW, rf.ENCODING_DELTA_ZLIB])
 def test_range_encoding_is_lossless(encoding):
     counts = np.random.default_rng(0).integers(0, 65536, (9, 13)).astype(np.uint16)
-    counts[0, :4] = [0, 65535, 0, 65535]          # differences that wrap around
+    counts[0, :4] = [0, 65535, 0, 65535]  # differences that wrap around
     stream = rf.encode_range(counts, encoding)
     assert np.array_equal(rf.decode_range(stream, encoding, 13, 9), counts)
     with pytest.raises(ValueError):
@@ -158,7 +159,7 @@ def test_range_to_points_geometry():
     counts[0, 2] = 500
     pts, pix = rf.range_to_points(counts, info)
     assert pts.shape == (2, 3)
-    np.testing.assert_allclose(pts[0], [0.005, 0.005, -0.5])     # row 0, col 2: up and right
+    np.testing.assert_allclose(pts[0], [0.005, 0.005, -0.5])  # row 0, col 2: up and right
     np.testing.assert_allclose(pts[1], [0.0, 0.0, -0.5])
     normals = rf.grid_normals(counts, info)
-    assert normals.dtype == np.float32 and np.all(normals[:, 2] > 0)   # facing the scanner
+    assert normals.dtype == np.float32 and np.all(normals[:, 2] > 0)  # facing the scanner

@@ -1,4 +1,5 @@
 """Synthetic point clouds for the cleanup tests."""
+
 from __future__ import annotations
 
 import numpy as np

@@ -1,4 +1,5 @@
 """geometry.mesh: the similarity fit and the closest points on a mesh."""
+
 from __future__ import annotations
 
 import numpy as np

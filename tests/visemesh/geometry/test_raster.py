@@ -1,4 +1,5 @@
 """The triangle rasteriser: coverage, barycentrics, depth, clipping."""
+
 from __future__ import annotations
 
 import numpy as np

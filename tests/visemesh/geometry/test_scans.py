@@ -1,4 +1,5 @@
 """Scan import: each format, and a corpus of malformed files with their one-line errors."""
+
 from __future__ import annotations
 
 import json
@@ -21,8 +22,15 @@ def cloud():
 
 
 def write_ascii_ply(path, pts):
-    head = ["ply", "format ascii 1.0", f"element vertex {len(pts)}", "property float x",
-            "property float y", "property float z", "end_header"]
+    head = [
+        "ply",
+        "format ascii 1.0",
+        f"element vertex {len(pts)}",
+        "property float x",
+        "property float y",
+        "property float z",
+        "end_header",
+    ]
     path.write_text("\n".join(head + [" ".join(f"{c:.7f}" for c in p) for p in pts]) + "\n")
 
 
@@ -60,11 +68,15 @@ def test_xyz(tmp_path, cloud, columns):
 
 def test_millimetres_are_refused_with_the_fix_and_accepted_with_units(tmp_path, cloud):
     write_ply(tmp_path / "mm.ply", cloud[0] * 1000)
-    with pytest.raises(InputError, match=r'mm\.ply: the scan spans .* look like millimetres: '
-                                         r'set \[capture\] units = "mm"'):
+    with pytest.raises(
+        InputError,
+        match=r"mm\.ply: the scan spans .* look like millimetres: "
+        r'set \[capture\] units = "mm"',
+    ):
         read_scan(tmp_path / "mm.ply")
-    np.testing.assert_allclose(read_scan(tmp_path / "mm.ply", units="mm").points, cloud[0],
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        read_scan(tmp_path / "mm.ply", units="mm").points, cloud[0], atol=1e-6
+    )
 
 
 def test_truncated_binary_ply(tmp_path, cloud):

@@ -1,16 +1,17 @@
 """geometry.uv: xatlas on the neutral fit, reused by every viseme; Taubin smoothing."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from visemesh.registration.generic_face import generic_face
 from visemesh.geometry.uv import build_atlas
+from visemesh.registration.generic_face import generic_face
 
 
 @pytest.fixture(scope="module")
 def atlas():
-    g = generic_face(h_fine_mm=2.5, h_coarse_mm=6.0)      # coarse: xatlas time grows with faces
+    g = generic_face(h_fine_mm=2.5, h_coarse_mm=6.0)  # coarse: xatlas time grows with faces
     return g, build_atlas(g["vertices"], g["faces"], 512, 2)
 
 
@@ -18,7 +19,7 @@ def test_covers_every_face_in_unit_square(atlas):
     g, (uv, faces_uv, vmap, info) = atlas
     assert uv.dtype == np.float32 and faces_uv.dtype == np.int32 and vmap.dtype == np.int32
     assert faces_uv.shape == g["faces"].shape
-    assert np.array_equal(vmap[faces_uv], g["faces"])     # same triangles, same order
+    assert np.array_equal(vmap[faces_uv], g["faces"])  # same triangles, same order
     assert uv.min() >= 0 and uv.max() <= 1
     assert info["charts"] >= 1
 
@@ -57,10 +58,16 @@ def test_deterministic(atlas):
 
 def test_taubin_smoothing_keeps_a_plane_and_removes_a_spike():
     from visemesh.geometry.uv import taubin_smooth
+
     xs, ys = np.meshgrid(np.arange(8.0), np.arange(8.0))
     v = np.column_stack([xs.ravel(), ys.ravel(), np.zeros(64)])
     idx = np.arange(64).reshape(8, 8)
-    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, 1:].ravel(), idx[1:, :-1].ravel()
+    a, b, c, d = (
+        idx[:-1, :-1].ravel(),
+        idx[:-1, 1:].ravel(),
+        idx[1:, 1:].ravel(),
+        idx[1:, :-1].ravel(),
+    )
     f = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
     assert np.allclose(taubin_smooth(v, f, 10)[:, 2], 0.0)
     spiky = v.copy()

@@ -1,18 +1,18 @@
 """registration.fit: one viseme's fit, on the template's own skin, ICT-FaceKit and the demo."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
 from pipeline import InputError
+from tests import geometry_data as gd
+from tests.geometry_data import FAST
 from visemesh.geometry.mesh import closest_points_on_mesh
 from visemesh.registration.fit import fit_viseme
 from visemesh.registration.generic_face import generic_face
 from visemesh.registration.params import Params
 from visemesh.registration.regions import skin_submesh
-
-from tests import geometry_data as gd
-from tests.geometry_data import FAST
 
 
 @pytest.fixture(scope="module")
@@ -47,16 +47,16 @@ def test_open_mouth_from_neutral_moves_jaw_and_teeth(template):
     true_open = np.linalg.norm(truth[lm[62]] - truth[lm[66]])
     assert abs(opening - true_open) < 0.002
     part = template["part"]
-    drop = (neutral[part == 2] - full[part == 2])[:, 1].mean()     # lower teeth went down
+    drop = (neutral[part == 2] - full[part == 2])[:, 1].mean()  # lower teeth went down
     assert drop > 0.002
-    assert 4.0 < report["interior"]["jaw_deg"] < 8.0                  # the hinge found
-    assert np.allclose(full[part == 1], neutral[part == 1], atol=0.0015)   # upper teeth stay
+    assert 4.0 < report["interior"]["jaw_deg"] < 8.0  # the hinge found
+    assert np.allclose(full[part == 1], neutral[part == 1], atol=0.0015)  # upper teeth stay
     assert report["interior"]["poking_vertices"] == 0
 
 
 def test_fit_diverges_clearly(template):
     rng = np.random.default_rng(5)
-    pts = rng.normal(0, 0.05, (5000, 3)) + [0, 0, -0.5]        # not a face
+    pts = rng.normal(0, 0.05, (5000, 3)) + [0, 0, -0.5]  # not a face
     nrm = np.tile([0.0, 0.0, 1.0], (5000, 1))
     with pytest.raises(InputError, match="fit\\[aa\\]: the fit diverged"):
         fit_viseme(template, pts, nrm, {}, np.zeros(3), None, FAST, "fit[aa]")
@@ -67,7 +67,9 @@ def test_ict_open_mouth_with_landmarks(template):
     params = Params()
     lm = template["landmarks"]
     neutral = None
-    from visemesh.geometry.cloud import Params as CleanParams, clean
+    from visemesh.geometry.cloud import Params as CleanParams
+    from visemesh.geometry.cloud import clean
+
     for vis in ("sil", "aa"):
         case = gd.ict_case(vis)
         sc = case["scan"]
@@ -75,16 +77,20 @@ def test_ict_open_mouth_with_landmarks(template):
         # as the pipeline fits it: cleaned, with the normals cleanup estimates
         pts, nrm, _ = clean(sc["points"], np.zeros(3), CleanParams())
         lms = {i: case["landmarks"][i] for i in range(68)}
-        full, report, _, faces, skin = fit_viseme(template, pts, nrm.astype(float), lms,
-                                                  np.zeros(3), neutral, params)
+        full, report, _, faces, skin = fit_viseme(
+            template, pts, nrm.astype(float), lms, np.zeros(3), neutral, params
+        )
         if neutral is None:
             neutral = full
         true = case["true_landmarks"]
         # the issue's 2 mm (1.16 and 1.11 measured; 2.0 and 2.04 before lip_landmark_prior)
         assert np.linalg.norm(full[lm[48:68]] - true[48:68], axis=1).max() < 0.002
         mouth = true[48:68].mean(0)
-        near = good & case["face_tri"][np.maximum(sc["tri"], 0)] & (
-            np.linalg.norm(sc["clean"] - mouth, axis=1) < 0.025)
+        near = (
+            good
+            & case["face_tri"][np.maximum(sc["tri"], 0)]
+            & (np.linalg.norm(sc["clean"] - mouth, axis=1) < 0.025)
+        )
         d, _ = closest_points_on_mesh(sc["clean"][near], skin, faces)
         assert d.mean() < 0.0006 and np.percentile(d, 95) < 0.002
         gap = np.linalg.norm(full[lm[62]] - full[lm[66]]) - np.linalg.norm(true[62] - true[66])
@@ -92,11 +98,14 @@ def test_ict_open_mouth_with_landmarks(template):
 
 
 def _ict_fit_without_landmarks(template, vis, neutral, seed=0, turn_deg=(0.0, 0.0)):
-    from visemesh.geometry.cloud import Params as CleanParams, clean
+    from visemesh.geometry.cloud import Params as CleanParams
+    from visemesh.geometry.cloud import clean
+
     case = gd.ict_case(vis, seed=seed, turn_deg=turn_deg)
     pts, nrm, _ = clean(case["scan"]["points"], np.zeros(3), CleanParams())
-    full, report, *_ = fit_viseme(template, pts, nrm.astype(float), {}, np.zeros(3), neutral,
-                                  Params())
+    full, report, *_ = fit_viseme(
+        template, pts, nrm.astype(float), {}, np.zeros(3), neutral, Params()
+    )
     return full, report, case["true_landmarks"]
 
 
@@ -115,8 +124,10 @@ def test_ict_open_mouth_without_landmarks_finds_the_lips(template, ict_neutral_w
     (other BLAS builds), which the real-captures issue takes up."""
     lm = template["landmarks"]
     neutral = ict_neutral_without_landmarks[0]
-    for full, report, true in (ict_neutral_without_landmarks,
-                               _ict_fit_without_landmarks(template, "aa", neutral)):
+    for full, report, true in (
+        ict_neutral_without_landmarks,
+        _ict_fit_without_landmarks(template, "aa", neutral),
+    ):
         assert {"ibug_62", "ibug_66"} <= set(report["profile_landmarks"])
         assert np.linalg.norm(full[lm[48:68]] - true[48:68], axis=1).max() < 0.008
         gap = np.linalg.norm(full[lm[62]] - full[lm[66]]) - np.linalg.norm(true[62] - true[66])
@@ -126,14 +137,14 @@ def test_ict_open_mouth_without_landmarks_finds_the_lips(template, ict_neutral_w
 
 @pytest.mark.shared_data("ict-facekit")
 def test_ict_spread_lips_without_landmarks_stretch_between_their_corners(
-        template, ict_neutral_without_landmarks):
+    template, ict_neutral_without_landmarks
+):
     """ICT's "E" spreads the mouth 21 % wider. Its corners were found, but the lips between
     them kept the neutral's distance from the midline: the side lips' landmarks 4-6 mm in toward
     it (49, 53, 55, 61, 63, 65, 67) and the worst 7.3 mm off. The start is now stretched to the
     corners found and the side profiles read as much wider."""
     lm = template["landmarks"]
-    full, report, true = _ict_fit_without_landmarks(template, "E",
-                                                    ict_neutral_without_landmarks[0])
+    full, report, true = _ict_fit_without_landmarks(template, "E", ict_neutral_without_landmarks[0])
     assert report["corner_stretch"] > 1.15
     error = np.linalg.norm(full[lm[48:68]] - true[48:68], axis=1)
     assert error.max() < 0.0055 and error.mean() < 0.003
@@ -164,8 +175,9 @@ def test_ict_spread_lips_corners_found_past_teeth_close_behind_the_opening(templ
 
 
 @pytest.mark.shared_data("ict-facekit")
-@pytest.mark.parametrize("turn_deg", [(0.0, 10.0), (0.0, -20.0), (0.0, 0.0, 10.0),
-                                      (0.0, 0.0, 90.0), (0.0, 0.0, 180.0)])
+@pytest.mark.parametrize(
+    "turn_deg", [(0.0, 10.0), (0.0, -20.0), (0.0, 0.0, 10.0), (0.0, 0.0, 90.0), (0.0, 0.0, 180.0)]
+)
 def test_ict_head_tipped_or_leaned_is_found_without_landmarks(template, turn_deg):
     """From the frontal start alone ICP lost ICT's neutral tipped back 10 degrees (subnasale
     17 mm off, lip landmarks 22 mm) and forward 20 (58 and 69 mm), leaned 10 degrees to a
@@ -180,27 +192,31 @@ def test_ict_head_tipped_or_leaned_is_found_without_landmarks(template, turn_deg
 
 
 @pytest.mark.shared_data("ict-facekit")
-@pytest.mark.parametrize("given", [tuple(range(27, 48)), (30, 36, 39, 42, 45, 48, 51, 54, 57,
-                                                          62, 66)])
+@pytest.mark.parametrize(
+    "given", [tuple(range(27, 48)), (30, 36, 39, 42, 45, 48, 51, 54, 57, 62, 66)]
+)
 def test_ict_some_landmarks_fit_no_worse_than_none(template, given):
     """Eye and nose landmarks alone, or those and a sparse set on the lips: the start came from
     the landmarks (10 mm low: ICT's nose tip is not the template's), no profile found the lips
     and they ended up to 14 mm off (9 with the sparse lips), worse than with no landmarks at
     all (3.8). Now the scan's geometry gives the start and the profiles the lip landmarks not
     given."""
-    from visemesh.geometry.cloud import Params as CleanParams, clean
+    from visemesh.geometry.cloud import Params as CleanParams
+    from visemesh.geometry.cloud import clean
+
     lm = template["landmarks"]
     neutral = None
     for vis in ("sil", "aa"):
         case = gd.ict_case(vis)
         pts, nrm, _ = clean(case["scan"]["points"], np.zeros(3), CleanParams())
         lms = {i: case["landmarks"][i] for i in given}
-        full, report, *_ = fit_viseme(template, pts, nrm.astype(float), lms, np.zeros(3),
-                                      neutral, Params())
+        full, report, *_ = fit_viseme(
+            template, pts, nrm.astype(float), lms, np.zeros(3), neutral, Params()
+        )
         neutral = full if neutral is None else neutral
         found = set(report["profile_landmarks"])
         assert "ibug_62" in found or 62 in given
-        assert not {f"ibug_{i}" for i in given} & found        # a given one wins
+        assert not {f"ibug_{i}" for i in given} & found  # a given one wins
         error = np.linalg.norm(full[lm[48:68]] - case["true_landmarks"][48:68], axis=1)
         assert error.max() < 0.005, vis
 
@@ -210,12 +226,20 @@ def test_ict_head_the_geometry_loses_is_started_from_the_landmarks_given(templat
     """Turned 35 degrees, the scan's geometry loses ICT's head (lip landmarks 59 mm off with no
     landmarks); its eye and nose landmarks, 56 mm from where that start puts them, give the
     start instead."""
-    from visemesh.geometry.cloud import Params as CleanParams, clean
+    from visemesh.geometry.cloud import Params as CleanParams
+    from visemesh.geometry.cloud import clean
+
     case = gd.ict_case("sil", turn_deg=(35.0, 0.0))
     pts, nrm, _ = clean(case["scan"]["points"], np.zeros(3), CleanParams())
-    full, report, *_ = fit_viseme(template, pts, nrm.astype(float),
-                                  {i: case["landmarks"][i] for i in range(27, 48)},
-                                  np.zeros(3), None, Params())
+    full, report, *_ = fit_viseme(
+        template,
+        pts,
+        nrm.astype(float),
+        {i: case["landmarks"][i] for i in range(27, 48)},
+        np.zeros(3),
+        None,
+        Params(),
+    )
     assert "the scan's geometry put them" in report["alignment"]["method"]
     lm = template["landmarks"]
     assert np.linalg.norm(full[lm[27:48]] - case["true_landmarks"][27:48], axis=1).max() < 0.004
@@ -228,16 +252,20 @@ def test_skin_beyond_the_scan_stays_smooth(template):
     lm = template["landmarks"]
     keep = pts[:, 1] > truth[lm[8], 1] + 0.025
     lms = {i: truth[lm[i]] for i in range(17, 68)}
-    full, report, _, faces, skin = fit_viseme(template, pts[keep], nrm[keep], lms, np.zeros(3),
-                                              None, FAST)
+    full, report, _, faces, skin = fit_viseme(
+        template, pts[keep], nrm[keep], lms, np.zeros(3), None, FAST
+    )
     ids, _ = skin_submesh(template)
     below = truth[ids, 1] < truth[lm[8], 1] + 0.012
-    edges = np.unique(np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]],
-                                              faces[:, [2, 0]]]), axis=1), axis=0)
+    edges = np.unique(
+        np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1),
+        axis=0,
+    )
     e = edges[below[edges[:, 0]] & below[edges[:, 1]]]
     t = template["vertices"][ids]
-    change = np.linalg.norm((skin[e[:, 0]] - skin[e[:, 1]]) - (t[e[:, 0]] - t[e[:, 1]]) * 1.0,
-                            axis=1)
+    change = np.linalg.norm(
+        (skin[e[:, 0]] - skin[e[:, 1]]) - (t[e[:, 0]] - t[e[:, 1]]) * 1.0, axis=1
+    )
     # edge vectors beyond the scan keep the template's (up to the 4 % width and alignment)
     assert np.percentile(change, 95) < 0.0006
     assert report["collapsed_triangles"] < 0.01
@@ -248,19 +276,25 @@ def test_ict_scan_with_half_a_millimetre_of_noise_fits(template):
     """Range noise of 0.5 mm (2.5 times the issue's) and no landmarks: the fit converges; it
     diverged (mean 2.7 mm, half the scan beyond 10 mm) while scan_border counted noise as
     border."""
-    from visemesh.geometry.cloud import Params as CleanParams, clean
+    from visemesh.geometry.cloud import Params as CleanParams
+    from visemesh.geometry.cloud import clean
+
     z = gd.load_ict()
     sc = gd.sample_scan(gd.ict_shape(z, "sil"), z["faces"], 0, noise_m=0.0005)
     pts, nrm, _ = clean(sc["points"], np.zeros(3), CleanParams())
-    _, report, _, faces, skin = fit_viseme(template, pts, nrm.astype(float), {}, np.zeros(3),
-                                           None, Params())
+    _, report, _, faces, skin = fit_viseme(
+        template, pts, nrm.astype(float), {}, np.zeros(3), None, Params()
+    )
     assert report["errors"]["face"]["mean_mm"] < 1.2
     # the noise-free surface about the mouth, as bench/geometry.py measures it
     v = gd.ict_shape(z, "sil")
     mouth = v[z["landmarks68"][48:68]].mean(axis=0)
     good = ~np.isnan(sc["clean"][:, 0])
-    near = good & gd.face_triangles(z)[np.maximum(sc["tri"], 0)] & (
-        np.linalg.norm(sc["clean"] - mouth, axis=1) < 0.025)
+    near = (
+        good
+        & gd.face_triangles(z)[np.maximum(sc["tri"], 0)]
+        & (np.linalg.norm(sc["clean"] - mouth, axis=1) < 0.025)
+    )
     d, _ = closest_points_on_mesh(sc["clean"][near], skin, faces)
     assert d.mean() < 0.001
 
@@ -268,8 +302,11 @@ def test_ict_scan_with_half_a_millimetre_of_noise_fits(template):
 def _demo_fits(template, visemes):
     """fit_viseme on the studio's scans (as the range finder takes them, seed 0) with the
     demo's landmarks (truth + 0.5 mm, seed 0), the neutral first: {viseme: vertices}."""
-    from visemesh.geometry.cloud import Params as CleanParams, clean
-    from studio.subject import ScannerGrid, landmarks_json, range_image
+    from studio.landmarks import landmarks_json
+    from studio.scanner import ScannerGrid, range_image
+    from visemesh.geometry.cloud import Params as CleanParams
+    from visemesh.geometry.cloud import clean
+
     g = ScannerGrid()
     out, neutral = {}, None
     for vis in visemes:
@@ -280,8 +317,9 @@ def _demo_fits(template, visemes):
         pts, nrm, _ = clean(raw, np.zeros(3), CleanParams())
         js = landmarks_json(vis, noise_m=0.0005, seed=0)
         lms = {int(k): np.asarray(p) for k, p in js["points"].items()}
-        out[vis], *_ = fit_viseme(template, pts, nrm.astype(float), lms, np.zeros(3), neutral,
-                                  Params())
+        out[vis], *_ = fit_viseme(
+            template, pts, nrm.astype(float), lms, np.zeros(3), neutral, Params()
+        )
         neutral = out[vis] if neutral is None else neutral
     return out
 
@@ -292,7 +330,8 @@ def test_demo_open_lips_rims_keep_to_their_own_lip(template):
     1.5 mm of the truth. With the rim's lips told apart by the fitted neutral's heights (its
     tucked upper rim lies below the lower one) the walks for the lower lip's rim started in
     the opening and found the upper lip: 67 went 1.5 mm up into the opening (2.1-2.4 mm off)."""
-    from studio.subject import landmarks
+    from studio.landmarks import landmarks
+
     full = _demo_fits(template, ("sil", "TH"))["TH"]
     lm = template["landmarks"]
     err = np.linalg.norm(full[lm[60:68]] - landmarks("TH")[60:68], axis=1)
@@ -307,13 +346,18 @@ def test_demo_lower_lip_does_not_ride_up_onto_the_upper_teeth(template):
     inner-lip midpoint, with the landmark pulling one vertex down through them; the free-space
     term tucked them onto the teeth as readily as behind their own lip. Now 3.7 mm (0.5 with
     fit.jaw_start_with_landmarks, which costs the ICT scans' closed lips more)."""
-    from studio.subject import landmarks
+    from studio.landmarks import landmarks
+
     lm = template["landmarks"]
     tv = template["vertices"]
     full = _demo_fits(template, ("sil", "E"))["E"]
-    lower_middle = (template["part"] == 0) & (np.abs(tv[:, 0]) < 0.008) \
-        & (tv[:, 1] < tv[lm[66], 1]) & (tv[:, 1] > tv[lm[57], 1]) \
+    lower_middle = (
+        (template["part"] == 0)
+        & (np.abs(tv[:, 0]) < 0.008)
+        & (tv[:, 1] < tv[lm[66], 1])
+        & (tv[:, 1] > tv[lm[57], 1])
         & (np.abs(tv[:, 2] - tv[lm[66], 2]) < 0.01)
+    )
     assert lower_middle.sum() > 20
     assert full[lower_middle, 1].max() < landmarks("E")[66][1] + 0.005
 
@@ -326,7 +370,10 @@ def _kinks_mm(skin, rest, faces, vertex_ids):
     out = []
     for v in vertex_ids:
         nb = np.r_[e[e[:, 0] == v, 1], e[e[:, 1] == v, 0]]
-        umbrella = lambda x: x[v] - x[nb].mean(axis=0)
+
+        def umbrella(x):
+            return x[v] - x[nb].mean(axis=0)
+
         out.append(np.linalg.norm(umbrella(skin) - umbrella(rest)) * 1e3)
     return np.array(out)
 
@@ -348,10 +395,20 @@ def test_a_jaw_landmark_off_the_outline_moves_a_patch_not_a_spike(template):
     jaw = [where[int(lm[i])] for i in range(3, 14)]
     kinks = {}
     for share in (0.0, Params().jaw_patch_share):
-        _, _, _, faces, skin = fit_viseme(template, pts, nrm, lms, np.zeros(3), None,
-                                          Params(stiffness=FAST.stiffness,
-                                                 iterations_per_step=2, icp_iterations=10,
-                                                 jaw_patch_share=share))
+        _, _, _, faces, skin = fit_viseme(
+            template,
+            pts,
+            nrm,
+            lms,
+            np.zeros(3),
+            None,
+            Params(
+                stiffness=FAST.stiffness,
+                iterations_per_step=2,
+                icp_iterations=10,
+                jaw_patch_share=share,
+            ),
+        )
         kinks[share] = _kinks_mm(skin, truth[ids], faces, jaw)
     alone, patch = kinks[0.0], kinks[Params().jaw_patch_share]
     # median 0.74 mm against 0.11, the worst 1.09 against 0.51

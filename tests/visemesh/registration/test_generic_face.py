@@ -1,4 +1,5 @@
 """generic_face: the built-in template's sizes, parts, landmarks, lip opening and teeth."""
+
 from __future__ import annotations
 
 import json
@@ -6,9 +7,9 @@ import json
 import numpy as np
 import pytest
 
+from tests.conftest import shared_data
 from visemesh.registration.generic_face import generic_face
 from visemesh.registration.template import boundary_loops
-from tests.conftest import shared_data
 
 
 @pytest.fixture(scope="module")
@@ -24,8 +25,8 @@ def test_builtin_sizes_parts_and_landmarks(face):
     lm = face["landmarks"]
     assert lm.shape == (68,) and np.all(lm >= 0) and np.all(face["part"][lm] == 0)
     v = face["vertices"][lm]
-    assert v[0, 0] < 0 < v[16, 0]                      # subject's right jaw at -x
-    assert v[30, 2] == pytest.approx(v[:, 2].max())   # the nose tip is the most forward point
+    assert v[0, 0] < 0 < v[16, 0]  # subject's right jaw at -x
+    assert v[30, 2] == pytest.approx(v[:, 2].max())  # the nose tip is the most forward point
     assert 0.045 < np.linalg.norm(v[54] - v[48]) < 0.055
     # lips open slightly: 62 on the upper edge above 66 on the lower edge, distinct vertices
     assert lm[62] != lm[66] and v[62, 1] > v[66, 1]
@@ -47,6 +48,7 @@ def test_builtin_upper_incisors_show_below_the_lip_line(face):
     With the edges 1 mm above the line the demo's open visemes showed a third of the teeth
     their photos show."""
     from visemesh.registration.generic_face import LOWER_TEETH, UPPER_TEETH
+
     v, part, lm = face["vertices"], face["part"], face["landmarks"]
     line = (v[lm[62], 1] + v[lm[66], 1]) / 2
     front = np.abs(v[:, 0]) < 0.004
@@ -54,7 +56,7 @@ def test_builtin_upper_incisors_show_below_the_lip_line(face):
     lower_edge = v[(part == LOWER_TEETH) & front, 1].max()
     assert -0.003 <= upper_edge - line <= -0.0015
     assert lower_edge > upper_edge
-    assert v[part == UPPER_TEETH, 2].max() < v[lm[51], 2]   # behind the upper lip's front
+    assert v[part == UPPER_TEETH, 2].max() < v[lm[51], 2]  # behind the upper lip's front
 
 
 def _surface_samples(v, f, n=200000):
@@ -69,8 +71,9 @@ def _surface_samples(v, f, n=200000):
 def _arch_back_mm(points_mm, out_mm):
     """How far behind the row's midline front its front surface lies at |x| = out_mm."""
     front = points_mm[np.abs(points_mm[:, 0]) < 1.0, 2].max()
-    return np.array([front - points_mm[np.abs(np.abs(points_mm[:, 0]) - x) < 0.5, 2].max()
-                     for x in out_mm])
+    return np.array(
+        [front - points_mm[np.abs(np.abs(points_mm[:, 0]) - x) < 0.5, 2].max() for x in out_mm]
+    )
 
 
 def test_builtin_upper_arch_follows_a_real_heads(face):
@@ -78,6 +81,7 @@ def test_builtin_upper_arch_follows_a_real_heads(face):
     within 1.5 mm out to 20 mm from the midline and 3 mm at 25 mm. A flatter arch fitted the
     demo subject's teeth better (+0.2 dB) and is 7.7 mm off ICT's at 25 mm."""
     from visemesh.registration.generic_face import UPPER_TEETH
+
     z = np.load(shared_data("ict-facekit", "ict_mouth.npz"))
     regions = json.loads(str(z["regions"]))
     lo, hi = regions["teeth"]
@@ -98,10 +102,11 @@ def test_builtin_incisors_sit_as_far_behind_the_lips_as_a_real_heads(face):
     ICT-FaceKit's (5.2 mm), within 1 mm; the generic face had it 1.5 mm in front, and the
     neutral's row, placed from the template, stood out through the demo subject's closed lips."""
     from visemesh.registration.generic_face import UPPER_TEETH
+
     z = np.load(shared_data("ict-facekit", "ict_mouth.npz"))
     lo, hi = json.loads(str(z["regions"]))["teeth"]
     v, lm = z["vertices"].astype(np.float64) * 1e3, z["landmarks68"]
-    teeth = v[lo:hi + 1]
+    teeth = v[lo : hi + 1]
     line = (v[lm[62], 1] + v[lm[66], 1]) / 2
     upper = teeth[(teeth[:, 1] > line - 1.0) & (np.abs(teeth[:, 0]) < 2.0)]
     theirs = v[lm[62], 2] - upper[:, 2].max()

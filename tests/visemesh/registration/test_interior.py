@@ -1,10 +1,18 @@
 """interior: the scan-fitting path of place_interior (parts moved to what the scan saw)."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from visemesh.registration.generic_face import CAVITY, LOWER_TEETH, SKIN, TONGUE, UPPER_TEETH, generic_face
+from visemesh.registration.generic_face import (
+    CAVITY,
+    LOWER_TEETH,
+    SKIN,
+    TONGUE,
+    UPPER_TEETH,
+    generic_face,
+)
 from visemesh.registration.interior import place_interior
 from visemesh.registration.interior_scan import align_upper_row, fit_to_scan
 from visemesh.registration.mouth_view import behind_skin, skin_front_depth
@@ -32,9 +40,12 @@ def _samples(vertices, faces, n, seed):
     return (tri[pick] * b[:, :, None]).sum(1)
 
 
-@pytest.mark.xfail(strict=True, reason="fit_to_scan overshoots: the tongue moves 5.2 mm for a "
-                   "3 mm difference since the neutral's rows are set under their own lips; the "
-                   "per-part ICP also shifts rows the scan did not move")
+@pytest.mark.xfail(
+    strict=True,
+    reason="fit_to_scan overshoots: the tongue moves 5.2 mm for a "
+    "3 mm difference since the neutral's rows are set under their own lips; the "
+    "per-part ICP also shifts rows the scan did not move",
+)
 def test_scan_moves_the_tongue_to_its_scanned_depth(open_face):
     t, skin_full = open_face
     part, faces = t["part"], t["faces"]
@@ -44,12 +55,11 @@ def test_scan_moves_the_tongue_to_its_scanned_depth(open_face):
     truth = base.copy()
     truth[part == TONGUE, 2] -= 0.003
     scan = _samples(truth, faces, 60000, seed=3)
-    out, rep = place_interior(t, skin_full, t.get("mouth_loop"), scan=scan,
-                              scanner_m=np.zeros(3))
+    out, rep = place_interior(t, skin_full, t.get("mouth_loop"), scan=scan, scanner_m=np.zeros(3))
     assert rep["scan"]["mouth_points"] > 100
     dz = (out[part == TONGUE] - base[part == TONGUE])[:, 2].mean()
-    assert -0.0045 < dz < -0.0015                       # moved most of the way back
-    assert np.allclose(out[part == SKIN], skin_full[part == SKIN])   # skin untouched
+    assert -0.0045 < dz < -0.0015  # moved most of the way back
+    assert np.allclose(out[part == SKIN], skin_full[part == SKIN])  # skin untouched
     assert rep["poking_vertices"] == 0
     # Same input, same bytes.
     again, _ = place_interior(t, skin_full, t.get("mouth_loop"), scan=scan, scanner_m=np.zeros(3))
@@ -80,9 +90,17 @@ def test_a_row_seen_nowhere_keeps_to_where_the_rays_put_it(open_face):
     shown = np.all((part[faces] == SKIN) | (part[faces] == CAVITY), axis=1)
     scan = _samples(base, faces[shown], 60000, seed=5)
     placed = base.copy()
-    placed[part == LOWER_TEETH, 1] += 0.004            # a generic row standing too high
-    out, rep = fit_to_scan(placed, faces, part, np.asarray(t["mouth_loop"]), scan,
-                           np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0]), np.zeros(3))
+    placed[part == LOWER_TEETH, 1] += 0.004  # a generic row standing too high
+    out, rep = fit_to_scan(
+        placed,
+        faces,
+        part,
+        np.asarray(t["mouth_loop"]),
+        scan,
+        np.array([0.0, 0.0, 1.0]),
+        np.array([0.0, 1.0, 0.0]),
+        np.zeros(3),
+    )
     base = placed
     lower = rep["visibility"][str(LOWER_TEETH)]
     assert lower["seen"] == 0 and lower["rays_through_before"] > 20 and lower["rays_through"] == 0
@@ -102,20 +120,27 @@ def test_upper_row_takes_the_depth_scanned_under_the_upper_lip(open_face):
     truth = base.copy()
     truth[part == UPPER_TEETH] += [0.0, -0.003, -0.008]
     scan = _samples(truth, faces, 60000, seed=5)
-    out, rep = place_interior(t, skin_full, t.get("mouth_loop"), scan=scan,
-                              scanner_m=np.zeros(3))
+    out, rep = place_interior(t, skin_full, t.get("mouth_loop"), scan=scan, scanner_m=np.zeros(3))
     assert rep["scan"]["upper_depth_m"] is not None
-    front = lambda v: v[part == UPPER_TEETH, 2].max()            # noqa: E731
-    assert abs(front(out) - front(truth)) < 0.0015              # within 1.5 mm (was 8 mm)
+    front = lambda v: v[part == UPPER_TEETH, 2].max()  # noqa: E731
+    assert abs(front(out) - front(truth)) < 0.0015  # within 1.5 mm (was 8 mm)
     assert rep["poking_vertices"] == 0
     # The step itself moves the row in depth only, not in height (from 5 mm in front: the
     # rays' shift has taken the row part of the way back before it).
     start = base.copy()
     start[part == UPPER_TEETH] += [0.0, 0.0, -0.003]
     pts = scan[scan[:, 2] < base[t["landmarks"][62], 2] - 0.002]
-    moved, change = align_upper_row(start, part, pts, int(t["landmarks"][62]),
-                                    np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, 1.0]),
-                                    np.array([0.0, 1.0, 0.0]), np.zeros(3), 0.52)
+    moved, change = align_upper_row(
+        start,
+        part,
+        pts,
+        int(t["landmarks"][62]),
+        np.array([0.0, 1.0, 0.0]),
+        np.array([0.0, 0.0, 1.0]),
+        np.array([0.0, 1.0, 0.0]),
+        np.zeros(3),
+        0.52,
+    )
     assert change is not None and change < -0.004
     d = moved[part == UPPER_TEETH] - start[part == UPPER_TEETH]
     assert np.allclose(d[:, 1], 0.0) and np.allclose(d[:, 2], change, atol=1e-5)
@@ -132,8 +157,13 @@ def test_upper_row_stays_when_the_band_under_the_lip_is_the_back_of_the_mouth(op
     row_front = base[part == UPPER_TEETH, 2].max()
     x, y = np.meshgrid(np.linspace(-0.006, 0.006, 9), np.linspace(-0.004, -0.0005, 6))
     wall = np.c_[x.ravel(), base[lip, 1] + y.ravel(), np.full(x.size, row_front - 0.015)]
-    view = (np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0]),
-            np.zeros(3), 0.52)
+    view = (
+        np.array([0.0, 1.0, 0.0]),
+        np.array([0.0, 0.0, 1.0]),
+        np.array([0.0, 1.0, 0.0]),
+        np.zeros(3),
+        0.52,
+    )
     kept, change = align_upper_row(base, part, wall, lip, *view)
     assert change is None and np.array_equal(kept, base)
     # 9 mm back: still a wall (the demo's ou took one 8.7 mm back as its crowns once its rays
@@ -157,8 +187,9 @@ def test_a_tongue_through_the_lip_is_pushed_back_behind_it(open_face):
     out, report = place_interior(moved, skin_full, t.get("mouth_loop"))
     skin_f = t["faces"][np.all(part[t["faces"]] == SKIN, axis=1)]
     tongue = np.flatnonzero(part == TONGUE)
-    front = skin_front_depth(out, skin_f, out[tongue], np.array([0.0, 0.0, 1.0]),
-                             np.array([0.0, 1.0, 0.0]))
+    front = skin_front_depth(
+        out, skin_f, out[tongue], np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0])
+    )
     assert report["pushed_back_m"][str(TONGUE)] > 0.005
     assert not np.any(np.isfinite(front) & (out[tongue, 2] > front))
     assert report["poking_vertices"] == 0
@@ -182,11 +213,10 @@ def test_upper_row_bends_to_a_flatter_arch_the_scanner_saw(open_face):
     truth = base.copy()
     row = part == UPPER_TEETH
     x = truth[row, 0]
-    truth[row, 2] += 0.005 * np.clip(np.abs(x) / 0.018, 0, 1) ** 2     # sides 5 mm forward
-    truth[row, 1] -= 0.003                      # crowns low enough for the scanner to see
+    truth[row, 2] += 0.005 * np.clip(np.abs(x) / 0.018, 0, 1) ** 2  # sides 5 mm forward
+    truth[row, 1] -= 0.003  # crowns low enough for the scanner to see
     scan = _samples(truth, faces, 80000, seed=6)
-    out, rep = place_interior(t, skin_full, t.get("mouth_loop"), scan=scan,
-                              scanner_m=np.zeros(3))
+    out, rep = place_interior(t, skin_full, t.get("mouth_loop"), scan=scan, scanner_m=np.zeros(3))
     arch = rep["scan"]["upper_arch"]
     assert arch is not None and arch["columns"] >= 5
     xs = np.array([-0.015, -0.01, -0.005, 0.0, 0.005, 0.01, 0.015])
@@ -209,7 +239,7 @@ def test_neutral_rows_keep_their_depth_behind_the_lips():
     lower_face = skin & (v[:, 1] < v[lm[33], 1] - 0.004)
     v[lower_face, 2] += 0.005
     out, _ = place_interior(t, v, t.get("mouth_loop"))
-    front = lambda w: w[part == UPPER_TEETH, 2].max()             # noqa: E731
+    front = lambda w: w[part == UPPER_TEETH, 2].max()  # noqa: E731
     behind_template = t["vertices"][lm[62], 2] - front(t["vertices"])
     assert abs((out[lm[62], 2] - front(out)) - behind_template) < 0.0005
 
@@ -228,9 +258,8 @@ def test_the_arch_goes_on_past_the_columns_the_scanner_saw(open_face):
     scan = _samples(truth, faces, 80000, seed=6)
     lip = base[t["landmarks"][62]]
     behind_lip = (scan[:, 2] < lip[2] - 0.002) & (scan[:, 1] < lip[1])
-    scan = scan[~(behind_lip & (np.abs(scan[:, 0]) > 0.012))]    # the crowns past 12 mm hidden
-    out, rep = place_interior(t, skin_full, t.get("mouth_loop"), scan=scan,
-                              scanner_m=np.zeros(3))
+    scan = scan[~(behind_lip & (np.abs(scan[:, 0]) > 0.012))]  # the crowns past 12 mm hidden
+    out, rep = place_interior(t, skin_full, t.get("mouth_loop"), scan=scan, scanner_m=np.zeros(3))
     assert rep["scan"]["upper_arch"] is not None
     xs = np.array([-0.015, 0.015])
     after = np.abs(_row_fronts(out, faces, part, xs) - _row_fronts(truth, faces, part, xs))
@@ -262,6 +291,8 @@ def test_a_cavity_out_through_the_skin_goes_back_behind_it(open_face):
     assert np.allclose(fixed[cav[~covered]], out_through[cav[~covered]])
     untouched = np.setdiff1d(cav[covered], moved)
     stayed = fixed[untouched, 2] == out_through[untouched, 2]
-    behind = out_through[untouched, 2] <= skin_front_depth(base, skin_f, base[untouched], axis,
-                                                           up) - 0.0008
+    behind = (
+        out_through[untouched, 2]
+        <= skin_front_depth(base, skin_f, base[untouched], axis, up) - 0.0008
+    )
     assert np.all(stayed[behind])

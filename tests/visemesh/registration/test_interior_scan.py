@@ -1,4 +1,5 @@
 """interior_scan: a rigid part's shift from what the scanner saw past it (`visibility_shift`)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -26,9 +27,19 @@ def _visibility(part_v, part_f, skin_v, skin_f, pts, height_cost=1.0):
     up = np.array([0.0, 1.0, 0.0])
     up = up - (up @ axis) * axis
     up /= np.linalg.norm(up)
-    return visibility_shift(vertices, part_f, skin_f, pts, axis, up, np.array([0.0, 1.0, 0.0]),
-                            np.array([0.0, 0.0, 1.0]), centre, float(np.linalg.norm(mouth)),
-                            height_cost=height_cost)
+    return visibility_shift(
+        vertices,
+        part_f,
+        skin_f,
+        pts,
+        axis,
+        up,
+        np.array([0.0, 1.0, 0.0]),
+        np.array([0.0, 0.0, 1.0]),
+        centre,
+        float(np.linalg.norm(mouth)),
+        height_cost=height_cost,
+    )
 
 
 def test_visibility_moves_a_part_out_of_the_rays_the_scanner_saw_past_it():
@@ -36,10 +47,12 @@ def test_visibility_moves_a_part_out_of_the_rays_the_scanner_saw_past_it():
     person's tongue through where the generic one stands. Nearest-point matching would pull it
     to the back wall as much as to the tongue; the rays move it down to the one it saw."""
     tongue_v, tongue_f = _plate(-0.065, -0.53, -0.51)
-    far_v, far_f = _plate(-0.2, -0.30, -0.29)          # skin far from the mouth: no constraint
+    far_v, far_f = _plate(-0.2, -0.30, -0.29)  # skin far from the mouth: no constraint
     wall_x, wall_y = np.meshgrid(np.linspace(-0.008, 0.008, 9), np.linspace(-0.072, -0.066, 7))
-    pts = np.r_[_grid_points(-0.071, -0.528, -0.512),                 # the person's tongue
-                np.c_[wall_x.ravel(), wall_y.ravel(), np.full(wall_x.size, -0.56)]]   # back
+    pts = np.r_[
+        _grid_points(-0.071, -0.528, -0.512),  # the person's tongue
+        np.c_[wall_x.ravel(), wall_y.ravel(), np.full(wall_x.size, -0.56)],
+    ]  # back
     shift, report = _visibility(tongue_v, tongue_f, far_v, far_f, pts)
     assert report["rays_through_before"] > 20
     assert report["rays_through"] < report["rays_through_before"] / 5
@@ -55,8 +68,14 @@ def test_rays_past_the_upper_rows_edge_move_it_back_not_up():
     0.6-2.7 mm and left its height within 0.2 mm of the truth; oh's row, raised 1 mm by its
     rays, showed the cavity where the person's teeth were), so its height costs UPPER_HEIGHT_COST
     times as much: it goes back. Any other part still goes the shorter way, up."""
-    row_v = np.array([[-0.01, -0.071, -0.52], [0.01, -0.071, -0.52], [0.01, -0.063, -0.52],
-                      [-0.01, -0.063, -0.52]])
+    row_v = np.array(
+        [
+            [-0.01, -0.071, -0.52],
+            [0.01, -0.071, -0.52],
+            [0.01, -0.063, -0.52],
+            [-0.01, -0.063, -0.52],
+        ]
+    )
     row_f = np.array([[0, 1, 2], [0, 2, 3]])
     far = _plate(-0.2, -0.30, -0.29)
     x, y = np.meshgrid(np.linspace(-0.007, 0.007, 8), np.linspace(-0.0709, -0.0706, 3))
@@ -73,8 +92,14 @@ def test_a_few_points_do_not_draw_a_part_away():
     """A row (a plate facing the scanner) that no ray passes through; 8 mm below it the
     scanner saw a surface. Four points there are no sighting (the row stays; three stray points
     drew the demo aa's lower teeth 10 mm back); sixteen are (it goes down to them)."""
-    part_v = np.array([[-0.01, -0.071, -0.52], [0.01, -0.071, -0.52], [0.01, -0.065, -0.52],
-                       [-0.01, -0.065, -0.52]])
+    part_v = np.array(
+        [
+            [-0.01, -0.071, -0.52],
+            [0.01, -0.071, -0.52],
+            [0.01, -0.065, -0.52],
+            [-0.01, -0.065, -0.52],
+        ]
+    )
     part_f = np.array([[0, 1, 2], [0, 2, 3]])
     far = _plate(-0.2, -0.30, -0.29)
 
@@ -82,7 +107,7 @@ def test_a_few_points_do_not_draw_a_part_away():
         x, y = np.meshgrid(np.linspace(-0.008, 0.008, n), np.linspace(-0.0785, -0.0735, n))
         return np.c_[x.ravel(), y.ravel(), np.full(x.size, -0.52)]
 
-    back = _grid_points(-0.095, -0.60, -0.59, n=3, half_x=0.004)     # far off: no sighting
+    back = _grid_points(-0.095, -0.60, -0.59, n=3, half_x=0.004)  # far off: no sighting
     stays, report = _visibility(part_v, part_f, *far, np.r_[below(2), back])
     assert report["rays_through"] == 0 and np.allclose(stays, 0.0)
     goes, report = _visibility(part_v, part_f, *far, np.r_[below(4), back])
@@ -95,8 +120,14 @@ def test_visibility_never_brings_a_part_out_in_front_of_the_skin():
     pts = _grid_points(-0.07, -0.522, -0.502)
     free, _ = _visibility(tongue_v, tongue_f, *_plate(-0.2, -0.30, -0.29), pts)
     assert abs(free[2] - 0.008) <= 0.0011
-    lip_v = np.array([[-0.02, -0.09, -0.507], [0.02, -0.09, -0.507], [0.02, -0.05, -0.507],
-                      [-0.02, -0.05, -0.507]])
+    lip_v = np.array(
+        [
+            [-0.02, -0.09, -0.507],
+            [0.02, -0.09, -0.507],
+            [0.02, -0.05, -0.507],
+            [-0.02, -0.05, -0.507],
+        ]
+    )
     held, _ = _visibility(tongue_v, tongue_f, lip_v, np.array([[0, 1, 2], [0, 2, 3]]), pts)
     assert held[2] <= 0.003 + 1e-9
     moved = tongue_v + held

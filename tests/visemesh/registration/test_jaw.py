@@ -1,4 +1,5 @@
 """registration.jaw: the start's lips stretched to the corners found."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -32,7 +33,7 @@ def test_stretch_to_corners_scales_the_lips_sideways_and_leaves_the_face(templat
     out, factor = stretch_to_corners(skin, lm, regions, right, left, axes)
     assert factor == pytest.approx(1.2, abs=1e-4)
     assert np.allclose(out[lm[[48, 54]]], [right, left], atol=1e-9)
-    for i in (49, 59, 61, 67, 53, 55, 63, 65):            # both sides of the lips
+    for i in (49, 59, 61, 67, 53, 55, 63, 65):  # both sides of the lips
         assert out[lm[i], 0] - moved == pytest.approx(1.2 * (skin[lm[i], 0] - centre), abs=2e-4)
-    assert np.allclose(out[:, 1:], skin[:, 1:])          # sideways only
+    assert np.allclose(out[:, 1:], skin[:, 1:])  # sideways only
     assert np.allclose(out[lm[[30, 8, 0, 16]]], skin[lm[[30, 8, 0, 16]]])

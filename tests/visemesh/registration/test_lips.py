@@ -1,12 +1,18 @@
 """registration.lips: the lip constraints (edges in view, loop sides, priors, onto the scan)."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
 from visemesh.registration.generic_face import generic_face
-from visemesh.registration.lips import (lip_edge_height, lip_edges_in_view, lip_landmark_prior,
-                                        loop_sides, onto_scan)
+from visemesh.registration.lips import (
+    lip_edge_height,
+    lip_edges_in_view,
+    lip_landmark_prior,
+    loop_sides,
+    onto_scan,
+)
 from visemesh.registration.params import Params
 from visemesh.registration.regions import LIP_LANDMARKS, skin_mouth_loop, skin_submesh
 
@@ -59,8 +65,9 @@ def test_loop_sides_split_the_template_loop_at_its_corners(template):
     loop = skin_mouth_loop(template, ids)
     remap = -np.ones(len(template["part"]), np.int64)
     remap[ids] = np.arange(len(ids))
-    side = loop_sides(template["vertices"][ids][loop],
-                      (np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0])))
+    side = loop_sides(
+        template["vertices"][ids][loop], (np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0]))
+    )
     at = {k: side[list(loop).index(remap[template["landmarks"][k]])] for k in range(60, 68)}
     assert [at[k] for k in (61, 62, 63)] == [1.0] * 3
     assert [at[k] for k in (65, 66, 67)] == [-1.0] * 3
@@ -130,10 +137,12 @@ def test_lip_edge_height_finds_an_open_lips_edge_and_not_the_tongue():
     scan = np.c_[x[lips], y[lips], np.zeros(lips.sum())]
     axes = (np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0]))
     assert lip_edge_height(np.array([0.0, 0.0008, 0.0]), scan, axes, -1.0) == pytest.approx(
-        -0.0008, abs=1e-6)
+        -0.0008, abs=1e-6
+    )
     assert lip_edge_height(np.array([0.0, -0.0112, 0.0]), scan, axes, 1.0) == pytest.approx(
-        0.0012, abs=1e-6)
+        0.0012, abs=1e-6
+    )
     tongue = (np.abs(x) < 0.005) & (y > -0.010 + 1e-9) & (y <= -0.0065 + 1e-9)
     with_tongue = np.r_[scan, np.c_[x[tongue], y[tongue], np.zeros(tongue.sum())]]
     assert lip_edge_height(np.array([0.0, -0.0102, 0.0]), with_tongue, axes, 1.0) is None
-    assert lip_edge_height(np.array([0.0, 0.05, 0.0]), scan, axes, 1.0) is None   # nothing there
+    assert lip_edge_height(np.array([0.0, 0.05, 0.0]), scan, axes, 1.0) is None  # nothing there

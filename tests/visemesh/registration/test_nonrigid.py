@@ -1,4 +1,5 @@
 """registration.nonrigid: the scan's border, free space seen past the lips."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -38,7 +39,7 @@ def test_free_space_tucks_a_vertex_the_scanner_saw_past_behind_the_edge():
     assert ids.tolist() == [0]
     t = targets[0]
     assert -0.0012 < t[1] < 0.0 and abs(t[0]) < 0.0006
-    assert abs(np.linalg.norm(t) - np.linalg.norm(verts[0])) < 1e-9   # its own distance
+    assert abs(np.linalg.norm(t) - np.linalg.norm(verts[0])) < 1e-9  # its own distance
     assert abs(t[2] + 0.5) < 0.0005
 
 
@@ -56,4 +57,4 @@ def test_free_space_counts_a_ray_onto_the_mouth_interior_as_seen_past():
     assert ids.tolist() == []
     ids, targets = free.tuck(vertex, np.array([-1.0]), interior=~lip)
     assert ids.tolist() == [0]
-    assert -0.0012 < targets[0, 1] < 0.0            # just behind the lip's edge at y = 0
+    assert -0.0012 < targets[0, 1] < 0.0  # just behind the lip's edge at y = 0

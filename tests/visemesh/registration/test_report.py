@@ -1,4 +1,5 @@
 """registration.report: the fit's distances, the mouth's points measured apart."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -16,7 +17,7 @@ def test_fit_errors_measure_mouth_points_apart():
         for j in range(20):
             k = i * 21 + j
             if abs(g[j] + 0.001) < 0.006 and abs(g[i] + 0.001) < 0.006:
-                continue                                   # the opening
+                continue  # the opening
             f += [(k, k + 1, k + 22), (k, k + 22, k + 21)]
     f = np.array(f)
     rng = np.random.default_rng(0)
@@ -28,5 +29,5 @@ def test_fit_errors_measure_mouth_points_apart():
     lips = np.ones(len(v), bool)
     with_mouth, _ = fit_errors(scan, v, f, lips)
     apart, _ = fit_errors(scan, v, f, lips, inside)
-    assert with_mouth["lips"]["p95_mm"] > 3.0            # the teeth counted against the skin
+    assert with_mouth["lips"]["p95_mm"] > 3.0  # the teeth counted against the skin
     assert apart["lips"]["p95_mm"] < 1e-6 and apart["mouth_interior_points"] == 50

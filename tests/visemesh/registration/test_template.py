@@ -1,4 +1,5 @@
 """registration.template: a user template read and validated."""
+
 from __future__ import annotations
 
 import json
@@ -23,7 +24,7 @@ def _user(tmp_path, face, drop=None, cut=True, scale=1.0):
     f = face["faces"][np.all(skin[face["faces"]], axis=1)]
     write_ply(tmp_path / "t.ply", face["vertices"][skin] * scale, faces=f)
     pts = {str(i): int(v) for i, v in enumerate(face["landmarks"]) if i != drop}
-    if not cut:        # inner-lip points that lie on no boundary: a mesh with closed lips
+    if not cut:  # inner-lip points that lie on no boundary: a mesh with closed lips
         pts["62"], pts["66"] = pts["51"], pts["57"]
     (tmp_path / "t.json").write_text(json.dumps({"scheme": "ibug68", "points": pts}))
     return tmp_path / "t.ply", tmp_path / "t.json"
@@ -47,6 +48,7 @@ def test_user_template_in_millimetres(tmp_path, face):
 def test_user_template_non_manifold(tmp_path, face):
     mesh, lm = _user(tmp_path, face)
     from visemesh.formats import read_ply
+
     p = read_ply(mesh)
     extra = np.array([[p.faces[0, 0], p.faces[0, 1], p.faces[5, 2]]], np.int32)
     write_ply(mesh, p.points, faces=np.vstack([p.faces, extra, extra[:, [1, 0, 2]]]))

@@ -1,13 +1,14 @@
 """rendering.blend: the visemes a frame uses and the CPU reference of the blend."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
 from pipeline import InputError
+from tests.visemesh.rendering.helpers import uniform_textures
 from visemesh.rendering.blend import active_visemes, blend_textures, blend_vertices
 from visemesh.texture.images import srgb_decode, srgb_encode
-from tests.visemesh.rendering.helpers import uniform_textures
 
 
 def test_srgb_transfer_reference_and_round_trip():
@@ -37,6 +38,6 @@ def test_blend_vertices_and_textures_reference():
     lin = blend_textures(tex, np.array([0, 1]), np.array([0.5, 0.5]))
     enc = blend_textures(tex, np.array([0, 1]), np.array([0.5, 0.5]), "encoded")
     np.testing.assert_allclose(lin, 0.5, atol=1e-6)
-    np.testing.assert_allclose(enc, srgb_decode(0.5), atol=1e-6)   # darker: ~0.214
+    np.testing.assert_allclose(enc, srgb_decode(0.5), atol=1e-6)  # darker: ~0.214
     with pytest.raises(InputError, match="blend_space"):
         blend_textures(tex, np.array([0]), np.array([1.0]), "rgb")

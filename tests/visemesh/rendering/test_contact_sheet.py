@@ -1,4 +1,5 @@
 """rendering.contact_sheet: thumbnails."""
+
 from __future__ import annotations
 
 import numpy as np

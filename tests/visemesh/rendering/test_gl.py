@@ -1,4 +1,5 @@
 """rendering.gl: a missing OpenGL library is one line naming the package."""
+
 from __future__ import annotations
 
 import pytest

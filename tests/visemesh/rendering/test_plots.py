@@ -1,11 +1,11 @@
 """plots: the stages' matplotlib calls from threads that start together in a fresh process."""
+
 from __future__ import annotations
 
 import subprocess
 import sys
 
 from tests.paths import ROOT
-
 
 # Three stages' matplotlib users at once, as the threaded scheduler runs fit[v], interior and
 # timeline side by side; before stages/plots.py one of them got a half-imported matplotlib.
@@ -33,8 +33,13 @@ print(errors)
 
 
 def test_matplotlib_from_threads_at_once(tmp_path):
-    for _ in range(4):   # the race needs the first import to overlap; each try a new process
-        done = subprocess.run([sys.executable, "-c", RACE, str(tmp_path)], capture_output=True,
-                              text=True, cwd=ROOT, timeout=120)
+    for _ in range(4):  # the race needs the first import to overlap; each try a new process
+        done = subprocess.run(
+            [sys.executable, "-c", RACE, str(tmp_path)],
+            capture_output=True,
+            text=True,
+            cwd=ROOT,
+            timeout=120,
+        )
         assert done.returncode == 0, done.stderr[-2000:]
         assert done.stdout.strip() == "[]", done.stdout

@@ -1,14 +1,21 @@
 """rendering.video: H.264 + AAC MP4s, deterministic, with clear errors for bad frames."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
 from pipeline import InputError
-from visemesh.rendering.video import Params
-from visemesh.rendering import video
-from visemesh.rendering.video import X264_CPU_AVX512, encode_video, frame_files, read_frame, x264_cpu_flags
 from tests.visemesh.rendering.helpers import write_frames
+from visemesh.rendering import video
+from visemesh.rendering.video import (
+    X264_CPU_AVX512,
+    Params,
+    encode_video,
+    frame_files,
+    read_frame,
+    x264_cpu_flags,
+)
 
 
 def test_x264_is_given_its_features_less_avx512(tmp_path, monkeypatch):
@@ -25,6 +32,7 @@ def test_x264_is_given_its_features_less_avx512(tmp_path, monkeypatch):
 
 def test_decoded_frames_keep_order_and_colour(tmp_path):
     import av
+
     frames = write_frames(tmp_path / "frames", 10)
     out = tmp_path / "v.mp4"
     imgs = [read_frame(p) for p in frame_files(frames)]
@@ -40,8 +48,9 @@ def test_decoded_frames_keep_order_and_colour(tmp_path):
 
 def test_odd_frame_size_and_missing_frames(tmp_path):
     with pytest.raises(InputError, match="yuv420p needs even sizes"):
-        encode_video(tmp_path / "x.mp4", [np.zeros((9, 8, 3), np.uint8)], 25, None, 0,
-                            "mono", Params())
+        encode_video(
+            tmp_path / "x.mp4", [np.zeros((9, 8, 3), np.uint8)], 25, None, 0, "mono", Params()
+        )
     frames = write_frames(tmp_path / "frames", 3)
     (frames / "frame_00001.png").unlink()
     with pytest.raises(InputError, match="not numbered"):

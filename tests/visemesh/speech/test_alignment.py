@@ -1,4 +1,5 @@
 """alignment: chunking by words, contiguous phones, aligning synthetic and recorded speech."""
+
 from __future__ import annotations
 
 import json
@@ -6,16 +7,16 @@ import json
 import numpy as np
 import pytest
 
-from stages.segment import Params
 from tests.conftest import shared_data
 from tests.visemesh.speech.synthetic_speech import speak
-from visemesh.speech.alignment import assign_words, contiguous, segment_audio, word_gaps
+from visemesh.speech.alignment import Params, assign_words, contiguous, segment_audio, word_gaps
 from visemesh.speech.audio import read_audio
 from visemesh.speech.voice import chunk_bounds, to_pcm16
 
+
 def test_assign_words_by_time_with_skipped_optional_word():
     words = ["a", "b", "c", "d"]
-    timed = [("a", 0.0, 1.0), ("b", 1.0, 2.0), ("d", 3.0, 4.0)]   # "c" was skipped
+    timed = [("a", 0.0, 1.0), ("b", 1.0, 2.0), ("d", 3.0, 4.0)]  # "c" was skipped
     assert assign_words(words, timed, [(0, 1.6), (1.6, 5)], [1, 1]) == [["a", "b", "c"], ["d"]]
     assert assign_words(words, None, [(0, 1), (1, 2)], [1, 3]) == [["a"], ["b", "c", "d"]]
 
@@ -29,14 +30,23 @@ def test_cuts_fall_in_pauses_between_aligned_words():
 
 
 def test_contiguous_fills_and_merges():
-    phones = contiguous([{"start_s": 0.1, "end_s": 0.2, "phone": "AA", "word": "a"},
-                         {"start_s": 0.25, "end_s": 0.3, "phone": "sil", "word": None}], 0.5)
+    phones = contiguous(
+        [
+            {"start_s": 0.1, "end_s": 0.2, "phone": "AA", "word": "a"},
+            {"start_s": 0.25, "end_s": 0.3, "phone": "sil", "word": None},
+        ],
+        0.5,
+    )
     assert [(p["phone"], p["start_s"], p["end_s"]) for p in phones] == [
-        ("sil", 0.0, 0.1), ("AA", 0.1, 0.2), ("sil", 0.2, 0.5)]
+        ("sil", 0.0, 0.1),
+        ("AA", 0.1, 0.2),
+        ("sil", 0.2, 0.5),
+    ]
 
 
 def test_synthetic_speech_aligns_with_an_oov_word():
     from visemesh.speech.espeak import synthesize
+
     samples, rate = synthesize("hello zorblat world", words_per_minute=160)
     pcm = to_pcm16(samples.astype(np.float32) / 32768, rate)
     phones, report = segment_audio(pcm, Params(), "hello zorblat world")
@@ -47,9 +57,10 @@ def test_synthetic_speech_aligns_with_an_oov_word():
 
 
 def test_a_pronunciation_that_cannot_fit_is_skipped_not_fatal():
-    pcm = speak("hello world")                    # 0.8 s: no room for 48 more phones
-    phones, report = segment_audio(pcm, Params(), "hello zorblat world",
-                                   {"zorblat": "S T R IY " * 12})
+    pcm = speak("hello world")  # 0.8 s: no room for 48 more phones
+    phones, report = segment_audio(
+        pcm, Params(), "hello zorblat world", {"zorblat": "S T R IY " * 12}
+    )
     assert report["chunks"][0]["result"].startswith("aligned")
     assert report["chunks"][0]["skipped"] == ["zorblat"]
     assert [p["word"] for p in phones if p["word"]] == ["hello"] * 4 + ["world"] * 4

@@ -1,8 +1,10 @@
 """cues: Rhubarb Lip Sync's mouth cues."""
+
 from __future__ import annotations
 
 from tests.visemesh.speech.synthetic_speech import PHONES
 from visemesh.speech.cues import rhubarb_cues, rhubarb_tsv
+
 
 def test_rhubarb_cues():
     cues = rhubarb_cues(PHONES, 0.05)

@@ -1,4 +1,5 @@
 """lexicon: transcript words and pronunciations of words the dictionary lacks."""
+
 from __future__ import annotations
 
 import pytest
@@ -6,9 +7,16 @@ import pytest
 from pipeline import InputError
 from visemesh.speech.lexicon import pronounce, tokenise
 
+
 def test_tokenise_drops_noise_and_keeps_partials():
     assert tokenise("Uh, [noise] I wor- <laugh> well-known YKnow.") == [
-        "uh", "i", "wor", "well", "known", "yknow"]
+        "uh",
+        "i",
+        "wor",
+        "well",
+        "known",
+        "yknow",
+    ]
 
 
 def test_pronounce_session_table_then_espeak():

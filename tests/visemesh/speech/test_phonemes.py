@@ -1,4 +1,5 @@
 """phonemes: phone sets and IPA/X-SAMPA mapping to ARPAbet."""
+
 from __future__ import annotations
 
 import pytest
@@ -27,5 +28,3 @@ def test_detect_phone_set_and_unknown_symbols():
 def test_ipa_word_split_longest_first():
     assert ipa_to_arpabet("həlˈoʊ") == ["HH", "AH", "L", "OW"]
     assert ipa_to_arpabet("tʃˈɜːtʃ") == ["CH", "ER", "CH"]
-
-

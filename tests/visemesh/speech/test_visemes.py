@@ -1,4 +1,5 @@
 """visemes: built-in and user inventories, their phoneme tables and coverage."""
+
 from __future__ import annotations
 
 import pytest
@@ -7,13 +8,14 @@ from pipeline import InputError
 from visemesh.speech.phonemes import PHONES, TABLES, viseme_table
 from visemesh.speech.visemes import INVENTORIES, check_coverage, inventory_table, load_inventory
 
+
 @pytest.mark.parametrize("name", sorted(INVENTORIES))
 def test_builtin_tables_cover_every_phone_with_inventory_visemes(name):
     visemes, neutral, table = inventory_table(name)
     assert set(table) == set(PHONES)
     assert set(table.values()) == set(visemes)
     assert table["sil"] == neutral
-    assert table["M"] == table["B"] == table["P"]      # bilabials always share a shape
+    assert table["M"] == table["B"] == table["P"]  # bilabials always share a shape
 
 
 def test_user_inventory_with_base_reports_missing_visemes(tmp_path):

@@ -1,4 +1,5 @@
 """voice: conversion to 16 kHz mono, pauses and chunks."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -7,6 +8,7 @@ import pytest
 from tests.visemesh.speech.synthetic_speech import write_wav
 from visemesh.speech.audio import read_audio
 from visemesh.speech.voice import chunk_bounds, find_pauses, to_pcm16
+
 
 def test_read_audio_and_convert_any_rate_and_channels(tmp_path):
     rng = np.random.default_rng(0)
@@ -23,5 +25,9 @@ def test_pauses_and_chunks():
     speech = np.array([1] * 10 + [0] * 10 + [1] * 10 + [0] * 3 + [1] * 10, bool)
     assert find_pauses(speech, 0.03, 0.2) == [(pytest.approx(0.3), pytest.approx(0.6))]
     assert chunk_bounds(10.0, [(2.0, 2.4), (5.0, 5.4), (8.0, 8.4)], 4.0) == [
-        (0.0, 2.2), (2.2, 5.2), (5.2, 8.2), (8.2, 10.0)]
-    assert chunk_bounds(3.0, [], 1.0) == [(0.0, 3.0)]        # no pause: never cut mid-word
+        (0.0, 2.2),
+        (2.2, 5.2),
+        (5.2, 8.2),
+        (8.2, 10.0),
+    ]
+    assert chunk_bounds(3.0, [], 1.0) == [(0.0, 3.0)]  # no pause: never cut mid-word

@@ -1,4 +1,5 @@
 """A synthetic ColorChecker photo for the colour tests, and photo files in any encoding."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -10,8 +11,11 @@ from visemesh.texture.chart import reference_rgb
 
 CHART = "ColorChecker24 - After November 2014"
 # Camera cross-talk times a warm light, a stop under: many dE2000 off before correction.
-CAST = (np.array([[0.80, 0.16, 0.04], [0.10, 0.78, 0.12], [0.03, 0.20, 0.77]])
-        * [[1.0], [0.75], [0.45]] * 0.6)
+CAST = (
+    np.array([[0.80, 0.16, 0.04], [0.10, 0.78, 0.12], [0.03, 0.20, 0.77]])
+    * [[1.0], [0.75], [0.45]]
+    * 0.6
+)
 
 
 def chart_photo(width=480, height=360, cast=CAST, gamma=1.0, seed=0):
@@ -23,15 +27,21 @@ def chart_photo(width=480, height=360, cast=CAST, gamma=1.0, seed=0):
     ref = reference_rgb(CHART)
     img = np.full((height, width, 3), 0.18, np.float32)
     pitch, x0, y0 = 50, 90, 60
-    img[y0 - 10:y0 + 4 * pitch, x0 - 10:x0 + 6 * pitch] = 0.01   # the card's black frame
+    img[y0 - 10 : y0 + 4 * pitch, x0 - 10 : x0 + 6 * pitch] = 0.01  # the card's black frame
     for k in range(24):
         col, row = k % 6, k // 6
-        img[y0 + row * pitch + 4:y0 + (row + 1) * pitch - 4,
-            x0 + col * pitch + 4:x0 + (col + 1) * pitch - 4] = ref[k]
+        img[
+            y0 + row * pitch + 4 : y0 + (row + 1) * pitch - 4,
+            x0 + col * pitch + 4 : x0 + (col + 1) * pitch - 4,
+        ] = ref[k]
     img = np.clip(img @ cast.T, 0, None) ** gamma
     img = img + rng.normal(0, 0.001, img.shape).astype(np.float32)
-    centres = np.array([[x0 + (c + 0.5) * pitch - 0.5, y0 + (r + 0.5) * pitch - 0.5]
-                        for c, r in ((0, 0), (5, 0), (5, 3), (0, 3))])
+    centres = np.array(
+        [
+            [x0 + (c + 0.5) * pitch - 0.5, y0 + (r + 0.5) * pitch - 0.5]
+            for c, r in ((0, 0), (5, 0), (5, 3), (0, 3))
+        ]
+    )
     return np.clip(img, 0, 1).astype(np.float32), centres
 
 

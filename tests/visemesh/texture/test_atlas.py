@@ -1,4 +1,5 @@
 """The atlas's parts per face and texel."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -13,6 +14,7 @@ def test_the_cavitys_first_ring_is_baked_as_the_lips_inner_side():
     (Baked as cavity, from a camera lower than the scanner they showed as a dark band under the
     upper lip and dark wedges at the mouth's corners: the demo's E gained 2.5 dB.)"""
     from visemesh.registration.generic_face import CAVITY, SKIN, generic_face
+
     t = generic_face()
     faces, part = np.asarray(t["faces"]), np.asarray(t["part"])
     codes = part[faces]

@@ -1,4 +1,5 @@
 """Baking a photo into the atlas: visibility, the neutral, fill per part, errors."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -7,8 +8,16 @@ import pytest
 from pipeline import InputError
 from tests.visemesh.texture.helpers import look_camera, pattern, psnr, surface
 from visemesh.texture.atlas import rasterise_atlas, texel_parts
-from visemesh.texture.bake import (FROM_NEUTRAL, INPAINTED, NEUTRAL_OFFSET_MAX, OUTSIDE, SEEN,
-                                   Params, bake_texture, render_view)
+from visemesh.texture.bake import (
+    FROM_NEUTRAL,
+    INPAINTED,
+    NEUTRAL_OFFSET_MAX,
+    OUTSIDE,
+    SEEN,
+    Params,
+    bake_texture,
+    render_view,
+)
 from visemesh.texture.visibility import depth_buffer
 
 
@@ -43,7 +52,7 @@ def test_occluded_texels_are_not_seen_and_come_from_neutral():
     # the neutral's grey, shifted toward this photo's light by at most NEUTRAL_OFFSET_MAX
     assert np.abs(tex[cov == FROM_NEUTRAL] - 0.5).max() <= NEUTRAL_OFFSET_MAX + 1e-6
     seen = cov == SEEN
-    assert psnr(tex[seen], truth[seen]) > 30         # no plate colour leaked onto the sheet
+    assert psnr(tex[seen], truth[seen]) > 30  # no plate colour leaked onto the sheet
 
 
 def test_texture_is_normalised_per_triangle_across_shapes():
@@ -52,7 +61,7 @@ def test_texture_is_normalised_per_triangle_across_shapes():
     cam = look_camera()
     truth = pattern(128)
     moved = v.copy()
-    moved[:, 1] *= 1 + 0.5 * np.exp(-(v[:, 0] / 0.03) ** 2)     # stretch the middle vertically
+    moved[:, 1] *= 1 + 0.5 * np.exp(-((v[:, 0] / 0.03) ** 2))  # stretch the middle vertically
     photo = render_view(moved, f, uv, f, truth, cam)
     tex, cov = bake_texture(photo, moved, f, uv, f, cam, 128)
     seen = cov == SEEN
@@ -79,11 +88,10 @@ def test_unseen_texels_from_neutral_only_where_it_was_seen():
     v, f, uv, part = surface()
     cam = look_camera()
     photo = render_view(v, f, uv, f, pattern(128), cam)
-    blind = np.zeros_like(photo)          # a viseme whose photo sees nothing useful ...
+    blind = np.zeros_like(photo)  # a viseme whose photo sees nothing useful ...
     neutral, ncov = bake_texture(photo, v, f, uv, f, cam, 64)
-    far = v + np.array([5.0, 0.0, 0.0])   # ... because its mesh is out of the frame
-    tex, cov = bake_texture(blind, far, f, uv, f, cam, 64, neutral,
-                              neutral_seen=ncov == SEEN)
+    far = v + np.array([5.0, 0.0, 0.0])  # ... because its mesh is out of the frame
+    tex, cov = bake_texture(blind, far, f, uv, f, cam, 64, neutral, neutral_seen=ncov == SEEN)
     assert np.array_equal(cov == FROM_NEUTRAL, ncov == SEEN)
     assert np.array_equal(cov == INPAINTED, ncov == INPAINTED)
     assert np.allclose(tex[ncov == SEEN], neutral[ncov == SEEN])
@@ -95,8 +103,14 @@ def test_teeth_just_behind_closed_lips_are_not_seen():
     shows the lips); the depth test alone took them as seen, in the lips' colour."""
     v, f, uv, part = surface(occluder=False)
     n = len(v)
-    plate = np.array([[-0.01, -0.01, -0.4815], [0.01, -0.01, -0.4815], [-0.01, 0.01, -0.4815],
-                      [0.01, 0.01, -0.4815]])
+    plate = np.array(
+        [
+            [-0.01, -0.01, -0.4815],
+            [0.01, -0.01, -0.4815],
+            [-0.01, 0.01, -0.4815],
+            [0.01, 0.01, -0.4815],
+        ]
+    )
     v = np.r_[v, plate]
     uv = np.r_[uv, [[0.7, 0.3], [0.95, 0.3], [0.7, 0.55], [0.95, 0.55]]].astype(np.float32)
     f = np.r_[f, [[n, n + 2, n + 1], [n + 1, n + 2, n + 3]]].astype(np.int32)
@@ -123,10 +137,11 @@ def test_skin_keeps_its_own_photo_closer_to_an_edge_than_the_mouth_parts_do():
     photo = np.full((cam.height, cam.width, 3), 0.5, np.float32)
     size = 256
     neutral = np.full((size, size, 3), 0.2, np.float32)
-    tex, cov = bake_texture(photo, v, f, uv, f, cam, size, neutral,
-                              neutral_seen=np.ones((size, size), bool), part=part)
+    tex, cov = bake_texture(
+        photo, v, f, uv, f, cam, size, neutral, neutral_seen=np.ones((size, size), bool), part=part
+    )
     raster = rasterise_atlas(uv, f, size)
-    x = (v[f[raster.tri]][..., 0] * raster.bary).sum(axis=1)       # each texel's x on the sheet
+    x = (v[f[raster.tri]][..., 0] * raster.bary).sum(axis=1)  # each texel's x on the sheet
     codes = texel_parts(raster, f, part)
     cov = cov.reshape(-1)[raster.texel]
     from_edge = np.abs(x - x[codes == 0].max())
@@ -136,7 +151,7 @@ def test_skin_keeps_its_own_photo_closer_to_an_edge_than_the_mouth_parts_do():
     assert np.mean(cov[skin_band] == SEEN) > 0.9
     assert np.all(cov[cavity_band] != SEEN)
     sheet_y = (v[f[raster.tri]][..., 1] * raster.bary).sum(axis=1)
-    inside = (np.abs(x) < 0.07) & (np.abs(sheet_y) < 0.07)     # clear of the sheet's outline
+    inside = (np.abs(x) < 0.07) & (np.abs(sheet_y) < 0.07)  # clear of the sheet's outline
     assert np.all(cov[(from_edge > 0.004) & inside] == SEEN)
 
 
@@ -150,7 +165,7 @@ def test_texels_at_the_mesh_outline_are_not_seen():
     _, cov_m = bake_texture(photo, v, f, uv, f, cam, 128, params=Params(outline_margin_m=0.004))
     raster = rasterise_atlas(uv, f, 128)
     xy = (v[f[raster.tri]][..., :2] * raster.bary[..., None]).sum(axis=1)
-    to_edge = 0.08 - np.abs(xy).max(axis=1)                 # the sheet spans +-8 cm
+    to_edge = 0.08 - np.abs(xy).max(axis=1)  # the sheet spans +-8 cm
     seen, seen_m = (c.reshape(-1)[raster.texel] == SEEN for c in (cov, cov_m))
     assert seen[to_edge < 0.002].mean() > 0.9
     assert not seen_m[to_edge < 0.002].any()
@@ -170,12 +185,13 @@ def test_texels_over_the_photos_backdrop_are_not_seen():
     band, _, _ = depth_buffer(v, past, cam, 1024)
     photo[~np.isfinite(zbuf) | np.isfinite(band)] = 0.16
     _, cov = bake_texture(photo, v, f, uv, f, cam, 128)
-    _, cov_off = bake_texture(photo, v, f, uv, f, cam, 128,
-                                params=Params(backdrop_from_border=False))
+    _, cov_off = bake_texture(
+        photo, v, f, uv, f, cam, 128, params=Params(backdrop_from_border=False)
+    )
     raster = rasterise_atlas(uv, f, 128)
     x = (v[f[raster.tri]][..., 0] * raster.bary).sum(axis=1)
     seen, seen_off = (c.reshape(-1)[raster.texel] == SEEN for c in (cov, cov_off))
-    over = (x > 0.065) & (x < 0.075)            # clear of the sheet's outline at 0.08
+    over = (x > 0.065) & (x < 0.075)  # clear of the sheet's outline at 0.08
     assert seen_off[over].mean() > 0.9
     assert seen[over].mean() < 0.02
     assert seen[(x < 0.05) & (x > -0.05)].mean() > 0.95
@@ -194,5 +210,5 @@ def test_texels_from_the_neutral_meet_this_photos_light():
     tex, cov, truth, _ = bake_scene(neutral=dark)
     taken = cov == FROM_NEUTRAL
     assert taken.sum() > 100
-    assert np.abs(tex[taken] - truth[taken]).mean() < 0.006        # the raw neutral: 0.02
+    assert np.abs(tex[taken] - truth[taken]).mean() < 0.006  # the raw neutral: 0.02
     assert np.abs(dark[taken] - truth[taken]).mean() > 0.019

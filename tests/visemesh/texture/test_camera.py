@@ -1,4 +1,5 @@
 """The camera model: projection as OpenCV's, calibration checks."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -27,8 +28,11 @@ def test_project_matches_opencv():
 def test_missing_calibration_fields_are_named():
     data = good_calibration()
     del data["k1"], data["translation"]
-    with pytest.raises(InputError, match=r"camera.json: missing calibration fields \['k1', "
-                                         r"'translation'\]"):
+    with pytest.raises(
+        InputError,
+        match=r"camera.json: missing calibration fields \['k1', "
+        r"'translation'\]",
+    ):
         parse_camera(data)
 
 

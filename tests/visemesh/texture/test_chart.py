@@ -1,4 +1,5 @@
 """The chart: reference colours, the patch grid, patch sampling."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -16,7 +17,7 @@ def test_reference_is_linear_rec709_of_the_chart():
     # The neutral ramp is neutral and decreasing; white is ~0.9 reflectance.
     grey = ref[18:24]
     assert np.all(np.diff(grey.mean(axis=1)) < 0)
-    assert np.abs(grey - grey.mean(axis=1, keepdims=True)).max() < 0.04   # white is a bit warm
+    assert np.abs(grey - grey.mean(axis=1, keepdims=True)).max() < 0.04  # white is a bit warm
     assert 0.8 < grey[0].mean() < 0.95
     # sRGB-encoded dark skin is near the published (115, 82, 68).
     assert np.allclose(images.srgb_encode(ref[0]) * 255, [115, 82, 68], atol=4)
@@ -40,5 +41,4 @@ def test_median_sampling_ignores_specks():
     rng = np.random.default_rng(1)
     ys, xs = rng.integers(0, img.shape[0], 300), rng.integers(0, img.shape[1], 300)
     speckled[ys, xs] = 1.0
-    assert np.allclose(sample_patches(speckled, corners), sample_patches(img, corners),
-                       atol=0.01)
+    assert np.allclose(sample_patches(speckled, corners), sample_patches(img, corners), atol=0.01)

@@ -1,4 +1,5 @@
 """Colour correction: the methods, the grey ramp, clipped patches, finding the chart."""
+
 from __future__ import annotations
 
 import json
@@ -49,8 +50,8 @@ def test_patches_the_camera_clipped_take_no_part_in_the_fit():
     cast = CAST * [[2.3], [1.3], [1.0]]
     img, corners = chart_photo(cast=cast)
     teeth = np.array([0.62, 0.58, 0.48])
-    img[5:25, 5:25] = np.clip(teeth @ cast.T, 0, 1)              # a patch outside the chart
-    assert img[..., 0].max() == 1.0                              # the camera clipped red
+    img[5:25, 5:25] = np.clip(teeth @ cast.T, 0, 1)  # a patch outside the chart
+    assert img[..., 0].max() == 1.0  # the camera clipped red
     out, rep = correct_photo(img, CHART, "Finlayson 2015", 3, corners, linearise=True)
     assert 19 in rep["clipped_patches"] and 4 > len(rep["clipped_patches"]) > 0
     assert rep["patches"][18]["clipped_channels"] == [0]
@@ -67,7 +68,7 @@ def test_patches_the_camera_clipped_take_no_part_in_the_fit():
 def test_auto_detection_finds_the_synthetic_chart(tmp_path):
     img, corners = chart_photo(width=640, height=480)
     found = find_chart(img, reference_rgb(CHART), "photo")
-    assert np.abs(found - corners).max() < 0.3 * 50      # within 0.3 patch pitch
+    assert np.abs(found - corners).max() < 0.3 * 50  # within 0.3 patch pitch
 
 
 def test_no_chart_found_says_how_to_give_corners():
@@ -84,6 +85,6 @@ def test_real_charts_are_found_and_corrected(stem):
     pitch = np.linalg.norm(truth[1] - truth[0])
     img = read_photo(DATA / f"{stem}.png", "srgb_display")
     found = patch_centres(find_chart(img, reference_rgb(CHART), stem))
-    assert np.abs(found - truth).max() < 0.35 * pitch        # every patch identified
+    assert np.abs(found - truth).max() < 0.35 * pitch  # every patch identified
     _, rep = correct_photo(img, CHART, "Finlayson 2015", 3, None, stem)
     assert rep["de2000_after"]["mean"] < 0.5 * rep["de2000_before"]["mean"]

@@ -1,4 +1,5 @@
 """Filling unknown texels: pull-push, and per part."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -23,8 +24,9 @@ def _two_part_atlas(size=64, mouth_part=1):
     """Two parts, two charts side by side: part `mouth_part` on u in [0, 0.45], part 0 (skin)
     on [0.45, 1]. Returns (raster, texel codes (p,), code per texel (size, size), 255 outside,
     column index per texel (size, size))."""
-    uv = np.array([[0, 0], [0.45, 0], [0.45, 1], [0, 1], [0.45, 0], [1, 0], [1, 1], [0.45, 1]],
-                  np.float32)
+    uv = np.array(
+        [[0, 0], [0.45, 0], [0.45, 1], [0, 1], [0.45, 0], [1, 0], [1, 1], [0.45, 1]], np.float32
+    )
     faces = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]], np.int32)
     part = np.array([mouth_part] * 4 + [0] * 4, np.uint8)
     raster = rasterise_atlas(uv, faces, size)
@@ -41,18 +43,18 @@ def test_inpainting_stays_within_a_part():
     raster, codes, code, col = _two_part_atlas(size)
     texture = np.zeros((size, size, 3), np.float32)
     known = np.zeros((size, size), bool)
-    known[(code == 1) & (col < 12)] = True     # part 1 seen on its left side only: white
+    known[(code == 1) & (col < 12)] = True  # part 1 seen on its left side only: white
     texture[known] = 0.9
-    skin = code == 0                           # part 0 (skin) seen everywhere: dark red
+    skin = code == 0  # part 0 (skin) seen everywhere: dark red
     known[skin] = True
     texture[skin] = (0.3, 0.05, 0.05)
     filled, done = inpaint_by_part(texture, known, raster, codes)
     hole = (code == 1) & (col >= 12)
     assert done[hole].all()
-    assert np.allclose(filled[hole], 0.9, atol=1e-5)       # white, not pink
+    assert np.allclose(filled[hole], 0.9, atol=1e-5)  # white, not pink
     assert np.array_equal(filled[known], texture[known])
     glob = pull_push(texture, known)
-    assert np.abs(glob[hole] - 0.9).max() > 0.1            # the global fill would mix them
+    assert np.abs(glob[hole] - 0.9).max() > 0.1  # the global fill would mix them
 
 
 def test_a_part_seen_only_near_edges_takes_the_median_of_those_samples():
@@ -65,7 +67,7 @@ def test_a_part_seen_only_near_edges_takes_the_median_of_those_samples():
     texture[skin] = (0.3, 0.05, 0.05)
     weak = (code == 1) & (col < 12)
     texture[weak] = 0.9
-    texture[weak & (col < 3)] = (0.3, 0.05, 0.05)      # a quarter of them took the lip's colour
+    texture[weak & (col < 3)] = (0.3, 0.05, 0.05)  # a quarter of them took the lip's colour
     filled, done = inpaint_by_part(texture, skin.copy(), raster, codes, weak)
     teeth = code == 1
     assert done[teeth].all()

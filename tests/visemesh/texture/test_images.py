@@ -1,4 +1,5 @@
 """Image files and the sRGB transfer function (stages/images.py)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -9,8 +10,11 @@ from visemesh.texture import images
 
 
 def test_srgb_reference_values_and_round_trip():
-    np.testing.assert_allclose(images.srgb_encode(np.array([0.0, 0.0031308, 0.18, 1.0])),
-                               [0.0, 0.04045, 0.46136, 1.0], atol=1e-4)
+    np.testing.assert_allclose(
+        images.srgb_encode(np.array([0.0, 0.0031308, 0.18, 1.0])),
+        [0.0, 0.04045, 0.46136, 1.0],
+        atol=1e-4,
+    )
     x = np.linspace(0, 1, 101)
     np.testing.assert_allclose(images.srgb_decode(images.srgb_encode(x)), x, atol=1e-12)
     np.testing.assert_allclose(images.srgb_encode(np.array([-1.0, 2.0])), [0.0, 1.0])  # clipped
@@ -30,6 +34,7 @@ def test_png_keeps_every_pixel_in_place(tmp_path, shape):
     image = (np.arange(np.prod(shape)) * 7 % 256).astype(np.uint8).reshape(shape)
     images.write_png(tmp_path / "a.png", image)
     import OpenImageIO as oiio
+
     back = oiio.ImageInput.open(str(tmp_path / "a.png"))
     pixels = np.asarray(back.read_image(0, 0, 0, back.spec().nchannels, "uint8"))
     back.close()

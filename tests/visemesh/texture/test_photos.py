@@ -1,4 +1,5 @@
 """Reading photos: decoding to linear light, and the photos refused."""
+
 from __future__ import annotations
 
 import numpy as np

@@ -1,4 +1,5 @@
 """Pooling the upper teeth's colours over the open visemes."""
+
 from __future__ import annotations
 
 import numpy as np

@@ -1,4 +1,5 @@
 """What the camera sees: edges, outline, backdrop."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -39,7 +40,7 @@ def _portrait(h=120, w=160, seed=0):
     yy, xx = np.mgrid[:h, :w]
     face = ((yy - 60) / 45) ** 2 + ((xx - 60) / 35) ** 2 < 1
     photo[face] = (0.45, 0.25, 0.2)
-    photo[(np.abs(yy - 60) < 3) & (np.abs(xx - 50) < 3)] = 0.16      # grey inside the face
+    photo[(np.abs(yy - 60) < 3) & (np.abs(xx - 50) < 3)] = 0.16  # grey inside the face
     frame = (np.abs(yy - 60) < 20) & (np.abs(xx - 130) < 15)
     photo[frame] = 0.03
     patch = (np.abs(yy - 60) < 10) & (np.abs(xx - 130) < 6)
@@ -61,5 +62,5 @@ def test_backdrop_is_the_borders_plain_colour_reached_from_the_border():
 def test_a_border_that_is_no_plain_backdrop_marks_nothing():
     photo, _, _ = _portrait()
     rng = np.random.default_rng(1)
-    photo[:, :12] = rng.random((photo.shape[0], 12, 3))       # a room at the left edge
+    photo[:, :12] = rng.random((photo.shape[0], 12, 3))  # a room at the left edge
     assert not backdrop_pixels(photo, photo.shape[:2], 1.0).any()
