@@ -41,7 +41,6 @@ and still show on the lips in every frame next to it; this is where that shows.
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
 from pathlib import Path
 
@@ -51,9 +50,9 @@ from scipy import ndimage
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-render = importlib.import_module("stages.render")
 from texture import newest_outputs  # noqa: E402  (bench/texture.py, beside this file)
 
+from stages import render  # noqa: E402
 from visemesh.artefacts import read_texture  # noqa: E402
 from visemesh.rendering.framing import framing_camera  # noqa: E402
 from visemesh.rendering.scene import make_scene, prepare_textures, render_chunk  # noqa: E402

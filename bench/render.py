@@ -25,7 +25,6 @@ multisampling is 4 or off; against a 64-sample reference, frames without multisa
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
 import tempfile
 import time
@@ -37,15 +36,14 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from pipeline import StageContext  # noqa: E402
+from stages import render  # noqa: E402
+from tests import synthetic_face as sf  # noqa: E402
+from visemesh.registration.generic_face import generic_face  # noqa: E402
 from visemesh.rendering import gl  # noqa: E402
 from visemesh.rendering.frames import encode_frame, render_encode_chunk  # noqa: E402
 from visemesh.rendering.framing import framing_camera  # noqa: E402
 from visemesh.rendering.scene import make_scene as scene_of  # noqa: E402
 from visemesh.rendering.scene import prepare_textures, render_chunk  # noqa: E402
-
-render = importlib.import_module("stages.render")  # noqa: E402
-from tests import synthetic_face as sf  # noqa: E402
-from visemesh.registration.generic_face import generic_face  # noqa: E402
 from visemesh.speech.visemes import INVENTORIES  # noqa: E402
 
 VISEMES = INVENTORIES["mpeg4"]

@@ -2,19 +2,18 @@
 
 from __future__ import annotations
 
-import importlib
 import json
 
 import numpy as np
 import pytest
 
 from pipeline import DeviceError, InputError, StageContext
+from stages import capture
 from studio import landmarks, subject
 from studio.emulator import Emulator, Fault
 from visemesh.formats import read_ply, write_json, write_ply
 
 # stages/__init__ binds the name "capture" to the STAGE; the module is in sys.modules.
-capture = importlib.import_module("stages.capture")
 
 PARAMS = capture.Params(width=96, height=114, timeout_s=0.25, retries=2)
 

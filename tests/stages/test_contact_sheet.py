@@ -2,16 +2,13 @@
 
 from __future__ import annotations
 
-import importlib
 import json
 
 import numpy as np
 
 from pipeline import StageContext
+from stages import contact_sheet as S
 from visemesh.texture import images
-
-S = importlib.import_module("stages.contact_sheet")
-B = importlib.import_module("stages.bake")
 
 
 def test_run_lays_out_every_viseme(tmp_path):

@@ -218,16 +218,15 @@ def _demo_speech_files(folder: str) -> dict[str, bytes]:
 
 
 def test_demo_speech_labels_read_back_through_labels_and_segment(tmp_path):
-    import importlib
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
     from pipeline import StageContext
+    from stages import segment
     from studio import demo
     from visemesh.speech.labels import read_labels
     from visemesh.speech.phonemes import TABLES
 
-    segment = importlib.import_module("stages.segment")
     # Fresh processes, as build_session synthesises (eSpeak's output depends on what the same
     # process synthesised before): the same bytes both times.
     with ProcessPoolExecutor(max_workers=2, mp_context=mp.get_context("spawn")) as pool:

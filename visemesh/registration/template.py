@@ -19,15 +19,6 @@ from visemesh.formats import read_ply
 from visemesh.geometry.obj import read_obj
 from visemesh.registration.generic_face import SKIN
 
-#              inner lip as ICT-FaceKit's; 3: the generic face's upper incisors 2 mm below its
-#              lip line (1 mm above);
-#              4, 5 were experiments: wider, flatter dental arches (demo fidelity +0.04 and
-#              +0.22 dB), flatter 25 mm out than ICT-FaceKit's teeth (15 mm behind the
-#              incisors against its 22), which this arch follows within 1.1 mm out to 20 mm:
-#              the gain was the demo subject's own flat arch; dropped; 7, 8 were experiments
-#              too: the cavity's walls widening or straight going back, not converging (E, aa
-#              +0.3-0.5 dB, kk -5.2, DD -1.9 to -3.5; 9, straight with bake 28's cavity
-#              fill: +0.004 dB mean, SSIM lower): dropped
 BUILTIN = "builtin:generic-face"
 REQUIRED_LANDMARKS = (8, 27, 30, 33, 36, 39, 42, 45, 48, 51, 54, 57, 62, 66)
 
