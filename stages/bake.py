@@ -57,12 +57,19 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline import InputError, Stage, StageContext
-from visemesh.artefacts import read_atlas, read_camera, read_coverage, read_fitted, read_texture
+from visemesh.artefacts import (
+    read_atlas,
+    read_camera,
+    read_coverage,
+    read_fitted,
+    read_texture,
+    write_texture,
+)
 from visemesh.formats import write_json
 from visemesh.registration.generic_face import PART_NAMES
 from visemesh.texture.atlas import rasterise_atlas, texel_parts
 from visemesh.texture.bake import FROM_NEUTRAL, INPAINTED, OUTSIDE, SEEN, Params, bake_texture
-from visemesh.texture.images import read_exr, srgb_encode, write_exr, write_png
+from visemesh.texture.images import read_exr, write_png
 
 VERSION = 36  # bump when the same inputs and params would give other bytes
 
@@ -109,8 +116,7 @@ def run(ctx: StageContext, params: Params) -> None:
         fitted.part,
         parts,
     )
-    write_exr(ctx.output("texture"), texture, half=True)
-    write_png(ctx.output("texture_png"), np.rint(srgb_encode(texture) * 255).astype(np.uint8))
+    write_texture(ctx.output("texture"), texture, preview=ctx.output("texture_png"))
     write_png(ctx.output("coverage"), coverage)
     codes = coverage.reshape(-1)[raster.texel]
     in_atlas = len(raster.texel)

@@ -29,14 +29,14 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import InputError, Stage, StageContext
-from visemesh.artefacts import read_atlas, read_fitted, read_texture
+from visemesh.artefacts import read_atlas, read_fitted, read_texture, write_texture
 from visemesh.formats import write_json
 from visemesh.registration.generic_face import UPPER_TEETH
 from visemesh.texture.atlas import rasterise_atlas, texel_parts
-from visemesh.texture.images import write_exr, write_png
+from visemesh.texture.images import write_png
 from visemesh.texture.teeth import OPEN_MIN_M, mouth_opening_m, pool_texels
 
-VERSION = 1
+VERSION = 1  # bump when the same inputs and params would give other bytes
 
 
 @dataclass(frozen=True)
@@ -67,7 +67,7 @@ def run(ctx: StageContext, params: Params) -> None:
     if textures and len(texels):
         image[texels] = pool_texels(textures, texels)
         mask[texels] = 255
-    write_exr(ctx.output("teeth"), image.reshape(size, size, 3), half=True)
+    write_texture(ctx.output("teeth"), image.reshape(size, size, 3))
     write_png(ctx.output("known"), mask.reshape(size, size, 1))
     ctx.log.info("upper teeth pooled over %d open visemes", len(opened))
     write_json(

@@ -21,16 +21,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from pipeline import InputError, Stage, StageContext
-from visemesh.artefacts import read_coverage, read_fitted, read_texture
+from visemesh.artefacts import read_coverage, read_fitted, read_texture, write_texture
 from visemesh.formats import write_json
 from visemesh.texture.bake import OUTSIDE
-from visemesh.texture.images import read_png, srgb_encode, write_exr, write_png
+from visemesh.texture.images import read_png
 from visemesh.texture.teeth import OPEN_MIN_M, mouth_opening_m, with_pooled_teeth
 
-VERSION = 1
+VERSION = 1  # bump when the same inputs and params would give other bytes
 
 
 @dataclass(frozen=True)
@@ -51,8 +49,7 @@ def run(ctx: StageContext, params: Params) -> None:
             raise InputError(f"teeth_known.png: not {size} px; re-run teeth")
         in_atlas = read_coverage(Path(ctx.input("coverage")), size) != OUTSIDE
         texture, taken = with_pooled_teeth(texture, teeth, known, in_atlas)
-    write_exr(ctx.output("texture"), texture, half=True)
-    write_png(ctx.output("texture_png"), np.rint(srgb_encode(texture) * 255).astype(np.uint8))
+    write_texture(ctx.output("texture"), texture, preview=ctx.output("texture_png"))
     ctx.log.info("mouth opening %.1f mm, %d upper-teeth texels pooled", opening * 1e3, taken)
     write_json(
         ctx.output("report"), {"opening_mm": round(opening * 1e3, 3), "pooled_teeth_texels": taken}

@@ -11,6 +11,7 @@ template       template.npz        template -> fit
 fitted mesh    fitted.npz          fit -> uv_atlas, meshes, bake, teeth, render, export
 atlas          atlas.npz           uv_atlas -> meshes, bake, teeth, texture, render, export
 texture        texture.exr         bake, texture -> teeth, texture, render
+teeth          teeth.exr           teeth -> texture (a texture of the upper teeth)
 coverage       coverage.png        bake -> texture, bake[v] (the neutral's)
 phones         phones.json         segment -> timeline
 weights        weights.npy         timeline -> render, export
@@ -35,7 +36,7 @@ import numpy as np
 from pipeline import InputError
 from visemesh.formats import UV, Faces, Image, Points, write_json, write_npz
 from visemesh.texture.camera import Camera, parse_camera
-from visemesh.texture.images import read_exr, read_png
+from visemesh.texture.images import read_exr, read_png, srgb_encode, write_exr, write_png
 
 
 def _read_npz(
@@ -173,6 +174,13 @@ def read_texture(path: Path, size: int | None = None, fix: str = "re-run bake") 
             f"{texture.shape[1]}x{texture.shape[0]}; {fix}"
         )
     return texture
+
+
+def write_texture(path: Path, texture: Image, preview: Path | None = None) -> None:
+    """texture.exr as half floats (linear), and where `preview` is given its 8-bit sRGB PNG."""
+    write_exr(Path(path), texture, half=True)
+    if preview is not None:
+        write_png(Path(preview), np.rint(srgb_encode(texture) * 255).astype(np.uint8))
 
 
 def read_coverage(path: Path | None, size: int) -> np.ndarray:

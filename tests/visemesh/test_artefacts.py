@@ -12,7 +12,7 @@ from pipeline import InputError
 from visemesh import artefacts as A
 from visemesh.formats import write_npz
 from visemesh.registration.generic_face import generic_face
-from visemesh.texture.images import write_exr, write_png
+from visemesh.texture.images import read_png, write_exr, write_png
 
 VISEMES = ("sil", "PP", "aa")
 
@@ -101,6 +101,20 @@ def test_texture_size_and_squareness(tmp_path):
     write_exr(tmp_path / "wide.exr", np.zeros((4, 8, 3), np.float32), half=True)
     with pytest.raises(InputError, match=r"wide\.exr: a square texture expected, got 8x4"):
         A.read_texture(tmp_path / "wide.exr")
+
+
+def test_texture_written_with_its_preview_reads_back(tmp_path):
+    texture = np.linspace(0, 1, 4 * 4 * 3, dtype=np.float32).reshape(4, 4, 3)
+    A.write_texture(tmp_path / "t.exr", texture, preview=tmp_path / "t.png")
+    back = A.read_texture(tmp_path / "t.exr", 4)
+    assert np.allclose(back, texture, atol=1e-3)          # half floats
+    preview = read_png(tmp_path / "t.png")
+    assert preview.dtype == np.uint8 and preview.shape == (4, 4, 3)
+    srgb = np.where(texture <= 0.0031308, 12.92 * texture, 1.055 * texture ** (1 / 2.4) - 0.055)
+    assert np.abs(preview.astype(int) - np.rint(srgb * 255)).max() <= 1  # the sRGB curve
+    A.write_texture(tmp_path / "u.exr", texture)
+    assert (tmp_path / "u.exr").read_bytes() == (tmp_path / "t.exr").read_bytes()
+    assert not (tmp_path / "u.png").exists()
 
 
 def test_coverage_codes(tmp_path):
