@@ -107,7 +107,7 @@ def test_texture_written_with_its_preview_reads_back(tmp_path):
     texture = np.linspace(0, 1, 4 * 4 * 3, dtype=np.float32).reshape(4, 4, 3)
     A.write_texture(tmp_path / "t.exr", texture, preview=tmp_path / "t.png")
     back = A.read_texture(tmp_path / "t.exr", 4)
-    assert np.allclose(back, texture, atol=1e-3)          # half floats
+    assert np.allclose(back, texture, atol=1e-3)  # half floats
     preview = read_png(tmp_path / "t.png")
     assert preview.dtype == np.uint8 and preview.shape == (4, 4, 3)
     srgb = np.where(texture <= 0.0031308, 12.92 * texture, 1.055 * texture ** (1 / 2.4) - 0.055)
