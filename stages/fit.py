@@ -79,7 +79,7 @@ from visemesh.registration.fit import fit_viseme
 from visemesh.registration.params import Params
 from visemesh.registration.report import error_png
 
-VERSION = 92  # bump when the same inputs and params would give other bytes
+VERSION = 93  # bump when the same inputs and params would give other bytes
 
 
 def read_landmarks(path: Path | None) -> dict[int, np.ndarray]:
@@ -111,9 +111,8 @@ def run(ctx: StageContext, params: Params) -> None:
     neutral = None
     if neutral_path is not None:
         neutral = read_fitted(neutral_path).vertices.astype(np.float64)
-    label = f"fit[{ctx.item}]" if ctx.item else "fit"
     full, report, verr, faces, skin = fit_viseme(
-        template, scan.points, scan.normals.astype(float), lms, scanner_m, neutral, params, label
+        template, scan.points, scan.normals.astype(float), lms, scanner_m, neutral, params
     )
     report["landmark_source"] = (
         "capture landmarks.json (session, scanner or photos)"
@@ -141,6 +140,7 @@ def run(ctx: StageContext, params: Params) -> None:
         },
     )
     write_json(ctx.output("report"), report)
+    label = f"fit[{ctx.item}]" if ctx.item else "fit"
     error_png(
         ctx.output("error_map"),
         skin,

@@ -72,8 +72,10 @@ def sample_scan(
     holes: int = 4,
     hole_radius_m: float = 0.003,
     pixel_rad: float = 0.0008,
+    face_only: bool = True,
 ):
-    """Visible-surface sampling from a scanner at the origin.
+    """Visible-surface sampling from a scanner at the origin; `face_only`: a field of view cut
+    to the face (170 x 230 mm about the origin's axis), else all the scanner sees.
 
     Returns dict: points (n, 3) noisy with outliers, clean (n, 3) noise-free (NaN for
     outliers), tri (n,) source triangle (-1 for outliers), normals (n, 3) true normals.
@@ -87,6 +89,8 @@ def sample_scan(
     facing = (fn * -centre).sum(1) > 0
     # the scanner's field of view: the face, not the back of the head or far down the neck
     fov = (np.abs(centre[:, 0]) < 0.085) & (centre[:, 1] > -0.11) & (centre[:, 1] < 0.12)
+    if not face_only:
+        fov = np.ones(len(faces), bool)
     prob = np.where(facing & fov, area, 0.0)
     m = 8 * n_points
     pick = rng.choice(len(faces), size=m, p=prob / prob.sum())

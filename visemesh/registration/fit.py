@@ -18,6 +18,7 @@ import numpy as np
 from pipeline import InputError
 from visemesh.formats import Points
 from visemesh.geometry.mesh import boundary_vertices, umeyama
+from visemesh.registration.face_region import FaceRegion, find_face
 from visemesh.registration.generic_face import SKIN
 from visemesh.registration.interior import place_interior
 from visemesh.registration.jaw import open_jaw, stretch_to_corners
@@ -298,6 +299,19 @@ def fit_skin(
     return fitted, report
 
 
+def face_of(template: dict, scan: Points, scanner_m: np.ndarray, reach: float) -> FaceRegion | None:
+    """The scan's face region: within `reach` times the template skin's own reach from its
+    nose tip (iBUG 30) of the nose tip found on the scan. None where the template has no
+    nose tip landmark (the whole scan is then the face)."""
+    ids, _ = skin_submesh(template)
+    landmarks = np.asarray(template["landmarks"])
+    if len(landmarks) <= 30 or landmarks[30] < 0:
+        return None
+    vertices = np.asarray(template["vertices"], np.float64)
+    own_reach = np.linalg.norm(vertices[ids] - vertices[landmarks[30]], axis=1).max()
+    return find_face(scan, np.asarray(scanner_m, np.float64), reach * own_reach)
+
+
 def fit_viseme(
     template: dict,
     scan: Points,
@@ -306,12 +320,16 @@ def fit_viseme(
     scanner_m: np.ndarray,
     neutral: Points | None,
     params: Params,
-    label: str = "fit",
 ):
-    """Fit one viseme: skin, then interior. Returns (vertices (n, 3) float64, report,
-    per-vertex error mm (n,) for the error map)."""
+    """Fit one viseme: skin, then interior, on the scan's face region (`face_region`).
+    Returns (vertices (n, 3) float64, report, per-vertex error mm (n,) for the error map,
+    skin faces, skin vertices)."""
     from scipy.spatial import cKDTree
 
+    _check_points(scan, "clean_scan")
+    region = face_of(template, scan, scanner_m, params.face_reach)
+    if region is not None:
+        scan, scan_normals = scan[region.inside], scan_normals[region.inside]
     skin, report = fit_skin(
         template, scan, scan_normals, scan_landmarks, scanner_m, neutral, params
     )
@@ -348,13 +366,21 @@ def fit_viseme(
         f_all = np.asarray(template["faces"])
         inner = (full, f_all[part[f_all].max(axis=1) > SKIN])
     errors, d = fit_errors(scan, skin, faces, regions.lip_eval, inside, inner)
-    uncovered = errors["uncovered_points"] / len(scan)
+    # judged on the face proper (the template's own reach about the nose tip found), so that
+    # what the region holds beyond it (ears, the neck) does not count against the fit
+    proper = (
+        slice(None) if region is None else region.within(scan, region.reach_m / params.face_reach)
+    )
+    uncovered = float((d[proper] >= 0.010).mean())
     if errors["face"] is None or errors["face"]["mean_mm"] > 2.0 or uncovered > 0.6:
+        extent = np.ptp(scan, axis=0).max()
         raise InputError(
-            f"{label}: the fit diverged (mean scan distance "
-            f"{errors['face']['mean_mm'] if errors['face'] else 'n/a'} mm over the "
-            f"face, {uncovered:.0%} of the scan farther than 10 mm); check that the "
-            f"scan is a frontal face in metres, or give landmarks"
+            f"the fit diverged (mean scan distance "
+            f"{errors['face']['mean_mm'] if errors['face'] else 'n/a'} mm over the face, "
+            f"{uncovered:.0%} of the face farther than 10 mm from the fitted one); "
+            f"the face region spans {extent:.3g} m: check [capture] units, that "
+            f"scanner_position_m is where the scanner stood (the face toward it), and "
+            f"that the scan shows a face"
         )
     collapsed = collapsed_fraction(start, skin, faces)
     on_skin = (d < 0.010) if inside is None else (d < 0.010) & ~inside
@@ -367,6 +393,7 @@ def fit_viseme(
             "collapsed_triangles": collapsed,
             "interior": interior,
             "landmarks_used": sorted(int(k) for k in scan_landmarks),
+            "face_region": None if region is None else region.report(),
         }
     )
     return full, report, verr, faces, skin

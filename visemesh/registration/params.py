@@ -31,6 +31,8 @@ class Params:
     border_fade_mm: float = 6.0  # data weight ramps from 0 at the scan border to 1
     icp_iterations: int = 25
     min_scan_points: int = 2000
+    face_reach: float = 2.0  # the face region: the scan this many times the template skin's
+    # reach from its nose tip, about the scan's (`face_region`)
     jaw_start: bool = True  # a viseme starts with its jaw turned to the opening
     jaw_start_with_landmarks: bool = False  # ... also when lip landmarks are given (to the
     # chin; off: the given lip landmarks open the lips
@@ -92,6 +94,7 @@ class Params:
                 "rim_edge_weight",
             ),
             positive=(
+                "face_reach",
                 "lip_radius_mm",
                 "max_distance_mm",
                 "final_distance_mm",

@@ -56,10 +56,10 @@ def test_open_mouth_from_neutral_moves_jaw_and_teeth(template):
 
 def test_fit_diverges_clearly(template):
     rng = np.random.default_rng(5)
-    pts = rng.normal(0, 0.05, (5000, 3)) + [0, 0, -0.5]  # not a face
+    pts = rng.normal(0, 0.03, (5000, 3)) + [0, 0, -0.5]  # not a face
     nrm = np.tile([0.0, 0.0, 1.0], (5000, 1))
-    with pytest.raises(InputError, match="fit\\[aa\\]: the fit diverged"):
-        fit_viseme(template, pts, nrm, {}, np.zeros(3), None, FAST, "fit[aa]")
+    with pytest.raises(InputError, match="^the fit diverged .* check \\[capture\\] units"):
+        fit_viseme(template, pts, nrm, {}, np.zeros(3), None, FAST)
 
 
 @pytest.mark.shared_data("ict-facekit")

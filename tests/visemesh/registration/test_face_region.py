@@ -1,0 +1,97 @@
+"""The face found in a scan that holds more than a face, and the fit run on it: a real head bust
+(../shared/data/real-head) with its ears, neck and shoulders, as a scanner sees it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline import InputError
+from tests import real_head
+from visemesh.geometry.cloud import Params as CleanParams
+from visemesh.geometry.cloud import clean
+from visemesh.registration.face_region import MIN_BEYOND, find_face
+from visemesh.registration.fit import fit_viseme
+from visemesh.registration.generic_face import generic_face
+from visemesh.registration.params import Params
+
+
+def bust_like(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """A 'nose' (a 25 mm bump) on a 'face' (a plane 0.5 m in front of the scanner) over a
+    'chest' plane reaching further toward the scanner below it. Returns (points, nose tip)."""
+    rng = np.random.default_rng(seed)
+    face = np.c_[rng.uniform(-0.08, 0.08, (6000, 2)), np.zeros(6000)]
+    bump = 0.025 * np.exp(-(face[:, 0] ** 2 + face[:, 1] ** 2) / (2 * 0.012**2))
+    face[:, 2] = bump
+    chest = np.c_[rng.uniform(-0.25, 0.25, 8000), rng.uniform(-0.45, -0.2, 8000), np.zeros(8000)]
+    chest[:, 2] = 0.02 + 0.02 * np.cos(chest[:, 0] * 8)  # rounded, and ahead of the face
+    points = np.vstack([face, chest]) + [0.0, 0.0, -0.5]
+    return points, np.array([0.0, 0.0, -0.475])
+
+
+def test_the_nose_tip_is_what_stands_out_not_what_is_nearest():
+    points, tip = bust_like()
+    region = find_face(points, np.zeros(3), 0.15)
+    assert np.linalg.norm(region.nose_tip - tip) < 0.003
+    assert region.inside[:6000].all() and not region.inside[6000:].any()  # the chest is out
+    report = region.report()
+    assert report["points"] == 6000 and report["of"] == 14000 and report["reach_m"] == 0.15
+
+
+def test_a_face_alone_is_taken_whole():
+    """A few points beyond reach (under MIN_BEYOND of the scan) are the scan's own edge: the
+    scan is taken whole; more of them are a bust's, and are left out."""
+    points, _ = bust_like()
+    face = points[:6000]
+    rng = np.random.default_rng(1)
+    edge = np.c_[rng.uniform(-0.05, 0.05, 400), rng.uniform(-0.25, -0.2, 400), np.full(400, -0.52)]
+
+    def share_inside(n_far: int) -> float:
+        return find_face(np.vstack([face, edge[:n_far]]), np.zeros(3), 0.13).inside.mean()
+
+    assert int(MIN_BEYOND * 6000) > 200
+    assert share_inside(200) == 1.0
+    assert share_inside(400) == 6000 / 6400
+
+
+def test_the_region_is_deterministic():
+    points, _ = bust_like(3)
+    a, b = find_face(points, np.zeros(3), 0.15), find_face(points, np.zeros(3), 0.15)
+    assert np.array_equal(a.inside, b.inside) and np.array_equal(a.nose_tip, b.nose_tip)
+
+
+@pytest.fixture(scope="module")
+def template():
+    return generic_face(1.25, 4.0)
+
+
+@pytest.mark.shared_data("real-head")
+@pytest.mark.parametrize(
+    "turn_deg",
+    [(0.0, 0.0), (20.0, 0.0), (0.0, 15.0), (0.0, 0.0, 180.0)],
+    ids=["frontal", "turned-20", "tipped-15", "y-down"],
+)
+def test_a_whole_bust_fits_as_it_comes(template, turn_deg):
+    """Head, ears, neck and shoulders in view, in any of these poses: the face is found (its
+    nose tip within 5 mm of the bust's), the fit runs on it and is judged on it. Without the
+    face region the frontal bust 'diverged' (81 % of the scan farther than 10 mm) and its fit
+    sat 23 mm low."""
+    scan = real_head.bust_scan(turn_deg)
+    points, normals, _ = clean(scan["points"], np.zeros(3), CleanParams())
+    full, report, *_ = fit_viseme(
+        template, points, normals.astype(float), {}, np.zeros(3), None, Params()
+    )
+    region = report["face_region"]
+    assert region["points"] < 0.8 * region["of"]  # the shoulders left out
+    assert np.linalg.norm(np.array(region["nose_tip_m"]) - [0.0, 0.0, -0.5]) < 0.005
+    assert report["errors"]["face"]["mean_mm"] < 1.5
+    fitted_tip = full[template["landmarks"][30]]
+    assert np.linalg.norm(fitted_tip - [0.0, 0.0, -0.5]) < 0.012
+
+
+def test_what_is_not_a_face_is_still_refused_in_one_line(template):
+    rng = np.random.default_rng(2)
+    blob = rng.normal(0, 0.03, (6000, 3)) + [0, 0, -0.5]
+    normals = np.tile([0.0, 0.0, 1.0], (6000, 1))
+    with pytest.raises(InputError, match=r"^the fit diverged .*\[capture\] units.*shows a face$"):
+        fit_viseme(template, blob, normals, {}, np.zeros(3), None, Params())
