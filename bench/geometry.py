@@ -1,6 +1,6 @@
 """Geometry bench: cleanup + fit (+ uv_atlas) figures vs issue 4's targets.
 
-Run: .venv/bin/python bench/geometry.py [--data demo|ict|all] [--no-landmarks]
+Run: .venv/bin/python bench/geometry.py [--data demo|ict|real-head|all] [--no-landmarks]
                                         [--visemes sil,aa,...] [--atlas]
                                         [--set fit.param=value ...]
 
@@ -12,6 +12,11 @@ demo (default): the studio's synthetic subject (studio/subject.py), scanned as t
     (62-66) against the true one, collapsed triangles, cleanup and fit time per viseme.
 ict: scans sampled from ICT-FaceKit shapes (../shared/data/ict-facekit), figures measured from
     the noise-free scan points on the lips and skin within 25 mm of the mouth centre.
+real-head: the real bust of ../shared/data/real-head (head, ears, neck, shoulders; no
+    landmarks, so geometry only) scanned as it comes, frontal, turned 20 degrees, tipped 15,
+    +y down and without its shoulders: whether it fits, the face region kept, the nose tip
+    found against the bust's, the face's scan distance, fit time, and how far each pose's
+    fitted landmarks lie from the frontal fit's once the pose is undone (target 1 mm).
 --atlas: also times uv_atlas on the neutral fit and prints its chart count.
 --set: fit parameters as `visemesh --set` takes them (fit.rim_edge_weight=0), to measure a
     step's share without editing the code.
@@ -37,6 +42,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from pipeline import InputError  # noqa: E402
 from pipeline.params import make_params, parse_overrides  # noqa: E402
 from stages.fit import Params  # noqa: E402
 from visemesh.geometry.cloud import Params as CleanParams  # noqa: E402
@@ -232,9 +238,61 @@ def _ict_draw(
     return ok, maxima
 
 
+REAL_HEAD_POSES = {
+    "frontal": ((0.0, 0.0), True),
+    "turned 20": ((20.0, 0.0), True),
+    "tipped 15": ((0.0, 15.0), True),
+    "+y down": ((0.0, 0.0, 180.0), True),
+    "no shoulders": ((0.0, 0.0), False),
+}
+
+
+def bench_real_head(params: Params) -> bool:
+    from tests import geometry_data as gd
+    from tests import real_head
+
+    if not real_head.BUST.is_file():
+        print(f"real-head data absent ({real_head.BUST})")
+        return False
+    template = generic_face(1.25, 4.0)
+    lm = template["landmarks"]
+    tip = np.array([0.0, 0.0, -0.5])  # where bust_scan puts the bust's nose tip
+    print(
+        "real-head bust (geometry only): pose | face region | nose tip found | face mean/p95 "
+        "| fit s | landmarks vs frontal after undoing the pose (mean / max, target 1 mm)"
+    )
+    frontal, ok = None, True
+    for name, (turn, shoulders) in REAL_HEAD_POSES.items():
+        scan = real_head.bust_scan(turn, shoulders=shoulders)
+        pts, nrm, _ = clean(scan["points"], np.zeros(3), CleanParams())
+        t0 = time.perf_counter()
+        try:
+            full, rep, *_ = fit_viseme(
+                template, pts, nrm.astype(float), {}, np.zeros(3), None, params
+            )
+        except InputError as exc:
+            print(f"  {name}: MISS {exc}")
+            ok = False
+            continue
+        seconds = time.perf_counter() - t0
+        undone = (full[lm] - tip) @ gd.head_turn(*turn) + tip
+        frontal = undone if frontal is None else frontal
+        d = np.linalg.norm(undone - frontal, axis=1) * 1e3
+        region, face = rep["face_region"], rep["errors"]["face"]
+        found = np.linalg.norm(np.array(region["nose_tip_m"]) - tip) * 1e3
+        consistent = d.mean() <= 1.0
+        ok &= consistent
+        print(
+            f"  {name}: {region['points']}/{region['of']} points | {found:.1f} mm | "
+            f"{face['mean_mm']:.2f}/{face['p95_mm']:.2f} mm | {seconds:.1f} | "
+            f"{d.mean():.2f} / {d.max():.2f} mm {'ok' if consistent else 'MISS'}"
+        )
+    return ok
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--data", choices=("demo", "ict", "all"), default="demo")
+    ap.add_argument("--data", choices=("demo", "ict", "real-head", "all"), default="demo")
     ap.add_argument("--no-landmarks", action="store_true")
     ap.add_argument("--visemes", default="")
     ap.add_argument("--atlas", action="store_true")
@@ -277,6 +335,8 @@ def main() -> int:
                 chosen or None, lm_given, args.noise_mm * 1e-3, turn, params, seeds, args.points
             )
         )
+    if args.data in ("real-head", "all"):
+        met.append(bench_real_head(params))
     # Figures, not a gate: `make bench` runs every bench whatever it measures.
     print("every target met" if all(met) else "some targets missed (MISS above)")
     return 0
