@@ -19,6 +19,11 @@ from visemesh.formats import Points
 PROTRUSION_RADIUS_M = 0.035  # a nose tip stands out of what lies this near it
 MIN_BEYOND = 0.05  # a scan with fewer of its points beyond reach is a face, taken whole: its
 # few far points are the scan's own edge (ears, the neck's sides), not a bust's shoulders
+TIP_RADIUS_M = 0.01  # ... and nothing this near it stands further out (a tip, not a hollow)
+MIN_NEIGHBOURS = 20  # points within PROTRUSION_RADIUS_M that a tip needs to be judged
+FRONT_DEPTH_M = 0.05  # the nose tip lies no further than this behind the scan's front (its
+# 99.5th percentile along the view): a chest may stand out as far, what is seen through a
+# nostril or past an ear lies further behind
 TIP_CANDIDATES = 4000  # scan points tried as the nose tip (an even stride through the scan)
 
 
@@ -45,11 +50,20 @@ class FaceRegion:
 
 def protrusion(scan: Points, view: np.ndarray, candidates: np.ndarray, tree) -> np.ndarray:
     """(k,) metres: how far each candidate point stands out along `view` (3,) unit, toward the
-    scanner, from the median of the scan's points within PROTRUSION_RADIUS_M of it."""
+    scanner, from the median of the scan's points within PROTRUSION_RADIUS_M of it; -inf for a
+    candidate that is no tip: one with points in front of it close by (a stray point in a
+    nostril or behind the lips), or too few neighbours to judge (an outlier cleanup left)."""
     depth = scan @ view
-    out = np.zeros(len(candidates))
+    out = np.full(len(candidates), -np.inf)
     for k, neighbours in enumerate(tree.query_ball_point(scan[candidates], PROTRUSION_RADIUS_M)):
-        out[k] = depth[candidates[k]] - np.median(depth[neighbours])
+        if len(neighbours) < MIN_NEIGHBOURS:
+            continue
+        own = depth[candidates[k]]
+        around = depth[neighbours]
+        close = np.linalg.norm(scan[neighbours] - scan[candidates[k]], axis=1) < TIP_RADIUS_M
+        if around[close].max() > own + TIP_RADIUS_M / 10:
+            continue
+        out[k] = own - np.median(around)
     return out
 
 
@@ -67,12 +81,16 @@ def find_face(scan: Points, scanner_m: np.ndarray, reach_m: float, tree=None) ->
     centre = np.median(scan, axis=0)
     view = np.asarray(scanner_m, np.float64) - centre
     view /= np.linalg.norm(view)
-    step = max(1, len(scan) // TIP_CANDIDATES)
-    candidates = np.arange(0, len(scan), step)
+    depth = scan @ view
+    front = np.flatnonzero(depth >= np.percentile(depth, 99.5) - FRONT_DEPTH_M)
+    candidates = front[:: max(1, len(front) // TIP_CANDIDATES)]
     score = protrusion(scan, view, candidates, tree)
     best = candidates[np.argmax(score)]
-    near_tip = tree.query_ball_point(scan[best], 0.005)  # the tip's own few millimetres
-    tip = scan[near_tip].mean(axis=0)
+    # the candidates are a sample: the tip is the foremost point near the best of them, and
+    # the mean of its own few millimetres (a single point carries the range noise)
+    near = np.asarray(tree.query_ball_point(scan[best], TIP_RADIUS_M))
+    apex = near[np.argmax(depth[near])]
+    tip = scan[tree.query_ball_point(scan[apex], 0.003)].mean(axis=0)
     inside = np.linalg.norm(scan - tip, axis=1) <= reach_m
     if (~inside).mean() < MIN_BEYOND:
         inside[:] = True

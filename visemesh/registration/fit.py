@@ -366,11 +366,11 @@ def fit_viseme(
         f_all = np.asarray(template["faces"])
         inner = (full, f_all[part[f_all].max(axis=1) > SKIN])
     errors, d = fit_errors(scan, skin, faces, regions.lip_eval, inside, inner)
-    # judged on the face proper (the template's own reach about the nose tip found), so that
-    # what the region holds beyond it (ears, the neck) does not count against the fit
-    proper = (
-        slice(None) if region is None else region.within(scan, region.reach_m / params.face_reach)
-    )
+    # where the scan held more than the face, judged on the face proper (the template's own
+    # reach about the nose tip found), so that what the region holds beyond it (ears, the
+    # neck) does not count against the fit
+    cropped = region is not None and not region.inside.all()
+    proper = region.within(scan, region.reach_m / params.face_reach) if cropped else slice(None)
     uncovered = float((d[proper] >= 0.010).mean())
     if errors["face"] is None or errors["face"]["mean_mm"] > 2.0 or uncovered > 0.6:
         extent = np.ptp(scan, axis=0).max()

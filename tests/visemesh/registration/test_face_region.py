@@ -73,7 +73,8 @@ def template():
 )
 def test_a_whole_bust_fits_as_it_comes(template, turn_deg):
     """Head, ears, neck and shoulders in view, in any of these poses: the face is found (its
-    nose tip within 5 mm of the bust's), the fit runs on it and is judged on it. Without the
+    nose tip within 8 mm of the bust's foremost point: which point of the rounded tip stands
+    out furthest depends on the pose), the fit runs on it and is judged on it. Without the
     face region the frontal bust 'diverged' (81 % of the scan farther than 10 mm) and its fit
     sat 23 mm low."""
     scan = real_head.bust_scan(turn_deg)
@@ -83,7 +84,7 @@ def test_a_whole_bust_fits_as_it_comes(template, turn_deg):
     )
     region = report["face_region"]
     assert region["points"] < 0.8 * region["of"]  # the shoulders left out
-    assert np.linalg.norm(np.array(region["nose_tip_m"]) - [0.0, 0.0, -0.5]) < 0.005
+    assert np.linalg.norm(np.array(region["nose_tip_m"]) - [0.0, 0.0, -0.5]) < 0.008
     assert report["errors"]["face"]["mean_mm"] < 1.5
     fitted_tip = full[template["landmarks"][30]]
     assert np.linalg.norm(fitted_tip - [0.0, 0.0, -0.5]) < 0.012
@@ -95,3 +96,11 @@ def test_what_is_not_a_face_is_still_refused_in_one_line(template):
     normals = np.tile([0.0, 0.0, 1.0], (6000, 1))
     with pytest.raises(InputError, match=r"^the fit diverged .*\[capture\] units.*shows a face$"):
         fit_viseme(template, blob, normals, {}, np.zeros(3), None, Params())
+
+
+def test_a_stray_point_is_no_nose_tip():
+    """An outlier cleanup left in front of the face has too few neighbours to be a tip."""
+    points, tip = bust_like()
+    stray = np.array([[0.03, 0.02, -0.45]])  # 25 mm in front of the face, alone
+    region = find_face(np.vstack([stray, points]), np.zeros(3), 0.15)
+    assert np.linalg.norm(region.nose_tip - tip) < 0.003
