@@ -88,7 +88,7 @@ def bench_demo(visemes: list[str], lm_given: bool, atlas: bool, params: Params =
             js = landmarks.landmarks_json(vis, noise_m=0.0005, seed=rng_seed)
             lms = {int(k): np.asarray(p) for k, p in js["points"].items()}
         full, rep, _, faces, skin = fit_viseme(
-            tmpl, pts, nrm.astype(float), lms, np.zeros(3), neutral, params, f"fit[{vis}]"
+            tmpl, pts, nrm.astype(float), lms, np.zeros(3), neutral, params
         )
         t2 = time.perf_counter()
         if neutral is None:
@@ -197,7 +197,7 @@ def _ict_draw(
         t1 = time.perf_counter()
         lms = {i: case["landmarks"][i] for i in range(68)} if lm_given else {}
         full, rep, _, faces, skin = fit_viseme(
-            tmpl, pts, nrm.astype(float), lms, np.zeros(3), neutral, params, f"fit[{vis}]"
+            tmpl, pts, nrm.astype(float), lms, np.zeros(3), neutral, params
         )
         t2 = time.perf_counter()
         if neutral is None:
