@@ -67,7 +67,7 @@ def protrusion(scan: Points, view: np.ndarray, candidates: np.ndarray, tree) -> 
     return out
 
 
-def find_face(scan: Points, scanner_m: np.ndarray, reach_m: float, tree=None) -> FaceRegion:
+def find_face(scan: Points, scanner_m: np.ndarray, reach_m: float) -> FaceRegion:
     """The face region of a scan taken from `scanner_m` (3,): the points within `reach_m` of
     the nose tip, the candidate standing out furthest toward the scanner (`protrusion`).
 
@@ -77,7 +77,7 @@ def find_face(scan: Points, scanner_m: np.ndarray, reach_m: float, tree=None) ->
     from scipy.spatial import cKDTree
 
     scan = np.asarray(scan, np.float64)
-    tree = cKDTree(scan) if tree is None else tree
+    tree = cKDTree(scan)
     centre = np.median(scan, axis=0)
     view = np.asarray(scanner_m, np.float64) - centre
     view /= np.linalg.norm(view)
