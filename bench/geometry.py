@@ -1,6 +1,7 @@
 """Geometry bench: cleanup + fit (+ uv_atlas) figures vs issue 4's targets.
 
-Run: .venv/bin/python bench/geometry.py [--data demo|ict|real-head|all] [--no-landmarks]
+Run: .venv/bin/python bench/geometry.py [--data demo|ict|real-head|conditioning|dense|all]
+                                        [--no-landmarks]
                                         [--visemes sil,aa,...] [--atlas]
                                         [--set fit.param=value ...]
 
@@ -17,6 +18,10 @@ real-head: the real bust of ../shared/data/real-head (head, ears, neck, shoulder
     +y down and without its shoulders: whether it fits, the face region kept, the nose tip
     found against the bust's, the face's scan distance, fit time, and how far each pose's
     fitted landmarks lie from the frontal fit's once the pose is undone (target 1 mm).
+conditioning: ICT's neutral and the frontal bust fitted as they come, shuffled, and with 1e-9 m
+    of jitter: the largest vertex move (target 0.3 mm).
+dense: a scan of --dense-points (2M) of the bust written as a binary PLY, then read, cleaned
+    and fitted: seconds per step (target 30 s from file to mesh).
 --atlas: also times uv_atlas on the neutral fit and prints its chart count.
 --set: fit parameters as `visemesh --set` takes them (fit.rim_edge_weight=0), to measure a
     step's share without editing the code.
@@ -290,9 +295,91 @@ def bench_real_head(params: Params) -> bool:
     return ok
 
 
+def bench_conditioning(params: Params) -> bool:
+    """The same scan fitted as it comes, with its points shuffled, and with 1e-9 m of jitter:
+    how far any vertex moves (issue 21's target 0.3 mm), on ICT's neutral and the real bust."""
+    from tests import geometry_data as gd
+    from tests import real_head
+
+    print("conditioning: largest vertex move, shuffled / jittered 1e-9 m (target 0.3 mm)")
+    ok = True
+    for name, template, scan in (
+        ("ICT neutral", generic_face(), lambda: gd.ict_case("sil")["scan"]["points"]),
+        ("real bust", generic_face(1.25, 4.0), lambda: real_head.bust_scan()["points"]),
+    ):
+        if not (gd.have_ict() if name.startswith("ICT") else real_head.BUST.is_file()):
+            print(f"  {name}: data absent")
+            ok = False
+            continue
+        raw = scan()
+        rng = np.random.default_rng(7)
+
+        def fitted(points):
+            kept, normals, _ = clean(points, np.zeros(3), CleanParams())
+            return fit_viseme(template, kept, normals.astype(float), {}, np.zeros(3), None, params)[
+                0
+            ]
+
+        base = fitted(raw)
+        moves = [
+            np.linalg.norm(fitted(changed) - base, axis=1).max() * 1e3
+            for changed in (
+                raw[rng.permutation(len(raw))],
+                raw + rng.normal(0.0, 1e-9, raw.shape),
+            )
+        ]
+        met = max(moves) <= 0.3
+        ok &= met
+        print(
+            f"  {name}: {moves[0]:.4f} / {moves[1]:.4f} mm "
+            f"({max(moves) / 0.3:.2f}x) {'ok' if met else 'MISS'}"
+        )
+    return ok
+
+
+def bench_dense_file(n_points: int, params: Params) -> bool:
+    """A scan of `n_points` of the real bust written as a binary PLY, then read, cleaned and
+    fitted as the pipeline does: seconds per step (issue 21's target: 2M points <= 30 s)."""
+    import tempfile
+
+    from tests import real_head
+    from visemesh.formats import write_ply
+    from visemesh.geometry.scans import read_scan
+
+    if not real_head.BUST.is_file():
+        print(f"real-head data absent ({real_head.BUST})")
+        return False
+    scan = real_head.bust_scan(n_points=n_points)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "dense.ply"
+        write_ply(path, scan["points"].astype(np.float32))
+        mb = path.stat().st_size / 1e6
+        t0 = time.perf_counter()
+        points = read_scan(path).points
+        t1 = time.perf_counter()
+    kept, normals, report = clean(points, np.zeros(3), CleanParams())
+    t2 = time.perf_counter()
+    fit_viseme(generic_face(1.25, 4.0), kept, normals.astype(float), {}, np.zeros(3), None, params)
+    t3 = time.perf_counter()
+    total = t3 - t0
+    print(
+        f"dense scan, {len(points)} points ({mb:.0f} MB binary PLY): read {t1 - t0:.1f} s, "
+        f"cleanup {t2 - t1:.1f} s ({report['kept']} kept), fit {t3 - t2:.1f} s; file to fitted "
+        f"mesh {total:.1f} s (target 30 s, {total / 30:.2f}x)"
+    )
+    return total <= 30
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--data", choices=("demo", "ict", "real-head", "all"), default="demo")
+    ap.add_argument(
+        "--data",
+        choices=("demo", "ict", "real-head", "conditioning", "dense", "all"),
+        default="demo",
+    )
+    ap.add_argument(
+        "--dense-points", type=int, default=2_000_000, help="dense: points in the scan file"
+    )
     ap.add_argument("--no-landmarks", action="store_true")
     ap.add_argument("--visemes", default="")
     ap.add_argument("--atlas", action="store_true")
@@ -337,6 +424,10 @@ def main() -> int:
         )
     if args.data in ("real-head", "all"):
         met.append(bench_real_head(params))
+    if args.data in ("conditioning", "all"):
+        met.append(bench_conditioning(params))
+    if args.data in ("dense", "all"):
+        met.append(bench_dense_file(args.dense_points, params))
     # Figures, not a gate: `make bench` runs every bench whatever it measures.
     print("every target met" if all(met) else "some targets missed (MISS above)")
     return 0

@@ -79,7 +79,7 @@ from visemesh.registration.fit import fit_viseme
 from visemesh.registration.params import Params
 from visemesh.registration.report import error_png
 
-VERSION = 94  # bump when the same inputs and params would give other bytes
+VERSION = 95  # bump when the same inputs and params would give other bytes
 
 
 def read_landmarks(path: Path | None) -> dict[int, np.ndarray]:

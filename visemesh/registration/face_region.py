@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from visemesh.formats import Points
+from visemesh.geometry.cloud import SAMPLE_QUANTUM_M, position_sample
 
 PROTRUSION_RADIUS_M = 0.035  # a nose tip stands out of what lies this near it
 MIN_BEYOND = 0.05  # a scan with fewer of its points beyond reach is a face, taken whole: its
@@ -24,7 +25,7 @@ MIN_NEIGHBOURS = 20  # points within PROTRUSION_RADIUS_M that a tip needs to be 
 FRONT_DEPTH_M = 0.05  # the nose tip lies no further than this behind the scan's front (its
 # 99.5th percentile along the view): a chest may stand out as far, what is seen through a
 # nostril or past an ear lies further behind
-TIP_CANDIDATES = 4000  # scan points tried as the nose tip (an even stride through the scan)
+TIP_CANDIDATES = 4000  # scan points tried as the nose tip (`position_sample`)
 
 
 @dataclass(frozen=True)
@@ -83,7 +84,7 @@ def find_face(scan: Points, scanner_m: np.ndarray, reach_m: float) -> FaceRegion
     view /= np.linalg.norm(view)
     depth = scan @ view
     front = np.flatnonzero(depth >= np.percentile(depth, 99.5) - FRONT_DEPTH_M)
-    candidates = front[:: max(1, len(front) // TIP_CANDIDATES)]
+    candidates = front[position_sample(scan[front], TIP_CANDIDATES, SAMPLE_QUANTUM_M)]
     score = protrusion(scan, view, candidates, tree)
     best = candidates[np.argmax(score)]
     # the candidates are a sample: the tip is the foremost point near the best of them, and

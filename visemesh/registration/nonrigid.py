@@ -13,6 +13,7 @@ import numpy as np
 
 from pipeline import InputError
 from visemesh.formats import Faces, Points
+from visemesh.geometry.cloud import SAMPLE_QUANTUM_M, position_sample
 from visemesh.geometry.mesh import boundary_vertices, edges_of, vertex_normals
 from visemesh.registration.deformation import FIT_METHODS
 from visemesh.registration.lips import lip_edges_in_view
@@ -44,6 +45,7 @@ def scan_border(
 
 MIN_SEEN_PAST = 3  # scan points on a vertex's ray, all further, for it to stand in free space
 RAY_POINTS = 8  # ... looked at, at most
+GATE_RAMP = 0.1  # a match's weight falls to 0 over this share of a limit beyond it
 
 
 class FreeSpace:
@@ -80,7 +82,8 @@ class FreeSpace:
         self.tree = cKDTree(self.dirs)
         self.scanner, self.up, self.tolerance, self.k = scanner, up, tolerance, k
         self.reach = reach
-        spacing, _ = self.tree.query(self.dirs[:: max(1, len(scan) // 2000)], k=2)
+        sample = position_sample(self.dirs, 2000, SAMPLE_QUANTUM_M / np.median(self.dist))
+        spacing, _ = self.tree.query(self.dirs[sample], k=2)
         self.spacing = float(np.median(spacing[:, 1]))  # between rays, as directions
         self.radius = 1.5 * self.spacing  # a ray's own scan points
 
@@ -139,6 +142,22 @@ class FreeSpace:
         return ids, self.scanner + self.dirs[pick] * reach[:, None]
 
 
+def _gate(d: np.ndarray, thr: float, angle_deg: np.ndarray, max_angle_deg: float) -> np.ndarray:
+    """A match's weight in [0, 1]: 1 within the distance and angle limits, falling linearly to
+    0 over the next GATE_RAMP of each beyond them. A hard cut let one match that crossed a
+    limit between two runs (after a jitter of 1e-9 m) move the fit by millimetres over the
+    iterations after it."""
+    by_distance = np.clip((thr * (1 + GATE_RAMP) - d) / (GATE_RAMP * thr), 0.0, 1.0)
+    reach = max_angle_deg * (1 + GATE_RAMP)
+    by_angle = np.clip((reach - angle_deg) / (GATE_RAMP * max_angle_deg), 0.0, 1.0)
+    return by_distance * by_angle
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Degrees between rows of unit vectors a and b."""
+    return np.degrees(np.arccos(np.clip((a * b).sum(axis=1), -1.0, 1.0)))
+
+
 def nonrigid_icp(
     start: Points,
     faces: Faces,
@@ -192,9 +211,9 @@ def nonrigid_icp(
     model = FIT_METHODS[params.method](x0, edges, edge_w)
     tree = cKDTree(p)
     t_border = boundary_vertices(faces, n)
-    rng = np.random.default_rng(0)
     usable = np.where(~scan_is_border)[0]
-    rev = np.sort(rng.choice(usable, size=min(params.reverse_points, len(usable)), replace=False))
+    rev = usable[position_sample(p[usable], params.reverse_points, SAMPLE_QUANTUM_M / scale_m)]
+    lip_ids = np.flatnonzero(lip_weight > 0)
     track_mouth = mouth_loop is not None and head_axes is not None and len(mouth_loop) > 2
     inmouth = np.zeros(len(p), bool)
     given_mouth = np.zeros(len(p), bool)
@@ -207,7 +226,6 @@ def nonrigid_icp(
             given_mouth[
                 cand[mouth_interior_points(p[cand] * scale_m + c, inner_lip_m, *head_axes)]
             ] = True
-    cos_max = np.cos(np.radians(params.max_normal_angle_deg))
     # Data weight by distance to the scan's border: matches fade in over border_fade_mm instead
     # of switching on and off between neighbouring vertices (which left the template's rim
     # jagged where it overhangs the scan).
@@ -267,27 +285,40 @@ def nonrigid_icp(
                 d, idx = d[:, 0], idx[:, 0]
             else:
                 q, nq, brd = p[idx], scan_normals[idx], scan_is_border[idx]
-            ok = (d < thr) & ~brd & ((vn * nq).sum(1) > cos_max)
+            gate = _gate(d, thr, _angle_deg(vn, nq), params.max_normal_angle_deg)
+            ok = ~brd & (gate > 0)
             if track_mouth:
                 ok &= ~(inmouth[idx_k].any(axis=1) if kq > 1 else inmouth[idx])
+            gate = gate * ok
             # point-to-plane target: the vertex moves onto the scan's tangent plane
             target = x + ((q - x) * nq).sum(1, keepdims=True) * nq
             target = (1 - params.point_to_point) * target + params.point_to_point * q
             # (not at the lips: the lip opening is a scan border the lips must reach)
             near_border = fade[idx] if kq == 1 else fade[idx_k].min(axis=1)
-            diag = ok * np.maximum(near_border, lip_weight > 0)
+            diag = gate * np.maximum(near_border, lip_weight > 0)
             rhs = target * diag[:, None]
             # reverse term: scan points pull their nearest template vertex
-            vtree = cKDTree(x)
-            dr, vi = vtree.query(p[rev])
-            okr = (dr < thr) & ~t_border[vi] & ((vn[vi] * scan_normals[rev]).sum(1) > cos_max)
+            pulls = rev
+            if params.reverse_lips_only:
+                # only a point within a match's reach of a lip vertex can pull one
+                if len(lip_ids):
+                    reach = thr * (1 + GATE_RAMP)
+                    lo, hi = x[lip_ids].min(axis=0) - reach, x[lip_ids].max(axis=0) + reach
+                    pulls = rev[np.all((p[rev] >= lo) & (p[rev] <= hi), axis=1)]
+                else:
+                    pulls = rev[:0]
+            dr, vi = cKDTree(x).query(p[pulls])
+            gate_r = _gate(
+                dr, thr, _angle_deg(vn[vi], scan_normals[pulls]), params.max_normal_angle_deg
+            )
+            okr = ~t_border[vi] & (gate_r > 0)
             if params.reverse_lips_only:
                 okr = okr & (lip_weight[vi] > 0)
             if track_mouth:
-                okr &= ~inmouth[rev]
-            wr = params.reverse_weight * okr * (n / len(rev))
+                okr &= ~inmouth[pulls]
+            wr = params.reverse_weight * okr * gate_r * (n / len(rev))
             np.add.at(diag, vi, wr)
-            np.add.at(rhs, vi, wr[:, None] * p[rev])
+            np.add.at(rhs, vi, wr[:, None] * p[pulls])
             tucked = 0
             if free is not None:
                 # replaces the vertex's data and reverse terms: what they matched lies beyond it

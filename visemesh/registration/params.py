@@ -20,7 +20,7 @@ class Params:
     jaw_patch_share: float = 0.9  # of a jaw-line landmark's weight, spread over the
     jaw_patch_sigma_mm: float = 5.0  # ... outline about it (Gaussian; 0: its vertex alone)
     reverse_weight: float = 1.5  # the scan -> template term, per scan point
-    reverse_points: int = 12000  # scan points used for the reverse term
+    reverse_points: int = 80000  # scan points the reverse term draws (cleanup keeps <= 80000)
     reverse_lips_only: bool = True  # reverse term only for vertices near the lips
     point_to_point: float = 0.0  # share of point-to-point in the data target
     data_neighbours: int = 4  # scan points averaged into each data target
