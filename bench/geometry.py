@@ -15,7 +15,8 @@ ict: scans sampled from ICT-FaceKit shapes (../shared/data/ict-facekit), figures
     the noise-free scan points on the lips and skin within 25 mm of the mouth centre.
 real-head: the real bust of ../shared/data/real-head (head, ears, neck, shoulders; no
     landmarks, so geometry only) scanned as it comes, frontal, turned 20 degrees, tipped 15,
-    +y down and without its shoulders: whether it fits, the face region kept, the nose tip
+    +y down and without its shoulders, and scanned from every side as a turntable does (120k
+    points, exported about its centre, turned 0, 60 and 170 degrees): whether it fits, the face region kept, the nose tip
     found against the bust's, the face's scan distance, fit time, and how far each pose's
     fitted landmarks lie from the frontal fit's once the pose is undone (target 1 mm).
 conditioning: ICT's neutral and the frontal bust fitted as they come, shuffled, and with 1e-9 m
@@ -292,7 +293,41 @@ def bench_real_head(params: Params) -> bool:
             f"{face['mean_mm']:.2f}/{face['p95_mm']:.2f} mm | {seconds:.1f} | "
             f"{d.mean():.2f} / {d.max():.2f} mm {'ok' if consistent else 'MISS'}"
         )
+    for turn in ((0.0, 0.0), (60.0, 0.0), (170.0, 20.0)):
+        name = f"turntable {turn}"
+        sc = real_head.bust_all_round(turn, n_points=120000)
+        t0 = time.perf_counter()
+        try:
+            pts, nrm, scanner = seen_from_the_face(sc["points"])
+            full, rep, *_ = fit_viseme(template, pts, nrm.astype(float), {}, scanner, None, params)
+        except InputError as exc:
+            print(f"  {name}: MISS {exc}")
+            ok = False
+            continue
+        seconds = time.perf_counter() - t0
+        undone = (full[lm] - sc["nose_tip"]) @ gd.head_turn(*turn) + tip
+        d = np.linalg.norm(undone - frontal, axis=1) * 1e3 if frontal is not None else np.nan
+        face = rep["errors"]["face"]
+        found = np.linalg.norm(np.array(rep["face_region"]["nose_tip_m"]) - sc["nose_tip"]) * 1e3
+        consistent = bool(np.mean(d) <= 1.0)
+        ok &= consistent
+        print(
+            f"  {name}: {len(pts)} of {len(sc['points'])} points seen from the face | "
+            f"{found:.1f} mm | {face['mean_mm']:.2f}/{face['p95_mm']:.2f} mm | {seconds:.1f} "
+            f"(cleanup included) | {np.mean(d):.2f} / {np.max(d):.2f} mm "
+            f"{'ok' if consistent else 'MISS'}"
+        )
     return ok
+
+
+def seen_from_the_face(points: np.ndarray):
+    """What the cleanup stage does with a scan from every side (stages/cleanup.py). Returns
+    (points, normals, the position they are seen from)."""
+    from visemesh.registration import face_region
+
+    seen, view, _ = face_region.seen_from_the_face(points)
+    kept, normals, _ = clean(points[seen], view, CleanParams())
+    return kept, normals, view
 
 
 def bench_conditioning(params: Params) -> bool:

@@ -3,7 +3,7 @@
 Inputs:  clean_scan  PLY point cloud with outward normals, metres, scanner frame (cleanup[v])
          template    template.npz (template)
          landmarks   landmarks.json, iBUG-68 points on the scan, possibly empty (capture[v])
-         scanner     scanner.json, where the scanner stood (capture[v])
+         scanner     scanner.json, where the clean scan is seen from (cleanup[v])
          neutral     fitted.npz of the neutral viseme (fit[neutral]); None on the neutral itself
 Outputs: fitted      fitted.npz: vertices (n, 3) float32 metres, faces, part, landmarks as the
                      template; the mouth interior placed for this viseme
@@ -123,6 +123,10 @@ def run(ctx: StageContext, params: Params) -> None:
     )
     report["viseme"] = ctx.item
     report["reference"] = "template" if neutral is None else "fit[neutral]"
+    seen_from = ctx.input("scanner")
+    view = None if seen_from is None else json.loads(seen_from.read_text("utf-8")).get("view")
+    if view is not None:  # a scan from every side: where cleanup found the face from
+        report["view"] = view
     write_fitted(
         ctx.output("fitted"),
         FittedMesh(
@@ -162,7 +166,7 @@ STAGE = Stage(
         "clean_scan": "cleanup.clean_scan",
         "template": "template.template",
         "landmarks": "capture.landmarks",
-        "scanner": "capture.scanner",
+        "scanner": "cleanup.scanner",
         "neutral": "fit[neutral].fitted",
     },
     outputs={

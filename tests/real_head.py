@@ -59,3 +59,29 @@ def bust_scan(
     scan = gd.sample_scan(placed, faces, seed, n_points, face_only=False)
     scan["vertices"], scan["faces"] = placed, faces
     return scan
+
+
+def bust_all_round(
+    turn_deg: tuple[float, ...] = (0.0, 0.0), seed: int = 0, n_points: int = 60000
+) -> dict:
+    """A scan of the whole bust from every side, as a turntable gives it: points spread evenly
+    over its surface (0.2 mm of noise along the normals), exported about its own centre (the
+    bounding box's), the head turned by (yaw, pitch[, roll]) degrees first. Returns points
+    and nose_tip (3,), where the bust's foremost vertex went."""
+    vertices, faces = load_bust()
+    tip = vertices[np.argmax(vertices[:, 2])]
+    placed = (vertices - tip) @ gd.head_turn(*turn_deg).T
+    centre = (placed.min(axis=0) + placed.max(axis=0)) / 2
+    placed, nose = placed - centre, -centre
+    rng = np.random.default_rng(seed)
+    tri = placed[faces]
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area = np.linalg.norm(normal, axis=1)
+    pick = rng.choice(len(faces), size=n_points, p=area / area.sum())
+    r1, r2 = rng.random(n_points), rng.random(n_points)
+    s = np.sqrt(r1)
+    weights = np.stack([1 - s, s * (1 - r2), s * r2], axis=1)
+    points = (tri[pick] * weights[:, :, None]).sum(axis=1)
+    unit = normal[pick] / np.maximum(area[pick], 1e-20)[:, None]
+    points += unit * rng.normal(0.0, 0.0002, (n_points, 1))
+    return {"points": points, "nose_tip": nose}

@@ -32,6 +32,19 @@ def ctx_for(tmp_path, item="aa", **settings):
     )
 
 
+def file_ctx(tmp_path, scan, position=(0.0, 0.0, 0.0), units="m", landmarks=None):
+    """A files-source capture of `scan` (a path), the scanner at `position`."""
+    return ctx_for(
+        tmp_path,
+        **{
+            "capture.source": "files",
+            "capture.units": units,
+            "capture.scanner_position_m": position,
+            "inputs": {"scans": scan, "landmarks": landmarks},
+        },
+    )
+
+
 def serial_capture(tmp_path, port, item="aa", landmarks=None):
     """Take ``item`` from the device at ``port`` as the engine does (acquire writes the take's
     files, then run reads them); returns the take's files."""
@@ -104,15 +117,7 @@ def test_files_source_keeps_the_frame_and_orients_normals(tmp_path):
     write_ply(tmp_path / "aa.ply", pts, normals=normals)
     lm = tmp_path / "aa.json"
     lm.write_text(json.dumps({"scheme": "ibug68", "points": {"48": [1.0, 2.0, 500.0]}}))
-    ctx = ctx_for(
-        tmp_path,
-        **{
-            "capture.source": "files",
-            "capture.units": "mm",
-            "capture.scanner_position_m": (0.0, 0.0, 0.0),
-            "inputs": {"scans": tmp_path / "aa.ply", "landmarks": lm},
-        },
-    )
+    ctx = file_ctx(tmp_path, tmp_path / "aa.ply", units="mm", landmarks=lm)
     capture.run(ctx, PARAMS)
     out = tmp_path / "out"
     ply = read_ply(out / "raw_scan.ply")
@@ -123,36 +128,29 @@ def test_files_source_keeps_the_frame_and_orients_normals(tmp_path):
 
 
 def test_scanner_position_inside_the_scan_is_bad_input(tmp_path):
-    """A scan exported about its own centre with the session's scanner position left at the
-    origin: every normal would turn inward, and the fit failed as "diverged"."""
+    """A scanner position inside the scan's box that the scan does not lie around (here a
+    corner of two walls seen from within it): every normal would turn inward, and the fit
+    failed as "diverged". A scan that lies around its position is another matter (a
+    turntable's, or one exported about its own centre): cleanup finds the face's view."""
     rng = np.random.default_rng(1)
-    pts = rng.normal([0, 0, 0], [0.05, 0.06, 0.02], (500, 3))
-    write_ply(tmp_path / "aa.ply", pts, normals=np.tile([0, 0, 1.0], (500, 1)))
-    ctx = ctx_for(
-        tmp_path,
-        **{
-            "capture.source": "files",
-            "capture.units": "m",
-            "capture.scanner_position_m": (0.0, 0.0, 0.0),
-            "inputs": {"scans": tmp_path / "aa.ply", "landmarks": None},
-        },
-    )
+    front = np.c_[rng.uniform(-0.1, 0.1, (400, 2)), np.full(400, 0.1)]
+    side = np.c_[np.full(200, 0.1), rng.uniform(-0.1, 0.1, 200), rng.uniform(-0.05, 0.1, 200)]
+    pts = np.vstack([front, side])
+    write_ply(tmp_path / "aa.ply", pts, normals=np.tile([0, 0, 1.0], (600, 1)))
+    ctx = file_ctx(tmp_path, tmp_path / "aa.ply")
     with pytest.raises(
         InputError,
         match=r"aa.ply: the scanner position \[0.0, 0.0, 0.0\] "
-        r"lies inside the scan .*scanner_position_m .*\[0.0, 0.0, 0.6\]",
+        r"lies inside the scan .*set \[capture\] scanner_position_m to where the scanner stood",
     ):
         capture.run(ctx, PARAMS)
     assert not (tmp_path / "out" / "raw_scan.ply").exists()  # nothing half-written
-    ctx = ctx_for(
-        tmp_path,
-        **{
-            "capture.source": "files",
-            "capture.units": "m",
-            "capture.scanner_position_m": (0.0, 0.0, 0.6),
-            "inputs": {"scans": tmp_path / "aa.ply", "landmarks": None},
-        },
-    )
+    blob = rng.normal([0, 0, 0], [0.05, 0.06, 0.02], (500, 3))  # around the origin
+    write_ply(tmp_path / "around.ply", blob)
+    ctx = file_ctx(tmp_path, tmp_path / "around.ply")
+    capture.run(ctx, PARAMS)
+    assert len(read_ply(tmp_path / "out" / "raw_scan.ply").points) == 500
+    ctx = file_ctx(tmp_path, tmp_path / "aa.ply", (0.0, 0.0, 0.6))
     capture.run(ctx, PARAMS)
     assert read_ply(tmp_path / "out" / "raw_scan.ply").normals[:, 2].min() > 0
 

@@ -19,6 +19,7 @@ import numpy as np
 from pipeline import InputError
 from visemesh.formats import Normals, Points, read_ply
 from visemesh.geometry.obj import read_obj
+from visemesh.geometry.views import surrounding
 
 UNITS_M = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 # A face scan spans ~0.1-0.4 m; a bounding-box diagonal above this is not metres.
@@ -110,13 +111,14 @@ def read_scan(path: Path, units: str = "m") -> ImportedScan:
 def check_scanner_outside(
     points: Points, normals: Normals | None, position: np.ndarray, path: Path | str
 ) -> None:
-    """InputError when the scanner position lies inside the scan's bounding box: a scanner sees
-    a face from outside it, and from inside every normal turns inward (a scan exported about
-    its own centre, the session's position left at its default, failed as "the fit
-    diverged"). The fix names a position in front of the face: along the file's mean normal,
-    or +z (the scanner frame's face looks toward +z)."""
+    """InputError when the scanner position lies inside the scan's bounding box and the scan
+    does not lie around it: a scanner sees a face from outside it, and from inside every
+    normal turns inward. A scan around the position (a turntable's, or a face exported about
+    its own centre with the session's position left at its default: `surrounding`) is no
+    error: cleanup finds where the face is seen from. The fix names a position in front of the
+    face: along the file's mean normal, or +z (the scanner frame's face looks toward +z)."""
     lo, hi = points.min(axis=0), points.max(axis=0)
-    if not np.all((lo < position) & (position < hi)):
+    if not np.all((lo < position) & (position < hi)) or surrounding(points, position):
         return
     centre = np.median(points, axis=0)
     facing = np.array([0.0, 0.0, 1.0])

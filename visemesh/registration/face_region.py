@@ -14,8 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline import InputError
 from visemesh.formats import Points
-from visemesh.geometry.cloud import SAMPLE_QUANTUM_M, position_sample
+from visemesh.geometry.sampling import SAMPLE_QUANTUM_M, position_sample
 
 PROTRUSION_RADIUS_M = 0.035  # a nose tip stands out of what lies this near it
 MIN_BEYOND = 0.05  # a scan with fewer of its points beyond reach is a face, taken whole: its
@@ -96,3 +97,93 @@ def find_face(scan: Points, scanner_m: np.ndarray, reach_m: float) -> FaceRegion
     if (~inside).mean() < MIN_BEYOND:
         inside[:] = True
     return FaceRegion(inside=inside, nose_tip=tip, reach_m=float(reach_m))
+
+
+VIEW_DIRECTIONS = 64  # directions tried for a scan that surrounds its scanner (`face_view`)
+VIEW_POINTS = 30000  # ... of the scan's points looked at for each
+VIEW_DISTANCE_M = 0.5  # the scanner placed this far in front of the nose tip found
+FACE_PATCH_M = 0.07  # the face about the tip whose facing direction the view takes
+SEEN_DEPTH_M = 0.005  # `seen_from_the_face`: a point this far behind another is out of sight
+
+
+def face_view(scan: Points) -> tuple[np.ndarray, dict]:
+    """Where a scanner in front of the face would stand, for a scan taken from every side (a
+    turntable's, or one walked around the head): from each of VIEW_DIRECTIONS directions
+    evenly over the sphere, the points seen from there and the one among them standing out
+    furthest toward it (`protrusion`); the nose is the point that stands out most of all.
+    Returns (the position (3,) VIEW_DISTANCE_M in front of that tip, a report)."""
+    from scipy.spatial import cKDTree
+
+    from visemesh.geometry.views import point_spacing, visible_from
+
+    scan = np.asarray(scan, np.float64)
+    sample = scan[position_sample(scan, VIEW_POINTS, SAMPLE_QUANTUM_M)]
+    spacing = point_spacing(sample)
+    centre = (sample.min(axis=0) + sample.max(axis=0)) / 2
+    far = float(np.linalg.norm(np.ptp(sample, axis=0))) + VIEW_DISTANCE_M
+    best = (-np.inf, None, None)
+    for view in _sphere_directions(VIEW_DIRECTIONS):
+        # what a scanner there would see, as a one-view scan shows it: the underside of a chin
+        # is not among a chin's neighbours, where it made the chin stand out like a nose
+        seen = sample[visible_from(sample, centre + far * view, spacing_m=spacing)]
+        depth = seen @ view
+        front = np.flatnonzero(depth >= np.percentile(depth, 99.5) - FRONT_DEPTH_M)
+        candidates = _foremost(seen[front], depth[front], front)
+        score = protrusion(seen, view, candidates, cKDTree(seen))
+        if len(score) and score.max() > best[0]:
+            best = (float(score.max()), view, seen[candidates[np.argmax(score)]])
+    score, view, tip = best
+    if view is None:
+        raise InputError(
+            "the scan surrounds its scanner position and no nose stands out of it from any "
+            "side; set [capture] scanner_position_m to a point in front of the face"
+        )
+    # The nearest of the directions tried can lie 15 degrees off the face's front, and the
+    # fit's start tries tilts of 10 and 20 degrees only: the view is turned to face the face
+    # (the least-spread axis of what is seen within FACE_PATCH_M of the tip).
+    seen = sample[visible_from(sample, tip + far * view, spacing_m=spacing)]
+    patch = seen[np.linalg.norm(seen - tip, axis=1) < FACE_PATCH_M]
+    axis = np.linalg.svd(patch - patch.mean(axis=0), full_matrices=False)[2][2]
+    view = axis if axis @ view > 0 else -axis
+    position = tip + VIEW_DISTANCE_M * view
+    return position, {
+        "surrounding": True,
+        "nose_tip_m": [round(float(c), 5) for c in tip],
+        "standing_out_m": round(score, 5),
+        "position_m": [round(float(c), 5) for c in position],
+    }
+
+
+def seen_from_the_face(scan: Points) -> tuple[np.ndarray, np.ndarray, dict]:
+    """A scan from every side as a scanner in front of its face (`face_view`) would have seen
+    it: (which points (N,) bool, the position (3,), the report with `points_seen`). Points
+    further than SEEN_DEPTH_M behind the nearest in their direction are left out: at 20 mm
+    the sides of the nose and the ears kept points of the surfaces behind them and the fit's
+    face mean rose from 1.1 to 1.6 mm."""
+    from visemesh.geometry.views import visible_from
+
+    position, found = face_view(scan)
+    seen = visible_from(scan, position, depth_m=SEEN_DEPTH_M)
+    found["points_seen"] = int(seen.sum())
+    return seen, position, found
+
+
+def _foremost(points: Points, depth: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    """The ids of the points that stand furthest forward (largest `depth`) of every point within
+    TIP_RADIUS_M of them: the tips of the nose, the chin, the brows. A sparse sample of the
+    front missed the nose's few millimetres of tip where a chin's broad bump was always hit."""
+    from scipy.spatial import cKDTree
+
+    # (the 16 nearest within the radius: on a dense scan a smaller radius, more candidates)
+    _, near = cKDTree(points).query(points, k=16, distance_upper_bound=TIP_RADIUS_M)
+    ahead = depth >= np.r_[depth, -np.inf][near].max(axis=1)
+    return ids[ahead]
+
+
+def _sphere_directions(count: int) -> np.ndarray:
+    """(count, 3) unit vectors spread evenly over the sphere (a Fibonacci lattice)."""
+    i = np.arange(count) + 0.5
+    z = 1.0 - 2.0 * i / count
+    phi = np.pi * (1.0 + 5**0.5) * i
+    r = np.sqrt(1.0 - z**2)
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)

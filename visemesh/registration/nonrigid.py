@@ -13,8 +13,8 @@ import numpy as np
 
 from pipeline import InputError
 from visemesh.formats import Faces, Points
-from visemesh.geometry.cloud import SAMPLE_QUANTUM_M, position_sample
 from visemesh.geometry.mesh import boundary_vertices, edges_of, vertex_normals
+from visemesh.geometry.sampling import SAMPLE_QUANTUM_M, position_sample
 from visemesh.registration.deformation import FIT_METHODS
 from visemesh.registration.lips import lip_edges_in_view
 from visemesh.registration.mouth_view import mouth_interior_points

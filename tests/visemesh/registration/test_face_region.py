@@ -1,15 +1,21 @@
 """The face found in a scan that holds more than a face, and the fit run on it: a real head bust
-(../shared/data/real-head) with its ears, neck and shoulders, as a scanner sees it."""
+(../shared/data/real-head) with its ears, neck and shoulders, as a scanner sees it, and as a
+turntable scans it from every side."""
 
 from __future__ import annotations
+
+import json
 
 import numpy as np
 import pytest
 
-from pipeline import InputError
+from pipeline import InputError, StageContext
+from stages import cleanup
 from tests import real_head
+from visemesh.formats import read_ply, write_ply
 from visemesh.geometry.cloud import Params as CleanParams
 from visemesh.geometry.cloud import clean
+from visemesh.geometry.scans import scanner_position
 from visemesh.registration.face_region import MIN_BEYOND, find_face
 from visemesh.registration.fit import fit_viseme
 from visemesh.registration.generic_face import generic_face
@@ -104,3 +110,44 @@ def test_a_stray_point_is_no_nose_tip():
     stray = np.array([[0.03, 0.02, -0.45]])  # 25 mm in front of the face, alone
     region = find_face(np.vstack([stray, points]), np.zeros(3), 0.15)
     assert np.linalg.norm(region.nose_tip - tip) < 0.003
+
+
+@pytest.mark.shared_data("real-head")
+@pytest.mark.parametrize(
+    "turn_deg",
+    [(0.0, 0.0), (60.0, 0.0), (0.0, 0.0, 90.0), (170.0, 20.0)],
+    ids=["facing-z", "turned-60", "x-up", "turned-170-tipped-20"],
+)
+def test_a_scan_from_every_side_is_seen_from_the_face(template, turn_deg, tmp_path):
+    """A turntable's scan of the whole bust, exported about its own centre (the origin, the
+    session's default scanner position, inside it), in any frame: cleanup finds where the nose
+    stands out most (its tip within 6 mm of the bust's foremost vertex: which point of the
+    rounded tip stands out furthest depends on the direction), keeps what a scanner in front of the face sees,
+    and the fit runs on that as on a one-view scan. Before, the capture stage refused such a
+    scan ("the scanner position lies inside the scan")."""
+    scan = real_head.bust_all_round(turn_deg, n_points=120000)
+    write_ply(tmp_path / "raw.ply", scan["points"])
+    (tmp_path / "scanner.json").write_text(json.dumps({"position_m": [0.0, 0.0, 0.0]}))
+    ctx = StageContext.for_test(
+        cleanup.STAGE,
+        tmp_path / "out",
+        inputs={"raw_scan": tmp_path / "raw.ply", "scanner": tmp_path / "scanner.json"},
+    )
+    cleanup.STAGE.run(ctx, CleanParams())
+    view = json.loads((tmp_path / "out" / "cleanup.json").read_text())["view"]
+    assert np.linalg.norm(np.array(view["nose_tip_m"]) - scan["nose_tip"]) < 0.006
+    seen = read_ply(tmp_path / "out" / "clean_scan.ply")
+    assert len(seen.points) < 0.5 * len(scan["points"])  # the back of the head left out
+    position = scanner_position(tmp_path / "out" / "scanner.json")
+    assert np.mean(np.sum(seen.normals * (position - seen.points), axis=1) > 0) > 0.99
+    full, report, *_ = fit_viseme(
+        template,
+        seen.points.astype(float),
+        seen.normals.astype(float),
+        {},
+        position,
+        None,
+        Params(),
+    )
+    assert report["errors"]["face"]["mean_mm"] < 1.5
+    assert np.linalg.norm(full[template["landmarks"][30]] - scan["nose_tip"]) < 0.01
