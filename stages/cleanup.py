@@ -22,7 +22,9 @@ grid `spacing_m` on a side, the one nearest the cell's centre (clustered samplin
 `thin` says why not MeshLab's). With spacing_m 0 a scan keeps every inlier up to
 `max_points`; a denser one (structured-light scanners give 0.3-1M points) is thinned first, at
 the spacing that leaves about max_points, so that cleanup and fit cost what a scan that size
-costs, with the lip landmarks about as close. Normals are MeshLab's PCA normals
+costs, with the lip landmarks about as close. Before it is thinned, the points in cells that
+hold a tenth or less of what a typical point's cell holds go (`in_sparse_cells`): stray
+points, each with a cell to itself, which thinning would otherwise keep one for one. Normals are MeshLab's PCA normals
 (`compute_normal_for_point_clouds`) oriented toward the scanner position (`viewpos`), then made
 consistent with it in numpy so the sign never depends on the library's heuristics.
 
@@ -42,7 +44,7 @@ from visemesh.geometry.scans import scanner_position
 from visemesh.geometry.views import surrounding
 from visemesh.registration.face_region import seen_from_the_face
 
-VERSION = 3  # bump when the same inputs and params would give other bytes
+VERSION = 4  # bump when the same inputs and params would give other bytes
 
 
 def run(ctx: StageContext, params: Params) -> None:

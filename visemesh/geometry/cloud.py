@@ -25,6 +25,11 @@ from visemesh.params_check import check_params
 T = TypeVar("T")
 
 
+# A dense scan's cell holding under this share of the median cell's points is stray points
+# (`in_sparse_cells`); the scan's own edges fill a third of a cell or more.
+STRAY_CELL_SHARE = 0.1
+
+
 @dataclass(frozen=True)
 class Params:
     neighbours: int = 16
@@ -136,6 +141,20 @@ def thin(points: Points, spacing_m: float) -> np.ndarray:
     return np.sort(order[first])
 
 
+def in_sparse_cells(points: Points, spacing_m: float, share: float) -> np.ndarray:
+    """(n,) bool: the points in grid cells (`grid_cells`) holding fewer than `share` of the
+    points of the cell a typical point lies in (the median over points, not over cells: a
+    1 % sprinkle of strays over a 5M-point scan holds more cells than the surface). On a scan
+    dense enough to be thinned, the surface fills its cells with dozens of points and a stray
+    point has a cell to itself: thinned first, the strays kept their cells and made up two
+    thirds of what the outlier tests saw (the fit then diverged)."""
+    _, cell, count = np.unique(
+        grid_cells(points, spacing_m), return_inverse=True, return_counts=True
+    )
+    per_point = count[cell.ravel()]
+    return per_point < share * np.median(per_point)
+
+
 def spacing_for(points: Points, max_points: int) -> float:
     """The grid spacing (metres) that leaves at most, and about, `max_points` of `points` one
     per cell. A surface's occupied cells go as 1 / spacing^2, so a few rescalings converge."""
@@ -166,12 +185,15 @@ def clean(points: Points, viewpoint_m: np.ndarray, params: Params, name: str = "
     """The whole cleanup on arrays. Returns (points (k, 3), normals (k, 3), report dict)."""
     points = np.asarray(points, np.float64)
     check_scan(points, name, params.min_points)
-    n_in, spacing, first = len(points), params.spacing_m, 0
+    n_in, spacing, first, stray = len(points), params.spacing_m, 0, 0
     if spacing <= 0 and 0 < params.max_points < len(points):
         # thinned before the outlier tests, which then cost what a scan of max_points costs
-        spacing = spacing_for(points, params.max_points)
+        sparse = in_sparse_cells(points, spacing_for(points, params.max_points), STRAY_CELL_SHARE)
+        stray = int(sparse.sum())
+        points = points[~sparse]
+        spacing = spacing_for(points, params.max_points)  # the surface's own cells, strays gone
         points = points[thin(points, spacing)]
-        first = n_in - len(points)
+        first = n_in - stray - len(points)
     stat = statistical_outliers(points, params.neighbours, params.std_ratio)
     loop = loop_outliers(points, params.loop_probability, params.loop_neighbours)
     bad = stat | loop
@@ -187,7 +209,8 @@ def clean(points: Points, viewpoint_m: np.ndarray, params: Params, name: str = "
         "points_in": int(n_in),
         "outliers_statistical": int(stat.sum()),
         "outliers_loop": int(loop.sum()),
-        "outliers_removed": int(bad.sum()),
+        "outliers_sparse_cells": stray,
+        "outliers_removed": int(bad.sum()) + stray,
         "thinned_away": int(first or len(inliers) - len(kept)),
         "kept": int(len(kept)),
         "spacing_m": round(spacing, 7),

@@ -67,6 +67,20 @@ def test_a_scan_over_the_point_budget_is_thinned_to_it(sphere_cap):
     assert report["outliers_removed"] > 0  # the outlier tests still ran
 
 
+def test_a_dense_scans_stray_points_go_before_it_is_thinned():
+    """1 % of strays sprinkled over a dense scan each hold a cell of the thinning grid to
+    themselves; thinned first, they were half of the thinned cloud and the outlier tests
+    kept most of them (a 5M-point bust then failed to fit)."""
+    rng = np.random.default_rng(4)
+    surface = np.c_[rng.uniform(-0.1, 0.1, (300000, 2)), np.zeros(300000)] + [0, 0, -0.5]
+    strays = surface[rng.integers(0, 300000, 3000)] + rng.uniform(-0.02, 0.02, (3000, 3))
+    kept, _, report = clean(np.vstack([surface, strays]), np.zeros(3), Params(max_points=5000))
+    # (all but those within a cell, 2.8 mm, of the surface: about 7 % of them)
+    assert report["outliers_sparse_cells"] > 2600
+    assert np.mean(np.abs(kept[:, 2] + 0.5) < 0.003) > 0.998  # none further than a cell
+    assert 4000 < len(kept) <= 5000
+
+
 def test_bad_scans():
     rng = np.random.default_rng(1)
     with pytest.raises(InputError, match="at least 1000 needed"):
