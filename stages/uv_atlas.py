@@ -11,7 +11,8 @@ LSCM/ABF parameterisation, pack), run on a Taubin-smoothed copy of the neutral f
 lambda/mu smoothing, which does not shrink): the fit's sub-millimetre creases and scan noise
 otherwise make xatlas's normal-deviation cost split the face into hundreds of tiny charts (about
 420 on the demo) that bake and filter badly; smoothed, with a lower normal-deviation weight and
-a higher chart cost, it gives about 90 charts, in less time. The UVs are only a layout, so the
+a higher chart cost and no straightness cost (the costliest to evaluate), it gives 30-190
+charts (33 on the demo's neutral) in under a second. The UVs are only a layout, so the
 smoothing changes no geometry that other stages see. Pack resolution = texture_px so the padding
 (in texels) is honoured at the size the textures are baked; padding grows with texture_px (2
 texels at 512) so that bilinear lookups and mipmaps do not bleed across charts. Every triangle,
@@ -27,7 +28,7 @@ from visemesh.artefacts import Atlas, read_fitted, write_atlas
 from visemesh.formats import write_json
 from visemesh.geometry.uv import Params, build_atlas
 
-VERSION = 2  # bump when the same inputs and params would give other bytes
+VERSION = 3  # bump when the same inputs and params would give other bytes
 
 
 def run(ctx: StageContext, params: Params) -> None:

@@ -23,7 +23,10 @@ class Params:
     max_chart_area: float = 0.0  # xatlas ChartOptions.max_chart_area (0 = no limit)
     max_iterations: int = 1  # ChartOptions.max_iterations
     max_cost: float = 8.0  # ChartOptions.max_cost (xatlas default 2): larger charts
-    normal_deviation_weight: float = 0.5  # ChartOptions (xatlas default 2)
+    normal_deviation_weight: float = 0.25  # ChartOptions (xatlas default 2)
+    # ChartOptions (xatlas default 6): evaluating it took half the layout's time or more for
+    # charts no fewer (over the demo's 15 fits 31-321 charts with it, 33-190 without)
+    straightness_weight: float = 0.0
 
     def __post_init__(self) -> None:
         # xatlas takes the iteration count as unsigned: a negative one is a TypeError there
@@ -36,6 +39,7 @@ class Params:
                 "max_chart_area",
                 "max_cost",
                 "normal_deviation_weight",
+                "straightness_weight",
             ),
         )
 
@@ -87,6 +91,7 @@ def build_atlas(
     chart.max_chart_area = params.max_chart_area
     chart.max_cost = params.max_cost
     chart.normal_deviation_weight = params.normal_deviation_weight
+    chart.straightness_weight = params.straightness_weight
     pack = xatlas.PackOptions()
     pack.resolution = int(texture_px)
     pack.padding = int(padding_px)
