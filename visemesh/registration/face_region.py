@@ -26,7 +26,6 @@ MIN_NEIGHBOURS = 20  # points within PROTRUSION_RADIUS_M that a tip needs to be 
 FRONT_DEPTH_M = 0.05  # the nose tip lies no further than this behind the scan's front (its
 # 99.5th percentile along the view): a chest may stand out as far, what is seen through a
 # nostril or past an ear lies further behind
-TIP_CANDIDATES = 4000  # scan points tried as the nose tip (`position_sample`)
 
 
 @dataclass(frozen=True)
@@ -85,11 +84,11 @@ def find_face(scan: Points, scanner_m: np.ndarray, reach_m: float) -> FaceRegion
     view /= np.linalg.norm(view)
     depth = scan @ view
     front = np.flatnonzero(depth >= np.percentile(depth, 99.5) - FRONT_DEPTH_M)
-    candidates = front[position_sample(scan[front], TIP_CANDIDATES, SAMPLE_QUANTUM_M)]
+    candidates = _foremost(scan[front], depth[front], front)
     score = protrusion(scan, view, candidates, tree)
     best = candidates[np.argmax(score)]
-    # the candidates are a sample: the tip is the foremost point near the best of them, and
-    # the mean of its own few millimetres (a single point carries the range noise)
+    # the tip is the foremost point near the best candidate, and the mean of its own few
+    # millimetres (a single point carries the range noise)
     near = np.asarray(tree.query_ball_point(scan[best], TIP_RADIUS_M))
     apex = near[np.argmax(depth[near])]
     tip = scan[tree.query_ball_point(scan[apex], 0.003)].mean(axis=0)
