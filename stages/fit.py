@@ -77,9 +77,9 @@ from visemesh.formats import read_ply, write_json
 from visemesh.geometry.scans import scanner_position
 from visemesh.registration.fit import fit_viseme
 from visemesh.registration.params import Params
-from visemesh.registration.report import error_png
+from visemesh.registration.report import error_png, landmark_sources
 
-VERSION = 95  # bump when the same inputs and params would give other bytes
+VERSION = 96  # bump when the same inputs and params would give other bytes
 
 
 def read_landmarks(path: Path | None) -> dict[int, np.ndarray]:
@@ -121,6 +121,20 @@ def run(ctx: StageContext, params: Params) -> None:
         if report.get("profile_landmarks")
         else "none: geometry only"
     )
+    lm = np.asarray(template["landmarks"])
+    fitted_lm = np.where((lm >= 0)[:, None], full[np.maximum(lm, 0)], np.nan)
+    report["landmarks"], counts = landmark_sources(
+        fitted_lm, lms, report.get("profile_landmarks", {})
+    )
+    line = (
+        f"fit[{ctx.item}]: landmarks {counts['given']} given, {counts['scan profile']} from the "
+        f"scan's profiles, {counts['template']} where the template's proportions put them"
+    )
+    if neutral is None and not lms:
+        # the neutral's proportions are every viseme's: say so once, where a user sees it
+        ctx.log.warning("%s (not measured: give [capture] landmarks for the person's own)", line)
+    else:
+        ctx.log.info("%s", line)
     report["viseme"] = ctx.item
     report["reference"] = "template" if neutral is None else "fit[neutral]"
     seen_from = ctx.input("scanner")
@@ -133,7 +147,6 @@ def run(ctx: StageContext, params: Params) -> None:
             full.astype(np.float32), template["faces"], template["part"], template["landmarks"]
         ),
     )
-    lm = template["landmarks"]
     write_json(
         ctx.output("landmarks_out"),
         {

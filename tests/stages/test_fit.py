@@ -39,6 +39,14 @@ def test_stage_outputs_and_errors(tmp_path, template):
         assert np.array_equal(z["faces"], template["faces"])
     rep = json.loads((tmp_path / "out" / "fit.json").read_text())
     assert rep["landmark_source"].startswith("the scan's profile")  # none given
+    # each landmark says where it came from: here the lips' from the profiles, the rest
+    # from the template's proportions, unmeasured
+    sources = {k: v["source"] for k, v in rep["landmarks"].items()}
+    assert len(sources) == 68 and "given" not in sources.values()
+    found = {k.removeprefix("ibug_") for k in rep["profile_landmarks"] if k.startswith("ibug_")}
+    assert {k for k, s in sources.items() if s == "scan profile"} == found
+    assert all(rep["landmarks"][k]["off_mm"] < 10 for k in found)
+    assert rep["landmarks"]["36"] == {"source": "template", "off_mm": None}
     assert {"mean_mm", "p95_mm", "max_mm"} <= set(rep["errors"]["lips"])
     lmj = json.loads((tmp_path / "out" / "landmarks.json").read_text())
     assert lmj["scheme"] == "ibug68" and len(lmj["points"]) == 68

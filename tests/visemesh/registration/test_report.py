@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from visemesh.registration.report import fit_errors
+from visemesh.registration.report import fit_errors, landmark_sources
 
 
 def test_fit_errors_measure_mouth_points_apart():
@@ -31,3 +31,15 @@ def test_fit_errors_measure_mouth_points_apart():
     apart, _ = fit_errors(scan, v, f, lips, inside)
     assert with_mouth["lips"]["p95_mm"] > 3.0  # the teeth counted against the skin
     assert apart["lips"]["p95_mm"] < 1e-6 and apart["mouth_interior_points"] == 50
+
+
+def test_each_landmark_says_where_it_came_from_and_how_far_the_fit_ended_from_it():
+    fitted = np.zeros((68, 3))
+    fitted[5] = np.nan  # a landmark the template lacks
+    given = {30: np.array([0.0, 0.0, 0.002])}
+    found = {"ibug_62": [0.0, 0.001, 0.0], "ibug_30": [1.0, 1.0, 1.0]}  # given wins
+    sources, counts = landmark_sources(fitted, given, found)
+    assert sources["30"] == {"source": "given", "off_mm": 2.0}
+    assert sources["62"] == {"source": "scan profile", "off_mm": 1.0}
+    assert sources["0"] == {"source": "template", "off_mm": None} and "5" not in sources
+    assert counts == {"given": 1, "scan profile": 1, "template": 65}
