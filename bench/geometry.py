@@ -223,6 +223,12 @@ def _ict_draw(
             * 1e3
         )
         mean, p95 = d.mean() * 1e3, np.percentile(d, 95) * 1e3
+        # the person's proportions (issue 21: brows, eyes, nose 17-47 within 3 mm mean and 6 mm
+        # max; the outer eye corners' distance within 2 mm)
+        upper = np.linalg.norm(full[lm[17:48]] - true[17:48], axis=1) * 1e3
+        eyes = abs(
+            np.linalg.norm(full[lm[36]] - full[lm[45]]) - np.linalg.norm(true[36] - true[45])
+        )
         met = (
             mean <= t_mean
             and p95 <= t_p95
@@ -238,7 +244,8 @@ def _ict_draw(
             f"lips mean {mean:.2f} "
             f"({mean / t_mean:.2f}x) p95 {p95:.2f} ({p95 / t_p95:.2f}x) | mesh->true "
             f"{dv.mean() * 1e3:.2f} | lip lm max {lip_lm:.2f} ({lip_lm / t_lm:.2f}x) | "
-            f"opening err {gap:.2f} | collapsed {rep['collapsed_triangles']:.4f} | "
+            f"opening err {gap:.2f} | brows/eyes/nose {upper.mean():.2f}/{upper.max():.2f}, "
+            f"eye corners apart {eyes * 1e3:.2f} | collapsed {rep['collapsed_triangles']:.4f} | "
             f"poking {rep['interior']['poking_vertices']} {'ok' if met else 'MISS'}"
         )
     return ok, maxima
