@@ -49,12 +49,24 @@ class FaceRegion:
         }
 
 
-def protrusion(scan: Points, view: np.ndarray, candidates: np.ndarray, tree) -> np.ndarray:
+def protrusion(
+    scan: Points,
+    view: np.ndarray,
+    candidates: np.ndarray,
+    tree,
+    spacing_m: float | None = None,
+) -> np.ndarray:
     """(k,) metres: how far each candidate point stands out along `view` (3,) unit, toward the
     scanner, from the median of the scan's points within PROTRUSION_RADIUS_M of it; -inf for a
     candidate that is no tip: one with points in front of it close by (a stray point in a
-    nostril or behind the lips), or too few neighbours to judge (an outlier cleanup left)."""
+    nostril or behind the lips), too few neighbours to judge (an outlier cleanup left), or too
+    few within TIP_RADIUS_M for a surface there (`surface_points`, at the scan's `spacing_m`,
+    measured unless given: the end of a spike of stray points off the hair stood out further
+    than the nose and was taken for it)."""
+    from visemesh.geometry.views import point_spacing
+
     depth = scan @ view
+    least = surface_points(point_spacing(scan) if spacing_m is None else spacing_m)
     out = np.full(len(candidates), -np.inf)
     for k, neighbours in enumerate(tree.query_ball_point(scan[candidates], PROTRUSION_RADIUS_M)):
         if len(neighbours) < MIN_NEIGHBOURS:
@@ -62,10 +74,17 @@ def protrusion(scan: Points, view: np.ndarray, candidates: np.ndarray, tree) -> 
         own = depth[candidates[k]]
         around = depth[neighbours]
         close = np.linalg.norm(scan[neighbours] - scan[candidates[k]], axis=1) < TIP_RADIUS_M
-        if around[close].max() > own + TIP_RADIUS_M / 10:
+        if close.sum() < least or around[close].max() > own + TIP_RADIUS_M / 10:
             continue
         out[k] = own - np.median(around)
     return out
+
+
+def surface_points(spacing_m: float) -> int:
+    """The fewest points a surface puts within TIP_RADIUS_M of one of its points, at a median
+    nearest-neighbour distance `spacing_m`: a quarter of a disc's worth at one point per
+    (2 spacing)^2 (a spike's points lie along a line, a dozen or so)."""
+    return int(0.25 * np.pi * (TIP_RADIUS_M / (2 * spacing_m)) ** 2)
 
 
 def find_face(scan: Points, scanner_m: np.ndarray, reach_m: float) -> FaceRegion:
@@ -128,7 +147,7 @@ def face_view(scan: Points) -> tuple[np.ndarray, dict]:
         depth = seen @ view
         front = np.flatnonzero(depth >= np.percentile(depth, 99.5) - FRONT_DEPTH_M)
         candidates = _foremost(seen[front], depth[front], front)
-        score = protrusion(seen, view, candidates, cKDTree(seen))
+        score = protrusion(seen, view, candidates, cKDTree(seen), spacing)
         if len(score) and score.max() > best[0]:
             best = (float(score.max()), view, seen[candidates[np.argmax(score)]])
     score, view, tip = best

@@ -151,3 +151,29 @@ def test_a_scan_from_every_side_is_seen_from_the_face(template, turn_deg, tmp_pa
     )
     assert report["errors"]["face"]["mean_mm"] < 1.5
     assert np.linalg.norm(full[template["landmarks"][30]] - scan["nose_tip"]) < 0.01
+
+
+@pytest.mark.shared_data("real-head")
+def test_holes_and_spikes_of_stray_points_off_the_hair_are_not_the_nose(template):
+    """Six 12 mm holes, and 40 spikes of stray points standing 10-40 mm out of the top of the
+    head toward the scanner (as a scanner's mixed pixels at hair leave them, dense enough for
+    cleanup to keep): a spike's end stood out further than the nose and the face region was
+    centred 96 mm above the nose tip."""
+    rng = np.random.default_rng(3)
+    points = real_head.bust_scan()["points"]
+    for centre in points[rng.choice(len(points), 6)]:
+        points = points[np.linalg.norm(points - centre, axis=1) > 0.012]
+    top = points[points[:, 1] > np.percentile(points[:, 1], 90)]
+    spikes = []
+    for base in top[rng.choice(len(top), 40)]:
+        direction = np.array([0.0, 0.6, 0.8]) + rng.normal(0, 0.3, 3)
+        length = rng.uniform(0.01, 0.04)
+        spikes.append(
+            base + direction / np.linalg.norm(direction) * rng.uniform(0, length, (40, 1))
+        )
+    kept, normals, _ = clean(np.vstack([points, *spikes]), np.zeros(3), CleanParams())
+    full, report, *_ = fit_viseme(
+        template, kept, normals.astype(float), {}, np.zeros(3), None, Params()
+    )
+    assert np.linalg.norm(np.array(report["face_region"]["nose_tip_m"]) - [0, 0, -0.5]) < 0.008
+    assert report["errors"]["face"]["mean_mm"] < 1.5
