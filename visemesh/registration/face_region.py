@@ -6,6 +6,10 @@ flat against its neighbours, a chin stands out less than the nose). The face reg
 the scan within reach of that tip: as far as the template's skin reaches from its own nose
 tip, with a margin for bigger faces. The fit runs on that region, and it is what the fit is
 judged on, so a neck or shoulders far from the template count neither for nor against it.
+
+A scan from every side (a turntable's) has no one view: `face_view` looks from 64 directions
+and takes the one from which the nose stands out most, and `seen_from_the_face` keeps what a
+scanner there would see (the cleanup stage's step for such a scan).
 """
 
 from __future__ import annotations
