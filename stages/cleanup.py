@@ -24,9 +24,10 @@ grid `spacing_m` on a side, the one nearest the cell's centre (clustered samplin
 the spacing that leaves about max_points, so that cleanup and fit cost what a scan that size
 costs, with the lip landmarks about as close. Before it is thinned, the points in cells that
 hold a tenth or less of what a typical point's cell holds go (`in_sparse_cells`): stray
-points, each with a cell to itself, which thinning would otherwise keep one for one. Normals are MeshLab's PCA normals
-(`compute_normal_for_point_clouds`) oriented toward the scanner position (`viewpos`), then made
-consistent with it in numpy so the sign never depends on the library's heuristics.
+points, each with a cell to itself, which thinning would otherwise keep one for one. Normals
+are MeshLab's PCA normals (`compute_normal_for_point_clouds`) oriented toward the scanner
+position (`viewpos`), then made consistent with it in numpy so the sign never depends on the
+library's heuristics.
 
 A scan from every side (a turntable's, or one exported about its own centre, so that the
 scanner position lies inside it: `visemesh.geometry.views.surrounding`) is first seen from the

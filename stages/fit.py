@@ -74,7 +74,7 @@ import numpy as np
 from pipeline import InputError, Stage, StageContext
 from visemesh.artefacts import FittedMesh, read_fitted, read_template, write_fitted
 from visemesh.formats import read_ply, write_json
-from visemesh.geometry.scans import scanner_position
+from visemesh.geometry.scans import read_scanner
 from visemesh.registration.fit import fit_viseme
 from visemesh.registration.params import Params
 from visemesh.registration.report import error_png, landmark_sources
@@ -106,7 +106,7 @@ def run(ctx: StageContext, params: Params) -> None:
         raise InputError(f"{ctx.input('clean_scan')}: no normals; run cleanup first")
     template = read_template(ctx.input("template")).arrays()
     lms = read_landmarks(ctx.input("landmarks"))
-    scanner_m = scanner_position(ctx.input("scanner"))
+    scanner_m, seen_from = read_scanner(ctx.input("scanner"))
     neutral_path = ctx.input("neutral")
     neutral = None
     if neutral_path is not None:
@@ -137,10 +137,8 @@ def run(ctx: StageContext, params: Params) -> None:
         ctx.log.info("%s", line)
     report["viseme"] = ctx.item
     report["reference"] = "template" if neutral is None else "fit[neutral]"
-    seen_from = ctx.input("scanner")
-    view = None if seen_from is None else json.loads(seen_from.read_text("utf-8")).get("view")
-    if view is not None:  # a scan from every side: where cleanup found the face from
-        report["view"] = view
+    if "view" in seen_from:  # a scan from every side: where cleanup found the face from
+        report["view"] = seen_from["view"]
     write_fitted(
         ctx.output("fitted"),
         FittedMesh(

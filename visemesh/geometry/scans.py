@@ -193,16 +193,23 @@ def orient_normals(points: Points, normals: Normals, scanner_m: np.ndarray) -> N
 
 
 def scanner_position(path: Path | None) -> np.ndarray:
+    """Where scanner.json says the scan is seen from (3,) metres; the origin without one."""
+    return read_scanner(path)[0]
+
+
+def read_scanner(path: Path | None) -> tuple[np.ndarray, dict]:
+    """scanner.json: (its position_m (3,) metres, the whole record); the origin and {} without
+    one."""
     if path is None:
-        return np.zeros(3)
+        return np.zeros(3), {}
     try:
-        pos = json.loads(Path(path).read_text(encoding="utf-8"))["position_m"]
-        pos = np.asarray(pos, np.float64).reshape(3)
+        record = json.loads(Path(path).read_text(encoding="utf-8"))
+        pos = np.asarray(record["position_m"], np.float64).reshape(3)
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise InputError(
             f'{path}: no valid position_m ({exc}); expected {{"position_m": [x, y, z], ...}}'
         ) from None
-    return pos
+    return pos, record
 
 
 def read_landmarks(path: Path | None, scale: float = 1.0) -> dict:

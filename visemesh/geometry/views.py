@@ -36,12 +36,14 @@ def _ray_frame(dirs: np.ndarray) -> np.ndarray:
     return np.stack([e1, np.cross(axis, e1), axis])
 
 
-def point_spacing(points: Points) -> float:
-    """The median distance from a point to its nearest neighbour (a sample of them)."""
+def point_spacing(points: Points, tree=None) -> float:
+    """The median distance from a point to its nearest neighbour (a sample of them); tree: the
+    points' cKDTree, if one is built."""
     from scipy.spatial import cKDTree
 
+    tree = cKDTree(points) if tree is None else tree
     probe = points[position_sample(points, 2000, SAMPLE_QUANTUM_M)]
-    return float(np.median(cKDTree(points).query(probe, k=2)[0][:, 1]))
+    return float(np.median(tree.query(probe, k=2)[0][:, 1]))
 
 
 def visible_from(

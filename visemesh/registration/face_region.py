@@ -21,6 +21,7 @@ import numpy as np
 from pipeline import InputError
 from visemesh.formats import Points
 from visemesh.geometry.sampling import SAMPLE_QUANTUM_M, position_sample
+from visemesh.geometry.views import point_spacing, visible_from
 
 PROTRUSION_RADIUS_M = 0.035  # a nose tip stands out of what lies this near it
 MIN_BEYOND = 0.05  # a scan with fewer of its points beyond reach is a face, taken whole: its
@@ -67,10 +68,8 @@ def protrusion(
     few within TIP_RADIUS_M for a surface there (`surface_points`, at the scan's `spacing_m`,
     measured unless given: the end of a spike of stray points off the hair stood out further
     than the nose and was taken for it)."""
-    from visemesh.geometry.views import point_spacing
-
     depth = scan @ view
-    least = surface_points(point_spacing(scan) if spacing_m is None else spacing_m)
+    least = surface_points(point_spacing(scan, tree) if spacing_m is None else spacing_m)
     out = np.full(len(candidates), -np.inf)
     for k, neighbours in enumerate(tree.query_ball_point(scan[candidates], PROTRUSION_RADIUS_M)):
         if len(neighbours) < MIN_NEIGHBOURS:
@@ -136,8 +135,6 @@ def face_view(scan: Points) -> tuple[np.ndarray, dict]:
     Returns (the position (3,) VIEW_DISTANCE_M in front of that tip, a report)."""
     from scipy.spatial import cKDTree
 
-    from visemesh.geometry.views import point_spacing, visible_from
-
     scan = np.asarray(scan, np.float64)
     sample = scan[position_sample(scan, VIEW_POINTS, SAMPLE_QUANTUM_M)]
     spacing = point_spacing(sample)
@@ -182,8 +179,6 @@ def seen_from_the_face(scan: Points) -> tuple[np.ndarray, np.ndarray, dict]:
     further than SEEN_DEPTH_M behind the nearest in their direction are left out: at 20 mm
     the sides of the nose and the ears kept points of the surfaces behind them and the fit's
     face mean rose from 1.1 to 1.6 mm."""
-    from visemesh.geometry.views import visible_from
-
     position, found = face_view(scan)
     seen = visible_from(scan, position, depth_m=SEEN_DEPTH_M)
     found["points_seen"] = int(seen.sum())
