@@ -1,7 +1,7 @@
 """Geometry bench: cleanup + fit (+ uv_atlas) figures vs issue 4's targets.
 
 Run: .venv/bin/python bench/geometry.py [--data demo|ict|real-head|conditioning|dense|all]
-                                        [--no-landmarks]
+                                        [--no-landmarks] [--photos]
                                         [--visemes sil,aa,...] [--atlas]
                                         [--set fit.param=value ...]
 
@@ -11,6 +11,9 @@ demo (default): the studio's synthetic subject (studio/subject.py), scanned as t
     ground truth: scan-to-surface mean/p95/max over the face and the lips (as fit.json),
     fitted skin to the true surface, lip landmarks 48-67 against the true ones, mouth opening
     (62-66) against the true one, collapsed triangles, cleanup and fit time per viseme.
+    With --photos, the lip landmarks not given are found in each viseme's photo (the studio's,
+    uncorrected; `photo_lips`) from a first fit's and the viseme fitted again with them (target
+    with --no-landmarks: every lip landmark and the opening within 2 mm).
 ict: scans sampled from ICT-FaceKit shapes (../shared/data/ict-facekit), figures measured from
     the noise-free scan points on the lips and skin within 25 mm of the mouth centre.
 real-head: the real bust of ../shared/data/real-head (head, ears, neck, shoulders; no
@@ -61,21 +64,24 @@ from visemesh.speech.visemes import INVENTORIES  # noqa: E402
 
 def demo_scan(viseme: str) -> np.ndarray:
     """The points the capture stage gets from the emulated range finder (default grid)."""
-    from studio.scanner import ScannerGrid, range_image
+    from studio.scanner import scan_points
 
-    g = ScannerGrid()
-    depth = range_image(viseme, g, seed=0)
-    rows, cols = np.nonzero(depth)
-    d = depth[rows, cols]
-    return np.stack([(cols - g.cx) / g.fx * d, -(rows - g.cy) / g.fy * d, -d], axis=1)
+    return scan_points(viseme)
 
 
-def bench_demo(visemes: list[str], lm_given: bool, atlas: bool, params: Params = Params()) -> bool:
-    from studio import landmarks, subject
+def bench_demo(
+    visemes: list[str], lm_given: bool, atlas: bool, params: Params = Params(), photos: bool = False
+) -> bool:
+    from studio import camera, landmarks, subject
+    from visemesh.registration.photo_lips import photo_landmarks
+    from visemesh.texture.camera import parse_camera
+    from visemesh.texture.images import srgb_decode
 
-    t_mean, t_p95, t_lm = (0.4, 1.5, 2.0) if lm_given else (1.0, 3.0, 3.0)
+    cam = parse_camera(camera.calibration().to_json())
+
+    t_mean, t_p95, t_lm = (0.4, 1.5, 2.0) if lm_given else (1.0, 3.0, 2.0 if photos else 3.0)
     print(
-        f"demo (studio subject), landmarks given: {lm_given}; targets: face mean <= {t_mean} mm"
+        f"demo (studio subject), landmarks given: {lm_given}, photos: {photos}; targets: face mean <= {t_mean} mm"
         f", lips p95 <= {t_p95} mm, lip landmarks and opening <= {t_lm} mm, collapsed < 1 %, "
         f"cleanup <= 1 s, fit <= 5 s"
     )
@@ -96,6 +102,16 @@ def bench_demo(visemes: list[str], lm_given: bool, atlas: bool, params: Params =
         full, rep, _, faces, skin = fit_viseme(
             tmpl, pts, nrm.astype(float), lms, np.zeros(3), neutral, params
         )
+        taken = {}
+        if photos:
+            image = srgb_decode(camera.photo(vis)).astype(np.float32)
+            taken, _ = photo_landmarks(
+                image, cam, full[lm[48:68]], pts, lms, params.photo_max_move_mm
+            )
+        if taken:
+            full, rep, _, faces, skin = fit_viseme(
+                tmpl, pts, nrm.astype(float), {**taken, **lms}, np.zeros(3), neutral, params
+            )
         t2 = time.perf_counter()
         if neutral is None:
             neutral = full
@@ -127,7 +143,9 @@ def bench_demo(visemes: list[str], lm_given: bool, atlas: bool, params: Params =
             f"p95 {np.percentile(dv, 95) * 1e3:.2f} | lip lm mean {lip_lm.mean() * 1e3:.2f} "
             f"max {lip_lm.max() * 1e3:.2f} ({lip_lm.max() * 1e3 / t_lm:.2f}x) | opening "
             f"{gap:.2f} | collapsed {100 * col:.2f} % | poking "
-            f"{rep['interior']['poking_vertices']} {'ok' if good else 'MISS'}"
+            f"{rep['interior']['poking_vertices']}"
+            + (f" | photo landmarks {len(taken)}" if photos else "")
+            + f" {'ok' if good else 'MISS'}"
         )
     if atlas and neutral is not None:
         from visemesh.geometry.uv import Params as UVParams
@@ -423,6 +441,7 @@ def main() -> int:
         "--dense-points", type=int, default=2_000_000, help="dense: points in the scan file"
     )
     ap.add_argument("--no-landmarks", action="store_true")
+    ap.add_argument("--photos", action="store_true", help="demo: lip landmarks from the photos")
     ap.add_argument("--visemes", default="")
     ap.add_argument("--atlas", action="store_true")
     ap.add_argument("--noise-mm", type=float, default=0.2, help="ict: range noise (issue: 0.2)")
@@ -455,7 +474,7 @@ def main() -> int:
     met = []
     if args.data in ("demo", "all"):
         demo_visemes = chosen or list(INVENTORIES["mpeg4"])
-        met.append(bench_demo(demo_visemes, lm_given, args.atlas, params))
+        met.append(bench_demo(demo_visemes, lm_given, args.atlas, params, args.photos))
     if args.data in ("ict", "all"):
         turn = tuple(float(x) for x in args.turn_deg.split(","))
         seeds = tuple(int(x) for x in args.seeds.split(","))

@@ -5,6 +5,8 @@ Inputs:  clean_scan  PLY point cloud with outward normals, metres, scanner frame
          landmarks   landmarks.json, iBUG-68 points on the scan, possibly empty (capture[v])
          scanner     scanner.json, where the clean scan is seen from (cleanup[v])
          neutral     fitted.npz of the neutral viseme (fit[neutral]); None on the neutral itself
+         photo       photo_linear.exr, the viseme's colour-corrected photo (colour[v])
+         calibration camera.json (session [camera]): where the photo was taken from
 Outputs: fitted      fitted.npz: vertices (n, 3) float32 metres, faces, part, landmarks as the
                      template; the mouth interior placed for this viseme
                      (visemesh/registration/interior.py)
@@ -62,6 +64,11 @@ Method
      vector; the same loop, with an n x n system shared by x, y and z, about 15x faster to
      factorise, which is what the ~5 s per viseme budget allows on two cores.
 3. The mouth interior is placed from the fitted skin (visemesh/registration/interior.py).
+4. Where lip landmarks are not given, the viseme's photo shows where the lips' red ends and
+   where they meet (visemesh/registration/photo_lips.py): from the fit's lip landmarks, the
+   photo's lip contours are found, put onto the scan through camera.json, and the viseme is
+   fitted again with them as landmarks (`photo_landmarks`; fit.json's `photo_lips` and each
+   landmark's source and edge contrast say what was taken).
 """
 
 from __future__ import annotations
@@ -72,14 +79,16 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import InputError, Stage, StageContext
-from visemesh.artefacts import FittedMesh, read_fitted, read_template, write_fitted
+from visemesh.artefacts import FittedMesh, read_camera, read_fitted, read_template, write_fitted
 from visemesh.formats import read_ply, write_json
 from visemesh.geometry.scans import read_scanner
 from visemesh.registration.fit import fit_viseme
 from visemesh.registration.params import Params
+from visemesh.registration.photo_lips import photo_landmarks
 from visemesh.registration.report import error_png, landmark_sources
+from visemesh.texture.images import read_exr
 
-VERSION = 96  # bump when the same inputs and params would give other bytes
+VERSION = 97  # bump when the same inputs and params would give other bytes
 
 
 def read_landmarks(path: Path | None) -> dict[int, np.ndarray]:
@@ -114,22 +123,60 @@ def run(ctx: StageContext, params: Params) -> None:
     full, report, verr, faces, skin = fit_viseme(
         template, scan.points, scan.normals.astype(float), lms, scanner_m, neutral, params
     )
+    lm = np.asarray(template["landmarks"])
+    photo, lips = {}, None
+    photo_path, calibration = ctx.input("photo"), ctx.input("calibration")
+    if params.photo_landmarks and photo_path is not None and calibration is not None:
+        photo, lips = photo_landmarks(
+            read_exr(photo_path),
+            read_camera(calibration),
+            full[lm[48:68]],
+            scan.points,
+            lms,
+            params.photo_max_move_mm,
+        )
+    if photo:
+        full, report, verr, faces, skin = fit_viseme(
+            template,
+            scan.points,
+            scan.normals.astype(float),
+            {**photo, **lms},
+            scanner_m,
+            neutral,
+            params,
+        )
+    if lips is not None:
+        report["photo_lips"] = {
+            "taken": len(photo),
+            "found": len(lips.points),
+            "shut": list(lips.shut),
+            "why_none": lips.why or None,
+            "pixels": {str(i): [round(float(c), 2) for c in q] for i, q in lips.pixels.items()},
+        }
     report["landmark_source"] = (
         "capture landmarks.json (session, scanner or photos)"
         if lms
+        else f"the viseme's photo (photo_lips): {len(photo)} lip landmarks"
+        if photo
         else "the scan's profile (lip_features): " + ", ".join(sorted(report["profile_landmarks"]))
         if report.get("profile_landmarks")
         else "none: geometry only"
     )
-    lm = np.asarray(template["landmarks"])
     fitted_lm = np.where((lm >= 0)[:, None], full[np.maximum(lm, 0)], np.nan)
     report["landmarks"], counts = landmark_sources(
-        fitted_lm, lms, report.get("profile_landmarks", {})
+        fitted_lm,
+        lms,
+        report.get("profile_landmarks", {}),
+        photo,
+        lips.contrast if lips is not None else None,
     )
     line = (
-        f"fit[{ctx.item}]: landmarks {counts['given']} given, {counts['scan profile']} from the "
-        f"scan's profiles, {counts['template']} where the template's proportions put them"
+        f"fit[{ctx.item}]: landmarks {counts['given']} given, {counts['photo']} from the photo, "
+        f"{counts['scan profile']} from the scan's profiles, {counts['template']} where the "
+        f"template's proportions put them"
     )
+    if lips is not None and lips.why:
+        line += f" (the photo gave none: {lips.why})"
     if neutral is None and not lms:
         # the neutral's proportions are every viseme's: say so once, where a user sees it
         ctx.log.warning("%s (not measured: give [capture] landmarks for the person's own)", line)
@@ -179,6 +226,8 @@ STAGE = Stage(
         "landmarks": "capture.landmarks",
         "scanner": "cleanup.scanner",
         "neutral": "fit[neutral].fitted",
+        "photo": "colour.photo_linear",
+        "calibration": "session:camera.calibration",
     },
     outputs={
         "fitted": "fitted.npz",

@@ -15,7 +15,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from studio.head import SHAPE, angles, gauss, rest_skin, smoothstep
+from studio.head import SHAPE, angles, gauss, rest_skin, smoothstep, vermilion_border
 from studio.mouth import mouth_shape
 from studio.subject import PART_UV, SKIN_V0, mesh
 from visemesh.registration.generic_face import CAVITY, LOWER_TEETH, SKIN, TONGUE, UPPER_TEETH
@@ -125,12 +125,13 @@ def skin_albedo(s: np.ndarray, t: np.ndarray, viseme: str) -> np.ndarray:
         rgb = rgb * (1 - iris[..., None]) + iris[..., None] * np.array([0.10, 0.07, 0.04])
         rgb = rgb * (1 - pupil[..., None]) + pupil[..., None] * 0.01
     # Lips: redder and darker, with soft edges.
-    m, xc = sh.mouth_y, sh.mouth_half_width + 0.002
+    m, xc = sh.mouth_y, sh.mouth_half_width
     prof = np.sqrt(np.clip(1 - (x / xc) ** 2, 0, 1))
-    top_edge, bottom_edge = m + 0.0095 * prof, m - 0.0115 * prof
+    above, below = vermilion_border(x)
+    top_edge, bottom_edge = m + above, m - below
     lip = (
-        smoothstep(0.0012, -0.0006, y - top_edge)
-        * smoothstep(-0.0012, 0.0006, y - bottom_edge)
+        smoothstep(0.0009, -0.0009, y - top_edge)
+        * smoothstep(-0.0009, 0.0009, y - bottom_edge)
         * (prof > 0)
         * front
     )

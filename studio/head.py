@@ -34,6 +34,16 @@ class HeadShape:
 
 
 SHAPE = HeadShape()
+VERMILION_UPPER_M = 0.0095  # the lips' red reaches this far above the mouth line at its middle
+VERMILION_LOWER_M = 0.0115  # ... and this far below it
+
+
+def vermilion_border(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """How far above and below the mouth line the lips' red ends at rest x (metres, each (n,)):
+    an ellipse through the mouth's corners, the slit's ends. The albedo colours the lips inside
+    it and the outer lip landmarks sit on it, as iBUG's sit on the vermilion border."""
+    prof = np.sqrt(np.clip(1 - (np.asarray(x, np.float64) / SHAPE.mouth_half_width) ** 2, 0, 1))
+    return VERMILION_UPPER_M * prof, VERMILION_LOWER_M * prof
 
 
 def smoothstep(e0: float, e1: float, x: np.ndarray) -> np.ndarray:

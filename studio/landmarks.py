@@ -14,7 +14,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from studio.head import SHAPE
+from studio.head import SHAPE, vermilion_border
 from studio.subject import mesh, topology
 from visemesh.registration.generic_face import SKIN
 
@@ -45,22 +45,15 @@ def _landmark_targets() -> list[tuple[float, float, str]]:
         for rx, ry in ring:
             pts.append((cx + rx * 0.011, sh.eye_y + ry * 0.004, "front"))
     m, xc = sh.mouth_y, sh.mouth_half_width
-    outer = [
-        (-1.0, 0.0),
-        (-0.6, 0.7),
-        (-0.25, 1.0),
-        (0.0, 0.9),
-        (0.25, 1.0),
-        (0.6, 0.7),
-        (1.0, 0.0),
-        (0.6, -0.8),
-        (0.3, -1.0),
-        (0.0, -1.0),
-        (-0.3, -1.0),
-        (-0.6, -0.8),
-    ]
-    for rx, ry in outer:  # 48-59 outer lips
-        pts.append((rx * xc, m + (0.009 if ry > 0 else 0.011) * ry, "front"))
+    # 48-59 outer lips, on the vermilion border (the albedo's), corner to corner over the top
+    # and back along the bottom; (rx, side): x as a share of the half width, +1 above the line
+    outer = [(-1.0, 0), (-0.6, 1), (-0.25, 1), (0.0, 1), (0.25, 1), (0.6, 1), (1.0, 0)]
+    outer += [(0.6, -1), (0.3, -1), (0.0, -1), (-0.3, -1), (-0.6, -1)]
+    for rx, side in outer:
+        above, below = vermilion_border(rx * xc)
+        pts.append(
+            (rx * xc, m + float(above if side > 0 else -below if side < 0 else 0.0), "front")
+        )
     inner = [
         (-0.9, "corner"),
         (-0.4, "upper"),

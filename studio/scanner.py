@@ -78,3 +78,11 @@ def range_image(
         radius = rng.uniform(1.0, 3.0)
         depth[(yy - rows[k]) ** 2 + (xx - cols[k]) ** 2 <= radius**2] = 0.0
     return depth
+
+
+def scan_points(viseme: str, grid: ScannerGrid = ScannerGrid(), seed: int = 0) -> np.ndarray:
+    """(n, 3) float64 metres, scanner frame: the range image's points as the device gives them."""
+    depth = range_image(viseme, grid, seed=seed)
+    rows, cols = np.nonzero(depth)
+    d = depth[rows, cols]
+    return np.stack([(cols - grid.cx) / grid.fx * d, -(rows - grid.cy) / grid.fy * d, -d], axis=1)

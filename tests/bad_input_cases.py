@@ -119,15 +119,9 @@ def write_labels(path: Path, end_s: float = 0.9, duration_s: float = SPEECH_S) -
 
 def scan_points(viseme: str):
     """(n, 3) float64 metres: the range finder's view of the subject, as the device sees it."""
-    import numpy as np
-
     from studio import scanner
 
-    grid = scanner.ScannerGrid(**SCAN_GRID)
-    depth = scanner.range_image(viseme, grid)
-    rows, cols = np.nonzero(depth)
-    d = depth[rows, cols]
-    return np.stack([(cols - grid.cx) / grid.fx * d, -(rows - grid.cy) / grid.fy * d, -d], 1)
+    return scanner.scan_points(viseme, scanner.ScannerGrid(**SCAN_GRID), seed=0)
 
 
 def small_camera():

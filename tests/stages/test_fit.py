@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -57,3 +58,41 @@ def test_stage_outputs_and_errors(tmp_path, template):
     )
     with pytest.raises(InputError, match="100 points"):
         STAGE.run(ctx, FAST)
+
+
+def test_lip_landmarks_from_the_photo_when_none_are_given(tmp_path, template):
+    from studio import camera
+    from studio.scanner import scan_points
+    from visemesh.geometry.cloud import Params as CleanParams
+    from visemesh.geometry.cloud import clean
+    from visemesh.texture.images import srgb_decode, write_exr
+
+    pts, nrm, _ = clean(scan_points("sil"), np.zeros(3), CleanParams())
+    write_ply(tmp_path / "scan.ply", pts, normals=nrm)
+    write_npz(tmp_path / "template.npz", template)
+    (tmp_path / "lm.json").write_text(json.dumps({"scheme": "ibug68", "points": {}}))
+    (tmp_path / "scanner.json").write_text(json.dumps({"position_m": [0, 0, 0]}))
+    (tmp_path / "camera.json").write_text(json.dumps(camera.calibration().to_json()))
+    write_exr(tmp_path / "photo.exr", srgb_decode(camera.photo("sil")).astype(np.float32))
+    inputs = {
+        "clean_scan": tmp_path / "scan.ply",
+        "template": tmp_path / "template.npz",
+        "landmarks": tmp_path / "lm.json",
+        "scanner": tmp_path / "scanner.json",
+        "neutral": None,
+        "photo": tmp_path / "photo.exr",
+        "calibration": tmp_path / "camera.json",
+    }
+    ctx = StageContext.for_test(STAGE, tmp_path / "out", inputs=inputs, item="sil")
+    STAGE.run(ctx, FAST)
+    rep = json.loads((tmp_path / "out" / "fit.json").read_text())
+    assert rep["photo_lips"]["taken"] >= 16 and rep["photo_lips"]["why_none"] is None
+    assert rep["landmark_source"].startswith("the viseme's photo")
+    from_photo = [k for k, v in rep["landmarks"].items() if v["source"] == "photo"]
+    assert len(from_photo) == rep["photo_lips"]["taken"]
+    assert all(48 <= int(k) < 68 and rep["landmarks"][k]["off_mm"] < 4 for k in from_photo)
+    # turned off, the photo is not looked at
+    off = dataclasses.replace(FAST, photo_landmarks=False)
+    ctx = StageContext.for_test(STAGE, tmp_path / "off", inputs=inputs, item="sil")
+    STAGE.run(ctx, off)
+    assert "photo_lips" not in json.loads((tmp_path / "off" / "fit.json").read_text())

@@ -40,6 +40,10 @@ class Params:
     profile_landmarks: bool = True  # none given: lip landmarks from the scan (lip_features)
     profile_window_mm: float = 8.0  # ... each searched this far from its prediction
     profile_weight: float = 1.0  # ... weight of each, relative to a given landmark
+    photo_landmarks: bool = True  # lip landmarks not given are looked for in the viseme's
+    # photo (`photo_lips`) from a first fit's, and the viseme fitted again with them
+    photo_max_move_mm: float = 6.0  # ... one found further than this from the first fit's
+    # is not taken (a tongue or teeth over the lip in the photo, not the lip's edge)
     corner_stretch: bool = True  # ... a viseme's lips start stretched sideways to
     # the corners found (`stretch_to_corners`), and
     # the profiles off the midline are read that much

@@ -103,28 +103,38 @@ def error_png(
 
 
 def landmark_sources(
-    fitted: Points, given: dict[int, np.ndarray], found: dict[str, list[float]]
+    fitted: Points,
+    given: dict[int, np.ndarray],
+    found: dict[str, list[float]],
+    photo: dict[int, np.ndarray] | None = None,
+    contrast: dict[int, float] | None = None,
 ) -> tuple[dict, dict]:
     """Where each of the fit's 68 landmarks came from and how far the fit ended from it.
 
     fitted (68, 3) the fitted mesh's landmark vertices (NaN rows: a landmark the template
     lacks); given {ibug index: (3,)} the session's landmarks; found {"ibug_<i>": (3,)} those
-    the scan's profiles gave (`lip_features`). Returns ({index: {"source", "off_mm"}}, counts
-    by source): "given" and "scan profile" with how far the fitted landmark lies from where
-    that source put it, "template" (no source: where the template's proportions put it, not
-    measured on the scan) with none.
+    the scan's profiles gave (`lip_features`); photo {ibug index: (3,)} those the viseme's
+    photo gave (`photo_lips`), with their edge `contrast` (how sure). Returns ({index:
+    {"source", "off_mm"[, "contrast"]}}, counts by source): "given", "photo" and "scan profile"
+    with how far the fitted landmark lies from where that source put it, "template" (no
+    source: where the template's proportions put it, not measured on the scan) with none.
     """
-    sources, counts = {}, {"given": 0, "scan profile": 0, "template": 0}
+    photo, contrast = photo or {}, contrast or {}
+    sources, counts = {}, {"given": 0, "photo": 0, "scan profile": 0, "template": 0}
     for i, position in enumerate(np.asarray(fitted, np.float64)):
         if not np.all(np.isfinite(position)):
             continue
         target = given.get(i)
         source = "given"
+        if target is None and i in photo:
+            target, source = photo[i], "photo"
         if target is None and f"ibug_{i}" in found:
             target, source = found[f"ibug_{i}"], "scan profile"
         if target is None:
             source = "template"
         off = None if target is None else np.linalg.norm(position - np.asarray(target)) * 1e3
         sources[str(i)] = {"source": source, "off_mm": None if off is None else round(off, 3)}
+        if source == "photo":
+            sources[str(i)]["contrast"] = contrast.get(i)
         counts[source] += 1
     return sources, counts

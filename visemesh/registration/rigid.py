@@ -95,6 +95,10 @@ START_TILTS_DEG = (
 START_ICP_ITERATIONS = 15  # each start's rigid ICP, scored
 START_VERTICES = 600  # ... on about this many of the skin's vertices
 START_MARGIN = 0.05  # a tilted start is taken where it fits this much closer
+TURN_MARGIN = 0.12  # ... and a quarter or half turn where it fits this much closer than the
+# best upright start: the studio's subject, cut to its face, fitted upside down 6 % closer
+# than upright (and was taken so, its mouth where its brows are); the +y-down and +x-up
+# scans of ICT and the real bust fit 17-37 % closer turned
 
 
 def nose_tip_along(scan: Points, forward: np.ndarray) -> np.ndarray:
@@ -168,7 +172,8 @@ def tilted_start(
     toward the scanner), or that tilted by one of START_TILTS_DEG where the skin, its nose tip
     on the scan's as the tilt would show it, then fits the scan closer by START_MARGIN after a
     short rigid ICP (trimmed mean distance; rigid, as with scale a wrong start shrank onto a
-    patch and matched closer)."""
+    patch and matched closer); a quarter or half turn where it fits closer than the best of
+    those by TURN_MARGIN."""
     some = np.arange(0, len(template_skin), max(1, len(template_skin) // START_VERTICES))
     scores = {}
     for angles in START_TILTS_DEG:
@@ -179,7 +184,11 @@ def tilted_start(
         )
         d, _ = tree.query(apply_similarity(*fit, template_skin[some]))
         scores[angles] = float(d[d <= np.quantile(d, 0.8)].mean())
-    best = min(scores, key=scores.get)
+    upright = {a: v for a, v in scores.items() if abs(a[1]) < 90}
+    best = min(upright, key=upright.get)
     if scores[best] > (1 - START_MARGIN) * scores[(0.0, 0.0)]:
-        return facing, (0.0, 0.0)
+        best = (0.0, 0.0)
+    turned = min(scores, key=scores.get)
+    if abs(turned[1]) >= 90 and scores[turned] <= (1 - TURN_MARGIN) * scores[best]:
+        best = turned
     return facing @ tilt(*best), best

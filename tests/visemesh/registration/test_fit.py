@@ -306,18 +306,13 @@ def _demo_fits(template, visemes):
     """fit_viseme on the studio's scans (as the range finder takes them, seed 0) with the
     demo's landmarks (truth + 0.5 mm, seed 0), the neutral first: {viseme: vertices}."""
     from studio.landmarks import landmarks_json
-    from studio.scanner import ScannerGrid, range_image
+    from studio.scanner import scan_points
     from visemesh.geometry.cloud import Params as CleanParams
     from visemesh.geometry.cloud import clean
 
-    g = ScannerGrid()
     out, neutral = {}, None
     for vis in visemes:
-        depth = range_image(vis, g, seed=0)
-        rows, cols = np.nonzero(depth)
-        d = depth[rows, cols]
-        raw = np.stack([(cols - g.cx) / g.fx * d, -(rows - g.cy) / g.fy * d, -d], axis=1)
-        pts, nrm, _ = clean(raw, np.zeros(3), CleanParams())
+        pts, nrm, _ = clean(scan_points(vis), np.zeros(3), CleanParams())
         js = landmarks_json(vis, noise_m=0.0005, seed=0)
         lms = {int(k): np.asarray(p) for k, p in js["points"].items()}
         out[vis], *_ = fit_viseme(

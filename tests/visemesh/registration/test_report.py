@@ -42,4 +42,10 @@ def test_each_landmark_says_where_it_came_from_and_how_far_the_fit_ended_from_it
     assert sources["30"] == {"source": "given", "off_mm": 2.0}
     assert sources["62"] == {"source": "scan profile", "off_mm": 1.0}
     assert sources["0"] == {"source": "template", "off_mm": None} and "5" not in sources
-    assert counts == {"given": 1, "scan profile": 1, "template": 65}
+    assert counts == {"given": 1, "photo": 0, "scan profile": 1, "template": 65}
+    # the photo's come before the profiles' and say how sure they are
+    photo = {62: np.array([0.0, 0.0, 0.003]), 30: np.ones(3)}
+    sources, counts = landmark_sources(fitted, given, found, photo, {62: 7.5})
+    assert sources["62"] == {"source": "photo", "off_mm": 3.0, "contrast": 7.5}
+    assert sources["30"]["source"] == "given"
+    assert counts == {"given": 1, "photo": 1, "scan profile": 0, "template": 65}
