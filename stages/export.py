@@ -1,12 +1,14 @@
 """Export: the talking face as one glTF 2.0 binary (animation.glb) that animation tools open.
 
-Inputs:  fitted   {viseme: fitted.npz}, template topology (teeth, tongue, cavity included)
-         neutral  fit[neutral]'s fitted.npz: the base mesh
-         atlas    atlas.npz: uv (OpenGL, v up), faces_uv, vertex_of_uv
-         texture  texture[neutral]'s texture.png: the neutral face's sRGB texture
-         weights  weights.npy, (n_frames, n_visemes), columns in the visemes' order
-Settings: render.fps
+Inputs:  fitted    {viseme: fitted.npz}, template topology (teeth, tongue, cavity included)
+         neutral   fit[neutral]'s fitted.npz: the base mesh
+         atlas     atlas.npz: uv (OpenGL, v up), faces_uv, vertex_of_uv
+         textures  {viseme: texture.exr} (texture[v]): every viseme's texture, linear
+         texture_pngs  {viseme: texture.png} (texture[v]): the same as 8-bit sRGB
+         weights   weights.npy, (n_frames, n_visemes), columns in the visemes' order
+Settings: render.fps, render.texture_px
 Outputs: animation  animation.glb
+         texture    glb_texture.png: the texture the glb's material shows (below)
 
 Method: glTF 2.0 morph targets (Khronos glTF 2.0 specification, section 3.7.2.2). The base mesh
 is the neutral viseme; target v holds fitted_v - neutral per vertex, so with weights that sum to
@@ -19,6 +21,14 @@ are flipped to glTF's top-left origin, and the material is unlit (KHR_materials_
 texture is the photographed, light-controlled skin. Metres, +y up, the face looks toward +z, as
 glTF expects; the node moves the face's centre to the origin.
 
+A viewer draws one texture at every weight, so the material's is the neutral's skin with the
+mouth's inside (teeth, tongue, cavity) pooled over the visemes whose mouths are open (each
+texel's median, `visemesh.texture.teeth.with_pooled_interior`): the neutral's closed mouth
+never showed them, and its own interior texels are the lips' pink. Every viseme's own texture
+is in the file too, for a viewer that blends textures with the weights as the paper does:
+image i + 1 is viseme i's (named after it), and the material's
+`extras.visemeTextures` lists their texture indices in the morph targets' order.
+
 The file is written by a small GLB writer (visemesh/rendering/gltf.py: JSON chunk + one binary
 buffer), so its bytes depend only on the inputs.
 """
@@ -30,11 +40,50 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import InputError, Stage, StageContext
-from visemesh.artefacts import read_atlas, read_fitted, read_weights
+from visemesh.artefacts import read_atlas, read_fitted, read_texture, read_weights
 from visemesh.geometry.head_frame import head_frame
+from visemesh.registration.generic_face import SKIN
 from visemesh.rendering.gltf import Params, build_gltf, glb_bytes
+from visemesh.texture.atlas import rasterise_atlas, texel_parts
+from visemesh.texture.images import srgb_encode, write_png
+from visemesh.texture.teeth import OPEN_MIN_M, mouth_opening_m, with_pooled_interior
 
-VERSION = 2  # bump when the same inputs and params would give other bytes
+VERSION = 3  # bump when the same inputs and params would give other bytes
+
+
+def viewer_texture(
+    ctx: StageContext,
+    visemes: tuple[str, ...],
+    textures: dict,
+    meshes: list[np.ndarray],
+    neutral_mesh,
+    neutral: str,
+    atlas,
+) -> tuple[bytes, int]:
+    """The PNG bytes of the material's texture (module docstring), written to output
+    `texture`, and how many interior texels were pooled."""
+    size = int(ctx.setting("render.texture_px"))
+    landmarks = np.asarray(neutral_mesh.landmarks)
+    opened = [
+        v
+        for v, m in zip(visemes, meshes)
+        if min(landmarks[62], landmarks[66]) >= 0 and mouth_opening_m(m, landmarks) >= OPEN_MIN_M
+    ]
+    raster = rasterise_atlas(atlas.uv, atlas.faces_uv, size)
+    parts = texel_parts(raster, neutral_mesh.faces, neutral_mesh.part)
+    interior = np.zeros(size * size, bool)
+    interior[raster.texel[parts != SKIN]] = True
+    in_atlas = np.zeros(size * size, bool)
+    in_atlas[raster.texel] = True
+    fix = "re-run texture"
+    texture, taken = with_pooled_interior(
+        read_texture(Path(textures[neutral]), size, fix),
+        [read_texture(Path(textures[v]), size, fix) for v in opened],
+        interior.reshape(size, size),
+        in_atlas.reshape(size, size),
+    )
+    write_png(ctx.output("texture"), np.rint(srgb_encode(texture) * 255).astype(np.uint8))
+    return ctx.output("texture").read_bytes(), taken
 
 
 def run(ctx: StageContext, params: Params) -> None:
@@ -59,8 +108,17 @@ def run(ctx: StageContext, params: Params) -> None:
         )
     atlas = read_atlas(ctx.input("atlas"))
     weights = read_weights(Path(ctx.input("weights")), visemes)
-    texture = ctx.input("texture")
-    png = Path(texture).read_bytes() if texture is not None else None
+    png, viseme_pngs = None, None
+    textures, pngs = ctx.input("textures") or {}, ctx.input("texture_pngs") or {}
+    if textures:
+        lacking = [v for v in visemes if v not in textures or v not in pngs]
+        if lacking:
+            raise InputError(f"export: no texture for viseme(s) {lacking}; run texture for them")
+        png, taken = viewer_texture(
+            ctx, visemes, textures, meshes, neutral_mesh, visemes[matches[0]], atlas
+        )
+        ctx.log.info("the viewer's texture: %d mouth-interior texels pooled", taken)
+        viseme_pngs = [Path(pngs[v]).read_bytes() for v in visemes]
     gltf, blob = build_gltf(
         np.stack(meshes),
         matches[0],
@@ -73,6 +131,7 @@ def run(ctx: StageContext, params: Params) -> None:
         png,
         params,
         axes,
+        viseme_pngs,
     )
     ctx.output("animation").write_bytes(glb_bytes(gltf, blob))
     ctx.log.info("exported %d morph targets, %d frames", len(visemes), len(weights))
@@ -86,11 +145,12 @@ STAGE = Stage(
         "fitted": "fit.fitted",
         "neutral": "fit[neutral].fitted",
         "atlas": "uv_atlas.atlas",
-        "texture": "texture[neutral].texture_png",
+        "textures": "texture.texture",
+        "texture_pngs": "texture.texture_png",
         "weights": "timeline.weights",
     },
-    outputs={"animation": "animation.glb"},
-    settings=("render.fps",),
+    outputs={"animation": "animation.glb", "texture": "glb_texture.png"},
+    settings=("render.fps", "render.texture_px"),
     publish={"animation": "animation.glb"},
     run=run,
 )

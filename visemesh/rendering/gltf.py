@@ -56,6 +56,7 @@ def build_gltf(
     texture_png: bytes | None,
     params: Params = Params(),
     axes: np.ndarray | None = None,
+    viseme_pngs: list[bytes] | None = None,
 ) -> tuple[dict[str, Any], bytes]:
     """The glTF JSON and its binary buffer.
 
@@ -64,6 +65,9 @@ def build_gltf(
     weights : (n_frames, n_visemes).  texture_png : the neutral texture's PNG bytes, or None.
     axes : (3, 3) the head's right, up, forward (`head_frame`) for a scan whose frame is
     not the convention's: the root node turns the head to glTF's +y up, facing +z.
+    viseme_pngs : each viseme's own texture (PNG bytes, in `visemes`' order), or None: images
+    1..n, named after the visemes, listed in the material's `extras.visemeTextures` (texture
+    indices, in the morph targets' order) for a viewer that blends textures too.
     """
     vertices = np.asarray(vertices, dtype=np.float32)
     vou = np.asarray(vertex_of_uv, dtype=np.int64)
@@ -139,6 +143,11 @@ def build_gltf(
         gltf["samplers"] = [{"magFilter": 9729, "minFilter": 9987, "wrapS": 33071, "wrapT": 33071}]
         gltf["textures"] = [{"source": 0, "sampler": 0}]
         material["pbrMetallicRoughness"]["baseColorTexture"] = {"index": 0}
+        for name, data in zip(visemes, viseme_pngs or ()):
+            gltf["images"].append({"bufferView": view(data), "mimeType": "image/png", "name": name})
+            gltf["textures"].append({"source": len(gltf["images"]) - 1, "sampler": 0})
+        if viseme_pngs:
+            material["extras"] = {"visemeTextures": list(range(1, len(gltf["textures"])))}
     mesh = {
         "name": "face",
         "primitives": [primitive],

@@ -1,5 +1,7 @@
-"""The upper teeth's colours pooled over the visemes whose mouths are open, and put back on an
-open viseme's texture (stages teeth and texture: why, in their docstrings).
+"""The mouth interior's colours pooled over the visemes whose mouths are open, and put back on a
+texture: the upper teeth on an open viseme's (stages teeth and texture: why, in their
+docstrings), the whole interior on the texture a glTF viewer shows at every weight (stage
+export: a viewer draws one texture, the neutral's, whose closed mouth never showed its teeth).
 """
 
 from __future__ import annotations
@@ -41,3 +43,20 @@ def with_pooled_teeth(
     out = np.asarray(texture, np.float32).reshape(-1, 3).copy()
     out[take] = np.asarray(teeth, np.float32).reshape(-1, 3)[take]
     return pull_push(out.reshape(size, size, 3), np.asarray(in_atlas, bool)), int(len(take))
+
+
+def with_pooled_interior(
+    neutral: np.ndarray,
+    opened: list[np.ndarray],
+    interior: np.ndarray,
+    in_atlas: np.ndarray,
+) -> tuple[np.ndarray, int]:
+    """`neutral` (size, size, 3) linear with the `interior` texels ((size, size) bool: the
+    teeth's, the tongue's, the cavity's) each the median of `opened` (the open visemes'
+    textures); unchanged where no viseme is open. Returns (texture, texels taken)."""
+    texels = np.flatnonzero(np.asarray(interior, bool))
+    if not opened or not len(texels):
+        return np.asarray(neutral, np.float32), 0
+    pooled = np.zeros((neutral.shape[0] * neutral.shape[1], 3), np.float32)
+    pooled[texels] = pool_texels(opened, texels)
+    return with_pooled_teeth(neutral, pooled.reshape(neutral.shape), interior, in_atlas)
