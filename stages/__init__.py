@@ -24,6 +24,7 @@ def __getattr__(name: str):
         export,
         fit,
         meshes,
+        player,
         render,
         segment,
         teeth,
@@ -54,6 +55,7 @@ def __getattr__(name: str):
             render,
             encode,
             export,
+            player,
         )
     )
     globals().update(

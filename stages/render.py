@@ -44,7 +44,7 @@ from visemesh.rendering.frames import render_encode_chunk
 from visemesh.rendering.framing import framing_camera
 from visemesh.rendering.scene import Params, make_scene, prepare_textures
 
-VERSION = 4  # bump when the same inputs and params would give other bytes
+VERSION = 5  # bump when the same inputs and params would give other bytes
 
 CHUNK_FRAMES = 32  # fewest frames per ctx.map task: enough to amortise the scene upload
 
@@ -144,6 +144,7 @@ def run(ctx: StageContext, params: Params) -> None:
             "visemes": list(visemes),
             "blend_space": params.blend_space,
             "texture_format": params.texture_format,
+            "background_srgb": params.background_srgb,
             "camera": camera,
             "renderer": renderer,
         },

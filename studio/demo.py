@@ -44,6 +44,7 @@ LANDMARK_NOISE_M = 0.0005
 PLACEHOLDER_PORT = "/dev/ttyUSB0"
 # What `visemesh demo` points at when it is done, under <workspace>/out/demo/.
 OUTPUTS = (
+    ("index.html", "player page"),
     ("video.mp4", "video"),
     ("animation.glb", "glTF animation"),
     ("frames/", "frames"),

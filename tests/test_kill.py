@@ -44,6 +44,7 @@ STAGES = (
     "render",
     "encode",
     "export",
+    "player",
 )
 TRIALS = 10
 STRAY_WAIT_S = 10.0

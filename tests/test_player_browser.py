@@ -1,0 +1,156 @@
+"""The demo's player page in a real browser: headless Chromium with software WebGL.
+
+The demo is run once (a fresh workspace), its out/demo/index.html opened from disk; the page
+draws three moments (the wide-open viseme at full weight, a closed one, a moment between two
+keyframes), each compared with the render stage's frame at that moment; no console error; the
+speech plays to its end; the page's frame rate is measured and printed (a figure, not a test:
+speed is the benches' to judge). Needs Debian's chromium and the playwright package (the dev
+extra); skipped where either is missing, except in CI, which installs both.
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.paths import ROOT
+from visemesh.rendering.gltf import read_glb
+
+pytestmark = pytest.mark.slow
+
+CHROMIUM_ARGS = [
+    "--use-angle=swiftshader",  # software WebGL: CI has no GPU
+    "--enable-unsafe-swiftshader",
+    "--autoplay-policy=no-user-gesture-required",
+    "--no-sandbox",  # CI runs as root
+]
+PAGE_MB_MAX = 15.0  # the issue's bound on the page and what it loads
+
+
+def chromium() -> str | None:
+    return os.environ.get("VISEMESH_CHROMIUM") or shutil.which("chromium")
+
+
+def need_browser() -> None:
+    missing = []
+    if chromium() is None:
+        missing.append("Debian's chromium (apt-get install chromium)")
+    try:
+        import playwright.sync_api  # noqa: F401
+    except ImportError:
+        missing.append("playwright (pip install -e '.[dev]')")
+    if missing:
+        if os.environ.get("CI") == "true":
+            pytest.fail("CI must install " + " and ".join(missing))
+        pytest.skip("the browser test needs " + " and ".join(missing))
+
+
+@pytest.fixture(scope="module")
+def demo_out(tmp_path_factory) -> Path:
+    need_browser()
+    workspace = tmp_path_factory.mktemp("ws")
+    done = subprocess.run(
+        [sys.executable, "-m", "pipeline", "--workspace", str(workspace), "demo"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        env=dict(os.environ, PYTHONPATH=str(ROOT)),
+        timeout=900,
+    )
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    return workspace / "out" / "demo"
+
+
+@pytest.fixture(scope="module")
+def page(demo_out):
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=chromium(), args=CHROMIUM_ARGS)
+        tab = browser.new_page(viewport={"width": 1400, "height": 1000})
+        problems: list[str] = []
+        tab.on("console", lambda m: m.type == "error" and problems.append(m.text))
+        tab.on("pageerror", lambda e: problems.append(str(e)))
+        start = time.perf_counter()
+        tab.goto((demo_out / "index.html").as_uri())
+        tab.wait_for_function("document.body.dataset.ready", timeout=60000)
+        opened_s = time.perf_counter() - start
+        assert tab.evaluate("document.body.dataset.ready") == "yes", tab.inner_text("#error")
+        print(f"\nplayer page ready {opened_s:.2f} s after opening it from disk")
+        yield tab, problems
+        browser.close()
+
+
+def _png(data: bytes) -> np.ndarray:
+    from PIL import Image
+
+    return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"), np.float64)
+
+
+def _moments(demo_out: Path) -> dict[str, int]:
+    """Frame indices: the wide-open viseme at its fullest, the closed lips' at theirs, and
+    the frame whose largest weight is nearest 0.5 (between two keyframes)."""
+    gltf, blob = read_glb((demo_out / "animation.glb").read_bytes())
+    names = gltf["meshes"][0]["extras"]["targetNames"]
+    out = gltf["accessors"][gltf["animations"][0]["samplers"][0]["output"]]
+    view = gltf["bufferViews"][out["bufferView"]]
+    raw = blob[view["byteOffset"] : view["byteOffset"] + view["byteLength"]]
+    weights = np.frombuffer(raw, "<f4").reshape(-1, len(names))
+    return {
+        "wide open (aa)": int(np.argmax(weights[:, names.index("aa")])),
+        "closed (PP)": int(np.argmax(weights[:, names.index("PP")])),
+        "between keyframes": int(np.argmin(np.abs(weights.max(axis=1) - 0.5))),
+    }
+
+
+def _psnr_over_face(ours: np.ndarray, frame: np.ndarray) -> float:
+    from scipy.ndimage import binary_erosion
+
+    face = binary_erosion(frame.sum(axis=2) > 0, iterations=2)  # the background is black
+    mse = float(((ours - frame)[face] ** 2).mean())
+    return 10 * np.log10(255.0**2 / max(mse, 1e-12))
+
+
+def test_the_page_and_what_it_loads_fit_in_15_mb(demo_out):
+    need_browser()
+    files = ["index.html", "player.js", "player_data.js"]
+    total = sum((demo_out / f).stat().st_size for f in files) / 1e6
+    print(f"\nplayer page with its data: {total:.1f} MB")
+    assert total <= PAGE_MB_MAX
+
+
+def test_the_page_shows_the_render_stages_frames(page, demo_out):
+    tab, problems = page
+    for name, frame in _moments(demo_out).items():
+        url = tab.evaluate(f"window.visemeshPlayer.showAt({frame} / window.VISEMESH_DATA.fps)")
+        ours = _png(base64.b64decode(url.split(",", 1)[1]))
+        theirs = _png((demo_out / "frames" / f"frame_{frame:05d}.png").read_bytes())
+        assert ours.shape == theirs.shape
+        psnr = _psnr_over_face(ours, theirs)
+        print(f"{name}: frame {frame}, page vs render {psnr:.1f} dB over the face")
+        assert psnr >= 30.0, (name, frame, psnr)
+    assert problems == []
+
+
+def test_the_speech_plays_to_its_end_and_the_frame_rate_is_measured(page):
+    tab, problems = page
+    fps = tab.evaluate("window.visemeshPlayer.measureFps(2)")
+    print(f"\nplayer page: {fps:.1f} frames/s at 512x512 (software WebGL)")
+    assert fps > 0
+    duration = tab.evaluate("window.visemeshPlayer.duration")
+    tab.evaluate(
+        "new Promise((done) => { const a = window.visemeshPlayer.audio;"
+        " a.addEventListener('ended', done, { once: true }); a.currentTime = 0; a.play(); })"
+    )
+    reached = tab.evaluate("window.visemeshPlayer.audio.currentTime")
+    assert reached == pytest.approx(duration, abs=0.05)
+    assert problems == []

@@ -1,0 +1,94 @@
+"""The player page: the session's talking face in a browser, and its report beside it.
+
+The page's code is the project's own (`player_page/index.html`, `player_page/player.js`: WebGL2, no
+library, nothing fetched); the stage `player` writes it beside the session's outputs with
+`player_data.js`, which holds everything the page draws as one JavaScript object: the
+animation.glb's bytes, the speech as 16-bit PCM WAV, the render stage's camera (its
+clip-from-scanner matrix and frame size), the frame rate, a waveform for the scrubber and
+the report's figures. A browser opening a page from disk refuses to fetch files beside it, but
+runs the scripts it names, so the page works from disk and served alike.
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import wave
+from importlib import resources
+from typing import Any
+
+import numpy as np
+
+PAGE_FILES = ("index.html", "player.js")
+WAVEFORM_BINS = 1800  # min/max pairs across the scrubber
+
+
+def page_file(name: str) -> bytes:
+    """The bytes of one of the page's own files (PAGE_FILES)."""
+    return (resources.files("visemesh.rendering") / "player_page" / name).read_bytes()
+
+
+def wav_bytes(samples: np.ndarray, rate: int) -> bytes:
+    """Mono 16-bit PCM WAV of samples (n,) or (n, channels) in [-1, 1] (channels averaged)."""
+    mono = np.asarray(samples, np.float64)
+    if mono.ndim == 2:
+        mono = mono.mean(axis=1)
+    pcm = np.round(np.clip(mono, -1.0, 1.0) * 32767).astype("<i2")
+    out = io.BytesIO()
+    with wave.open(out, "wb") as w:
+        w.setnchannels(1)
+        w.setsampwidth(2)
+        w.setframerate(int(rate))
+        w.writeframes(pcm.tobytes())
+    return out.getvalue()
+
+
+def waveform(samples: np.ndarray, bins: int = WAVEFORM_BINS) -> list[float]:
+    """[min_0, max_0, min_1, max_1, ...] of the mono signal in `bins` equal spans, scaled so
+    the loudest is 1 (rounded to 3 decimals: the scrubber's pixels)."""
+    mono = np.asarray(samples, np.float64)
+    if mono.ndim == 2:
+        mono = mono.mean(axis=1)
+    if len(mono) == 0:
+        return [0.0, 0.0] * bins
+    edges = np.linspace(0, len(mono), bins + 1).astype(int)
+    peak = max(float(np.abs(mono).max()), 1e-9)
+    out = []
+    for a, b in zip(edges[:-1], edges[1:]):
+        span = mono[a : max(b, a + 1)]
+        out += [round(float(span.min()) / peak, 3), round(float(span.max()) / peak, 3)]
+    return out
+
+
+def player_data(
+    session: str,
+    glb: bytes,
+    wav: bytes,
+    duration_s: float,
+    fps: float,
+    size: tuple[int, int],
+    mvp: np.ndarray,
+    background_linear: float,
+    waveform_peaks: list[float],
+    report: dict[str, Any],
+) -> str:
+    """player_data.js's text: `window.VISEMESH_DATA = {...};` (module docstring).
+
+    mvp : (4, 4) the render stage's clip-from-scanner matrix (column vectors); the page takes
+    it column-major, as WebGL does.
+    """
+    data = {
+        "session": session,
+        "glb": base64.b64encode(glb).decode("ascii"),
+        "audio": base64.b64encode(wav).decode("ascii"),
+        "duration_s": round(float(duration_s), 6),
+        "fps": float(fps),
+        "size": [int(size[0]), int(size[1])],
+        "mvp": [float(x) for x in np.asarray(mvp, np.float64).T.ravel()],
+        "background_linear": float(background_linear),
+        "waveform": waveform_peaks,
+        "report": report,
+    }
+    text = json.dumps(data, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return "window.VISEMESH_DATA = " + text + ";\n"
