@@ -5,6 +5,7 @@ Inputs:  fitted    {viseme: fitted.npz}, template topology (teeth, tongue, cavit
          atlas     atlas.npz: uv (OpenGL, v up), faces_uv, vertex_of_uv
          textures  {viseme: texture.exr} (texture[v]): every viseme's texture, linear
          texture_pngs  {viseme: texture.png} (texture[v]): the same as 8-bit sRGB
+         coverage  {viseme: coverage.png} (bake[v]): which texels each photo saw
          weights   weights.npy, (n_frames, n_visemes), columns in the visemes' order
 Settings: render.fps, render.texture_px
 Outputs: animation  animation.glb
@@ -23,7 +24,8 @@ glTF expects; the node moves the face's centre to the origin.
 
 A viewer draws one texture at every weight, so the material's is the neutral's skin with the
 mouth's inside (teeth, tongue, cavity) pooled over the visemes whose mouths are open (each
-texel's median, `visemesh.texture.teeth.with_pooled_interior`): the neutral's closed mouth
+texel's median over those whose photo saw it, `visemesh.texture.teeth.with_pooled_interior`,
+over all of them where none did): the neutral's closed mouth
 never showed them, and its own interior texels are the lips' pink. Every viseme's own texture
 is in the file too, for a viewer that blends textures with the weights as the paper does:
 image i + 1 is viseme i's (named after it), and the material's
@@ -40,11 +42,12 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import InputError, Stage, StageContext
-from visemesh.artefacts import read_atlas, read_fitted, read_texture, read_weights
+from visemesh.artefacts import read_atlas, read_coverage, read_fitted, read_texture, read_weights
 from visemesh.geometry.head_frame import head_frame
 from visemesh.registration.generic_face import SKIN
 from visemesh.rendering.gltf import Params, build_gltf, glb_bytes
 from visemesh.texture.atlas import rasterise_atlas, texel_parts
+from visemesh.texture.bake import SEEN
 from visemesh.texture.images import srgb_encode, write_png
 from visemesh.texture.teeth import OPEN_MIN_M, mouth_opening_m, with_pooled_interior
 
@@ -76,11 +79,15 @@ def viewer_texture(
     in_atlas = np.zeros(size * size, bool)
     in_atlas[raster.texel] = True
     fix = "re-run texture"
+    coverage = ctx.input("coverage") or {}
     texture, taken = with_pooled_interior(
         read_texture(Path(textures[neutral]), size, fix),
         [read_texture(Path(textures[v]), size, fix) for v in opened],
         interior.reshape(size, size),
         in_atlas.reshape(size, size),
+        [read_coverage(Path(coverage[v]), size) == SEEN for v in opened]
+        if all(v in coverage for v in opened)
+        else None,
     )
     write_png(ctx.output("texture"), np.rint(srgb_encode(texture) * 255).astype(np.uint8))
     return ctx.output("texture").read_bytes(), taken
@@ -147,6 +154,7 @@ STAGE = Stage(
         "atlas": "uv_atlas.atlas",
         "textures": "texture.texture",
         "texture_pngs": "texture.texture_png",
+        "coverage": "bake.coverage",
         "weights": "timeline.weights",
     },
     outputs={"animation": "animation.glb", "texture": "glb_texture.png"},

@@ -30,7 +30,7 @@ import numpy as np
 
 from pipeline import InputError, Stage, StageContext
 from visemesh.artefacts import read_fitted
-from visemesh.rendering.framing import camera_mvp, depth_range
+from visemesh.rendering.framing import camera_matrices, depth_range
 from visemesh.rendering.player import page_file, player_data, wav_bytes, waveform
 from visemesh.speech.audio import read_audio
 from visemesh.texture.images import srgb_decode
@@ -76,7 +76,7 @@ def run(ctx: StageContext, params: Params) -> None:
     render = _json(ctx.input("render"))
     camera = render["camera"]
     vertices = np.stack([read_fitted(fitted_in[v]).vertices for v in visemes])
-    mvp = camera_mvp(camera, *depth_range(vertices.astype(np.float32), camera))
+    projection, view = camera_matrices(camera, *depth_range(vertices.astype(np.float32), camera))
     samples, rate = read_audio(Path(ctx.input("audio")))
     fit_reports, colour_reports = ctx.input("fit_reports") or {}, ctx.input("colour_reports") or {}
     report = {
@@ -100,7 +100,8 @@ def run(ctx: StageContext, params: Params) -> None:
         len(samples) / rate,
         float(ctx.setting("render.fps")),
         tuple(render["size"]),
-        mvp,
+        projection,
+        view,
         float(srgb_decode(np.float64(render.get("background_srgb", 0.0)))),
         waveform(samples),
         report,

@@ -11,11 +11,15 @@ extra); skipped where either is missing, except in CI, which installs both.
 from __future__ import annotations
 
 import base64
+import functools
+import http.server
 import io
+import json
 import os
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -34,6 +38,7 @@ CHROMIUM_ARGS = [
     "--no-sandbox",  # CI runs as root
 ]
 PAGE_MB_MAX = 15.0  # the issue's bound on the page and what it loads
+THREE = ROOT / ".venv" / "node" / "node_modules" / "three"  # npm three, pinned in .ci/run
 
 
 def chromium() -> str | None:
@@ -71,23 +76,35 @@ def demo_out(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def page(demo_out):
+def browser(demo_out):
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=chromium(), args=CHROMIUM_ARGS)
-        tab = browser.new_page(viewport={"width": 1400, "height": 1000})
-        problems: list[str] = []
-        tab.on("console", lambda m: m.type == "error" and problems.append(m.text))
-        tab.on("pageerror", lambda e: problems.append(str(e)))
-        start = time.perf_counter()
-        tab.goto((demo_out / "index.html").as_uri())
-        tab.wait_for_function("document.body.dataset.ready", timeout=60000)
-        opened_s = time.perf_counter() - start
-        assert tab.evaluate("document.body.dataset.ready") == "yes", tab.inner_text("#error")
-        print(f"\nplayer page ready {opened_s:.2f} s after opening it from disk")
-        yield tab, problems
-        browser.close()
+        chromium_ = p.chromium.launch(executable_path=chromium(), args=CHROMIUM_ARGS)
+        yield chromium_
+        chromium_.close()
+
+
+def _tab(browser, **options):
+    """A new tab, and the list its console errors and uncaught exceptions go to."""
+    tab = browser.new_page(**options)
+    problems: list[str] = []
+    tab.on("console", lambda m: m.type == "error" and problems.append(m.text))
+    tab.on("pageerror", lambda e: problems.append(str(e)))
+    return tab, problems
+
+
+@pytest.fixture(scope="module")
+def page(browser, demo_out):
+    tab, problems = _tab(browser, viewport={"width": 1400, "height": 1000})
+    start = time.perf_counter()
+    tab.goto((demo_out / "index.html").as_uri())
+    tab.wait_for_function("document.body.dataset.ready", timeout=60000)
+    opened_s = time.perf_counter() - start
+    assert tab.evaluate("document.body.dataset.ready") == "yes", tab.inner_text("#error")
+    print(f"\nplayer page ready {opened_s:.2f} s after opening it from disk")
+    yield tab, problems
+    tab.close()
 
 
 def _png(data: bytes) -> np.ndarray:
@@ -153,4 +170,98 @@ def test_the_speech_plays_to_its_end_and_the_frame_rate_is_measured(page):
     )
     reached = tab.evaluate("window.visemeshPlayer.audio.currentTime")
     assert reached == pytest.approx(duration, abs=0.05)
+    assert problems == []
+
+
+def _player_data(demo_out: Path) -> dict:
+    text = (demo_out / "player_data.js").read_text(encoding="utf-8")
+    return json.loads(text.removeprefix("window.VISEMESH_DATA = ").rstrip().removesuffix(";"))
+
+
+def _weights(demo_out: Path) -> np.ndarray:
+    gltf, blob = read_glb((demo_out / "animation.glb").read_bytes())
+    out = gltf["accessors"][gltf["animations"][0]["samplers"][0]["output"]]
+    view = gltf["bufferViews"][out["bufferView"]]
+    raw = blob[view["byteOffset"] : view["byteOffset"] + view["byteLength"]]
+    return np.frombuffer(raw, "<f4").reshape(out["count"] // len(gltf["meshes"][0]["weights"]), -1)
+
+
+def _lips_in_frame(demo_out: Path, viseme: str, data: dict) -> np.ndarray:
+    """(20, 2) pixel columns and rows of the viseme's lip landmarks (48-67) in the frame."""
+    points = json.loads((demo_out / "meshes" / f"{viseme}.landmarks.json").read_text())["points"]
+    lips = np.array([points[str(i)] for i in range(48, 68)])
+    mvp = np.asarray(data["mvp"]).reshape(4, 4).T
+    clip = np.c_[lips, np.ones(len(lips))] @ mvp.T
+    ndc = clip[:, :2] / clip[:, 3:]
+    w, h = data["size"]
+    return np.c_[(ndc[:, 0] + 1) / 2 * w - 0.5, (1 - ndc[:, 1]) / 2 * h - 0.5]
+
+
+def _mouth_masks(demo_out: Path, viseme: str, data: dict) -> dict[str, np.ndarray]:
+    """Where the mouth is in the frame: "opening", inside the inner lip contour (60-67: the
+    teeth, tongue and cavity the glb's pooled colours are for), and "lips too", inside the
+    outer contour (48-59), which the neutral's lip texels colour."""
+    from PIL import Image, ImageDraw
+
+    px = _lips_in_frame(demo_out, viseme, data)
+    masks = {}
+    for name, ring in (("opening", px[12:]), ("lips too", px[:12])):
+        image = Image.new("L", tuple(data["size"]), 0)
+        ImageDraw.Draw(image).polygon([tuple(p) for p in ring], fill=1)
+        masks[name] = np.asarray(image, bool)
+    return masks
+
+
+@pytest.fixture(scope="module")
+def three_page(browser, demo_out, tmp_path_factory):
+    """The glb in three.js (npm three r187), served from a local folder: module scripts and
+    fetch do not work from disk."""
+    if not (THREE / "build" / "three.module.js").is_file():
+        if os.environ.get("CI") == "true":
+            pytest.fail(
+                f"CI must install three (npm install --prefix .venv/node three@0.187.0): {THREE}"
+            )
+        pytest.skip("the three.js check needs npm's three in .venv/node/node_modules")
+    site = tmp_path_factory.mktemp("site")
+    (site / "index.html").write_bytes((ROOT / "tests" / "browser" / "three_glb.html").read_bytes())
+    (site / "three").symlink_to(THREE, target_is_directory=True)
+    (site / "animation.glb").write_bytes((demo_out / "animation.glb").read_bytes())
+    data = _player_data(demo_out)
+    setup = {k: data[k] for k in ("projection", "view", "size")}
+    (site / "setup.json").write_text(json.dumps(setup))
+    handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(site))
+    handler.log_message = lambda *a: None
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        tab, problems = _tab(browser)
+        tab.goto(f"http://127.0.0.1:{server.server_port}/index.html")
+        tab.wait_for_function("document.body.dataset.ready", timeout=60000)
+        assert tab.evaluate("document.body.dataset.ready") == "yes", problems
+        yield tab, problems, data
+        tab.close()
+    finally:
+        server.shutdown()
+
+
+def test_three_js_shows_the_glb_as_the_render_does(three_page, demo_out):
+    """A viewer that blends geometry only, with the glb's one texture: the face within 30 dB of
+    the render's frames, the wide-open mouth's opening (teeth, tongue, cavity: their pooled
+    colours) within 26; the lips, the neutral's texels in the glb, are printed beside it."""
+    tab, problems, data = three_page
+    weights = _weights(demo_out)
+    for name, frame in _moments(demo_out).items():
+        url = tab.evaluate(f"window.show({json.dumps([float(w) for w in weights[frame]])})")
+        ours = _png(base64.b64decode(url.split(",", 1)[1]))
+        theirs = _png((demo_out / "frames" / f"frame_{frame:05d}.png").read_bytes())
+        face = _psnr_over_face(ours, theirs)
+        line = f"{name}: frame {frame}, three.js vs render {face:.1f} dB over the face"
+        assert face >= 30.0, line
+        if name.startswith("wide open"):
+            for region, mask in _mouth_masks(demo_out, "aa", data).items():
+                mse = float(((ours - theirs)[mask] ** 2).mean())
+                line += f", {10 * np.log10(255.0**2 / max(mse, 1e-12)):.1f} dB over the {region}"
+                if region == "opening":
+                    assert 10 * np.log10(255.0**2 / max(mse, 1e-12)) >= 26.0, line
+        print(line)
     assert problems == []

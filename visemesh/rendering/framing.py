@@ -69,6 +69,15 @@ def camera_mvp(camera: dict[str, Any], near_m: float, far_m: float) -> np.ndarra
     lines up with the camera's pixels.  Distortion (k1..k3, p1, p2) is not modelled.
     Returns (4, 4) float64, column vectors (clip = M @ [X, 1]).
     """
+    projection, view = camera_matrices(camera, near_m, far_m)
+    return projection @ view
+
+
+def camera_matrices(
+    camera: dict[str, Any], near_m: float, far_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """`camera_mvp`'s two factors, (projection, view), each (4, 4) float64: for a viewer
+    that takes them apart (three.js's camera)."""
     w, h = camera["width"], camera["height"]
     fx, fy, cx, cy = camera["fx"], camera["fy"], camera["cx"], camera["cy"]
     view = np.eye(4)
@@ -84,7 +93,7 @@ def camera_mvp(camera: dict[str, Any], near_m: float, far_m: float) -> np.ndarra
             [0.0, 0.0, -1.0, 0.0],
         ]
     )
-    return proj @ view
+    return proj, view
 
 
 def depth_range(vertices: np.ndarray, camera: dict[str, Any]) -> tuple[float, float]:

@@ -61,6 +61,10 @@ def waveform(samples: np.ndarray, bins: int = WAVEFORM_BINS) -> list[float]:
     return out
 
 
+def _column_major(matrix: np.ndarray) -> list[float]:
+    return [float(x) for x in np.asarray(matrix, np.float64).T.ravel()]
+
+
 def player_data(
     session: str,
     glb: bytes,
@@ -68,15 +72,17 @@ def player_data(
     duration_s: float,
     fps: float,
     size: tuple[int, int],
-    mvp: np.ndarray,
+    projection: np.ndarray,
+    view: np.ndarray,
     background_linear: float,
     waveform_peaks: list[float],
     report: dict[str, Any],
 ) -> str:
     """player_data.js's text: `window.VISEMESH_DATA = {...};` (module docstring).
 
-    mvp : (4, 4) the render stage's clip-from-scanner matrix (column vectors); the page takes
-    it column-major, as WebGL does.
+    projection, view : (4, 4) the render stage's camera (`framing.camera_matrices`, column
+    vectors); the page takes their product, `mvp`, column-major as WebGL does, and a viewer
+    with a camera of its own (three.js) the two apart.
     """
     data = {
         "session": session,
@@ -85,7 +91,9 @@ def player_data(
         "duration_s": round(float(duration_s), 6),
         "fps": float(fps),
         "size": [int(size[0]), int(size[1])],
-        "mvp": [float(x) for x in np.asarray(mvp, np.float64).T.ravel()],
+        "mvp": _column_major(np.asarray(projection) @ np.asarray(view)),
+        "projection": _column_major(projection),
+        "view": _column_major(view),
         "background_linear": float(background_linear),
         "waveform": waveform_peaks,
         "report": report,

@@ -50,13 +50,22 @@ def with_pooled_interior(
     opened: list[np.ndarray],
     interior: np.ndarray,
     in_atlas: np.ndarray,
+    seen: list[np.ndarray] | None = None,
 ) -> tuple[np.ndarray, int]:
     """`neutral` (size, size, 3) linear with the `interior` texels ((size, size) bool: the
     teeth's, the tongue's, the cavity's) each the median of `opened` (the open visemes'
-    textures); unchanged where no viseme is open. Returns (texture, texels taken)."""
+    textures) over those whose photo saw it (`seen`: one (size, size) bool each, None: all),
+    or over all of them where none did; unchanged where no viseme is open. Returns (texture,
+    texels taken)."""
     texels = np.flatnonzero(np.asarray(interior, bool))
     if not opened or not len(texels):
         return np.asarray(neutral, np.float32), 0
     pooled = np.zeros((neutral.shape[0] * neutral.shape[1], 3), np.float32)
     pooled[texels] = pool_texels(opened, texels)
+    if seen is not None:
+        samples = np.stack([np.asarray(t, np.float32).reshape(-1, 3)[texels] for t in opened])
+        saw = np.stack([np.asarray(m, bool).reshape(-1)[texels] for m in seen])
+        masked = np.where(saw[..., None], samples, np.nan)
+        some = saw.any(axis=0)
+        pooled[texels[some]] = np.nanmedian(masked[:, some], axis=0)
     return with_pooled_teeth(neutral, pooled.reshape(neutral.shape), interior, in_atlas)

@@ -25,3 +25,14 @@ def test_the_interior_pooled_onto_the_neutral_and_nothing_else():
     assert np.allclose(out[in_atlas & ~interior], 0.5)  # the skin stays the neutral's
     same, none = with_pooled_interior(neutral, [], interior, in_atlas)  # no open mouth
     assert none == 0 and np.array_equal(same, neutral)
+
+
+def test_the_interior_pooled_over_the_photos_that_saw_it():
+    neutral = np.full((4, 4, 3), 0.5, np.float32)
+    opened = [np.full((4, 4, 3), x, np.float32) for x in (0.9, 0.2, 0.3)]
+    interior = np.zeros((4, 4), bool)
+    interior[1, 1:3] = True
+    seen = [np.zeros((4, 4), bool) for _ in opened]
+    seen[0][1, 1] = True  # only the first photo saw texel (1, 1); none saw (1, 2)
+    out, _ = with_pooled_interior(neutral, opened, interior, np.ones((4, 4), bool), seen)
+    assert np.allclose(out[1, 1], 0.9) and np.allclose(out[1, 2], 0.3)  # else all three's
