@@ -94,8 +94,10 @@ def main() -> int:
     meshes = [o for o in bpy.data.objects if o.type == "MESH"]
     face = meshes[0]
     keys = [k.name for k in face.data.shape_keys.key_blocks]
-    print(f"shape keys: {len(keys)} ({keys[0]} + {len(keys) - 1}), named as the visemes: "
-          f"{keys[1:] == names}")
+    print(
+        f"shape keys: {len(keys)} ({keys[0]} + {len(keys) - 1}), named as the visemes: "
+        f"{keys[1:] == names}"
+    )
     scene = bpy.context.scene
     actions = {a.name: a for a in bpy.data.actions}
     speech = next((a for n, a in actions.items() if n.startswith("speech")), None)
