@@ -28,11 +28,10 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 
-
-def player_data(out: Path) -> dict:
-    text = (out / "player_data.js").read_text(encoding="utf-8")
-    return json.loads(text.removeprefix("window.VISEMESH_DATA = ").rstrip().removesuffix(";"))
+# numpy and the standard library only: a Python with bpy need not have visemesh's other needs
+from visemesh.rendering.player import pixels_in_frame, read_player_data  # noqa: E402
 
 
 def glb_weights(glb: Path) -> tuple[list[str], np.ndarray]:
@@ -54,13 +53,8 @@ def opening_mask(out: Path, viseme: str, data: dict) -> np.ndarray:
     from PIL import Image, ImageDraw
 
     points = json.loads((out / "meshes" / f"{viseme}.landmarks.json").read_text())["points"]
-    ring = np.array([points[str(i)] for i in range(60, 68)])
-    mvp = np.asarray(data["mvp"]).reshape(4, 4).T
-    clip = np.c_[ring, np.ones(len(ring))] @ mvp.T
-    ndc = clip[:, :2] / clip[:, 3:]
-    w, h = data["size"]
-    px = np.c_[(ndc[:, 0] + 1) / 2 * w - 0.5, (1 - ndc[:, 1]) / 2 * h - 0.5]
-    image = Image.new("L", (w, h), 0)
+    px = pixels_in_frame(np.array([points[str(i)] for i in range(60, 68)]), data)
+    image = Image.new("L", tuple(data["size"]), 0)
     ImageDraw.Draw(image).polygon([tuple(p) for p in px], fill=1)
     return np.asarray(image, bool)
 
@@ -85,7 +79,7 @@ def main() -> int:
 
     out = args.workspace / "out" / args.session
     glb = out / "animation.glb"
-    data = player_data(out)
+    data = read_player_data(out / "player_data.js")
     names, weights = glb_weights(glb)
 
     bpy.ops.wm.read_factory_settings(use_empty=True)

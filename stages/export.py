@@ -42,7 +42,14 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import InputError, Stage, StageContext
-from visemesh.artefacts import read_atlas, read_coverage, read_fitted, read_texture, read_weights
+from visemesh.artefacts import (
+    read_atlas,
+    read_coverage,
+    read_every_fitted,
+    read_fitted,
+    read_texture,
+    read_weights,
+)
 from visemesh.geometry.head_frame import head_frame
 from visemesh.registration.generic_face import SKIN
 from visemesh.rendering.gltf import Params, build_gltf, glb_bytes
@@ -95,11 +102,7 @@ def viewer_texture(
 
 def run(ctx: StageContext, params: Params) -> None:
     visemes = tuple(ctx.items("visemes"))
-    given = ctx.input("fitted") or {}
-    missing = [v for v in visemes if v not in given]
-    if missing:
-        raise InputError(f"export: no fitted mesh for viseme(s) {missing}; run fit for them")
-    meshes = [read_fitted(given[v]).vertices for v in visemes]
+    meshes = [m.vertices for m in read_every_fitted(ctx.input("fitted"), visemes, "export")]
     if len({m.shape for m in meshes}) != 1:
         raise InputError(
             f"export: the fitted meshes differ in vertex count "

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import InputError, Stage, StageContext
-from visemesh.artefacts import read_fitted
+from visemesh.artefacts import read_every_fitted
 from visemesh.rendering.framing import camera_matrices, depth_range
 from visemesh.rendering.player import page_file, player_data, wav_bytes, waveform
 from visemesh.speech.audio import read_audio
@@ -69,13 +69,10 @@ def fit_figures(report: dict, viseme: str) -> dict:
 
 def run(ctx: StageContext, params: Params) -> None:
     visemes = tuple(ctx.items("visemes"))
-    fitted_in = ctx.input("fitted") or {}
-    missing = [v for v in visemes if v not in fitted_in]
-    if missing:
-        raise InputError(f"player: no fitted mesh for viseme(s) {missing}; run fit for them")
+    fitted = read_every_fitted(ctx.input("fitted"), visemes, "player")
     render = _json(ctx.input("render"))
     camera = render["camera"]
-    vertices = np.stack([read_fitted(fitted_in[v]).vertices for v in visemes])
+    vertices = np.stack([m.vertices for m in fitted])
     projection, view = camera_matrices(camera, *depth_range(vertices.astype(np.float32), camera))
     samples, rate = read_audio(Path(ctx.input("audio")))
     fit_reports, colour_reports = ctx.input("fit_reports") or {}, ctx.input("colour_reports") or {}

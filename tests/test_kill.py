@@ -16,13 +16,13 @@ import random
 import shutil
 import signal
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
 
 import pytest
 
+from tests.demo_runs import demo_command, run_to_end
 from tests.paths import ROOT
 
 pytestmark = pytest.mark.slow
@@ -48,22 +48,6 @@ STAGES = (
 )
 TRIALS = 10
 STRAY_WAIT_S = 10.0
-
-
-def demo_command(workspace: Path, session: Path) -> list[str]:
-    return [sys.executable, "-m", "pipeline", "--workspace", str(workspace), "demo", str(session)]
-
-
-def run_to_end(workspace: Path, session: Path) -> None:
-    done = subprocess.run(
-        demo_command(workspace, session),
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        env=dict(os.environ, PYTHONPATH=str(ROOT)),
-        timeout=900,
-    )
-    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
 
 
 def tree(folder: Path) -> dict[str, bytes]:

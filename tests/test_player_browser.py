@@ -17,8 +17,6 @@ import io
 import json
 import os
 import shutil
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -26,8 +24,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.demo_runs import run_to_end
 from tests.paths import ROOT
 from visemesh.rendering.gltf import read_glb
+from visemesh.rendering.player import pixels_in_frame, read_player_data
 
 pytestmark = pytest.mark.slow
 
@@ -63,15 +63,7 @@ def need_browser() -> None:
 def demo_out(tmp_path_factory) -> Path:
     need_browser()
     workspace = tmp_path_factory.mktemp("ws")
-    done = subprocess.run(
-        [sys.executable, "-m", "pipeline", "--workspace", str(workspace), "demo"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        env=dict(os.environ, PYTHONPATH=str(ROOT)),
-        timeout=900,
-    )
-    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    run_to_end(workspace)
     return workspace / "out" / "demo"
 
 
@@ -174,8 +166,7 @@ def test_the_speech_plays_to_its_end_and_the_frame_rate_is_measured(page):
 
 
 def _player_data(demo_out: Path) -> dict:
-    text = (demo_out / "player_data.js").read_text(encoding="utf-8")
-    return json.loads(text.removeprefix("window.VISEMESH_DATA = ").rstrip().removesuffix(";"))
+    return read_player_data(demo_out / "player_data.js")
 
 
 def _weights(demo_out: Path) -> np.ndarray:
@@ -189,12 +180,7 @@ def _weights(demo_out: Path) -> np.ndarray:
 def _lips_in_frame(demo_out: Path, viseme: str, data: dict) -> np.ndarray:
     """(20, 2) pixel columns and rows of the viseme's lip landmarks (48-67) in the frame."""
     points = json.loads((demo_out / "meshes" / f"{viseme}.landmarks.json").read_text())["points"]
-    lips = np.array([points[str(i)] for i in range(48, 68)])
-    mvp = np.asarray(data["mvp"]).reshape(4, 4).T
-    clip = np.c_[lips, np.ones(len(lips))] @ mvp.T
-    ndc = clip[:, :2] / clip[:, 3:]
-    w, h = data["size"]
-    return np.c_[(ndc[:, 0] + 1) / 2 * w - 0.5, (1 - ndc[:, 1]) / 2 * h - 0.5]
+    return pixels_in_frame(np.array([points[str(i)] for i in range(48, 68)]), data)
 
 
 def _mouth_masks(demo_out: Path, viseme: str, data: dict) -> dict[str, np.ndarray]:

@@ -113,6 +113,16 @@ class FittedMesh:
     landmarks: np.ndarray
 
 
+def read_every_fitted(given: dict | None, visemes: tuple[str, ...], stage: str) -> list[FittedMesh]:
+    """The fitted mesh of each of `visemes`, in their order, from a stage's {viseme: path}
+    input; InputError naming `stage` and the visemes without one."""
+    given = given or {}
+    missing = [v for v in visemes if v not in given]
+    if missing:
+        raise InputError(f"{stage}: no fitted mesh for viseme(s) {missing}; run fit for them")
+    return [read_fitted(given[v]) for v in visemes]
+
+
 def read_fitted(path: Path) -> FittedMesh:
     data = _read_npz(
         path, ("vertices", "faces", "part", "landmarks"), (), "fitted mesh", "re-run fit"

@@ -20,19 +20,24 @@ def template():
     return generic_face()
 
 
-def test_stage_outputs_and_errors(tmp_path, template):
-    pts, nrm, truth = synthetic_scan(template)
-    write_ply(tmp_path / "scan.ply", pts, normals=nrm)
-    write_npz(tmp_path / "template.npz", template)
-    (tmp_path / "lm.json").write_text(json.dumps({"scheme": "ibug68", "points": {}}))
-    (tmp_path / "scanner.json").write_text(json.dumps({"position_m": [0, 0, 0]}))
-    inputs = {
-        "clean_scan": tmp_path / "scan.ply",
-        "template": tmp_path / "template.npz",
-        "landmarks": tmp_path / "lm.json",
-        "scanner": tmp_path / "scanner.json",
+def write_inputs(folder, template, pts, nrm) -> dict:
+    """The fit stage's inputs for one scan: no landmarks, the scanner at the origin."""
+    write_ply(folder / "scan.ply", pts, normals=nrm)
+    write_npz(folder / "template.npz", template)
+    (folder / "lm.json").write_text(json.dumps({"scheme": "ibug68", "points": {}}))
+    (folder / "scanner.json").write_text(json.dumps({"position_m": [0, 0, 0]}))
+    return {
+        "clean_scan": folder / "scan.ply",
+        "template": folder / "template.npz",
+        "landmarks": folder / "lm.json",
+        "scanner": folder / "scanner.json",
         "neutral": None,
     }
+
+
+def test_stage_outputs_and_errors(tmp_path, template):
+    pts, nrm, truth = synthetic_scan(template)
+    inputs = write_inputs(tmp_path, template, pts, nrm)
     ctx = StageContext.for_test(STAGE, tmp_path / "out", inputs=inputs, item="sil")
     STAGE.run(ctx, FAST)
     with np.load(tmp_path / "out" / "fitted.npz") as z:
@@ -68,21 +73,10 @@ def test_lip_landmarks_from_the_photo_when_none_are_given(tmp_path, template):
     from visemesh.texture.images import srgb_decode, write_exr
 
     pts, nrm, _ = clean(scan_points("sil"), np.zeros(3), CleanParams())
-    write_ply(tmp_path / "scan.ply", pts, normals=nrm)
-    write_npz(tmp_path / "template.npz", template)
-    (tmp_path / "lm.json").write_text(json.dumps({"scheme": "ibug68", "points": {}}))
-    (tmp_path / "scanner.json").write_text(json.dumps({"position_m": [0, 0, 0]}))
+    inputs = write_inputs(tmp_path, template, pts, nrm)
     (tmp_path / "camera.json").write_text(json.dumps(camera.calibration().to_json()))
     write_exr(tmp_path / "photo.exr", srgb_decode(camera.photo("sil")).astype(np.float32))
-    inputs = {
-        "clean_scan": tmp_path / "scan.ply",
-        "template": tmp_path / "template.npz",
-        "landmarks": tmp_path / "lm.json",
-        "scanner": tmp_path / "scanner.json",
-        "neutral": None,
-        "photo": tmp_path / "photo.exr",
-        "calibration": tmp_path / "camera.json",
-    }
+    inputs.update(photo=tmp_path / "photo.exr", calibration=tmp_path / "camera.json")
     ctx = StageContext.for_test(STAGE, tmp_path / "out", inputs=inputs, item="sil")
     STAGE.run(ctx, FAST)
     rep = json.loads((tmp_path / "out" / "fit.json").read_text())

@@ -16,6 +16,7 @@ import io
 import json
 import wave
 from importlib import resources
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -100,3 +101,19 @@ def player_data(
     }
     text = json.dumps(data, sort_keys=True, separators=(",", ":"), allow_nan=False)
     return "window.VISEMESH_DATA = " + text + ";\n"
+
+
+def read_player_data(path: Path) -> dict:
+    """player_data.js's object back (tests and benches)."""
+    text = Path(path).read_text(encoding="utf-8")
+    return json.loads(text.removeprefix("window.VISEMESH_DATA = ").rstrip().removesuffix(";"))
+
+
+def pixels_in_frame(points: np.ndarray, data: dict) -> np.ndarray:
+    """(n, 2) pixel columns and rows (row 0 at the top, (0, 0) the top-left pixel's centre)
+    of scanner-frame points (n, 3) through the page's camera (`data`: player_data's)."""
+    mvp = np.asarray(data["mvp"], np.float64).reshape(4, 4).T
+    clip = np.c_[np.asarray(points, np.float64), np.ones(len(points))] @ mvp.T
+    ndc = clip[:, :2] / clip[:, 3:]
+    w, h = data["size"]
+    return np.c_[(ndc[:, 0] + 1) / 2 * w - 0.5, (1 - ndc[:, 1]) / 2 * h - 0.5]
