@@ -2,7 +2,10 @@
 
 For each utterance: forced alignment with its transcript (for the MFA utterances, the words tier
 as it is, out-of-dictionary words and fillers included), then the share of reference phone
-boundaries that have a hypothesis boundary within 10, 20, 25 and 50 ms, and the real-time factor
+boundaries that have a hypothesis boundary within 10, 20, 25 and 50 ms, the median signed error
+(hypothesis minus reference, each reference boundary to its nearest), the closure phones (P, B,
+M, F, V) of the aligned phones whose viseme reaches full weight on the mpeg4 timeline at 30
+frames/s (`missed_closures`), and the real-time factor
 (processing time / audio duration, one process: wall clock against the target, and CPU time,
 which other work on a shared machine does not inflate). A boundary is a time where one phone ends and
 the next begins, silence included; the two ends of the file are not boundaries.
@@ -24,6 +27,9 @@ sys.path.insert(0, str(ROOT))
 
 from visemesh.speech.alignment import Params, segment_audio  # noqa: E402
 from visemesh.speech.audio import read_audio  # noqa: E402
+from visemesh.speech.timeline import CLOSURE_PHONES, missed_closures, timeline_weights  # noqa: E402
+from visemesh.speech.timeline import Params as TimelineParams  # noqa: E402
+from visemesh.speech.visemes import inventory_table  # noqa: E402
 from visemesh.speech.voice import to_pcm16  # noqa: E402
 
 TOLERANCES_MS = (10, 20, 25, 50)
@@ -35,12 +41,26 @@ def boundaries(phones: list[dict]) -> np.ndarray:
     return np.array([p["start_s"] for p in phones[1:]], dtype=np.float64)
 
 
-def boundary_gaps(reference: np.ndarray, hypothesis: np.ndarray) -> np.ndarray:
-    """Seconds from each reference boundary to the nearest hypothesis boundary; inf where the
-    hypothesis has none."""
+def signed_gaps(reference: np.ndarray, hypothesis: np.ndarray) -> np.ndarray:
+    """Seconds from each reference boundary to the nearest hypothesis boundary, signed
+    (negative: the hypothesis is early); inf where the hypothesis has none."""
     if len(hypothesis) == 0:
         return np.full(len(reference), np.inf)
-    return np.abs(reference[:, None] - hypothesis[None, :]).min(axis=1)
+    d = hypothesis[None, :] - reference[:, None]
+    return d[np.arange(len(reference)), np.abs(d).argmin(axis=1)]
+
+
+def boundary_gaps(reference: np.ndarray, hypothesis: np.ndarray) -> np.ndarray:
+    """`signed_gaps`' sizes."""
+    return np.abs(signed_gaps(reference, hypothesis))
+
+
+def closure_counts(phones: list[dict], fps: float = 30.0) -> tuple[int, int]:
+    """(closure phones, those whose viseme misses full weight) on the mpeg4 timeline at fps."""
+    visemes, _, table = inventory_table("mpeg4")
+    weights, _, _ = timeline_weights(phones, table, list(visemes), fps, "sine", TimelineParams())
+    n = sum(p["phone"] in CLOSURE_PHONES for p in phones)
+    return n, len(missed_closures(phones, weights, table, list(visemes), fps))
 
 
 def within(gaps: np.ndarray) -> dict[int, float]:
@@ -65,9 +85,21 @@ def main(data: Path) -> int:
             gaps = boundary_gaps(ref, hyp)
             shares = within(gaps)
             agg = totals.setdefault(
-                folder, {"gaps": [], "seconds": 0.0, "cpu_s": 0.0, "audio_s": 0.0}
+                folder,
+                {
+                    "gaps": [],
+                    "signed": [],
+                    "closures": [0, 0],
+                    "seconds": 0.0,
+                    "cpu_s": 0.0,
+                    "audio_s": 0.0,
+                },
             )
             agg["gaps"].append(gaps)
+            agg["signed"].append(signed_gaps(ref, hyp))
+            n, missed = closure_counts(phones)
+            agg["closures"][0] += n
+            agg["closures"][1] += missed
             agg["seconds"] += elapsed
             agg["cpu_s"] += cpu
             agg["audio_s"] += meta["duration_s"]
@@ -114,6 +146,10 @@ def main(data: Path) -> int:
             f"RTF {rtf:.3f} vs <= {TARGET_RTF} ({'met' if met else 'NOT met'}; "
             f"CPU-time RTF {agg['cpu_s'] / agg['audio_s']:.3f})"
         )
+        signed = np.concatenate(agg["signed"])
+        n, missed = agg["closures"]
+        checks.append(f"median signed error {np.median(signed) * 1e3:+.1f} ms")
+        checks.append(f"closures {n - missed} of {n} at full weight (mpeg4, 30 frames/s)")
         print(f"overall {folder}: {len(gaps)} boundaries, {line}; " + "; ".join(checks))
     return 0 if ok else 1
 

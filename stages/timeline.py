@@ -8,7 +8,7 @@ Settings: render.fps, render.interpolation
 Outputs: weights   weights.npy, (n_frames, n_visemes) float32, columns in the order of the
                    session's visemes, rows sum to 1, n_frames = ceil(duration_s * fps), frame i
                    at time i / fps
-         timeline  timeline.json: keyframes {time_s, frame, viseme, phones}, fps, method
+         timeline  timeline.json: keyframes {time_s, frame, viseme, phones, closure}, fps, method
          plot      timeline.png: the weights over the waveform
          cues_tsv, cues_json   mouth cues in Rhubarb Lip Sync's TSV and JSON formats (Rhubarb's
                    own shapes A-H, X, from the rhubarb phoneme table, whatever the inventory)
@@ -17,7 +17,9 @@ Outputs: weights   weights.npy, (n_frames, n_visemes) float32, columns in the or
 
 Method (the paper, section "speech animation"): phones become visemes through the inventory's
 phoneme table (`visemesh.speech.phonemes`), consecutive equal visemes merge, and a keyframe sits
-at the first frame of each viseme (the first frame at or after its start). Between two keyframes
+at the first frame of each viseme (the first frame at or after its start); a closure phone (P,
+B, M, F, V) keeps a keyframe of its own that no later segment overwrites (docs/method.md,
+step 4), so each reaches its viseme's full weight. Between two keyframes
 the weight moves from one viseme to the next with an easing from `INTERPOLATIONS`: ``sine`` (the
 paper's w = (1 - cos(pi u)) / 2, the default), ``linear``, ``cubic`` (the Hermite smoothstep
 3u^2 - 2u^3). ``cohen-massaro`` instead gives every segment a dominance function (Cohen and
@@ -27,7 +29,8 @@ co-articulate.
 
 Flicker: a viseme segment shorter than ``min_segment_frames`` frames is merged into its longer
 neighbour before keyframes are placed (shortest first, until none is left), so no keyframe
-interval is under that length and no shape flashes for a frame. Cohen-Massaro needs the same
+interval is under that length and no shape flashes for a frame, closures excepted (a P of
+37 ms still shuts the lips, for at least a frame). Cohen-Massaro needs the same
 merge less (dominances overlap), but it is applied too so both methods see the same segments.
 The method is `visemesh.speech.timeline.timeline_weights`, the exports `visemesh.speech.cues`.
 
@@ -50,7 +53,7 @@ from visemesh.speech.labels import write_textgrid
 from visemesh.speech.timeline import Params, plot, timeline_weights
 from visemesh.speech.visemes import inventory_of
 
-VERSION = 1  # bump when the same inputs and params would give other bytes
+VERSION = 2  # bump when the same inputs and params would give other bytes
 
 
 def check(inputs: Mapping[str, Any], setting: Callable[[str], Any], params: Params) -> None:
@@ -77,7 +80,8 @@ def run(ctx: StageContext, params: Params) -> None:
             "n_frames": int(len(weights)),
             "visemes": captured,
             "keyframes": [
-                {k: key[k] for k in ("frame", "time_s", "viseme", "phones")} for key in keys
+                {k: key[k] for k in ("frame", "time_s", "viseme", "phones", "closure")}
+                for key in keys
             ],
             "segments": [
                 {"start_s": s["start_s"], "end_s": s["end_s"], "viseme": s["viseme"]}

@@ -53,8 +53,15 @@ INTERPOLATIONS = {
 }
 
 
+# The lips shut (P, B, M) or the lower lip on the upper teeth (F, V): the shapes viewers miss
+# first when lip-sync drops them, so each of these phones reaches its viseme's full weight.
+CLOSURE_PHONES = ("P", "B", "M", "F", "V")
+
+
 def viseme_segments(phones: list[dict], table: dict[str, str]) -> list[dict]:
-    """Phones -> viseme segments {start_s, end_s, viseme, phones}, equal neighbours merged."""
+    """Phones -> viseme segments {start_s, end_s, viseme, phones, closures}, equal neighbours
+    merged; `closures` holds the [start_s, end_s] of each closure phone in it (CLOSURE_PHONES,
+    mapped to the segment's own viseme)."""
     out: list[dict] = []
     for p in phones:
         if p["phone"] not in table:
@@ -63,26 +70,33 @@ def viseme_segments(phones: list[dict], table: dict[str, str]) -> list[dict]:
                 f"an internal phone; expected one of {' '.join(PHONES)}"
             )
         viseme = table[p["phone"]]
-        if out and out[-1]["viseme"] == viseme:
-            out[-1]["end_s"] = p["end_s"]
-            out[-1]["phones"].append(p["phone"])
-        else:
+        if not (out and out[-1]["viseme"] == viseme):
             out.append(
                 {
                     "start_s": p["start_s"],
                     "end_s": p["end_s"],
                     "viseme": viseme,
-                    "phones": [p["phone"]],
+                    "phones": [],
+                    "closures": [],
                 }
             )
+        seg = out[-1]
+        seg["end_s"] = p["end_s"]
+        seg["phones"].append(p["phone"])
+        if p["phone"] in CLOSURE_PHONES:
+            seg["closures"].append([p["start_s"], p["end_s"]])
     return out
 
 
 def merge_short(segments: list[dict], min_s: float) -> list[dict]:
-    """Merge segments shorter than ``min_s`` into their longer neighbour, shortest first."""
-    segs = [dict(s, phones=list(s["phones"])) for s in segments]
+    """Merge segments shorter than ``min_s`` into their longer neighbour, shortest first; a
+    segment with a closure (`viseme_segments`) is never merged away, however short."""
+    segs = [
+        dict(s, phones=list(s["phones"]), closures=[list(c) for c in s.get("closures", [])])
+        for s in segments
+    ]
     while len(segs) > 1:
-        lengths = [s["end_s"] - s["start_s"] for s in segs]
+        lengths = [np.inf if s["closures"] else s["end_s"] - s["start_s"] for s in segs]
         i = int(np.argmin(lengths))
         if lengths[i] >= min_s:
             break
@@ -100,6 +114,7 @@ def merge_short(segments: list[dict], min_s: float) -> list[dict]:
         keep["phones"] = (
             (gone["phones"] + keep["phones"]) if i < j else (keep["phones"] + gone["phones"])
         )
+        keep["closures"] = sorted(keep["closures"] + gone["closures"])
         del segs[i]
         # The merge may have made two equal visemes neighbours: join them.
         k = 1
@@ -107,6 +122,7 @@ def merge_short(segments: list[dict], min_s: float) -> list[dict]:
             if segs[k]["viseme"] == segs[k - 1]["viseme"]:
                 segs[k - 1]["end_s"] = segs[k]["end_s"]
                 segs[k - 1]["phones"] += segs[k]["phones"]
+                segs[k - 1]["closures"] += segs[k]["closures"]
                 del segs[k]
             else:
                 k += 1
@@ -114,22 +130,46 @@ def merge_short(segments: list[dict], min_s: float) -> list[dict]:
 
 
 def keyframes(segments: list[dict], fps: float) -> list[dict]:
-    """A keyframe at the first frame at or after each segment's start; on a shared frame the
-    later segment wins (the earlier lasted less than a frame)."""
-    keys: list[dict] = []
+    """A keyframe at the first frame at or after each segment's start (the paper's rule); on a
+    shared frame the later segment wins (the earlier lasted less than a frame).
+
+    Closures (`viseme_segments`) are kept: a segment with closures has its keyframes at the
+    first frame at or after each closure phone's start (its viseme held at full weight from
+    one to the next) rather than at its start, and such a keyframe is not overwritten: a later
+    segment that wants the same frame takes the next one. So every P, B, M, F, V reaches its
+    viseme's full weight within a frame of its span, also when it shares a frame with the next
+    phone (a 37 ms P before a vowel).
+    """
+    wanted = []
     for s in segments:
-        frame = int(math.ceil(s["start_s"] * fps - 1e-9))
-        key = {
-            "frame": frame,
-            "time_s": round(frame / fps, 6),
-            "viseme": s["viseme"],
-            "phones": s["phones"],
-            "start_s": s["start_s"],
-        }
-        if keys and keys[-1]["frame"] == frame:
-            keys[-1] = key
+        base = {"viseme": s["viseme"], "phones": s["phones"], "start_s": s["start_s"]}
+        if s.get("closures"):
+            for a, _ in s["closures"]:
+                wanted.append(dict(base, at_s=a, closure=True))
         else:
-            keys.append(key)
+            wanted.append(dict(base, at_s=s["start_s"], closure=False))
+    keys: list[dict] = []
+    for w in wanted:
+        frame = int(math.ceil(w["at_s"] * fps - 1e-9))
+        if keys and frame <= keys[-1]["frame"]:
+            if keys[-1]["closure"]:
+                if keys[-1]["viseme"] == w["viseme"]:
+                    continue  # the same closure held: nothing to add
+                frame = keys[-1]["frame"] + 1
+            else:
+                keys.pop()  # the paper's rule: the later wins
+                if keys and frame <= keys[-1]["frame"]:
+                    frame = keys[-1]["frame"] + 1
+        keys.append(
+            {
+                "frame": frame,
+                "time_s": round(frame / fps, 6),
+                "viseme": w["viseme"],
+                "phones": w["phones"],
+                "start_s": w["start_s"],
+                "closure": w["closure"],
+            }
+        )
     return keys
 
 
@@ -172,6 +212,24 @@ def dominance_weights(
     return (weights / weights.sum(axis=1, keepdims=True)).astype(np.float32)
 
 
+def missed_closures(
+    phones: list[dict], weights: np.ndarray, table: dict[str, str], visemes: list[str], fps: float
+) -> list[dict]:
+    """The closure phones (CLOSURE_PHONES) whose viseme reaches full weight (0.999) on no frame
+    from a frame before their start to a frame after their end: [] when none is missed."""
+    column = {v: i for i, v in enumerate(visemes)}
+    missed = []
+    for p in phones:
+        if p["phone"] not in CLOSURE_PHONES:
+            continue
+        first = max(int(math.ceil((p["start_s"] - 1 / fps) * fps - 1e-9)), 0)
+        last = min(int(math.floor((p["end_s"] + 1 / fps) * fps + 1e-9)), len(weights) - 1)
+        span = weights[first : last + 1, column[table[p["phone"]]]]
+        if not len(span) or span.max() < 0.999:
+            missed.append(p)
+    return missed
+
+
 def timeline_weights(
     phones: list[dict],
     table: dict[str, str],
@@ -199,6 +257,11 @@ def timeline_weights(
     keys = keyframes(segments, fps)
     if interpolation == "cohen-massaro":
         weights = dominance_weights(segments, n_frames, fps, visemes, params.dominance_rate_per_s)
+        column = {v: i for i, v in enumerate(visemes)}
+        for k in keys:  # dominances overlap everywhere: the closures' frames made whole
+            if k["closure"] and k["frame"] < n_frames:
+                weights[k["frame"]] = 0.0
+                weights[k["frame"], column[k["viseme"]]] = 1.0
     else:
         weights = keyframe_weights(keys, n_frames, visemes, INTERPOLATIONS[interpolation])
     return weights, keys, segments
