@@ -10,7 +10,10 @@ frames/s (`missed_closures`), and the real-time factor
 which other work on a shared machine does not inflate). A boundary is a time where one phone ends and
 the next begins, silence included; the two ends of the file are not boundaries.
 
-Run: .venv/bin/python bench/segment.py [DATA_DIR]
+Run: .venv/bin/python bench/segment.py [DATA_DIR] [--long=SECONDS]
+
+--long=600: instead, the MFA utterances one after another until SECONDS of speech, aligned whole
+with their transcripts: the time a long recording takes.
 """
 
 from __future__ import annotations
@@ -154,7 +157,37 @@ def main(data: Path) -> int:
     return 0 if ok else 1
 
 
-if __name__ == "__main__":
-    sys.exit(
-        main(Path(sys.argv[1]) if len(sys.argv) > 1 else ROOT.parent / "shared" / "data" / "speech")
+def long_recording(data: Path, seconds: float) -> int:
+    """A recording of `seconds` or more, the MFA utterances one after another with their
+    transcripts, aligned whole: the time it takes (issue 23: 10 minutes in at most 60 s)."""
+    pieces, words, total = [], [], 0.0
+    metas = [
+        json.loads(p.read_text(encoding="utf-8"))
+        for p in sorted((data / "mfa").glob("*.phones.json"))
+    ]
+    while total < seconds:
+        for meta in metas:
+            samples, rate = read_audio(data / "mfa" / meta["audio"])
+            pieces.append(to_pcm16(samples, rate))
+            words.append(meta["transcript"])
+            total += len(pieces[-1]) / 16000
+    pcm = np.concatenate(pieces)
+    t0, c0 = time.perf_counter(), time.process_time()
+    phones, report = segment_audio(pcm, Params(), " ".join(words))
+    elapsed, cpu = time.perf_counter() - t0, time.process_time() - c0
+    results = sorted({c["result"].split(" (")[0] for c in report["chunks"]})
+    print(
+        f"{total:.0f} s of speech ({len(report['chunks'])} chunks: {', '.join(results)}): "
+        f"segmented in {elapsed:.1f} s (CPU {cpu:.1f} s), RTF {elapsed / total:.3f}; target "
+        f"60 s for 600 s ({'met' if elapsed * 600 / total <= 60 else 'NOT met'})"
     )
+    return 0
+
+
+if __name__ == "__main__":
+    args = [a for a in sys.argv[1:] if not a.startswith("--long")]
+    folder = Path(args[0]) if args else ROOT.parent / "shared" / "data" / "speech"
+    longs = [a for a in sys.argv[1:] if a.startswith("--long")]
+    if longs:
+        sys.exit(long_recording(folder, float(longs[0].split("=", 1)[1])))
+    sys.exit(main(folder))
