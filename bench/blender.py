@@ -73,8 +73,8 @@ def main() -> int:
     try:
         import bpy
     except ImportError:
-        print("bpy is not installed in this Python; see the docstring for how")
-        return 2
+        print("skipped: bpy is not installed in this Python (optional; the docstring says how)")
+        return 0  # `make bench` runs every bench: an optional one without its module is no failure
     from PIL import Image
 
     out = args.workspace / "out" / args.session
