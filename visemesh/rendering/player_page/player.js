@@ -311,7 +311,8 @@ void main() {
   function reportHtml() {
     const r = D.report;
     const parts = [];
-    parts.push(`<h2>Contact sheet</h2><img class="sheet" src="${r.contact_sheet}" alt="contact sheet">`);
+    parts.push(`<h2>Contact sheet</h2><a href="${r.contact_sheet}">` +
+      `<img class="sheet" src="${r.contact_sheet}" alt="contact sheet"></a>`);
     parts.push("<h2>Fit, per viseme</h2><table class=\"figures\"><tr><th>viseme</th>" +
       "<th>face mean mm</th><th>face p95 mm</th><th>lips p95 mm</th><th>landmarks</th>" +
       "<th>colour dE2000 before / after</th><th>error map</th></tr>");
@@ -321,7 +322,8 @@ void main() {
       parts.push(`<tr><td>${v}</td><td>${fmt(fit.face_mean_mm)}</td><td>${fmt(fit.face_p95_mm)}</td>` +
         `<td>${fmt(fit.lips_p95_mm)}</td><td>${fit.landmarks || ""}</td>` +
         `<td>${fmt(colour.before)} / ${fmt(colour.after)}</td>` +
-        `<td><img class="errmap" src="${fit.error_map}" alt="fit error ${v}"></td></tr>`);
+        `<td><a href="${fit.error_map}"><img class="errmap" src="${fit.error_map}" ` +
+        `alt="fit error ${v}"></a></td></tr>`);
     }
     parts.push("</table>");
     parts.push(`<h2>Run</h2><pre>${escapeHtml(JSON.stringify(r.run, null, 1))}</pre>`);
