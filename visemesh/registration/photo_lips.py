@@ -46,6 +46,9 @@ PATCH_MARGIN_MM = 12.0  # the photo's patch reaches this far beyond the first li
 BACKPROJECT_MM = 1.0  # scan points seen this near a landmark's pixel carry it
 FRONT_DEPTH_MM = 3.0  # ... those within this of the foremost of them
 STEP_PX = 0.25  # sampling step along the search lines
+CORNER_BAND_MM = 4.0  # a mouth corner is the mouth's end within this of the corner line,
+# refined on the line from this far inside it
+LIP_REACH_MM = 25.0  # a lip's red border lies within this of the line between the corners
 SEAL_MM = 0.8  # gaps in the lip colour this wide are closed before the mouth is filled
 
 UPPER_OUTER = (49, 50, 51, 52, 53)
@@ -162,7 +165,7 @@ def find_photo_lips(photo: Image, cam: Camera, estimate: np.ndarray, scan: Point
     pix = np.stack([cols, rows], axis=1).astype(np.float64)
     across = (pix - centre) @ up
     along = (pix - centre) @ axis
-    band = np.abs(across) <= 4 * px_mm
+    band = np.abs(across) <= CORNER_BAND_MM * px_mm
 
     def edge_along(start: np.ndarray, direction: np.ndarray, reach_px: float) -> tuple:
         """(pixel, contrast) where the mouth ends going from `start` (inside it) along
@@ -192,8 +195,8 @@ def find_photo_lips(photo: Image, cam: Camera, estimate: np.ndarray, scan: Point
             break
         j = np.argmax(sign * along[band])
         end = pix[band][j]
-        start = end - sign * axis * 3 * px_mm
-        p, s = edge_along(start, sign * axis, 6 * px_mm)
+        start = end - sign * axis * CORNER_BAND_MM * px_mm
+        p, s = edge_along(start, sign * axis, 2 * CORNER_BAND_MM * px_mm)
         found_px[i], sure[i] = (end if p is None else p), s
     if 48 not in found_px:
         return PhotoLips({}, {}, {}, why="no mouth corners in the photo")
@@ -204,7 +207,8 @@ def find_photo_lips(photo: Image, cam: Camera, estimate: np.ndarray, scan: Point
         f = (p2[i] - p2[48]) @ axis / max((p2[54] - p2[48]) @ axis, 1e-9)
         return found_px[48] + np.clip(f, 0.0, 1.0) * span
 
-    reach = 25 * px_mm
+    # 3. the outer contour: across the corner line, out to where the colour ends
+    reach = LIP_REACH_MM * px_mm
     for ids_, sign in ((UPPER_OUTER, 1.0), (LOWER_OUTER, -1.0)):
         for i in ids_:
             p, s = edge_along(foot(i), sign * up, reach)
