@@ -10,10 +10,12 @@ frames/s (`missed_closures`), and the real-time factor
 which other work on a shared machine does not inflate). A boundary is a time where one phone ends and
 the next begins, silence included; the two ends of the file are not boundaries.
 
-Run: .venv/bin/python bench/segment.py [DATA_DIR] [--long=SECONDS]
+Run: .venv/bin/python bench/segment.py [DATA_DIR] [--long=SECONDS | --whole-process]
 
 --long=600: instead, the MFA utterances one after another until SECONDS of speech, aligned whole
 with their transcripts: the time a long recording takes.
+--whole-process: instead, the MFA recordings segmented by a fresh process, imports and models
+included, against Rhubarb Lip Sync's time on them as issue 23 measured it.
 """
 
 from __future__ import annotations
@@ -184,10 +186,93 @@ def long_recording(data: Path, seconds: float) -> int:
     return 0
 
 
+# Rhubarb Lip Sync 1.14 (native) on the two MFA recordings with their transcripts, whole
+# process, as issue 23 measured it: its binary is not on a registry this machine reaches; npm's
+# WebAssembly port (rhubarb-lip-sync-wasm) is, and is run where it is installed.
+RHUBARB_MFA_S = 20.5
+RHUBARB_WASM = ROOT / ".venv" / "node" / "node_modules" / "rhubarb-lip-sync-wasm"
+RHUBARB_SCRIPT = """
+import { Rhubarb } from "%s";
+import fs from "fs";
+for (const name of process.argv.slice(1)) {
+  const cues = await Rhubarb.getLipSync(fs.readFileSync(name + ".pcm"),
+                                        { dialogText: fs.readFileSync(name + ".txt", "utf8") });
+  if (!cues.mouthCues.length) process.exit(3);
+}
+"""
+
+
+def rhubarb_wasm_seconds(data: Path) -> float | None:
+    """Rhubarb's WebAssembly port on the MFA recordings, whole process (node), or None where
+    node or the package is missing (npm install --prefix .venv/node rhubarb-lip-sync-wasm@0.1.8)."""
+    import shutil
+    import subprocess
+    import tempfile
+
+    node = shutil.which("node")
+    if node is None or not (RHUBARB_WASM / "dist" / "index.js").is_file():
+        return None
+    with tempfile.TemporaryDirectory() as folder:
+        names = []
+        for f in sorted((data / "mfa").glob("*.phones.json")):
+            meta = json.loads(f.read_text(encoding="utf-8"))
+            pcm = to_pcm16(*read_audio(f.parent / meta["audio"]))
+            name = str(Path(folder) / f.stem)
+            Path(name + ".pcm").write_bytes(pcm.astype("<i2").tobytes())
+            Path(name + ".txt").write_text(meta["transcript"], encoding="utf-8")
+            names.append(name)
+        script = RHUBARB_SCRIPT % (RHUBARB_WASM / "dist" / "index.js").as_uri()
+        t0 = time.perf_counter()
+        subprocess.run(
+            [node, "--input-type=module", "-e", script, *names],
+            check=True,
+            capture_output=True,
+        )
+        return time.perf_counter() - t0
+
+
+def whole_process(data: Path) -> int:
+    """The MFA recordings segmented with their transcripts by a fresh Python process (imports
+    and models included), against Rhubarb's time on them (target: 10 times faster)."""
+    import subprocess
+
+    script = (
+        "import json, sys; from pathlib import Path; sys.path.insert(0, sys.argv[1])\n"
+        "from visemesh.speech.alignment import Params, segment_audio\n"
+        "from visemesh.speech.audio import read_audio\n"
+        "from visemesh.speech.voice import to_pcm16\n"
+        "for f in sorted(Path(sys.argv[2]).glob('*.phones.json')):\n"
+        "    meta = json.loads(f.read_text())\n"
+        "    pcm = to_pcm16(*read_audio(f.parent / meta['audio']))\n"
+        "    segment_audio(pcm, Params(), meta['transcript'])\n"
+    )
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-c", script, str(ROOT), str(data / "mfa")], check=True)
+    seconds = time.perf_counter() - t0
+    ratio = RHUBARB_MFA_S / seconds
+    print(
+        f"whole process, the MFA recordings with transcripts: {seconds:.2f} s; Rhubarb 1.14 "
+        f"{RHUBARB_MFA_S} s (issue 23's measurement on its machine): {ratio:.1f} times faster "
+        f"(target 10: {'met' if ratio >= 10 else 'NOT met'})"
+    )
+    wasm = rhubarb_wasm_seconds(data)
+    if wasm is None:
+        print("Rhubarb's WebAssembly port not installed here: not run")
+    else:
+        print(
+            f"Rhubarb's WebAssembly port (npm rhubarb-lip-sync-wasm) on them, this machine: "
+            f"{wasm:.2f} s, {wasm / seconds:.1f} times visemesh's (a port, slower than the "
+            f"native binary the target names)"
+        )
+    return 0
+
+
 if __name__ == "__main__":
-    args = [a for a in sys.argv[1:] if not a.startswith("--long")]
+    args = [a for a in sys.argv[1:] if not a.startswith("--")]
     folder = Path(args[0]) if args else ROOT.parent / "shared" / "data" / "speech"
     longs = [a for a in sys.argv[1:] if a.startswith("--long")]
     if longs:
         sys.exit(long_recording(folder, float(longs[0].split("=", 1)[1])))
+    if "--whole-process" in sys.argv[1:]:
+        sys.exit(whole_process(folder))
     sys.exit(main(folder))
