@@ -93,3 +93,30 @@ def test_mfa_spontaneous_speech_aligns_within_25_ms(name):
     hyp = np.array([p["start_s"] for p in phones[1:]])
     gaps = np.abs(ref[:, None] - hyp[None, :]).min(axis=1)
     assert (gaps <= 0.025 + 1e-9).mean() >= 0.80 and (gaps <= 0.050 + 1e-9).mean() >= 0.90
+
+
+@pytest.mark.shared_data("speech")
+@pytest.mark.xfail(
+    strict=True,
+    reason="issue 23, not done: the speech's ends are the aligner's; utterance 0880's last "
+    "phone runs 50 ms into the quiet after it (short-time energy and WebRTC VAD were tried "
+    "and made the ends worse)",
+)
+def test_the_mouth_rests_until_the_speech_starts_and_after_it_ends():
+    """Read speech with a quarter second of quiet room noise before it and 0.3 s after: the
+    first phone starts, and the last ends, within 30 ms of where the speech does (issue 23's
+    bound; the reference alignment shifted by the quiet put in front)."""
+    rng = np.random.default_rng(0)
+    folder = shared_data("speech", "pocketsphinx-librivox")
+    for path in sorted(folder.glob("*.phones.json"))[:3]:
+        meta = json.loads(path.read_text(encoding="utf-8"))
+        pcm = to_pcm16(*read_audio(folder / meta["audio"]))
+        quiet = [rng.normal(0, 100, int(s * 16000)).astype(np.int16) for s in (0.25, 0.3)]
+        phones, _ = segment_audio(
+            np.concatenate([quiet[0], pcm, quiet[1]]), Params(), meta["transcript"]
+        )
+        ours = [p for p in phones if p["phone"] != "sil"]
+        truth = [p for p in meta["phones"] if p["phone"] != "sil"]
+        assert abs(ours[0]["start_s"] - (truth[0]["start_s"] + 0.25)) <= 0.03, path.name
+        assert abs(ours[-1]["end_s"] - (truth[-1]["end_s"] + 0.25)) <= 0.03, path.name
+        assert phones[0]["phone"] == "sil" and phones[-1]["phone"] == "sil"
