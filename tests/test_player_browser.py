@@ -251,3 +251,18 @@ def test_three_js_shows_the_glb_as_the_render_does(three_page, demo_out):
                     assert 10 * np.log10(255.0**2 / max(mse, 1e-12)) >= 26.0, line
         print(line)
     assert problems == []
+
+
+def test_the_scrubber_seeks_and_the_space_bar_plays(page):
+    tab, problems = page
+    duration = tab.evaluate("window.visemeshPlayer.duration")
+    box = tab.locator("#track").bounding_box()
+    tab.mouse.click(box["x"] + box["width"] * 0.5, box["y"] + box["height"] * 0.5)
+    at = tab.evaluate("window.visemeshPlayer.audio.currentTime")
+    assert at == pytest.approx(duration / 2, abs=duration * 0.02)
+    tab.keyboard.press("Space")
+    assert tab.evaluate("window.visemeshPlayer.audio.paused") is False
+    tab.keyboard.press("Space")
+    assert tab.evaluate("window.visemeshPlayer.audio.paused") is True
+    assert tab.inner_text("#play") == "Play"
+    assert problems == []

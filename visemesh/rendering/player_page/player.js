@@ -382,16 +382,21 @@ void main() {
     audio.addEventListener("pause", () => (button.textContent = "Play"));
     audio.addEventListener("ended", () => (button.textContent = "Play"));
     function seekTo(event) {
+      held = false;
       const box = track.getBoundingClientRect();
       audio.currentTime = Math.min(Math.max((event.clientX - box.left) / box.width, 0), 1) * duration;
     }
-    let dragging = false;
-    track.addEventListener("mousedown", (e) => {
-      dragging = true;
+    // pointer events: a mouse, a pen or a finger scrubs alike
+    track.addEventListener("pointerdown", (e) => {
+      track.setPointerCapture(e.pointerId);
       seekTo(e);
     });
-    window.addEventListener("mousemove", (e) => dragging && seekTo(e));
-    window.addEventListener("mouseup", () => (dragging = false));
+    track.addEventListener("pointermove", (e) => track.hasPointerCapture(e.pointerId) && seekTo(e));
+    window.addEventListener("keydown", (e) => {
+      if (e.code !== "Space" || e.target.tagName === "BUTTON") return;
+      e.preventDefault();
+      button.click();
+    });
     show(0);
     requestAnimationFrame(tick);
     // for tests and scripts: draw a moment now, and measure the frame rate of the draw loop
