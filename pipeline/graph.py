@@ -184,7 +184,8 @@ def expand(
                 if name not in needed:
                     node.inputs[name] = None
                 elif ref.setting is not None:
-                    node.inputs[name] = ("session", ref.setting)  # resolved below, if selected
+                    # resolved below, if selected
+                    node.inputs[name] = ("session", ref.setting, ref.optional)
                 else:
                     node.inputs[name] = link(stage, item, ref, stages, items, aliases)
             nodes[node.label] = node
@@ -213,6 +214,8 @@ def expand(
                     path = session.path(value[1], placeholder, node.item)
                     node.acquire[name] = path
                     node.inputs[name] = path if path.is_file() else None
+                elif value[2] and session.missing(value[1], placeholder, node.item):
+                    node.inputs[name] = None  # optional for this stage, and not there
                 else:
                     node.inputs[name] = session.file(value[1], placeholder, node.item)
 

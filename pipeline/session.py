@@ -66,6 +66,13 @@ class Session:
     def is_builtin(self, key: str, value: str) -> bool:
         return value in self.files.get(key, ()) or value.startswith("builtin:")
 
+    def missing(self, key: str, placeholder: str | None = None, item: str | None = None) -> bool:
+        """Whether the key names a file (not empty, not a builtin) that is not there."""
+        written = self.values[key]
+        if written == "" or self.is_builtin(key, written):
+            return False
+        return not self.path(key, placeholder, item).is_file()
+
     def file(
         self, key: str, placeholder: str | None = None, item: str | None = None
     ) -> Path | str | None:

@@ -15,6 +15,9 @@ Input references
                             returns None there, so fit[neutral] knows it is the reference.
 ``"session:speech.audio"``  a file named in session.toml (section ``speech``, key ``audio``),
                             relative to the session folder; ``{viseme}`` in the path is the item.
+``"session:camera.photos?"`` the same, optional for this stage: where the file is not there the
+                            stage gets None (and its key says so), rather than the run an
+                            error; the stages that need the file still refuse its absence.
 """
 
 from __future__ import annotations
@@ -33,7 +36,9 @@ NAME_RE = re.compile(r"^[a-z][a-z0-9_]*$")
 REF_RE = re.compile(
     r"^(?P<stage>[a-z][a-z0-9_]*)(\[(?P<item>[^\]]+)\])?\.(?P<output>[a-z][a-z0-9_]*)$"
 )
-SESSION_REF_RE = re.compile(r"^session:(?P<section>[a-z][a-z0-9_]*)\.(?P<key>[a-z][a-z0-9_]*)$")
+SESSION_REF_RE = re.compile(
+    r"^session:(?P<section>[a-z][a-z0-9_]*)\.(?P<key>[a-z][a-z0-9_]*)(?P<optional>\?)?$"
+)
 
 
 @dataclass(frozen=True)
@@ -45,11 +50,12 @@ class Ref:
     item: str | None = None  # a fixed item of a mapped stage
     output: str | None = None
     setting: str | None = None  # "section.key" for a session file
+    optional: bool = False  # a session file this stage runs without ("session:a.b?")
 
     @classmethod
     def parse(cls, text: str, where: str) -> Ref:
         if m := SESSION_REF_RE.match(text):
-            return cls(text, setting=f"{m['section']}.{m['key']}")
+            return cls(text, setting=f"{m['section']}.{m['key']}", optional=bool(m["optional"]))
         if m := REF_RE.match(text):
             return cls(text, stage=m["stage"], item=m["item"], output=m["output"])
         raise DefinitionError(

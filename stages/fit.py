@@ -5,8 +5,10 @@ Inputs:  clean_scan  PLY point cloud with outward normals, metres, scanner frame
          landmarks   landmarks.json, iBUG-68 points on the scan, possibly empty (capture[v])
          scanner     scanner.json, where the clean scan is seen from (cleanup[v])
          neutral     fitted.npz of the neutral viseme (fit[neutral]); None on the neutral itself
-         photo       photo_linear.exr, the viseme's colour-corrected photo (colour[v])
-         calibration camera.json (session [camera]): where the photo was taken from
+         photo       session [camera] photos: the viseme's photo, optional (a session of
+                     scans alone fits them from their geometry)
+         calibration session [camera] calibration: camera.json, where it was taken from; optional
+Settings: camera.encoding (how the photo is encoded)
 Outputs: fitted      fitted.npz: vertices (n, 3) float32 metres, faces, part, landmarks as the
                      template; the mouth interior placed for this viseme
                      (visemesh/registration/interior.py)
@@ -66,9 +68,10 @@ Method
 3. The mouth interior is placed from the fitted skin (visemesh/registration/interior.py).
 4. Where lip landmarks are not given, the viseme's photo shows where the lips' red ends and
    where they meet (visemesh/registration/photo_lips.py): from the fit's lip landmarks, the
-   photo's lip contours are found, put onto the scan through camera.json, and the viseme is
-   fitted again with them as landmarks (`photo_landmarks`; fit.json's `photo_lips` and each
-   landmark's source and edge contrast say what was taken).
+   photo's lip contours are found (by chromaticity, which needs no colour correction), put onto
+   the scan through camera.json, and the viseme is fitted again with them as landmarks
+   (`photo_landmarks`; fit.json's `photo_lips` and each landmark's source and edge contrast say
+   what was taken).
 """
 
 from __future__ import annotations
@@ -86,9 +89,9 @@ from visemesh.registration.fit import fit_viseme
 from visemesh.registration.params import Params
 from visemesh.registration.photo_lips import photo_landmarks
 from visemesh.registration.report import error_png, landmark_sources
-from visemesh.texture.images import read_exr
+from visemesh.texture.photos import read_photo
 
-VERSION = 97  # bump when the same inputs and params would give other bytes
+VERSION = 98  # bump when the same inputs and params would give other bytes
 
 
 def read_landmarks(path: Path | None) -> dict[int, np.ndarray]:
@@ -128,7 +131,7 @@ def run(ctx: StageContext, params: Params) -> None:
     photo_path, calibration = ctx.input("photo"), ctx.input("calibration")
     if params.photo_landmarks and photo_path is not None and calibration is not None:
         photo, lips = photo_landmarks(
-            read_exr(photo_path),
+            read_photo(photo_path, ctx.setting("camera.encoding")),
             read_camera(calibration),
             full[lm[48:68]],
             scan.points,
@@ -226,8 +229,8 @@ STAGE = Stage(
         "landmarks": "capture.landmarks",
         "scanner": "cleanup.scanner",
         "neutral": "fit[neutral].fitted",
-        "photo": "colour.photo_linear",
-        "calibration": "session:camera.calibration",
+        "photo": "session:camera.photos?",
+        "calibration": "session:camera.calibration?",
     },
     outputs={
         "fitted": "fitted.npz",
@@ -240,5 +243,6 @@ STAGE = Stage(
         "error_map": "reports/fit_error_{viseme}.png",
         "report": "reports/fit_{viseme}.json",
     },
+    settings=("camera.encoding",),
     tools=("scipy",),
 )

@@ -6,7 +6,7 @@ from dataclasses import replace
 
 import pytest
 
-from pipeline import DefinitionError, Pipeline, Stage
+from pipeline import DefinitionError, InputError, Pipeline, Stage
 from pipeline.graph import validate
 from tests.toy_pipeline import CLEAN, FIT, LETTERS, SCHEMA, STAGES, SUMMARY, NoParams, run_fit
 
@@ -87,3 +87,26 @@ def test_stage_declaration_checks():
         replace(FIT, inputs={"clean": "clean"}).refs
     with pytest.raises(DefinitionError, match="params must be a frozen dataclass"):
         Stage(name="x", version=1, params=dict, run=run_fit, outputs={"a": "a.txt"})
+
+
+def test_a_session_file_optional_for_one_stage(toy_session):
+    """`session:text.words?`: the stage gets None where the file is not there, and the run goes
+    on; `session:text.words` (another stage's) still refuses its absence."""
+    from pipeline.graph import expand
+    from pipeline.session import load_session
+
+    peek = replace(SUMMARY, name="peek", inputs={"words": "session:text.words?"}, publish={})
+    pipeline = pipeline_with(*STAGES, peek)
+    letters = {"letters": ("a", "b", "c")}
+    aliases = {"letters": {"neutral": "a"}}
+
+    def peek_input():
+        session = load_session(toy_session, SCHEMA)
+        node = next(n for n in expand(pipeline, session, letters, aliases, ["peek"]))
+        return node.inputs["words"]
+
+    assert peek_input() == toy_session / "words.txt"
+    (toy_session / "words.txt").unlink()
+    assert peek_input() is None
+    with pytest.raises(InputError, match="'words.txt' not found"):
+        expand(pipeline, load_session(toy_session, SCHEMA), letters, aliases, ["words"])

@@ -70,14 +70,16 @@ def test_lip_landmarks_from_the_photo_when_none_are_given(tmp_path, template):
     from studio.scanner import scan_points
     from visemesh.geometry.cloud import Params as CleanParams
     from visemesh.geometry.cloud import clean
-    from visemesh.texture.images import srgb_decode, write_exr
 
     pts, nrm, _ = clean(scan_points("sil"), np.zeros(3), CleanParams())
     inputs = write_inputs(tmp_path, template, pts, nrm)
     (tmp_path / "camera.json").write_text(json.dumps(camera.calibration().to_json()))
-    write_exr(tmp_path / "photo.exr", srgb_decode(camera.photo("sil")).astype(np.float32))
-    inputs.update(photo=tmp_path / "photo.exr", calibration=tmp_path / "camera.json")
-    ctx = StageContext.for_test(STAGE, tmp_path / "out", inputs=inputs, item="sil")
+    camera.write_photo(tmp_path / "sil.tif", camera.photo("sil"))  # as the studio's camera writes
+    inputs.update(photo=tmp_path / "sil.tif", calibration=tmp_path / "camera.json")
+    settings = {"camera.encoding": "srgb_display"}
+    ctx = StageContext.for_test(
+        STAGE, tmp_path / "out", inputs=inputs, item="sil", settings=settings
+    )
     STAGE.run(ctx, FAST)
     rep = json.loads((tmp_path / "out" / "fit.json").read_text())
     assert rep["photo_lips"]["taken"] >= 16 and rep["photo_lips"]["why_none"] is None
@@ -87,6 +89,8 @@ def test_lip_landmarks_from_the_photo_when_none_are_given(tmp_path, template):
     assert all(48 <= int(k) < 68 and rep["landmarks"][k]["off_mm"] < 4 for k in from_photo)
     # turned off, the photo is not looked at
     off = dataclasses.replace(FAST, photo_landmarks=False)
-    ctx = StageContext.for_test(STAGE, tmp_path / "off", inputs=inputs, item="sil")
+    ctx = StageContext.for_test(
+        STAGE, tmp_path / "off", inputs=inputs, item="sil", settings=settings
+    )
     STAGE.run(ctx, off)
     assert "photo_lips" not in json.loads((tmp_path / "off" / "fit.json").read_text())

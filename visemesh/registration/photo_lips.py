@@ -287,6 +287,9 @@ def photo_landmarks(
     """
     if photo is None or cam is None or all(i in given for i in range(48, 68)):
         return {}, None
+    if tuple(photo.shape[:2]) != (cam.height, cam.width):
+        why = f"the photo is {photo.shape[1]}x{photo.shape[0]}, camera.json's {cam.width}x{cam.height}"
+        return {}, PhotoLips({}, {}, {}, why=why)
     lips = find_photo_lips(photo, cam, first, scan)
     taken = {
         i: p
