@@ -129,7 +129,8 @@ def run(ctx: StageContext, params: Params) -> None:
     lm = np.asarray(template["landmarks"])
     photo, lips = {}, None
     photo_path, calibration = ctx.input("photo"), ctx.input("calibration")
-    if params.photo_landmarks and photo_path is not None and calibration is not None:
+    lips_missing = any(i not in lms for i in range(48, 68))
+    if params.photo_landmarks and lips_missing and photo_path and calibration:
         photo, lips = photo_landmarks(
             read_photo(photo_path, ctx.setting("camera.encoding")),
             read_camera(calibration),
