@@ -30,22 +30,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-# numpy and the standard library only: a Python with bpy need not have visemesh's other needs
+# numpy, the standard library and the engine's errors only: a Python with bpy need not have
+# visemesh's other needs (scipy, OpenImageIO, ...)
+from visemesh.rendering.gltf import animation_weights  # noqa: E402
 from visemesh.rendering.player import pixels_in_frame, read_player_data  # noqa: E402
-
-
-def glb_weights(glb: Path) -> tuple[list[str], np.ndarray]:
-    import struct
-
-    data = glb.read_bytes()
-    n = struct.unpack_from("<I", data, 12)[0]
-    gltf = json.loads(data[20 : 20 + n])
-    blob = data[28 + n :]
-    names = gltf["meshes"][0]["extras"]["targetNames"]
-    acc = gltf["accessors"][gltf["animations"][0]["samplers"][0]["output"]]
-    view = gltf["bufferViews"][acc["bufferView"]]
-    raw = blob[view.get("byteOffset", 0) : view.get("byteOffset", 0) + view["byteLength"]]
-    return names, np.frombuffer(raw, "<f4").reshape(-1, len(names))
 
 
 def opening_mask(out: Path, viseme: str, data: dict) -> np.ndarray:
@@ -80,7 +68,7 @@ def main() -> int:
     out = args.workspace / "out" / args.session
     glb = out / "animation.glb"
     data = read_player_data(out / "player_data.js")
-    names, weights = glb_weights(glb)
+    names, weights = animation_weights(glb.read_bytes())
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
     result = bpy.ops.import_scene.gltf(filepath=str(glb))

@@ -1,8 +1,7 @@
 """Player: a page that plays the talking face in a browser, with the session's report.
 
 Inputs:  animation   animation.glb (export): meshes, morph targets, weights, every texture
-         fitted      {viseme: fitted.npz} (fit[v]): the depth range the render camera took
-         render      render.json (render): its camera, frame size and background
+         render      render.json (render): its camera and depth range, frame size and background
          audio       session [speech] audio: anything PyAV decodes
          fit_reports {viseme: fit.json} (fit[v]); colour_reports {viseme: colour.json}
 Settings: render.fps, session.name (the page's title)
@@ -29,13 +28,12 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import InputError, Stage, StageContext
-from visemesh.artefacts import read_every_fitted
-from visemesh.rendering.framing import camera_matrices, depth_range
+from visemesh.rendering.framing import camera_matrices
 from visemesh.rendering.player import page_file, player_data, wav_bytes, waveform
 from visemesh.speech.audio import read_audio
 from visemesh.texture.images import srgb_decode
 
-VERSION = 1  # bump when the same inputs and params would give other bytes
+VERSION = 2  # bump when the same inputs and params would give other bytes
 
 
 @dataclass(frozen=True)
@@ -69,11 +67,8 @@ def fit_figures(report: dict, viseme: str) -> dict:
 
 def run(ctx: StageContext, params: Params) -> None:
     visemes = tuple(ctx.items("visemes"))
-    fitted = read_every_fitted(ctx.input("fitted"), visemes, "player")
     render = _json(ctx.input("render"))
-    camera = render["camera"]
-    vertices = np.stack([m.vertices for m in fitted])
-    projection, view = camera_matrices(camera, *depth_range(vertices.astype(np.float32), camera))
+    projection, view = camera_matrices(render["camera"], *render["depth_range_m"])
     samples, rate = read_audio(Path(ctx.input("audio")))
     fit_reports, colour_reports = ctx.input("fit_reports") or {}, ctx.input("colour_reports") or {}
     report = {
@@ -115,7 +110,6 @@ STAGE = Stage(
     params=Params,
     inputs={
         "animation": "export.animation",
-        "fitted": "fit.fitted",
         "render": "render.report",
         "audio": "session:speech.audio",
         "fit_reports": "fit.report",

@@ -6,7 +6,8 @@ Inputs:  fitted    {viseme: fitted.npz}, template topology, metres, scanner fram
          weights   weights.npy, (n_frames, n_visemes) float32, columns in the visemes' order
 Settings: render.fps, render.size ([width, height] pixels)
 Outputs: frames    frames/frame_00000.png ... (sRGB, 8-bit RGB), or .exr (linear) on request
-         report    render.json: frame count, size, camera, blend space, renderer
+         report    render.json: frame count, size, camera and its depth range, blend space,
+                   renderer
 
 Method (the paper's core, docs/method.md step 5): frame i has weights w_v (rows sum to 1). Its
 vertices are sum_v w_v * fitted_v, every vertex, mouth interior included (fit places teeth,
@@ -44,7 +45,7 @@ from visemesh.rendering.frames import render_encode_chunk
 from visemesh.rendering.framing import framing_camera
 from visemesh.rendering.scene import Params, make_scene, prepare_textures
 
-VERSION = 5  # bump when the same inputs and params would give other bytes
+VERSION = 6  # bump when the same inputs and params would give other bytes
 
 CHUNK_FRAMES = 32  # fewest frames per ctx.map task: enough to amortise the scene upload
 
@@ -146,6 +147,7 @@ def run(ctx: StageContext, params: Params) -> None:
             "texture_format": params.texture_format,
             "background_srgb": params.background_srgb,
             "camera": camera,
+            "depth_range_m": list(scene["depth_range_m"]),
             "renderer": renderer,
         },
     )

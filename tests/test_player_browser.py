@@ -26,7 +26,7 @@ import pytest
 
 from tests.demo_runs import run_to_end
 from tests.paths import ROOT
-from visemesh.rendering.gltf import read_glb
+from visemesh.rendering.gltf import animation_weights
 from visemesh.rendering.player import pixels_in_frame, read_player_data
 
 pytestmark = pytest.mark.slow
@@ -108,12 +108,7 @@ def _png(data: bytes) -> np.ndarray:
 def _moments(demo_out: Path) -> dict[str, int]:
     """Frame indices: the wide-open viseme at its fullest, the closed lips' at theirs, and
     the frame whose largest weight is nearest 0.5 (between two keyframes)."""
-    gltf, blob = read_glb((demo_out / "animation.glb").read_bytes())
-    names = gltf["meshes"][0]["extras"]["targetNames"]
-    out = gltf["accessors"][gltf["animations"][0]["samplers"][0]["output"]]
-    view = gltf["bufferViews"][out["bufferView"]]
-    raw = blob[view["byteOffset"] : view["byteOffset"] + view["byteLength"]]
-    weights = np.frombuffer(raw, "<f4").reshape(-1, len(names))
+    names, weights = animation_weights((demo_out / "animation.glb").read_bytes())
     return {
         "wide open (aa)": int(np.argmax(weights[:, names.index("aa")])),
         "closed (PP)": int(np.argmax(weights[:, names.index("PP")])),
@@ -167,14 +162,6 @@ def test_the_speech_plays_to_its_end_and_the_frame_rate_is_measured(page):
 
 def _player_data(demo_out: Path) -> dict:
     return read_player_data(demo_out / "player_data.js")
-
-
-def _weights(demo_out: Path) -> np.ndarray:
-    gltf, blob = read_glb((demo_out / "animation.glb").read_bytes())
-    out = gltf["accessors"][gltf["animations"][0]["samplers"][0]["output"]]
-    view = gltf["bufferViews"][out["bufferView"]]
-    raw = blob[view["byteOffset"] : view["byteOffset"] + view["byteLength"]]
-    return np.frombuffer(raw, "<f4").reshape(out["count"] // len(gltf["meshes"][0]["weights"]), -1)
 
 
 def _lips_in_frame(demo_out: Path, viseme: str, data: dict) -> np.ndarray:
@@ -235,7 +222,7 @@ def test_three_js_shows_the_glb_as_the_render_does(three_page, demo_out):
     the render's frames, the wide-open mouth's opening (teeth, tongue, cavity: their pooled
     colours) within 26; the lips, the neutral's texels in the glb, are printed beside it."""
     tab, problems, data = three_page
-    weights = _weights(demo_out)
+    _, weights = animation_weights((demo_out / "animation.glb").read_bytes())
     for name, frame in _moments(demo_out).items():
         url = tab.evaluate(f"window.show({json.dumps([float(w) for w in weights[frame]])})")
         ours = _png(base64.b64decode(url.split(",", 1)[1]))
@@ -264,5 +251,7 @@ def test_the_scrubber_seeks_and_the_space_bar_plays(page):
     assert tab.evaluate("window.visemeshPlayer.audio.paused") is False
     tab.keyboard.press("Space")
     assert tab.evaluate("window.visemeshPlayer.audio.paused") is True
+    # the button follows the audio's "pause" event, which comes after the key press returns
+    tab.wait_for_function("document.getElementById('play').textContent === 'Play'", timeout=5000)
     assert tab.inner_text("#play") == "Play"
     assert problems == []

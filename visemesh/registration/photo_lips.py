@@ -267,7 +267,7 @@ def find_photo_lips(photo: Image, cam: Camera, estimate: np.ndarray, scan: Point
         wgt = np.exp(-0.5 * (d[front] / (radius / 2)) ** 2)
         points[i] = (s3[front] * wgt[:, None]).sum(axis=0) / wgt.sum()
         pixels[i] = q + lo
-        contrast_out[i] = round(float(sure.get(i, 0.0)), 2)
+        contrast_out[i] = round(float(sure[i]), 2)
     return PhotoLips(points, pixels, contrast_out, tuple(sorted(set(shut))))
 
 

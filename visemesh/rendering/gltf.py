@@ -210,3 +210,15 @@ def read_glb(data: bytes) -> tuple[dict[str, Any], bytes]:
     gltf = json.loads(data[20 : 20 + n])
     m, _ = struct.unpack_from("<I4s", data, 20 + n)
     return gltf, data[28 + n : 28 + n + m]
+
+
+def animation_weights(data: bytes) -> tuple[list[str], np.ndarray]:
+    """(the morph targets' names, the `speech` animation's weights (n_frames, n_targets)
+    float32) of GLB bytes `build_gltf` wrote; for tests and tools."""
+    gltf, blob = read_glb(data)
+    names = gltf["meshes"][0]["extras"]["targetNames"]
+    acc = gltf["accessors"][gltf["animations"][0]["samplers"][0]["output"]]
+    view = gltf["bufferViews"][acc["bufferView"]]
+    start = view.get("byteOffset", 0)
+    raw = blob[start : start + view["byteLength"]]
+    return names, np.frombuffer(raw, "<f4").reshape(-1, len(names))

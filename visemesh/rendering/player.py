@@ -30,12 +30,15 @@ def page_file(name: str) -> bytes:
     return (resources.files("visemesh.rendering") / "player_page" / name).read_bytes()
 
 
+def _mono(samples: np.ndarray) -> np.ndarray:
+    """(n,) float64 of samples (n,) or (n, channels), channels averaged."""
+    mono = np.asarray(samples, np.float64)
+    return mono.mean(axis=1) if mono.ndim == 2 else mono
+
+
 def wav_bytes(samples: np.ndarray, rate: int) -> bytes:
     """Mono 16-bit PCM WAV of samples (n,) or (n, channels) in [-1, 1] (channels averaged)."""
-    mono = np.asarray(samples, np.float64)
-    if mono.ndim == 2:
-        mono = mono.mean(axis=1)
-    pcm = np.round(np.clip(mono, -1.0, 1.0) * 32767).astype("<i2")
+    pcm = np.round(np.clip(_mono(samples), -1.0, 1.0) * 32767).astype("<i2")
     out = io.BytesIO()
     with wave.open(out, "wb") as w:
         w.setnchannels(1)
@@ -48,18 +51,14 @@ def wav_bytes(samples: np.ndarray, rate: int) -> bytes:
 def waveform(samples: np.ndarray, bins: int = WAVEFORM_BINS) -> list[float]:
     """[min_0, max_0, min_1, max_1, ...] of the mono signal in `bins` equal spans, scaled so
     the loudest is 1 (rounded to 3 decimals: the scrubber's pixels)."""
-    mono = np.asarray(samples, np.float64)
-    if mono.ndim == 2:
-        mono = mono.mean(axis=1)
+    mono = _mono(samples)
     if len(mono) == 0:
         return [0.0, 0.0] * bins
-    edges = np.linspace(0, len(mono), bins + 1).astype(int)
+    starts = np.linspace(0, len(mono), bins + 1).astype(int)[:-1]
     peak = max(float(np.abs(mono).max()), 1e-9)
-    out = []
-    for a, b in zip(edges[:-1], edges[1:]):
-        span = mono[a : max(b, a + 1)]
-        out += [round(float(span.min()) / peak, 3), round(float(span.max()) / peak, 3)]
-    return out
+    # each span from its start to the next (a span shorter than a sample: its first sample)
+    lows, highs = np.minimum.reduceat(mono, starts), np.maximum.reduceat(mono, starts)
+    return [round(float(x) / peak, 3) for pair in zip(lows, highs) for x in pair]
 
 
 def _column_major(matrix: np.ndarray) -> list[float]:

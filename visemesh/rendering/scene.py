@@ -315,6 +315,7 @@ def make_scene(
         "textures": textures,
         "size": (int(size[0]), int(size[1])),
         "mvp": camera_mvp(camera, near, far),
+        "depth_range_m": (float(near), float(far)),
         "samples": int(params.samples),
         "blend_space": params.blend_space,
         "frame_format": params.frame_format,
