@@ -10,6 +10,9 @@ frames/s (`missed_closures`), and the real-time factor
 which other work on a shared machine does not inflate). A boundary is a time where one phone ends and
 the next begins, silence included; the two ends of the file are not boundaries.
 
+Targets: issue 23 (MFA 88 % within 25 ms, 97 % within 50, median signed error within 3 ms, the
+speech's ends within 30 ms, RTF <= 0.05).
+
 Run: .venv/bin/python bench/segment.py [DATA_DIR] [--long=SECONDS | --whole-process]
 
 --long=600: instead, the MFA utterances one after another until SECONDS of speech, aligned whole
@@ -32,14 +35,19 @@ sys.path.insert(0, str(ROOT))
 
 from visemesh.speech.alignment import Params, segment_audio  # noqa: E402
 from visemesh.speech.audio import read_audio  # noqa: E402
+from visemesh.speech.phonemes import SILENCE  # noqa: E402
 from visemesh.speech.timeline import CLOSURE_PHONES, missed_closures, timeline_weights  # noqa: E402
 from visemesh.speech.timeline import Params as TimelineParams  # noqa: E402
 from visemesh.speech.visemes import inventory_table  # noqa: E402
 from visemesh.speech.voice import to_pcm16  # noqa: E402
 
 TOLERANCES_MS = (10, 20, 25, 50)
-TARGETS = {"mfa": {25: 0.80, 50: 0.90}, "pocketsphinx-librivox": {10: 0.95}}
-TARGET_RTF = 0.1
+# Issue 23's targets on the MFA references (issue 6's 80 % / 90 % before them); the LibriVox
+# references are pocketsphinx's own alignments, so they check that nothing drifted.
+TARGETS = {"mfa": {25: 0.88, 50: 0.97}, "pocketsphinx-librivox": {10: 0.95}}
+TARGET_RTF = 0.05
+TARGET_MEDIAN_MS = 3.0
+TARGET_ENDS_MS = 30.0
 
 
 def boundaries(phones: list[dict]) -> np.ndarray:
@@ -66,6 +74,12 @@ def closure_counts(phones: list[dict], fps: float = 30.0) -> tuple[int, int]:
     weights, _, _ = timeline_weights(phones, table, list(visemes), fps, "sine", TimelineParams())
     n = sum(p["phone"] in CLOSURE_PHONES for p in phones)
     return n, len(missed_closures(phones, weights, table, list(visemes), fps))
+
+
+def speech_ends(phones: list[dict]) -> tuple[float, float]:
+    """(start of the first phone that is not silence, end of the last), seconds."""
+    spoken = [p for p in phones if p["phone"] != SILENCE]
+    return (spoken[0]["start_s"], spoken[-1]["end_s"]) if spoken else (0.0, 0.0)
 
 
 def within(gaps: np.ndarray) -> dict[int, float]:
@@ -95,6 +109,7 @@ def main(data: Path) -> int:
                     "gaps": [],
                     "signed": [],
                     "closures": [0, 0],
+                    "ends": [],
                     "seconds": 0.0,
                     "cpu_s": 0.0,
                     "audio_s": 0.0,
@@ -102,6 +117,7 @@ def main(data: Path) -> int:
             )
             agg["gaps"].append(gaps)
             agg["signed"].append(signed_gaps(ref, hyp))
+            agg["ends"] += list(np.subtract(speech_ends(phones), speech_ends(meta["phones"])))
             n, missed = closure_counts(phones)
             agg["closures"][0] += n
             agg["closures"][1] += missed
@@ -153,7 +169,21 @@ def main(data: Path) -> int:
         )
         signed = np.concatenate(agg["signed"])
         n, missed = agg["closures"]
-        checks.append(f"median signed error {np.median(signed) * 1e3:+.1f} ms")
+        median_ms = float(np.median(signed) * 1e3)
+        met = abs(median_ms) <= TARGET_MEDIAN_MS
+        ok &= met
+        checks.append(
+            f"median signed error {median_ms:+.1f} ms vs within {TARGET_MEDIAN_MS:g} "
+            f"({'met' if met else 'NOT met'})"
+        )
+        ends_ms = np.abs(agg["ends"]) * 1e3
+        met = bool((ends_ms <= TARGET_ENDS_MS + 1e-6).all())
+        ok &= met
+        checks.append(
+            f"speech onsets and offsets {int((ends_ms <= TARGET_ENDS_MS + 1e-6).sum())} of "
+            f"{len(ends_ms)} within {TARGET_ENDS_MS:g} ms, worst {ends_ms.max():.0f} ms "
+            f"({'met' if met else 'NOT met'})"
+        )
         checks.append(f"closures {n - missed} of {n} at full weight (mpeg4, 30 frames/s)")
         print(f"overall {folder}: {len(gaps)} boundaries, {line}; " + "; ".join(checks))
     return 0 if ok else 1
