@@ -255,3 +255,50 @@ def test_the_scrubber_seeks_and_the_space_bar_plays(page):
     tab.wait_for_function("document.getElementById('play').textContent === 'Play'", timeout=5000)
     assert tab.inner_text("#play") == "Play"
     assert problems == []
+
+
+def test_the_live_page_shows_the_cues_of_a_recording_streamed_to_it(browser, demo_out):
+    """`visemesh live`'s page: served by the live server, connected to it, answering each cue;
+    the face's weights follow the cues (the closed-lips viseme at full weight after a P's cue)."""
+    from tests.conftest import shared_data
+    from visemesh.devices.audio_input import file_blocks
+    from visemesh.rendering.live_server import LiveServer
+    from visemesh.speech.live_take import run_take
+    from visemesh.speech.visemes import inventory_table
+
+    audio = shared_data(
+        "speech", "pocketsphinx-librivox", "sense_and_sensibility_01_austen_64kb-0880.wav"
+    )
+    visemes, _, table = inventory_table("mpeg4")
+    server = LiveServer(demo_out, {"fps": 30.0, "interpolation": "sine", "visemes": visemes})
+    server.start()
+    tab, problems = _tab(browser, viewport={"width": 1200, "height": 900})
+    try:
+        tab.goto(server.url)
+        tab.wait_for_function("document.body.dataset.ready", timeout=60000)
+        assert tab.evaluate("document.body.dataset.ready") == "yes", tab.inner_text("#error")
+        tab.wait_for_function("window.visemeshLive && window.visemeshLive.state === 'connected'")
+        server.begin()
+        take = run_take(file_blocks(audio, realtime=True), table, 30.0, 2, server.send)
+        tab.wait_for_timeout(300)
+        shown = tab.evaluate(
+            "Array.from(window.visemeshLive.weights(window.visemeshLive.now() + 200))"
+        )
+        names = tab.evaluate("window.visemeshLive.face.names")
+        server.end()
+        tab.wait_for_function("window.visemeshLive.state === 'ended'")
+        label = tab.inner_text("#time")
+    finally:
+        server.stop()
+        tab.close()
+    assert take.cues and len(server.acks) == len(take.cues)  # the page answered every cue
+    latencies = [
+        a["received_ms"] - (server.start_ms + server.cues[a["id"]]["time_s"] * 1000)
+        for a in server.acks
+    ]
+    print(f"\nlive page: {len(latencies)} cues, latency p50 {np.median(latencies):.0f} ms")
+    assert min(latencies) > 0 and "latency" in label
+    # after the stream the face shows the last cue's viseme alone
+    assert max(shown) == pytest.approx(1.0) and sum(shown) == pytest.approx(1.0)
+    assert names[int(np.argmax(shown))] == take.cues[-1]["viseme"]
+    assert problems == []

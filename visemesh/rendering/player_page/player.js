@@ -338,6 +338,99 @@ void main() {
     return s.replace(/[&<>]/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;" })[c]);
   }
 
+
+  // -- live mode (visemesh live): cues over a WebSocket from the server that serves the page --
+  const EASES = {
+    sine: (u) => (1 - Math.cos(Math.PI * u)) / 2,
+    linear: (u) => u,
+    cubic: (u) => u * u * (3 - 2 * u),
+  };
+
+  class Live {
+    // Each cue eases the face from the shape it shows to the cue's viseme over one frame with
+    // the session's interpolation (cohen-massaro: sine); a closure's full weight is held for a
+    // frame before the next cue's ease begins (visemesh/speech/live_cues.py).
+    constructor(face, onChange) {
+      this.face = face;
+      this.onChange = onChange;
+      this.frameMs = 1000 / D.fps;
+      this.ease = EASES.sine;
+      this.from = this.oneHot(0);
+      this.to = this.oneHot(0);
+      this.at = -Infinity; // when the ease toward `to` began (ms, performance clock)
+      this.queue = [];
+      this.latencies = [];
+      this.state = "connecting";
+      this.connect();
+    }
+    oneHot(index) {
+      const w = new Float32Array(this.face.names.length);
+      w[index] = 1;
+      return w;
+    }
+    now() {
+      return performance.timeOrigin + performance.now();
+    }
+    connect() {
+      const socket = new WebSocket(`ws://${location.host}/live`);
+      socket.onmessage = (event) => this.message(socket, JSON.parse(event.data));
+      socket.onopen = () => this.status("connected");
+      socket.onclose = () => {
+        // the server went away or has not come yet: try again, as a page left open should
+        this.status(this.state === "ended" ? "ended" : "reconnecting");
+        if (this.state !== "ended") setTimeout(() => this.connect(), 500);
+      };
+    }
+    status(text) {
+      this.state = text;
+      this.onChange();
+    }
+    message(socket, m) {
+      if (m.type === "hello") {
+        this.start = m.start_ms;
+        this.ease = EASES[m.interpolation] || EASES.sine;
+        if (m.cues.length) this.show(m.cues[m.cues.length - 1], this.now(), false);
+      } else if (m.type === "clock") {
+        this.start = m.start_ms;
+      } else if (m.type === "cue") {
+        const received = this.now();
+        socket.send(JSON.stringify({ type: "ack", id: m.id, received_ms: received }));
+        if (this.start != null) this.latencies.push(received - (this.start + m.time_s * 1000));
+        this.show(m, received, true);
+      } else if (m.type === "end") {
+        this.status("ended");
+      }
+    }
+    show(cue, received, hold) {
+      const index = this.face.names.indexOf(cue.viseme);
+      if (index < 0) return;
+      this.queue.push({ index, at: received, closure: hold && cue.closure });
+    }
+    weights(t) {
+      // take the cues due: each begins no sooner than the closure before it has been held
+      while (this.queue.length && this.queue[0].at <= t) {
+        const next = this.queue.shift();
+        this.from = this.current(t);
+        this.to = this.oneHot(next.index);
+        const held = this.lastClosure ? this.at + this.frameMs * 2 : -Infinity;
+        this.at = Math.max(next.at, held);
+        this.lastClosure = next.closure;
+      }
+      return this.current(t);
+    }
+    current(t) {
+      const u = Math.min(Math.max((t - this.at) / this.frameMs, 0), 1);
+      const e = this.ease(u);
+      const w = new Float32Array(this.to.length);
+      for (let v = 0; v < w.length; v++) w[v] = (1 - e) * this.from[v] + e * this.to[v];
+      return w;
+    }
+    latency() {
+      const recent = this.latencies.slice(-50).sort((a, b) => a - b);
+      return recent.length ? recent[Math.floor(recent.length / 2)] : null;
+    }
+  }
+
   async function main() {
     document.title = `visemesh: ${D.session}`;
     document.getElementById("title").textContent = `${D.session}: the talking face`;
@@ -397,6 +490,36 @@ void main() {
       e.preventDefault();
       button.click();
     });
+    const liveMode = new URLSearchParams(location.search).has("live");
+    if (liveMode) {
+      // the live face instead of the recorded one: no audio, scrubber or recorded weights
+      button.hidden = true;
+      track.hidden = true;
+      let live = null;
+      const label = () => {
+        const ms = live && live.latency();
+        clock.textContent =
+          `live: ${live ? live.state : "connecting"}` +
+          (ms == null ? "" : `, latency ${ms.toFixed(0)} ms (median of the last 50 cues)`);
+      };
+      live = new Live(face, label);
+      window.visemeshLive = live;
+      let labelled = 0;
+      const liveTick = () => {
+        const t = live.now();
+        const w = live.weights(t);
+        face.draw(w);
+        showWeights(rows, w);
+        if (t - labelled > 250) {
+          label();
+          labelled = t;
+        }
+        requestAnimationFrame(liveTick);
+      };
+      requestAnimationFrame(liveTick);
+      document.body.dataset.ready = "yes";
+      return;
+    }
     show(0);
     requestAnimationFrame(tick);
     // for tests and scripts: draw a moment now, and measure the frame rate of the draw loop

@@ -1,0 +1,142 @@
+"""Benchmark the live mode (issue 24): recordings streamed at their real rate through the live
+path, cues over the WebSocket to a client that answers each as the page does.
+
+For each recording of ../shared/data/speech (LibriVox utterances, the MFA recordings): the
+offline alignment with its transcript gives each phone's true start; the live path
+(`run_take` on `file_blocks(realtime=True)`, `LiveServer`, a tornado WebSocket client standing in
+for the page) recognises it without the transcript. Figures:
+
+- latency: per phone of the offline alignment (silence left out), from its start in the audio
+  to the moment a cue of its viseme reached the client (0 where the face already showed that
+  viseme; a cue counts from 60 ms before the phone to its end); p50 and p95 over the phones
+  that got one, and the share that got one;
+- agreement: the dominant viseme per frame (mpeg4, 30 frames/s, sine) of the take's timeline
+  (its final phones, as `--record` keeps them) against the offline timeline's;
+- closures: the offline P, B, M whose frames (one frame of slack) reach the closed-lips viseme's
+  full weight on the take's timeline.
+
+Targets: latency p50 <= 60 ms, p95 <= 100 ms; agreement >= 75 %; every P, B, M closed.
+
+Run: .venv/bin/python bench/live.py [DATA_DIR]
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from visemesh.devices.audio_input import file_blocks  # noqa: E402
+from visemesh.rendering.live_server import LiveListener, LiveServer  # noqa: E402
+from visemesh.speech.alignment import Params, segment_audio  # noqa: E402
+from visemesh.speech.audio import read_audio  # noqa: E402
+from visemesh.speech.live_take import run_take  # noqa: E402
+from visemesh.speech.timeline import Params as TimelineParams  # noqa: E402
+from visemesh.speech.timeline import timeline_weights  # noqa: E402
+from visemesh.speech.visemes import inventory_table  # noqa: E402
+from visemesh.speech.voice import to_pcm16  # noqa: E402
+
+FPS = 30.0
+BILABIALS = ("P", "B", "M")
+
+
+def stream(path: Path, table: dict, folder: Path) -> tuple:
+    server = LiveServer(folder, {"fps": FPS, "interpolation": "sine", "visemes": []})
+    server.start()
+    listener = LiveListener(server.port)
+    while server.pages == 0:
+        time.sleep(0.01)
+    server.begin()
+    take = run_take(file_blocks(path, realtime=True), table, FPS, 2, server.send)
+    server.end()
+    listener.ended.wait(5)
+    server.stop()
+    return take, server.start_ms, server.cues, listener.received
+
+
+def latencies(offline: list[dict], cues: list[dict], arrival_s: list[float], table) -> list:
+    out = []
+    for phone in offline:
+        if phone["phone"] == "sil":
+            continue
+        viseme = table[phone["phone"]]
+        before = [c for c, t in zip(cues, arrival_s) if t <= phone["start_s"]]
+        if before and before[-1]["viseme"] == viseme:
+            out.append(0.0)
+            continue
+        hits = [
+            t - phone["start_s"]
+            for c, t in zip(cues, arrival_s)
+            if c["viseme"] == viseme and phone["start_s"] - 0.06 <= c["time_s"] <= phone["end_s"]
+        ]
+        out.append(min(hits) if hits else np.inf)
+    return out
+
+
+def closed(offline: list[dict], weights: np.ndarray, column: int) -> tuple[int, int]:
+    n = hit = 0
+    for phone in offline:
+        if phone["phone"] not in BILABIALS:
+            continue
+        n += 1
+        first = max(0, int(np.ceil(phone["start_s"] * FPS)) - 1)
+        last = min(len(weights) - 1, int(np.floor(phone["end_s"] * FPS)) + 1)
+        hit += bool((weights[first : last + 1, column] >= 1 - 1e-6).any())
+    return n, hit
+
+
+def main(data: Path) -> int:
+    visemes, _, table = inventory_table("mpeg4")
+    visemes = list(visemes)
+    all_latency, agree, frames, n_closures, n_closed = [], 0, 0, 0, 0
+    with tempfile.TemporaryDirectory() as folder:
+        for meta_path in sorted(data.glob("*/*.phones.json")):
+            meta = json.loads(meta_path.read_text(encoding="utf-8"))
+            audio = meta_path.parent / meta["audio"]
+            pcm = to_pcm16(*read_audio(audio))
+            offline, _ = segment_audio(pcm, Params(), meta["transcript"])
+            take, start_ms, cues, received = stream(audio, table, Path(folder))
+            arrival = [(received.get(c["id"], np.inf) - start_ms) / 1000 for c in cues]
+            lat = latencies(offline, cues, arrival, table)
+            all_latency += lat
+            args = (table, visemes, FPS, "sine", TimelineParams())
+            ours = timeline_weights(take.phones, *args)[0]
+            truth = timeline_weights(offline, *args)[0]
+            n = min(len(ours), len(truth))
+            same = int((ours[:n].argmax(1) == truth[:n].argmax(1)).sum())
+            agree, frames = agree + same, frames + n
+            c, h = closed(offline, ours, visemes.index(table["P"]))
+            n_closures, n_closed = n_closures + c, n_closed + h
+            found = np.isfinite(lat)
+            shown = np.array(lat)[found] * 1000
+            print(
+                f"{meta_path.stem.split('.')[0][-28:]:28} {take.duration_s:5.1f} s  cues "
+                f"{len(cues):4d}  latency p50 {np.percentile(shown, 50):5.0f} ms p95 "
+                f"{np.percentile(shown, 95):5.0f} ms ({found.mean():.0%} of phones)  agreement "
+                f"{same / n:.1%}  P/B/M closed {h}/{c}"
+            )
+    lat = np.array(all_latency)
+    shown = lat[np.isfinite(lat)] * 1000
+    p50, p95 = np.percentile(shown, 50), np.percentile(shown, 95)
+    share = agree / frames
+    print(
+        f"overall: latency p50 {p50:.0f} ms vs <= 60 ({'met' if p50 <= 60 else 'NOT met'}), "
+        f"p95 {p95:.0f} ms vs <= 100 ({'met' if p95 <= 100 else 'NOT met'}) over the "
+        f"{np.isfinite(lat).mean():.0%} of {len(lat)} phones whose viseme a cue showed; "
+        f"agreement {share:.1%} vs >= 75 % ({'met' if share >= 0.75 else 'NOT met'}); "
+        f"P/B/M closed {n_closed} of {n_closures} "
+        f"({'met' if n_closed == n_closures else 'NOT met'})"
+    )
+    return 0 if p50 <= 60 and p95 <= 100 and share >= 0.75 and n_closed == n_closures else 1
+
+
+if __name__ == "__main__":
+    args = [a for a in sys.argv[1:] if not a.startswith("--")]
+    sys.exit(main(Path(args[0]) if args else ROOT.parent / "shared" / "data" / "speech"))

@@ -1,0 +1,137 @@
+"""The live path without an audio device: a recording streamed at its real rate, its cues, their
+latencies to a listener that answers as the page does, a recorded take rendered offline."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from tests.conftest import shared_data
+from tests.paths import ROOT
+from visemesh.devices.audio_input import file_blocks
+from visemesh.rendering.live_server import LiveListener, LiveServer
+from visemesh.speech.live_take import run_take, write_wav
+from visemesh.speech.phonemes import SILENCE
+from visemesh.speech.visemes import inventory_table
+
+UTTERANCE = ("speech", "pocketsphinx-librivox", "sense_and_sensibility_01_austen_64kb-0880.wav")
+
+
+def _table() -> dict:
+    return inventory_table("mpeg4")[2]
+
+
+def test_a_recording_streamed_at_its_rate_reaches_the_listener_cue_by_cue(tmp_path):
+    audio = shared_data(*UTTERANCE)
+    (tmp_path / "index.html").write_text("<!doctype html><title>page</title>")
+    server = LiveServer(tmp_path, {"fps": 30.0, "interpolation": "sine", "visemes": []})
+    server.start()
+    try:
+        listener = LiveListener(server.port)
+        while server.pages == 0:
+            pass
+        server.begin()
+        take = run_take(file_blocks(audio, realtime=True), _table(), 30.0, 2, server.send)
+        server.end()
+        assert listener.ended.wait(5)
+    finally:
+        server.stop()
+    # it took the audio's own time: a microphone's pace, not a file read at once
+    assert take.seconds >= take.duration_s - 0.05
+    assert len(take.cues) >= 10
+    assert [c["id"] for c in listener.cues] == list(range(len(take.cues)))
+    latencies = [
+        listener.received[c["id"]] - (server.start_ms + c["time_s"] * 1000) for c in server.cues
+    ]
+    print(f"latency from each cue's start: p50 {np.median(latencies):.0f} ms")
+    # a cue can reach the listener only after its start was heard, and within a second of it
+    assert min(latencies) > 0
+    assert np.percentile(latencies, 95) < 1000
+    # the take's phones cover it without gaps, speech among them
+    assert take.phones[0]["start_s"] == 0 and take.phones[-1]["end_s"] == pytest.approx(
+        take.duration_s, abs=1e-6
+    )
+    assert all(a["end_s"] == b["start_s"] for a, b in zip(take.phones, take.phones[1:]))
+    assert sum(p["phone"] != SILENCE for p in take.phones) >= 10
+
+
+def test_silence_and_hum_give_the_face_at_rest():
+    rng = np.random.default_rng(3)
+    t = np.arange(16000 * 2) / 16000
+    hum = (300 * np.sin(2 * np.pi * 50 * t) + rng.normal(0, 20, t.size)).astype(np.int16)
+    blocks = ((hum[i : i + 160], (i + 160) / 16000) for i in range(0, hum.size, 160))
+    take = run_take(blocks, _table(), 30.0, 2)
+    assert [p["phone"] for p in take.phones] == [SILENCE]
+    assert {c["viseme"] for c in take.cues} <= {_table()[SILENCE]}
+
+
+def _visemesh(*args, cwd, timeout=300):
+    return subprocess.run(
+        [sys.executable, "-m", "pipeline", *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        env=dict(os.environ, PYTHONPATH=str(ROOT)),
+        timeout=timeout,
+    )
+
+
+def test_without_a_source_or_a_microphone_it_says_what_to_pass(tmp_path):
+    (tmp_path / "s").mkdir()
+    (tmp_path / "s" / "session.toml").write_text('[session]\nname = "s"\n')
+    done = _visemesh("live", "s", cwd=tmp_path)
+    assert done.returncode == 2
+    assert done.stderr.count("\n") == 1 and "--mic" in done.stderr and "--file" in done.stderr
+    try:
+        import sounddevice
+
+        has_input = any(d["max_input_channels"] > 0 for d in sounddevice.query_devices())
+    except OSError:
+        has_input = False
+    if has_input:
+        pytest.skip("this machine has a microphone: `--mic` would listen to it")
+    done = _visemesh("live", "s", "--mic", cwd=tmp_path)
+    assert done.returncode == 2, done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and "--file" in lines[0], done.stderr
+    assert not (tmp_path / "workspace").exists()  # nothing ran before the device was checked
+
+
+def test_a_recorded_take_renders_offline_with_the_cues_it_recorded(tmp_path):
+    from visemesh.speech.audio import read_audio
+    from visemesh.speech.voice import to_pcm16
+
+    session = tmp_path / "session"
+    session.mkdir()
+    write_wav(session / "heard.wav", to_pcm16(*read_audio(shared_data(*UTTERANCE))))
+    (session / "session.toml").write_text(
+        '[session]\nname = "talk"\n\n[speech]\naudio = "heard.wav"\n\n'
+        "[params.timeline]\nmin_segment_frames = 2\n"
+    )
+    done = _visemesh(
+        "live", "session", "--file", "session/heard.wav", "--print", "--record", "take",
+        cwd=tmp_path,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    printed = [line.split("\t") for line in done.stdout.splitlines()]
+    assert printed and all(shape in "ABCDEFGHX" and len(shape) == 1 for _, shape in printed)
+    times = [float(t) for t, _ in printed]
+    assert times == sorted(times)
+    take = tmp_path / "take"
+    assert {"session.toml", "speech.wav", "phones.json", "mouth_cues.tsv", "live.json"} <= {
+        p.name for p in take.iterdir()
+    }
+    assert not (tmp_path / "take.partial").exists()
+    log = json.loads((take / "live.json").read_text())
+    assert log["cues"] and not log["interrupted"]
+    done = _visemesh("run", "take", "--only", "timeline", cwd=tmp_path)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    rendered = tmp_path / "workspace" / "out" / "talk-take" / "mouth_cues.tsv"
+    assert rendered.read_bytes() == (take / "mouth_cues.tsv").read_bytes()
+    # and the session's own outputs are not the take's
+    assert not (tmp_path / "workspace" / "out" / "talk").exists()

@@ -1,0 +1,146 @@
+"""One live take: audio blocks in, cues out as they are decided, and what a recording keeps.
+
+`run_take` drives `PhoneStream` and `LiveCues` over any source of ``(block, heard_s)`` (a file
+at its real rate, a microphone: `visemesh.devices.audio_input`), calling ``on_cue`` with each
+cue as it is decided and the time it was decided at. Ctrl-C ends the take as the audio's end
+would: the utterance open is decoded to where it got, and the take is complete up to there.
+`write_take` writes a take as a session of its own (``--record DIR``): the session's files
+beside the heard audio and the take's phones as its labels, so ``visemesh run DIR`` renders
+the take to video offline, with the cues `take_cues_tsv` wrote (the timeline stage's rules).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+import wave
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from visemesh.speech.cues import rhubarb_cues, rhubarb_tsv
+from visemesh.speech.live_cues import LiveCues, final_phones
+from visemesh.speech.streaming import PhoneStream
+from visemesh.speech.voice import RATE
+
+TAKE_AUDIO = "speech.wav"
+TAKE_LABELS = "phones.json"
+TAKE_CUES = "mouth_cues.tsv"
+TAKE_LOG = "live.json"
+
+
+@dataclass
+class Take:
+    pcm: np.ndarray  # (n,) int16 at 16 kHz: all that was heard
+    phones: list[dict]  # contiguous phones over the take, as the segment stage writes them
+    cues: list[dict]  # every cue sent, with "decided_s" (seconds after the take began)
+    interrupted: bool = False
+    seconds: float = 0.0  # wall-clock length of the take
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def duration_s(self) -> float:
+        return len(self.pcm) / RATE
+
+
+def run_take(
+    blocks: Iterable[tuple[np.ndarray, float]],
+    table: dict[str, str],
+    fps: float,
+    min_segment_frames: int,
+    on_cue: Callable[[dict], None] = lambda cue: None,
+    clock: Callable[[], float] = time.monotonic,
+) -> Take:
+    """Recognise ``blocks`` as they come (see the module's docstring)."""
+    stream = PhoneStream()
+    cues = LiveCues(table, fps, min_segment_frames)
+    parts: list[np.ndarray] = []
+    start = clock()
+    interrupted = False
+
+    def emit(new: list[dict]) -> None:
+        for cue in new:
+            cue["decided_s"] = round(clock() - start, 6)
+            on_cue(cue)
+
+    try:
+        for block, _ in blocks:
+            parts.append(np.asarray(block, dtype=np.int16))
+            phones = stream.feed(block)
+            emit(cues.update(phones, stream.heard_s, stream.speaking))
+    except KeyboardInterrupt:
+        interrupted = True
+    phones = stream.finish()
+    emit(cues.update(phones, stream.heard_s, False))
+    pcm = np.concatenate(parts) if parts else np.zeros(0, dtype=np.int16)
+    return Take(
+        pcm=pcm,
+        phones=final_phones(phones, len(pcm) / RATE),
+        cues=cues.sent,
+        interrupted=interrupted,
+        seconds=clock() - start,
+    )
+
+
+def take_cues_tsv(take: Take, min_segment_frames: int, fps: float) -> str:
+    """The take's mouth cues as the timeline stage writes ``mouth_cues.tsv`` from its phones."""
+    return rhubarb_tsv(rhubarb_cues(take.phones, min_segment_frames / fps))
+
+
+def write_wav(path: Path, pcm: np.ndarray) -> None:
+    with wave.open(str(path), "wb") as out:
+        out.setnchannels(1)
+        out.setsampwidth(2)
+        out.setframerate(RATE)
+        out.writeframes(np.asarray(pcm, dtype="<i2").tobytes())
+
+
+def write_take(
+    folder: Path,
+    take: Take,
+    session_folder: Path,
+    session_toml: str,
+    cues_tsv: str,
+    log: dict,
+) -> None:
+    """Write ``take`` as a session in ``folder`` (made, or empty), all or nothing.
+
+    session_toml : the take's session.toml text (the session's, with [speech] naming the
+                   take's audio and labels). cues_tsv : `take_cues_tsv`.
+    The session's own files are linked (copied across file systems), the session's speech left
+    out; the folder appears complete or not at all (written beside it, then renamed).
+    """
+    folder = Path(folder)
+    if folder.exists() and any(folder.iterdir()):
+        from pipeline import InputError
+
+        raise InputError(f"{folder}: not empty; --record needs a new or empty folder")
+    partial = folder.with_name(folder.name + ".partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    skip = {folder.resolve(), partial.resolve()}
+
+    def ignore(directory: str, names: list[str]) -> list[str]:
+        return [n for n in names if (Path(directory) / n).resolve() in skip]
+
+    shutil.copytree(session_folder, partial, ignore=ignore, copy_function=_link_or_copy)
+    (partial / "session.toml").write_text(session_toml, encoding="utf-8")
+    write_wav(partial / TAKE_AUDIO, take.pcm)
+    (partial / TAKE_LABELS).write_text(
+        json.dumps({"phones": take.phones}, indent=1) + "\n", encoding="utf-8"
+    )
+    (partial / TAKE_CUES).write_text(cues_tsv, encoding="utf-8")
+    (partial / TAKE_LOG).write_text(json.dumps(log, indent=1) + "\n", encoding="utf-8")
+    if folder.exists():
+        folder.rmdir()
+    os.replace(partial, folder)
+
+
+def _link_or_copy(source: str, target: str) -> None:
+    try:
+        os.link(source, target)
+    except OSError:
+        shutil.copy2(source, target)

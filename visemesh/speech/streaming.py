@@ -1,0 +1,131 @@
+"""Live phone recognition: pocketsphinx's phone decoder fed audio as it arrives.
+
+`PhoneStream.feed` takes blocks of 16 kHz int16 samples (any length) and returns the phones heard
+so far: those of finished utterances, which no longer change, and the current utterance's best
+hypothesis, whose last phones may still change as more audio comes. Utterances are the WebRTC
+voice activity detector's speech: one starts at the first speech frame (with the audio just
+before it, so a soft onset is not cut) and ends after ``min_pause_s`` of non-speech, so silence
+and hum are never decoded and give no phones, and each decode stays short (the decoder's
+partial hypothesis is a backtrace over the whole utterance, redone at every block).
+
+Phones are ``{"start_s", "end_s", "phone"}`` dicts in ARPAbet, times from the stream's first
+sample, on the decoder's 10 ms frames; silence and the model's noise phones are left out (the
+gaps between phones are silence, `visemesh.speech.alignment.contiguous` fills them).
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from visemesh.speech.phonemes import to_arpabet
+from visemesh.speech.recogniser import FRAME_S
+from visemesh.speech.voice import RATE, VAD_FRAME_S
+
+PRE_ROLL_S = 0.15  # audio before the detector's first speech frame fed to the utterance
+VAD_SAMPLES = int(RATE * VAD_FRAME_S)
+
+
+def phone_decoder():
+    """pocketsphinx's en-us model searching phones under its phone trigram model (no words)."""
+    from pocketsphinx import Decoder, get_model_path
+
+    model = os.path.join(get_model_path(), "en-us", "en-us-phone.lm.bin")
+    return Decoder(loglevel="FATAL", allphone=model, lm=None, bestpath=False)
+
+
+class PhoneStream:
+    """Phones from audio fed block by block (see the module's docstring).
+
+    vad_aggressiveness : WebRTC VAD mode 0 (lenient) - 3 (strict), as the segment stage's.
+    min_pause_s        : non-speech this long ends an utterance.
+    """
+
+    def __init__(self, vad_aggressiveness: int = 2, min_pause_s: float = 0.3) -> None:
+        import webrtcvad
+
+        self._vad = webrtcvad.Vad(vad_aggressiveness)
+        self._decoder = phone_decoder()
+        self._pause_frames = max(1, int(round(min_pause_s / VAD_FRAME_S)))
+        self._pending = np.zeros(0, dtype=np.int16)  # samples not yet in a VAD frame
+        self._recent: list[np.ndarray] = []  # the last frames, for the pre-roll
+        self._samples = 0  # samples taken into VAD frames so far
+        self._utterance_start: int | None = None  # sample where the current utterance began
+        self._quiet = 0  # non-speech frames since the last speech frame
+        self.final: list[dict] = []  # phones of finished utterances
+        self.current: list[dict] = []  # the current utterance's hypothesis
+
+    @property
+    def heard_s(self) -> float:
+        """Seconds of audio taken in (the end of the last whole VAD frame)."""
+        return self._samples / RATE
+
+    @property
+    def speaking(self) -> bool:
+        """An utterance is open: the time after its last phone is not decided yet."""
+        return self._utterance_start is not None
+
+    @property
+    def phones(self) -> list[dict]:
+        return self.final + self.current
+
+    def feed(self, block: np.ndarray) -> list[dict]:
+        """Take ``block`` ((n,) int16 at 16 kHz); return `phones`."""
+        pcm = np.concatenate([self._pending, np.asarray(block, dtype=np.int16).ravel()])
+        whole = len(pcm) // VAD_SAMPLES * VAD_SAMPLES
+        self._pending = pcm[whole:]
+        changed = False
+        for start in range(0, whole, VAD_SAMPLES):
+            changed |= self._frame(pcm[start : start + VAD_SAMPLES])
+        if changed and self._utterance_start is not None:
+            self.current = self._hypothesis()
+        return self.phones
+
+    def finish(self) -> list[dict]:
+        """End the stream: the current utterance is decoded to its end; return `phones`."""
+        if self._utterance_start is not None:
+            self._end_utterance()
+        return self.phones
+
+    def _frame(self, frame: np.ndarray) -> bool:
+        raw = frame.astype("<i2").tobytes()
+        speech = self._vad.is_speech(raw, RATE)
+        self._recent = (self._recent + [frame])[-int(np.ceil(PRE_ROLL_S / VAD_FRAME_S)) - 1 :]
+        self._samples += len(frame)
+        if self._utterance_start is None:
+            if not speech:
+                return False
+            pre_roll = np.concatenate(self._recent)
+            self._utterance_start = self._samples - len(pre_roll)
+            self._decoder.start_utt()
+            self._decoder.process_raw(pre_roll.astype("<i2").tobytes(), False, False)
+            self._quiet = 0
+            return True
+        self._decoder.process_raw(raw, False, False)
+        self._quiet = 0 if speech else self._quiet + 1
+        if self._quiet >= self._pause_frames:
+            self._end_utterance()
+        return True
+
+    def _end_utterance(self) -> None:
+        self._decoder.end_utt()
+        self.final += self._hypothesis()
+        self.current = []
+        self._utterance_start = None
+
+    def _hypothesis(self) -> list[dict]:
+        offset = self._utterance_start / RATE
+        phones = []
+        for seg in self._decoder.seg() or []:
+            phone = to_arpabet(seg.word) if seg.word.isalpha() else None
+            if phone is None or seg.word == "SIL":
+                continue
+            phones.append(
+                {
+                    "start_s": round(offset + seg.start_frame * FRAME_S, 6),
+                    "end_s": round(offset + (seg.end_frame + 1) * FRAME_S, 6),
+                    "phone": phone,
+                }
+            )
+        return phones
