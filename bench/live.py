@@ -8,8 +8,9 @@ for the page) recognises it without the transcript. Figures:
 
 - latency: per phone of the offline alignment (silence left out), from its start in the audio
   to the moment a cue of its viseme reached the client (0 where the face already showed that
-  viseme; a cue counts from 60 ms before the phone to its end); p50 and p95 over the phones
-  that got one, and the share that got one;
+  viseme; a cue counts if it arrives from 60 ms before the phone to 100 ms after its end, when
+  the face would still be seen moving to it); p50 and p95 over the phones that got one, and
+  the share that got one;
 - agreement: the dominant viseme per frame (mpeg4, 30 frames/s, sine) of the take's timeline
   (its final phones, as `--record` keeps them) against the offline timeline's;
 - closures: the offline P, B, M whose frames (one frame of slack) reach the closed-lips viseme's
@@ -45,6 +46,7 @@ from visemesh.speech.voice import to_pcm16  # noqa: E402
 
 FPS = 30.0
 BILABIALS = ("P", "B", "M")
+SETTLE = float(next((a.split("=")[1] for a in sys.argv if a.startswith("--settle=")), 0.0))
 
 
 def stream(path: Path, table: dict, folder: Path) -> tuple:
@@ -53,8 +55,9 @@ def stream(path: Path, table: dict, folder: Path) -> tuple:
     listener = LiveListener(server.port)
     while server.pages == 0:
         time.sleep(0.01)
-    server.begin()
-    take = run_take(file_blocks(path, realtime=True), table, FPS, 2, server.send)
+    take = run_take(
+        file_blocks(path, realtime=True), table, SETTLE, on_cue=server.send, on_start=server.begin
+    )
     server.end()
     listener.ended.wait(5)
     server.stop()
@@ -74,7 +77,7 @@ def latencies(offline: list[dict], cues: list[dict], arrival_s: list[float], tab
         hits = [
             t - phone["start_s"]
             for c, t in zip(cues, arrival_s)
-            if c["viseme"] == viseme and phone["start_s"] - 0.06 <= c["time_s"] <= phone["end_s"]
+            if c["viseme"] == viseme and phone["start_s"] - 0.06 <= t <= phone["end_s"] + 0.1
         ]
         out.append(min(hits) if hits else np.inf)
     return out

@@ -102,9 +102,12 @@ def live(args: argparse.Namespace) -> int:
             time.sleep(0.02)
     from visemesh.speech.live_take import run_take, take_cues_tsv
 
-    if server is not None:
-        server.begin()
-    take = run_take(paused_while(blocks, server, args), table, fps, min_frames, on_cue)
+    take = run_take(
+        paused_while(blocks, server, args),
+        table,
+        on_cue=on_cue,
+        on_start=server.begin if server is not None else lambda start_ms: None,
+    )
     if server is not None:
         server.end()
         time.sleep(0.2)  # the last acks

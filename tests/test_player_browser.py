@@ -278,8 +278,9 @@ def test_the_live_page_shows_the_cues_of_a_recording_streamed_to_it(browser, dem
         tab.wait_for_function("document.body.dataset.ready", timeout=60000)
         assert tab.evaluate("document.body.dataset.ready") == "yes", tab.inner_text("#error")
         tab.wait_for_function("window.visemeshLive && window.visemeshLive.state === 'connected'")
-        server.begin()
-        take = run_take(file_blocks(audio, realtime=True), table, 30.0, 2, server.send)
+        take = run_take(
+            file_blocks(audio, realtime=True), table, on_cue=server.send, on_start=server.begin
+        )
         tab.wait_for_timeout(300)
         shown = tab.evaluate(
             "Array.from(window.visemeshLive.weights(window.visemeshLive.now() + 200))"

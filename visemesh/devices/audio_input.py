@@ -28,9 +28,14 @@ BLOCK_S = 0.01  # one recogniser frame: the smallest step the phones can move by
 def file_blocks(
     path: Path, realtime: bool = True, block_s: float = BLOCK_S, clock=time.monotonic
 ) -> Iterator[tuple[np.ndarray, float]]:
-    """The file's samples in blocks of ``block_s``; at their real rate when ``realtime``."""
+    """The file's samples in blocks of ``block_s``; at their real rate when ``realtime``, from
+    the moment the first block is taken. The file is read here, at the call."""
     pcm = to_pcm16(*read_audio(Path(path)))
     size = max(1, int(round(block_s * RATE)))
+    return _play(pcm, size, realtime, clock)
+
+
+def _play(pcm: np.ndarray, size: int, realtime: bool, clock) -> Iterator[tuple[np.ndarray, float]]:
     start = clock()
     for first in range(0, len(pcm), size):
         block = pcm[first : first + size]

@@ -126,9 +126,9 @@ class LiveServer:
         tornado.httpserver.HTTPServer(app).add_sockets(sockets)
         return sockets[0].getsockname()[1]
 
-    def begin(self, start_ms: float | None = None) -> None:
-        """The stream's first sample was heard at ``start_ms`` (default: now)."""
-        self.start_ms = time.time() * 1000 if start_ms is None else start_ms
+    def begin(self, start_ms: float) -> None:
+        """The stream's first sample was heard at ``start_ms`` (ms since the epoch)."""
+        self.start_ms = start_ms
         self._broadcast({"type": "clock", "start_ms": self.start_ms})
 
     def send(self, cue: dict) -> None:

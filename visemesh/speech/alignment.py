@@ -302,12 +302,15 @@ def segment_audio(
     transcript: str | None = None,
     pronunciations: dict | None = None,
     source: str = "the recording",
+    decoders: dict | None = None,
 ) -> tuple[list[dict], dict]:
     """Automatic segmentation of 16 kHz mono speech: (phones, report).
 
     pcm        : (n,) int16 at 16 kHz.
     transcript : the words spoken, or None to recognise them first.
     source     : the recording's name, for the warnings.
+    decoders   : a dict to keep the decoders in between calls (their models take 0.1 s each
+                 to load), for a caller that segments many short recordings.
     Without a transcript only the stretches in which the voice activity detector hears speech
     are recognised: silence and hum give no words (the language model would otherwise find
     one), so a recording without speech is all ``"sil"``. The report's ``warnings`` (one line
@@ -332,7 +335,7 @@ def segment_audio(
         )
         words = []
         if speech.any():
-            recogniser = make_decoder(with_lm=True)
+            recogniser = _decoder(decoders, with_lm=True)
             for a, b in bounds:
                 if speech[int(a / VAD_FRAME_S) : int(math.ceil(b / VAD_FRAME_S))].any():
                     words += recognise(recogniser, pcm[int(a * RATE) : int(b * RATE)])
@@ -346,7 +349,7 @@ def segment_audio(
                 f"damaged recording?); the face stays at rest; give a transcript of "
                 f"the words spoken"
             )
-    decoder = make_decoder()
+    decoder = _decoder(decoders, with_lm=False)
     added, oov = pronounce(words, decoder.lookup_word, pronunciations or {})
     for word, row in sorted(oov.items()):
         if row["source"] == "none (AH)":
@@ -364,3 +367,11 @@ def segment_audio(
         warnings=warnings + report["warnings"],
     )
     return phones, report
+
+
+def _decoder(kept: dict | None, with_lm: bool):
+    if kept is None:
+        return make_decoder(with_lm=with_lm)
+    if with_lm not in kept:
+        kept[with_lm] = make_decoder(with_lm=with_lm)
+    return kept[with_lm]

@@ -8,8 +8,9 @@ same rules are kept where they can be (docs/method.md, "Live"):
 - a keyframe sits at each viseme segment's start; the page eases to it from the shape it shows
   over one frame with the session's interpolation (the offline ease spans the interval between
   two keyframes, which live is not known until the second one is heard);
-- the flicker rule: the newest segment is shown only once it has lasted ``min_segment_frames``
-  frames of the audio heard, unless it holds a closure phone (P, B, M, F, V): those are sent at
+- the flicker rule: the newest segment is shown only once it has lasted ``settle_frames``
+  frames of the audio heard (one by default: the offline rule's two frames would add a frame
+  of delay to every cue), unless it holds a closure phone (P, B, M, F, V): those are sent at
   once, and the page holds their full weight for at least a frame;
 - a segment the recogniser later revises is sent again: each cue says which audio time it
   starts at, the newest cue wins.
@@ -30,53 +31,62 @@ class LiveCues:
     """Cues ``{time_s, viseme, phone, closure, heard_s}`` from successive phone hypotheses.
 
     table : phone -> viseme (the session inventory's, `inventory_of`).
-    fps   : the session's frame rate; min_segment_frames : the timeline's flicker rule.
+    fps   : the session's frame rate; settle_frames : the live flicker rule.
     """
 
-    def __init__(self, table: dict[str, str], fps: float, min_segment_frames: int) -> None:
+    def __init__(self, table: dict[str, str], settle_s: float = 0.0) -> None:
         self._table = table
-        self.settle_s = min_segment_frames / fps
+        self.settle_s = settle_s
         self._last: tuple[float, str] | None = None  # (time_s, viseme) of the newest cue sent
+        self._candidate: tuple[str, float] | None = None  # the newest viseme, and since when
         self.sent: list[dict] = []
 
-    def update(self, phones: list[dict], heard_s: float, speaking: bool) -> list[dict]:
+    def update(
+        self, phones: list[dict], heard_s: float, speaking: bool, tail: dict | None = None
+    ) -> list[dict]:
         """New cues for the phones heard up to ``heard_s``.
 
         phones   : the stream's phones (no silences), times from its first sample.
         speaking : an utterance is open, so the time after its last phone is not yet decided
                    (otherwise it is silence, and the face goes to rest).
+        tail     : the phone being spoken now (`PhoneStream.tail`): the newest segment.
         """
+        if speaking and tail is not None:
+            # the phone being spoken now is the newest segment; the utterance's hypothesis,
+            # a phone behind, gives what came before it
+            before = [
+                dict(p, end_s=min(p["end_s"], tail["start_s"]))
+                for p in phones
+                if p["start_s"] < tail["start_s"] - 1e-6
+            ]
+            phones = before + [tail]
         end = phones[-1]["end_s"] if phones else 0.0
         filled = contiguous(phones, end) if phones else []
         if not speaking and heard_s > end:
             filled.append({"start_s": end, "end_s": heard_s, "phone": SILENCE, "word": None})
         segments = viseme_segments(filled, self._table)
-        shown = [
-            s
-            for k, s in enumerate(segments)
-            if k < len(segments) - 1
-            or s["closures"]
-            or (not speaking and s["phones"] == [SILENCE])
-            or heard_s - s["start_s"] >= self.settle_s - 1e-9
+        if not segments:
+            return []
+        newest = segments[-1]
+        viseme = newest["viseme"]
+        if self._candidate is None or self._candidate[0] != viseme:
+            self._candidate = (viseme, heard_s)
+        steady = heard_s - self._candidate[1] >= self.settle_s - 1e-9
+        at_rest = not speaking and newest["phones"] == [SILENCE]
+        if self._last is not None and self._last[1] == viseme:
+            return []
+        if not (steady or newest["closures"] or at_rest):
+            return []
+        new = [
+            {
+                "time_s": round(newest["start_s"], 6),
+                "viseme": viseme,
+                "phone": newest["phones"][0],
+                "closure": bool(newest["closures"]),
+                "heard_s": round(heard_s, 6),
+            }
         ]
-        last_start = self._last[0] if self._last else float("-inf")
-        # every segment newer than the last cue, in order (a closure among them is not
-        # skipped), and the newest one again if a revision changed it
-        fresh = [s for s in shown if round(s["start_s"], 6) > last_start + 1e-9]
-        if not fresh and shown and self._key(shown[-1]) != self._last:
-            fresh = [shown[-1]]
-        new = []
-        for seg in fresh:
-            new.append(
-                {
-                    "time_s": round(seg["start_s"], 6),
-                    "viseme": seg["viseme"],
-                    "phone": seg["phones"][0],
-                    "closure": bool(seg["closures"]),
-                    "heard_s": round(heard_s, 6),
-                }
-            )
-            self._last = self._key(seg)
+        self._last = self._key(newest)
         self.sent += new
         return new
 

@@ -37,7 +37,7 @@ TAKE_LOG = "live.json"
 class Take:
     pcm: np.ndarray  # (n,) int16 at 16 kHz: all that was heard
     phones: list[dict]  # contiguous phones over the take, as the segment stage writes them
-    cues: list[dict]  # every cue sent, with "decided_s" (seconds after the take began)
+    cues: list[dict]  # every cue sent, with "decided_s" (seconds after its first sample)
     interrupted: bool = False
     seconds: float = 0.0  # wall-clock length of the take
     extra: dict = field(default_factory=dict)
@@ -50,39 +50,52 @@ class Take:
 def run_take(
     blocks: Iterable[tuple[np.ndarray, float]],
     table: dict[str, str],
-    fps: float,
-    min_segment_frames: int,
+    settle_s: float = 0.0,
     on_cue: Callable[[dict], None] = lambda cue: None,
-    clock: Callable[[], float] = time.monotonic,
+    on_start: Callable[[float], None] = lambda start_ms: None,
+    clock: Callable[[], float] = time.time,
+    refine: bool = True,
 ) -> Take:
-    """Recognise ``blocks`` as they come (see the module's docstring)."""
-    stream = PhoneStream()
-    cues = LiveCues(table, fps, min_segment_frames)
+    """Recognise ``blocks`` as they come (see the module's docstring).
+
+    on_start : called at the first block with the wall-clock time (ms since the epoch, by
+               ``clock``) at which the stream's first sample was heard: the block's arrival
+               less its length. A cue's ``decided_s`` counts from there, like its audio times.
+    refine   : each utterance's phones from the offline method once it ends (`PhoneStream`).
+    """
+    stream = PhoneStream(refine=refine)
+    cues = LiveCues(table, settle_s)
     parts: list[np.ndarray] = []
-    start = clock()
+    origin: float | None = None
     interrupted = False
+    began = clock()
 
     def emit(new: list[dict]) -> None:
         for cue in new:
-            cue["decided_s"] = round(clock() - start, 6)
+            cue["decided_s"] = round(clock() - origin, 6)
             on_cue(cue)
 
     try:
-        for block, _ in blocks:
+        for block, heard_s in blocks:
+            if origin is None:
+                origin = clock() - heard_s
+                on_start(origin * 1000)
             parts.append(np.asarray(block, dtype=np.int16))
             phones = stream.feed(block)
-            emit(cues.update(phones, stream.heard_s, stream.speaking))
+            emit(cues.update(phones, stream.heard_s, stream.speaking, stream.tail))
     except KeyboardInterrupt:
         interrupted = True
+    if origin is None:
+        origin = clock()
+    emit(cues.update(stream.stop(), stream.heard_s, False))  # the face to rest at once
     phones = stream.finish()
-    emit(cues.update(phones, stream.heard_s, False))
     pcm = np.concatenate(parts) if parts else np.zeros(0, dtype=np.int16)
     return Take(
         pcm=pcm,
         phones=final_phones(phones, len(pcm) / RATE),
         cues=cues.sent,
         interrupted=interrupted,
-        seconds=clock() - start,
+        seconds=clock() - began,
     )
 
 

@@ -8,6 +8,17 @@ before it, so a soft onset is not cut) and ends after ``min_pause_s`` of non-spe
 and hum are never decoded and give no phones, and each decode stays short (the decoder's
 partial hypothesis is a backtrace over the whole utterance, redone at every block).
 
+That hypothesis holds a phone only once the decoder's best path has left it, a whole phone
+late. `tail` is the phone being spoken now: after each block the last ``TAIL_S`` of the audio
+is decoded on its own, as a whole utterance, by a second decoder; ending that utterance makes
+its last phone part of the result, about 30 ms after it began. It is a guess from little
+context, which the utterance's hypothesis corrects when it catches up.
+
+With ``refine``, each finished utterance is also segmented as the offline stage does (words
+from the language model, their phones aligned: `visemesh.speech.refiner`, in a worker process),
+and its phones replace the phone decoder's once they come back: the take's phones are then as
+good as an offline run on each utterance, while the face was driven by the fast guesses.
+
 Phones are ``{"start_s", "end_s", "phone"}`` dicts in ARPAbet, times from the stream's first
 sample, on the decoder's 10 ms frames; silence and the model's noise phones are left out (the
 gaps between phones are silence, `visemesh.speech.alignment.contiguous` fills them).
@@ -24,6 +35,7 @@ from visemesh.speech.recogniser import FRAME_S
 from visemesh.speech.voice import RATE, VAD_FRAME_S
 
 PRE_ROLL_S = 0.15  # audio before the detector's first speech frame fed to the utterance
+TAIL_S = 0.15  # the audio decoded anew after each block for the phone being spoken now
 VAD_SAMPLES = int(RATE * VAD_FRAME_S)
 
 
@@ -42,19 +54,29 @@ class PhoneStream:
     min_pause_s        : non-speech this long ends an utterance.
     """
 
-    def __init__(self, vad_aggressiveness: int = 2, min_pause_s: float = 0.3) -> None:
+    def __init__(
+        self, vad_aggressiveness: int = 2, min_pause_s: float = 0.3, refine: bool = False
+    ) -> None:
         import webrtcvad
+
+        from visemesh.speech.refiner import Refiner
+
+        self._refiner = Refiner() if refine else None
+        self._utterances: list[tuple[float, list[dict], int | None]] = []  # (start_s, phones, id)
+        self._audio: list[np.ndarray] = []  # the current utterance's samples
 
         self._vad = webrtcvad.Vad(vad_aggressiveness)
         self._decoder = phone_decoder()
+        self._tail_decoder = phone_decoder()
+        self._window = np.zeros(0, dtype=np.int16)  # the last TAIL_S of the audio
         self._pause_frames = max(1, int(round(min_pause_s / VAD_FRAME_S)))
         self._pending = np.zeros(0, dtype=np.int16)  # samples not yet in a VAD frame
         self._recent: list[np.ndarray] = []  # the last frames, for the pre-roll
         self._samples = 0  # samples taken into VAD frames so far
         self._utterance_start: int | None = None  # sample where the current utterance began
         self._quiet = 0  # non-speech frames since the last speech frame
-        self.final: list[dict] = []  # phones of finished utterances
         self.current: list[dict] = []  # the current utterance's hypothesis
+        self.tail: dict | None = None  # the phone being spoken now, a guess
 
     @property
     def heard_s(self) -> float:
@@ -67,12 +89,30 @@ class PhoneStream:
         return self._utterance_start is not None
 
     @property
+    def final(self) -> list[dict]:
+        """The phones of the finished utterances (refined where the refiner has answered)."""
+        out: list[dict] = []
+        results = self._refiner.results if self._refiner is not None else {}
+        for start_s, phones, index in self._utterances:
+            if index in results:
+                phones = [
+                    dict(p, start_s=round(start_s + p["start_s"], 6),
+                         end_s=round(start_s + p["end_s"], 6))
+                    for p in results[index]
+                ]  # fmt: skip
+            out += phones
+        return out
+
+    @property
     def phones(self) -> list[dict]:
         return self.final + self.current
 
     def feed(self, block: np.ndarray) -> list[dict]:
         """Take ``block`` ((n,) int16 at 16 kHz); return `phones`."""
-        pcm = np.concatenate([self._pending, np.asarray(block, dtype=np.int16).ravel()])
+        block = np.asarray(block, dtype=np.int16).ravel()
+        keep = int(TAIL_S * RATE)
+        self._window = np.concatenate([self._window, block])[-keep:]
+        pcm = np.concatenate([self._pending, block])
         whole = len(pcm) // VAD_SAMPLES * VAD_SAMPLES
         self._pending = pcm[whole:]
         changed = False
@@ -80,12 +120,22 @@ class PhoneStream:
             changed |= self._frame(pcm[start : start + VAD_SAMPLES])
         if changed and self._utterance_start is not None:
             self.current = self._hypothesis()
+        self.tail = self._tail() if self._utterance_start is not None else None
         return self.phones
 
-    def finish(self) -> list[dict]:
-        """End the stream: the current utterance is decoded to its end; return `phones`."""
+    def stop(self) -> list[dict]:
+        """The audio has ended: the current utterance is decoded to its end; return `phones`."""
         if self._utterance_start is not None:
             self._end_utterance()
+        return self.phones
+
+    def finish(self, wait_s: float = 60.0) -> list[dict]:
+        """`stop`, and give the refiner up to ``wait_s`` for the utterances it has not answered
+        (then it is closed); return `phones`."""
+        self.stop()
+        if self._refiner is not None:
+            self._refiner.wait(wait_s)
+            self._refiner.close()
         return self.phones
 
     def _frame(self, frame: np.ndarray) -> bool:
@@ -97,12 +147,14 @@ class PhoneStream:
             if not speech:
                 return False
             pre_roll = np.concatenate(self._recent)
+            self._audio = [pre_roll]
             self._utterance_start = self._samples - len(pre_roll)
             self._decoder.start_utt()
             self._decoder.process_raw(pre_roll.astype("<i2").tobytes(), False, False)
             self._quiet = 0
             return True
         self._decoder.process_raw(raw, False, False)
+        self._audio.append(frame)
         self._quiet = 0 if speech else self._quiet + 1
         if self._quiet >= self._pause_frames:
             self._end_utterance()
@@ -110,14 +162,31 @@ class PhoneStream:
 
     def _end_utterance(self) -> None:
         self._decoder.end_utt()
-        self.final += self._hypothesis()
+        index = None
+        if self._refiner is not None:
+            index = self._refiner.submit(np.concatenate(self._audio))
+        self._utterances.append((self._utterance_start / RATE, self._hypothesis(), index))
+        self._audio = []
         self.current = []
+        self.tail = None
         self._utterance_start = None
 
+    def _tail(self) -> dict | None:
+        decoder = self._tail_decoder
+        decoder.start_utt()
+        decoder.process_raw(self._window.astype("<i2").tobytes(), False, True)
+        decoder.end_utt()
+        end = (self._samples + len(self._pending)) / RATE
+        phones = self._phones(decoder, end - len(self._window) / RATE)
+        return phones[-1] if phones else None
+
     def _hypothesis(self) -> list[dict]:
-        offset = self._utterance_start / RATE
+        return self._phones(self._decoder, self._utterance_start / RATE)
+
+    @staticmethod
+    def _phones(decoder, offset: float) -> list[dict]:
         phones = []
-        for seg in self._decoder.seg() or []:
+        for seg in decoder.seg() or []:
             phone = to_arpabet(seg.word) if seg.word.isalpha() else None
             if phone is None or seg.word == "SIL":
                 continue

@@ -35,8 +35,12 @@ def test_a_recording_streamed_at_its_rate_reaches_the_listener_cue_by_cue(tmp_pa
         listener = LiveListener(server.port)
         while server.pages == 0:
             pass
-        server.begin()
-        take = run_take(file_blocks(audio, realtime=True), _table(), 30.0, 2, server.send)
+        take = run_take(
+            file_blocks(audio, realtime=True),
+            _table(),
+            on_cue=server.send,
+            on_start=server.begin,
+        )
         server.end()
         assert listener.ended.wait(5)
     finally:
@@ -65,7 +69,7 @@ def test_silence_and_hum_give_the_face_at_rest():
     t = np.arange(16000 * 2) / 16000
     hum = (300 * np.sin(2 * np.pi * 50 * t) + rng.normal(0, 20, t.size)).astype(np.int16)
     blocks = ((hum[i : i + 160], (i + 160) / 16000) for i in range(0, hum.size, 160))
-    take = run_take(blocks, _table(), 30.0, 2)
+    take = run_take(blocks, _table())
     assert [p["phone"] for p in take.phones] == [SILENCE]
     assert {c["viseme"] for c in take.cues} <= {_table()[SILENCE]}
 

@@ -465,8 +465,12 @@ void main() {
       requestAnimationFrame(tick);
     }
     button.addEventListener("click", () => {
-      if (audio.paused) audio.play();
-      else audio.pause();
+      if (audio.paused) {
+        // a pause before playing has begun cancels the play: that is no error
+        audio.play().catch((error) => {
+          if (error.name !== "AbortError") throw error;
+        });
+      } else audio.pause();
     });
     audio.addEventListener("play", () => {
       held = false;
