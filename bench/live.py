@@ -18,7 +18,10 @@ for the page) recognises it without the transcript. Figures:
 
 Targets: latency p50 <= 60 ms, p95 <= 100 ms; agreement >= 75 %; every P, B, M closed.
 
-Run: .venv/bin/python bench/live.py [DATA_DIR]
+Run: .venv/bin/python bench/live.py [DATA_DIR] [--text] [--settle=SECONDS]
+
+--text: the live path is given the transcript as the text the speaker reads (`visemesh live
+--text`); --settle: the live flicker rule's steadiness (`LiveCues`), 0 by default.
 """
 
 from __future__ import annotations
@@ -46,17 +49,23 @@ from visemesh.speech.voice import to_pcm16  # noqa: E402
 
 FPS = 30.0
 BILABIALS = ("P", "B", "M")
+WITH_TEXT = "--text" in sys.argv  # the speaker's text given (the transcript), as --text does
 SETTLE = float(next((a.split("=")[1] for a in sys.argv if a.startswith("--settle=")), 0.0))
 
 
-def stream(path: Path, table: dict, folder: Path) -> tuple:
+def stream(path: Path, table: dict, folder: Path, text: str | None = None) -> tuple:
     server = LiveServer(folder, {"fps": FPS, "interpolation": "sine", "visemes": []})
     server.start()
     listener = LiveListener(server.port)
     while server.pages == 0:
         time.sleep(0.01)
     take = run_take(
-        file_blocks(path, realtime=True), table, SETTLE, on_cue=server.send, on_start=server.begin
+        file_blocks(path, realtime=True),
+        table,
+        SETTLE,
+        on_cue=server.send,
+        on_start=server.begin,
+        text=text,
     )
     server.end()
     listener.ended.wait(5)
@@ -105,7 +114,8 @@ def main(data: Path) -> int:
             audio = meta_path.parent / meta["audio"]
             pcm = to_pcm16(*read_audio(audio))
             offline, _ = segment_audio(pcm, Params(), meta["transcript"])
-            take, start_ms, cues, received = stream(audio, table, Path(folder))
+            text = meta["transcript"] if WITH_TEXT else None
+            take, start_ms, cues, received = stream(audio, table, Path(folder), text)
             arrival = [(received.get(c["id"], np.inf) - start_ms) / 1000 for c in cues]
             lat = latencies(offline, cues, arrival, table)
             all_latency += lat

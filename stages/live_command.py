@@ -39,6 +39,12 @@ def register_live(subparsers) -> None:
         help="--file: at its real rate, as a microphone would give it (else as fast as it goes)",
     )
     p.add_argument("--device", default=None, help="--mic: the input device's name or number")
+    p.add_argument(
+        "--text",
+        type=Path,
+        metavar="FILE",
+        help="the text the speaker will read (UTF-8): each utterance is aligned with its words",
+    )
     p.add_argument("--port", type=int, default=8765, help="127.0.0.1 port (0: any free one)")
     p.add_argument(
         "--print",
@@ -82,6 +88,14 @@ def live(args: argparse.Namespace) -> int:
     )
     if args.file is not None and not args.file.is_file():
         raise InputError(f"{args.file}: no such audio file; pass a recording to --file")
+    text = None
+    if args.text is not None:
+        try:
+            text = args.text.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as exc:
+            raise InputError(
+                f"{args.text}: cannot read the text ({exc}); pass a UTF-8 text file to --text"
+            ) from None
     blocks = audio_source(args)
     server = None
     if not args.print_cues:
@@ -107,6 +121,7 @@ def live(args: argparse.Namespace) -> int:
         table,
         on_cue=on_cue,
         on_start=server.begin if server is not None else lambda start_ms: None,
+        text=text,
     )
     if server is not None:
         server.end()

@@ -335,7 +335,7 @@ def segment_audio(
         )
         words = []
         if speech.any():
-            recogniser = _decoder(decoders, with_lm=True)
+            recogniser = kept_decoder(decoders, with_lm=True)
             for a, b in bounds:
                 if speech[int(a / VAD_FRAME_S) : int(math.ceil(b / VAD_FRAME_S))].any():
                     words += recognise(recogniser, pcm[int(a * RATE) : int(b * RATE)])
@@ -349,7 +349,7 @@ def segment_audio(
                 f"damaged recording?); the face stays at rest; give a transcript of "
                 f"the words spoken"
             )
-    decoder = _decoder(decoders, with_lm=False)
+    decoder = kept_decoder(decoders, with_lm=False)
     added, oov = pronounce(words, decoder.lookup_word, pronunciations or {})
     for word, row in sorted(oov.items()):
         if row["source"] == "none (AH)":
@@ -369,7 +369,8 @@ def segment_audio(
     return phones, report
 
 
-def _decoder(kept: dict | None, with_lm: bool):
+def kept_decoder(kept: dict | None, with_lm: bool):
+    """A decoder from ``kept`` (made and kept there the first time), or a new one if None."""
     if kept is None:
         return make_decoder(with_lm=with_lm)
     if with_lm not in kept:

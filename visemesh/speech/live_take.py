@@ -55,15 +55,17 @@ def run_take(
     on_start: Callable[[float], None] = lambda start_ms: None,
     clock: Callable[[], float] = time.time,
     refine: bool = True,
+    text: str | None = None,
 ) -> Take:
     """Recognise ``blocks`` as they come (see the module's docstring).
 
     on_start : called at the first block with the wall-clock time (ms since the epoch, by
                ``clock``) at which the stream's first sample was heard: the block's arrival
                less its length. A cue's ``decided_s`` counts from there, like its audio times.
-    refine   : each utterance's phones from the offline method once it ends (`PhoneStream`).
+    refine   : each utterance's phones from the offline method once it ends (`PhoneStream`);
+    text     : what the speaker reads, if known: each utterance aligned with its words.
     """
-    stream = PhoneStream(refine=refine)
+    stream = PhoneStream(refine=refine, text=text)
     cues = LiveCues(table, settle_s)
     parts: list[np.ndarray] = []
     origin: float | None = None

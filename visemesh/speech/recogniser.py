@@ -79,6 +79,29 @@ def _fsg_decode(decoder, raw: bytes, words: list[str], optional: set[str]) -> bo
     return decoder.hyp() is not None
 
 
+def prefix_grammar(words: list[str]) -> str:
+    """A JSGF grammar accepting any first part of ``words`` (at least the first word), in
+    order: each word's successors nested in an optional."""
+    body = ""
+    for word in reversed(words):
+        body = f"{word} [ {body} ]" if body else word
+    return f"#JSGF V1.0;\ngrammar reading;\npublic <utterance> = {body} ;\n"
+
+
+def spoken_prefix(decoder, pcm: np.ndarray, words: list[str]) -> int | None:
+    """How many of ``words``, from the first, the audio holds (`prefix_grammar`), or None where
+    no path is found. The words must be in the decoder's dictionary."""
+    try:
+        decoder.add_jsgf_string("reading", prefix_grammar(words))
+        decoder.activate_search("reading")
+        _decode(decoder, pcm.astype("<i2").tobytes())
+    except (RuntimeError, ValueError):
+        return None
+    if decoder.hyp() is None:
+        return None
+    return len(_segments(decoder))
+
+
 def _segments(decoder) -> list[tuple[str, float, float]]:
     # "(NULL)" marks the grammar's empty transitions (a skipped optional word): not a word.
     return [

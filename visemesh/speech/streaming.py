@@ -16,7 +16,8 @@ context, which the utterance's hypothesis corrects when it catches up.
 
 With ``refine``, each finished utterance is also segmented as the offline stage does (words
 from the language model, their phones aligned: `visemesh.speech.refiner`, in a worker process),
-and its phones replace the phone decoder's once they come back: the take's phones are then as
+and its phones replace the phone decoder's once they come back (aligned with the words of
+``text`` it holds, where the speaker reads one): the take's phones are then as
 good as an offline run on each utterance, while the face was driven by the fast guesses.
 
 Phones are ``{"start_s", "end_s", "phone"}`` dicts in ARPAbet, times from the stream's first
@@ -55,13 +56,17 @@ class PhoneStream:
     """
 
     def __init__(
-        self, vad_aggressiveness: int = 2, min_pause_s: float = 0.3, refine: bool = False
+        self,
+        vad_aggressiveness: int = 2,
+        min_pause_s: float = 0.3,
+        refine: bool = False,
+        text: str | None = None,
     ) -> None:
         import webrtcvad
 
         from visemesh.speech.refiner import Refiner
 
-        self._refiner = Refiner() if refine else None
+        self._refiner = Refiner(text) if refine else None
         self._utterances: list[tuple[float, list[dict], int | None]] = []  # (start_s, phones, id)
         self._audio: list[np.ndarray] = []  # the current utterance's samples
 

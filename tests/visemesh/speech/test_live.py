@@ -139,3 +139,63 @@ def test_a_recorded_take_renders_offline_with_the_cues_it_recorded(tmp_path):
     assert rendered.read_bytes() == (take / "mouth_cues.tsv").read_bytes()
     # and the session's own outputs are not the take's
     assert not (tmp_path / "workspace" / "out" / "talk").exists()
+
+
+def test_the_words_of_a_text_an_utterance_holds_are_found_from_where_the_reading_is():
+    from visemesh.speech.audio import read_audio
+    from visemesh.speech.lexicon import tokenise
+    from visemesh.speech.recogniser import make_decoder, spoken_prefix
+    from visemesh.speech.voice import to_pcm16
+
+    meta = json.loads(
+        shared_data(*UTTERANCE[:2], UTTERANCE[2].replace(".wav", ".phones.json")).read_text()
+    )
+    pcm = to_pcm16(*read_audio(shared_data(*UTTERANCE)))
+    spoken = tokenise(meta["transcript"])
+    # the text goes on after what this utterance says
+    text = spoken + tokenise("and the next sentence of the book was never read aloud")
+    assert spoken_prefix(make_decoder(), pcm, text) == len(spoken)
+
+
+def test_after_a_lost_place_the_reading_resumes_after_the_last_word_heard():
+    from visemesh.speech.refiner import resume_at
+
+    text = "the cat sat on the mat and then it slept in the sun all day".split()
+    assert resume_at(text, "cat sad on a mat".split(), 0) == 6  # after "mat"
+    assert resume_at(text, "it slipped in".split(), 6) == 11  # after "in"
+    assert resume_at(text, "nothing like this".split(), 11) == 11  # no word of it: stays
+
+
+def test_ctrl_c_ends_the_take_with_what_was_heard():
+    audio = shared_data(*UTTERANCE)
+
+    def until_interrupted():
+        for block, heard_s in file_blocks(audio, realtime=False):
+            if heard_s > 1.5:
+                raise KeyboardInterrupt
+            yield block, heard_s
+
+    take = run_take(until_interrupted(), _table())
+    assert take.interrupted
+    assert take.duration_s == pytest.approx(1.5, abs=0.011)
+    assert take.phones[-1]["end_s"] == pytest.approx(take.duration_s, abs=1e-6)
+    assert sum(p["phone"] != SILENCE for p in take.phones) >= 3
+
+
+def test_a_file_holds_while_no_page_is_connected_and_resumes_where_it_was():
+    import threading
+    import time
+    from types import SimpleNamespace
+
+    from stages.live_command import paused_while
+
+    server = SimpleNamespace(pages=1)
+    args = SimpleNamespace(file="speech.wav")
+    blocks = paused_while(iter([(b"a", 0.01), (b"b", 0.02), (b"c", 0.03)]), server, args)
+    assert next(blocks) == (b"a", 0.01)
+    server.pages = 0
+    threading.Timer(0.3, lambda: setattr(server, "pages", 1)).start()
+    start = time.monotonic()
+    assert next(blocks) == (b"b", 0.02)  # the next block, after the page came back
+    assert time.monotonic() - start >= 0.25
+    assert list(blocks) == [(b"c", 0.03)]
