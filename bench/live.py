@@ -14,7 +14,9 @@ for the page) recognises it without the transcript. Figures:
 - agreement: the dominant viseme per frame (mpeg4, 30 frames/s, sine) of the take's timeline
   (its final phones, as `--record` keeps them) against the offline timeline's;
 - closures: the offline P, B, M whose frames (one frame of slack) reach the closed-lips viseme's
-  full weight on the take's timeline.
+  full weight on the take's timeline;
+- shown: every 10 ms of the audio, whether the last cue to have reached the client is the
+  viseme being said then (no allowance for the lag: what a viewer sees).
 
 Targets: latency p50 <= 60 ms, p95 <= 100 ms; agreement >= 75 %; every P, B, M closed.
 
@@ -92,6 +94,23 @@ def latencies(offline: list[dict], cues: list[dict], arrival_s: list[float], tab
     return out
 
 
+def shown_agreement(
+    offline: list[dict], cues: list[dict], arrival_s: list[float], table: dict, duration_s: float
+) -> tuple[int, int]:
+    """(moments, those when the face was moving to or showing the viseme being said): every
+    10 ms of the audio, the last cue that had reached the client against the offline phone."""
+    order = np.argsort(arrival_s, kind="stable")
+    times = np.asarray(arrival_s)[order]
+    rest = table["sil"]
+    same = n = 0
+    for t in np.arange(0.0, duration_s, 0.01):
+        k = int(np.searchsorted(times, t, side="right"))
+        shown = cues[order[k - 1]]["viseme"] if k else rest
+        said = next((table[p["phone"]] for p in offline if p["start_s"] <= t < p["end_s"]), rest)
+        same, n = same + (shown == said), n + 1
+    return same, n
+
+
 def closed(offline: list[dict], weights: np.ndarray, column: int) -> tuple[int, int]:
     n = hit = 0
     for phone in offline:
@@ -108,6 +127,8 @@ def main(data: Path) -> int:
     visemes, _, table = inventory_table("mpeg4")
     visemes = list(visemes)
     all_latency, agree, frames, n_closures, n_closed = [], 0, 0, 0, 0
+    seen_same = seen = 0
+    cues_sent, audio_s = [], 0.0
     with tempfile.TemporaryDirectory() as folder:
         for meta_path in sorted(data.glob("*/*.phones.json")):
             meta = json.loads(meta_path.read_text(encoding="utf-8"))
@@ -117,6 +138,8 @@ def main(data: Path) -> int:
             text = meta["transcript"] if WITH_TEXT else None
             take, start_ms, cues, received = stream(audio, table, Path(folder), text)
             arrival = [(received.get(c["id"], np.inf) - start_ms) / 1000 for c in cues]
+            cues_sent += cues
+            audio_s += take.duration_s
             lat = latencies(offline, cues, arrival, table)
             all_latency += lat
             args = (table, visemes, FPS, "sine", TimelineParams())
@@ -127,13 +150,15 @@ def main(data: Path) -> int:
             agree, frames = agree + same, frames + n
             c, h = closed(offline, ours, visemes.index(table["P"]))
             n_closures, n_closed = n_closures + c, n_closed + h
+            same_now, moments = shown_agreement(offline, cues, arrival, table, take.duration_s)
+            seen_same, seen = seen_same + same_now, seen + moments
             found = np.isfinite(lat)
             shown = np.array(lat)[found] * 1000
             print(
                 f"{meta_path.stem.split('.')[0][-28:]:28} {take.duration_s:5.1f} s  cues "
                 f"{len(cues):4d}  latency p50 {np.percentile(shown, 50):5.0f} ms p95 "
                 f"{np.percentile(shown, 95):5.0f} ms ({found.mean():.0%} of phones)  agreement "
-                f"{same / n:.1%}  P/B/M closed {h}/{c}"
+                f"{same / n:.1%}  shown {same_now / moments:.1%}  P/B/M closed {h}/{c}"
             )
     lat = np.array(all_latency)
     shown = lat[np.isfinite(lat)] * 1000
@@ -145,7 +170,9 @@ def main(data: Path) -> int:
         f"{np.isfinite(lat).mean():.0%} of {len(lat)} phones whose viseme a cue showed; "
         f"agreement {share:.1%} vs >= 75 % ({'met' if share >= 0.75 else 'NOT met'}); "
         f"P/B/M closed {n_closed} of {n_closures} "
-        f"({'met' if n_closed == n_closures else 'NOT met'})"
+        f"({'met' if n_closed == n_closures else 'NOT met'}); {len(cues_sent)} cues in "
+        f"{audio_s:.0f} s of audio; the face showed the viseme being said "
+        f"{seen_same / seen:.1%} of the time (a figure: the display's lag counts against it)"
     )
     return 0 if p50 <= 60 and p95 <= 100 and share >= 0.75 and n_closed == n_closures else 1
 

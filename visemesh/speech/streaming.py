@@ -37,15 +37,21 @@ from visemesh.speech.voice import RATE, VAD_FRAME_S
 
 PRE_ROLL_S = 0.15  # audio before the detector's first speech frame fed to the utterance
 TAIL_S = 0.15  # the audio decoded anew after each block for the phone being spoken now
+# The phone trigram's weight for that window (pocketsphinx's default is 6.5): over 0.15 s the
+# trigram's context is mostly cut off, and weighed less it lets the right viseme reach the
+# page sooner and more often (bench/live.py's latency and share of phones shown).
+TAIL_LANGUAGE_WEIGHT = 1.0
 VAD_SAMPLES = int(RATE * VAD_FRAME_S)
 
 
-def phone_decoder():
-    """pocketsphinx's en-us model searching phones under its phone trigram model (no words)."""
+def phone_decoder(language_weight: float | None = None):
+    """pocketsphinx's en-us model searching phones under its phone trigram model (no words),
+    weighed by ``language_weight`` against the acoustics (None: pocketsphinx's default)."""
     from pocketsphinx import Decoder, get_model_path
 
     model = os.path.join(get_model_path(), "en-us", "en-us-phone.lm.bin")
-    return Decoder(loglevel="FATAL", allphone=model, lm=None, bestpath=False)
+    extra = {} if language_weight is None else {"lw": language_weight}
+    return Decoder(loglevel="FATAL", allphone=model, lm=None, bestpath=False, **extra)
 
 
 class PhoneStream:
@@ -72,7 +78,7 @@ class PhoneStream:
 
         self._vad = webrtcvad.Vad(vad_aggressiveness)
         self._decoder = phone_decoder()
-        self._tail_decoder = phone_decoder()
+        self._tail_decoder = phone_decoder(TAIL_LANGUAGE_WEIGHT)
         self._window = np.zeros(0, dtype=np.int16)  # the last TAIL_S of the audio
         self._pause_frames = max(1, int(round(min_pause_s / VAD_FRAME_S)))
         self._pending = np.zeros(0, dtype=np.int16)  # samples not yet in a VAD frame
