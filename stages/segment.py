@@ -64,7 +64,7 @@ from visemesh.speech.labels import read_labels
 from visemesh.speech.lexicon import session_pronunciation, tokenise
 from visemesh.speech.voice import to_pcm16
 
-VERSION = 4  # bump when the same inputs and params would give other bytes
+VERSION = 5  # bump when the same inputs and params would give other bytes
 
 
 def chosen_method(method: str, labels: Any, transcript: Any) -> str:

@@ -145,6 +145,30 @@ def align(
         if decoder.lookup_word(word) is None:
             decoder.add_word(word, phones, True)
 
+    worker = None
+    if len(pcm) / RATE > params.max_chunk_s and words:
+        from visemesh.speech.worker import Worker
+
+        # started first, so that its model is loaded by the time the chunks are known
+        worker = Worker("visemesh.speech.alignment", {"added": added})
+    try:
+        return _align(pcm, words, params, speech, added, optional, decoder, worker)
+    finally:
+        if worker is not None:
+            worker.close()
+
+
+def _align(
+    pcm: np.ndarray,
+    words: list[str],
+    params: Params,
+    speech: np.ndarray | None,
+    added: dict[str, str],
+    optional: set[str],
+    decoder,
+    worker,
+) -> tuple[list[dict], dict]:
+    """`align` after its set-up: the word pass, the cuts, the chunks."""
     duration = len(pcm) / RATE
     bounds, groups, timed, how_split = [(0.0, duration)], [list(words)], None, "single chunk"
     warnings: list[str] = []
@@ -177,32 +201,22 @@ def align(
                 f"so it was cut at the voice detector's pauses with the words shared out in "
                 f"proportion to the speech in each part; the audio may not match the transcript"
             )
+    pieces = [pcm[int(round(a * RATE)) : int(round(b * RATE))] for a, b in bounds]
+    first = first_tries(pieces, groups, optional, added, decoder, worker)
     phones, chunks = [], []
     i = 0
     while i < len(bounds):
         start, end = bounds[i]
         group = list(groups[i])
         j = i
-        result, how = None, "silence"
-        while True:
-            if not group:
-                result, how = [], "silence"
-                break
-            piece = pcm[int(round(start * RATE)) : int(round(end * RATE))]
-            for beam in BEAMS:
-                set_beam(decoder, beam)
-                result = phone_pass(
-                    decoder, piece, group, optional if beam == BEAMS[-1] else frozenset()
-                )
-                if result is not None:
-                    how = f"aligned (beam {beam:g})"
-                    break
-            if result is not None or j + 1 >= len(bounds):
-                break
+        result, how = first[i]
+        while result is None and j + 1 < len(bounds):
             # Merge the next chunk in: its audio may hold the end of this chunk's words.
             j += 1
             end = bounds[j][1]
             group += groups[j]
+            piece = pcm[int(round(start * RATE)) : int(round(end * RATE))]
+            result, how = align_chunk(decoder, piece, group, optional)
         if result is None:
             result, how = spread(group, decoder.lookup_word, start, end), "spread evenly"
             result = [
@@ -230,6 +244,85 @@ def align(
     set_beam(decoder, BEAMS[0])
     report = {"chunks": chunks, "word_pass": how_split, "warnings": warnings}
     return contiguous(phones, duration), report
+
+
+def align_chunk(
+    decoder, piece: np.ndarray, words: list[str], optional: set[str]
+) -> tuple[list[dict] | None, str]:
+    """One chunk aligned words-then-phones from the narrowest beam that finds a path:
+    (phones with times from its start, how), or (None, "no path") where none does; the optional
+    words may drop out at the widest beam only."""
+    if not words:
+        return [], "silence"
+    for beam in BEAMS:
+        set_beam(decoder, beam)
+        result = phone_pass(decoder, piece, words, optional if beam == BEAMS[-1] else frozenset())
+        if result is not None:
+            return result, f"aligned (beam {beam:g})"
+    return None, "no path"
+
+
+def first_tries(
+    pieces: list[np.ndarray],
+    groups: list[list[str]],
+    optional: set[str],
+    added: Mapping[str, str],
+    decoder,
+    worker=None,
+) -> list[tuple[list[dict] | None, str]]:
+    """Each chunk aligned alone (`align_chunk`): every other chunk with words by ``decoder``,
+    the rest at the same time by ``worker``'s decoder (a `visemesh.speech.worker.Worker` of
+    this module, `chunk_aligner`; pocketsphinx holds Python's lock while it decodes, so a
+    thread would not help).
+
+    A chunk's phones depend slightly on what its decoder aligned before (the tied model's
+    Gaussian selection carries over between utterances), so which decoder aligns which chunk
+    is fixed by their order, whatever the machine: the same recording gives the same phones.
+    Where the worker cannot answer (or there is none), a second decoder here aligns all of its
+    chunks, in order, to the same result.
+    """
+    spoken = [i for i, group in enumerate(groups) if group]
+    others = spoken[1::2]
+    out: list[tuple[list[dict] | None, str]] = [([], "silence") for _ in groups]
+    ids = {}
+    if worker is not None:
+        ids = {
+            i: worker.submit({"words": groups[i], "optional": sorted(optional)}, pieces[i])
+            for i in others
+        }
+    for i in spoken[0::2]:
+        out[i] = align_chunk(decoder, pieces[i], groups[i], optional)
+    if worker is not None:
+        worker.wait()
+    if worker is not None and all(ids[i] in worker.results for i in others):
+        for i in others:
+            answer = worker.results[ids[i]]
+            out[i] = (answer["phones"], answer["how"])
+    elif others:
+        second = second_decoder(added)
+        for i in others:
+            out[i] = align_chunk(second, pieces[i], groups[i], optional)
+    return out
+
+
+def second_decoder(added: Mapping[str, str]):
+    """A fresh decoder with the guessed pronunciations: `first_tries`' second."""
+    decoder = make_decoder()
+    for word, phones in sorted(added.items()):
+        if decoder.lookup_word(word) is None:
+            decoder.add_word(word, phones, True)
+    return decoder
+
+
+def chunk_aligner(setup: dict):
+    """The worker's side of `first_tries` (`visemesh.speech.worker.serve`)."""
+    decoder = second_decoder(setup["added"])
+
+    def answer(request: dict, pcm: np.ndarray) -> dict:
+        phones, how = align_chunk(decoder, pcm, request["words"], set(request["optional"]))
+        return {"phones": phones, "how": how}
+
+    return answer
 
 
 def chunk_warnings(row: dict, words: list[str], added: Mapping[str, str]) -> list[str]:
@@ -376,3 +469,9 @@ def kept_decoder(kept: dict | None, with_lm: bool):
     if with_lm not in kept:
         kept[with_lm] = make_decoder(with_lm=with_lm)
     return kept[with_lm]
+
+
+if __name__ == "__main__":
+    from visemesh.speech.worker import serve
+
+    serve(chunk_aligner)

@@ -80,6 +80,27 @@ def test_long_recording_is_cut_between_words_and_each_chunk_aligned():
 
 
 @pytest.mark.shared_data("speech")
+def test_chunks_aligned_beside_the_worker_or_without_it_give_the_same_phones(monkeypatch):
+    """Every other chunk goes to a worker process; where it cannot answer, a second decoder
+    here aligns them to the same phones (the chunk's decoder, not the machine, decides)."""
+    import visemesh.speech.worker as worker_module
+
+    f = shared_data("speech", "mfa", "cold_corpus.phones.json")
+    meta = json.loads(f.read_text(encoding="utf-8"))
+    pcm = to_pcm16(*read_audio(f.parent / meta["audio"]))
+    with_worker, report = segment_audio(pcm, Params(), meta["transcript"])
+    assert len(report["chunks"]) >= 3
+
+    class Gone(worker_module.Worker):
+        def __init__(self, module, setup):
+            super().__init__("visemesh.no_such_worker_module", setup)
+
+    monkeypatch.setattr(worker_module, "Worker", Gone)
+    without, _ = segment_audio(pcm, Params(), meta["transcript"])
+    assert without == with_worker
+
+
+@pytest.mark.shared_data("speech")
 @pytest.mark.parametrize("name", ["acoustic_corpus", "cold_corpus"])
 def test_mfa_spontaneous_speech_aligns_within_25_ms(name):
     """Fillers, an out-of-dictionary word (``yknow``), a hoarse voice and ~26 s to split."""
