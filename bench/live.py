@@ -12,9 +12,11 @@ for the page) recognises it without the transcript. Figures:
   the face would still be seen moving to it); p50 and p95 over the phones that got one, and
   the share that got one;
 - agreement: the dominant viseme per frame (mpeg4, 30 frames/s, sine) of the take's timeline
-  (its final phones, as `--record` keeps them) against the offline timeline's;
+  (its final phones, as `--record` keeps them) against the offline timeline's: the offline
+  alignment with the transcript (the truth), and also the offline run as the take had it
+  (`visemesh run` on the recording without a transcript; with `--text`, with it);
 - closures: the offline P, B, M whose frames (one frame of slack) reach the closed-lips viseme's
-  full weight on the take's timeline;
+  full weight on the take's timeline, for both;
 - shown: every 10 ms of the audio, whether the last cue to have reached the client is the
   viseme being said then (no allowance for the lag: what a viewer sees).
 
@@ -129,12 +131,15 @@ def main(data: Path) -> int:
     all_latency, agree, frames, n_closures, n_closed = [], 0, 0, 0, 0
     seen_same = seen = 0
     cues_sent, audio_s = [], 0.0
+    run_agree = run_frames = run_closures = run_closed = 0
     with tempfile.TemporaryDirectory() as folder:
         for meta_path in sorted(data.glob("*/*.phones.json")):
             meta = json.loads(meta_path.read_text(encoding="utf-8"))
             audio = meta_path.parent / meta["audio"]
             pcm = to_pcm16(*read_audio(audio))
             offline, _ = segment_audio(pcm, Params(), meta["transcript"])
+            # the offline run on what the take had: no transcript, unless --text gave it
+            same_input = offline if WITH_TEXT else segment_audio(pcm, Params())[0]
             text = meta["transcript"] if WITH_TEXT else None
             take, start_ms, cues, received = stream(audio, table, Path(folder), text)
             arrival = [(received.get(c["id"], np.inf) - start_ms) / 1000 for c in cues]
@@ -150,6 +155,12 @@ def main(data: Path) -> int:
             agree, frames = agree + same, frames + n
             c, h = closed(offline, ours, visemes.index(table["P"]))
             n_closures, n_closed = n_closures + c, n_closed + h
+            run = timeline_weights(same_input, *args)[0]
+            m = min(len(ours), len(run))
+            like_run = int((ours[:m].argmax(1) == run[:m].argmax(1)).sum())
+            run_agree, run_frames = run_agree + like_run, run_frames + m
+            rc, rh = closed(same_input, ours, visemes.index(table["P"]))
+            run_closures, run_closed = run_closures + rc, run_closed + rh
             same_now, moments = shown_agreement(offline, cues, arrival, table, take.duration_s)
             seen_same, seen = seen_same + same_now, seen + moments
             found = np.isfinite(lat)
@@ -158,7 +169,8 @@ def main(data: Path) -> int:
                 f"{meta_path.stem.split('.')[0][-28:]:28} {take.duration_s:5.1f} s  cues "
                 f"{len(cues):4d}  latency p50 {np.percentile(shown, 50):5.0f} ms p95 "
                 f"{np.percentile(shown, 95):5.0f} ms ({found.mean():.0%} of phones)  agreement "
-                f"{same / n:.1%}  shown {same_now / moments:.1%}  P/B/M closed {h}/{c}"
+                f"{same / n:.1%} ({like_run / m:.1%} of the run's)  shown "
+                f"{same_now / moments:.1%}  P/B/M closed {h}/{c} ({rh}/{rc})"
             )
     lat = np.array(all_latency)
     shown = lat[np.isfinite(lat)] * 1000
@@ -173,6 +185,10 @@ def main(data: Path) -> int:
         f"({'met' if n_closed == n_closures else 'NOT met'}); {len(cues_sent)} cues in "
         f"{audio_s:.0f} s of audio; the face showed the viseme being said "
         f"{seen_same / seen:.1%} of the time (a figure: the display's lag counts against it)"
+    )
+    print(
+        f"against the offline run on the same input (no transcript{'; --text: with it' if WITH_TEXT else ''}): "
+        f"agreement {run_agree / run_frames:.1%}, P/B/M closed {run_closed} of {run_closures}"
     )
     return 0 if p50 <= 60 and p95 <= 100 and share >= 0.75 and n_closed == n_closures else 1
 
