@@ -81,7 +81,7 @@ def live(args: argparse.Namespace) -> int:
     session = load_session(args.session, SESSION_SCHEMA)
     fps = float(session.setting("render.fps"))
     visemes, _, table = inventory_table(session.setting("session.visemes"))
-    min_frames = int(
+    min_frames = float(
         session.params.get("timeline", {}).get(
             "min_segment_frames", TimelineParams().min_segment_frames
         )

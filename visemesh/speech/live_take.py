@@ -101,7 +101,7 @@ def run_take(
     )
 
 
-def take_cues_tsv(take: Take, min_segment_frames: int, fps: float) -> str:
+def take_cues_tsv(take: Take, min_segment_frames: float, fps: float) -> str:
     """The take's mouth cues as the timeline stage writes ``mouth_cues.tsv`` from its phones."""
     return rhubarb_tsv(rhubarb_cues(take.phones, min_segment_frames / fps))
 

@@ -113,9 +113,9 @@ def test_a_recorded_take_renders_offline_with_the_cues_it_recorded(tmp_path):
     session = tmp_path / "session"
     session.mkdir()
     write_wav(session / "heard.wav", to_pcm16(*read_audio(shared_data(*UTTERANCE))))
+    # the timeline's own flicker rule (1.5 frames by default), as the take's cues must keep it
     (session / "session.toml").write_text(
-        '[session]\nname = "talk"\n\n[speech]\naudio = "heard.wav"\n\n'
-        "[params.timeline]\nmin_segment_frames = 2\n"
+        '[session]\nname = "talk"\n\n[speech]\naudio = "heard.wav"\n'
     )
     done = _visemesh(
         "live", "session", "--file", "session/heard.wav", "--print", "--record", "take",
