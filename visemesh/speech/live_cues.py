@@ -5,15 +5,16 @@ shows the one before; live, a viseme is known only once the recogniser hears its
 same rules are kept where they can be (docs/method.md, "Live"):
 
 - the phones become visemes through the same inventory table, equal neighbours merged;
-- a keyframe sits at each viseme segment's start; the page eases to it from the shape it shows
-  over one frame with the session's interpolation (the offline ease spans the interval between
-  two keyframes, which live is not known until the second one is heard);
-- the flicker rule: the newest segment is shown only once it has lasted ``settle_frames``
-  frames of the audio heard (one by default: the offline rule's two frames would add a frame
-  of delay to every cue), unless it holds a closure phone (P, B, M, F, V): those are sent at
-  once, and the page holds their full weight for at least a frame;
-- a segment the recogniser later revises is sent again: each cue says which audio time it
-  starts at, the newest cue wins.
+- the newest segment (the phone being spoken now, `PhoneStream.tail`, after what the
+  utterance's hypothesis holds) is what the face shows: a cue goes out each time its viseme
+  changes, with the segment's start in the audio;
+- the page eases to each cue from the shape it shows over one frame with the session's
+  interpolation (the offline ease spans the interval between two keyframes, which live is not
+  known until the second one is heard), and holds a closure's (P, B, M, F, V) full weight a
+  frame before the next ease;
+- the flicker rule: a new viseme may be asked to stay the newest for ``settle_s`` of the
+  audio before it is sent (0 by default: each 10 ms it adds delays every cue), closures and
+  the rest after an utterance excepted.
 
 `LiveCues.update` turns `visemesh.speech.streaming.PhoneStream`'s phones into new cues;
 `final_phones` makes the take's last phones contiguous phones for the offline stages (the
@@ -30,8 +31,8 @@ from visemesh.speech.timeline import viseme_segments
 class LiveCues:
     """Cues ``{time_s, viseme, phone, closure, heard_s}`` from successive phone hypotheses.
 
-    table : phone -> viseme (the session inventory's, `inventory_of`).
-    fps   : the session's frame rate; settle_frames : the live flicker rule.
+    table    : phone -> viseme (the session inventory's, `inventory_of`).
+    settle_s : the live flicker rule (see the module's docstring).
     """
 
     def __init__(self, table: dict[str, str], settle_s: float = 0.0) -> None:

@@ -83,13 +83,14 @@ def run_take(
                 origin = clock() - heard_s
                 on_start(origin * 1000)
             parts.append(np.asarray(block, dtype=np.int16))
-            phones = stream.feed(block)
-            emit(cues.update(phones, stream.heard_s, stream.speaking, stream.tail))
+            stream.feed(block)
+            emit(cues.update(stream.recent(), stream.heard_s, stream.speaking, stream.tail))
     except KeyboardInterrupt:
         interrupted = True
     if origin is None:
         origin = clock()
-    emit(cues.update(stream.stop(), stream.heard_s, False))  # the face to rest at once
+    stream.stop()
+    emit(cues.update(stream.recent(), stream.heard_s, False))  # the face to rest at once
     phones = stream.finish()
     pcm = np.concatenate(parts) if parts else np.zeros(0, dtype=np.int16)
     return Take(

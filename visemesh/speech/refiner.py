@@ -29,14 +29,15 @@ READ_AHEAD_WORDS = 60  # the most words of the text one utterance is looked for 
 
 
 class Refiner:
-    """Utterances in (`submit`), their phones out (`results`: id -> phones) as they are done."""
+    """Utterances in (`submit`), their phones out (`phones_of`) as they are done."""
 
     def __init__(self, text: str | None = None) -> None:
         self._worker = Worker("visemesh.speech.refiner", {"text": text})
 
-    @property
-    def results(self) -> dict[int, list[dict]]:
-        return {k: v["phones"] for k, v in list(self._worker.results.items())}
+    def phones_of(self, index: int) -> list[dict] | None:
+        """The utterance's phones, or None until the worker has answered."""
+        answer = self._worker.results.get(index)
+        return None if answer is None else answer["phones"]
 
     def submit(self, pcm: np.ndarray) -> int:
         return self._worker.submit({}, pcm)

@@ -102,24 +102,34 @@ class PhoneStream:
     @property
     def final(self) -> list[dict]:
         """The phones of the finished utterances (refined where the refiner has answered)."""
-        out: list[dict] = []
-        results = self._refiner.results if self._refiner is not None else {}
-        for start_s, phones, index in self._utterances:
-            if index in results:
-                phones = [
-                    dict(p, start_s=round(start_s + p["start_s"], 6),
-                         end_s=round(start_s + p["end_s"], 6))
-                    for p in results[index]
-                ]  # fmt: skip
-            out += phones
-        return out
+        return [p for k in range(len(self._utterances)) for p in self._utterance_phones(k)]
+
+    def recent(self, count: int = 8) -> list[dict]:
+        """The last ``count`` phones heard, or more (what the live cues need: `phones` grows
+        with the take, and is read only at its end)."""
+        out = list(self.current)
+        k = len(self._utterances)
+        while len(out) < count and k > 0:
+            k -= 1
+            out = self._utterance_phones(k) + out
+        return out[-count:] if len(out) > count else out
+
+    def _utterance_phones(self, k: int) -> list[dict]:
+        start_s, phones, index = self._utterances[k]
+        refined = self._refiner.phones_of(index) if index is not None else None
+        if refined is None:
+            return phones
+        return [
+            dict(p, start_s=round(start_s + p["start_s"], 6), end_s=round(start_s + p["end_s"], 6))
+            for p in refined
+        ]
 
     @property
     def phones(self) -> list[dict]:
         return self.final + self.current
 
-    def feed(self, block: np.ndarray) -> list[dict]:
-        """Take ``block`` ((n,) int16 at 16 kHz); return `phones`."""
+    def feed(self, block: np.ndarray) -> None:
+        """Take ``block`` ((n,) int16 at 16 kHz)."""
         block = np.asarray(block, dtype=np.int16).ravel()
         keep = int(TAIL_S * RATE)
         self._window = np.concatenate([self._window, block])[-keep:]
@@ -132,7 +142,6 @@ class PhoneStream:
         if changed and self._utterance_start is not None:
             self.current = self._hypothesis()
         self.tail = self._tail() if self._utterance_start is not None else None
-        return self.phones
 
     def stop(self) -> list[dict]:
         """The audio has ended: the current utterance is decoded to its end; return `phones`."""

@@ -30,6 +30,7 @@ class Worker:
     def __init__(self, module: str, setup: dict) -> None:
         self.results: dict[int, dict] = {}
         self._sent = 0
+        self._finished = False  # the worker's answers have ended (it is gone)
         self._done = threading.Condition()
         try:
             self._process = subprocess.Popen(
@@ -89,7 +90,7 @@ class Worker:
         """Wait up to ``timeout_s`` for every request submitted (or for the worker's end)."""
         with self._done:
             self._done.wait_for(
-                lambda: len(self.results) >= self._sent or getattr(self, "_finished", False),
+                lambda: len(self.results) >= self._sent or self._finished,
                 timeout=timeout_s,
             )
 
