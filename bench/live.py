@@ -18,7 +18,8 @@ for the page) recognises it without the transcript. Figures:
 - closures: the offline P, B, M whose frames (one frame of slack) reach the closed-lips viseme's
   full weight on the take's timeline, for both;
 - shown: every 10 ms of the audio, whether the last cue to have reached the client is the
-  viseme being said then (no allowance for the lag: what a viewer sees).
+  viseme being said then (no allowance for the lag: what a viewer sees); and the P, B, M that
+  got a closed-lips cue while said (the latency's window).
 
 Targets: latency p50 <= 60 ms, p95 <= 100 ms; agreement >= 75 %; every P, B, M closed.
 
@@ -132,6 +133,7 @@ def main(data: Path) -> int:
     seen_same = seen = 0
     cues_sent, audio_s = [], 0.0
     run_agree = run_frames = run_closures = run_closed = 0
+    shown_shut = shown_bilabials = 0
     with tempfile.TemporaryDirectory() as folder:
         for meta_path in sorted(data.glob("*/*.phones.json")):
             meta = json.loads(meta_path.read_text(encoding="utf-8"))
@@ -147,6 +149,9 @@ def main(data: Path) -> int:
             audio_s += take.duration_s
             lat = latencies(offline, cues, arrival, table)
             all_latency += lat
+            spoken = [p for p in offline if p["phone"] != "sil"]
+            shut = [np.isfinite(x) for x, p in zip(lat, spoken) if p["phone"] in BILABIALS]
+            shown_shut, shown_bilabials = shown_shut + sum(shut), shown_bilabials + len(shut)
             args = (table, visemes, FPS, "sine", TimelineParams())
             ours = timeline_weights(take.phones, *args)[0]
             truth = timeline_weights(offline, *args)[0]
@@ -189,6 +194,10 @@ def main(data: Path) -> int:
     print(
         f"against the offline run on the same input (no transcript{'; --text: with it' if WITH_TEXT else ''}): "
         f"agreement {run_agree / run_frames:.1%}, P/B/M closed {run_closed} of {run_closures}"
+    )
+    print(
+        f"on the face as it was shown: {shown_shut} of {shown_bilabials} P, B, M got a "
+        f"closed-lips cue while said (from 60 ms before to 100 ms after)"
     )
     return 0 if p50 <= 60 and p95 <= 100 and share >= 0.75 and n_closed == n_closures else 1
 
