@@ -224,9 +224,13 @@ def coerce(value: Any, annotation: Any, where: str) -> Any:
 
 
 def toml_value(value: Any) -> str:
-    """A value as session.toml spells it, for messages."""
+    """A value as session.toml spells it (for messages, and a take's session.toml)."""
     if isinstance(value, (list, tuple)):
         return "[" + ", ".join(toml_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return (
+            "{" + ", ".join(f"{json_string(k)} = {toml_value(v)}" for k, v in value.items()) + "}"
+        )
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, str):

@@ -88,6 +88,10 @@ def live(args: argparse.Namespace) -> int:
     )
     if args.file is not None and not args.file.is_file():
         raise InputError(f"{args.file}: no such audio file; pass a recording to --file")
+    if args.record is not None:
+        from visemesh.speech.live_take import check_record_folder
+
+        check_record_folder(args.record)  # before the take: it cannot be heard again
     text = None
     if args.text is not None:
         try:

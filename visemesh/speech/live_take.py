@@ -115,6 +115,15 @@ def write_wav(path: Path, pcm: np.ndarray) -> None:
         out.writeframes(np.asarray(pcm, dtype="<i2").tobytes())
 
 
+def check_record_folder(folder: Path) -> None:
+    """Refuse, before a take begins, a ``--record`` folder that is not new or empty."""
+    folder = Path(folder)
+    if folder.exists() and (not folder.is_dir() or any(folder.iterdir())):
+        from pipeline import InputError
+
+        raise InputError(f"{folder}: not empty; --record needs a new or empty folder")
+
+
 def write_take(
     folder: Path,
     take: Take,
@@ -127,22 +136,24 @@ def write_take(
 
     session_toml : the take's session.toml text (the session's, with [speech] naming the
                    take's audio and labels). cues_tsv : `take_cues_tsv`.
-    The session's own files are linked (copied across file systems), the session's speech left
-    out; the folder appears complete or not at all (written beside it, then renamed).
+    The session's files are copied, not linked: the take's own files are written fresh beside
+    them, and nothing written into the take (a capture taken again, say) may reach the
+    session's captures. The folder appears complete or not at all (written beside it, then
+    renamed).
     """
     folder = Path(folder)
-    if folder.exists() and any(folder.iterdir()):
-        from pipeline import InputError
-
-        raise InputError(f"{folder}: not empty; --record needs a new or empty folder")
+    check_record_folder(folder)
     partial = folder.with_name(folder.name + ".partial")
     shutil.rmtree(partial, ignore_errors=True)
     skip = {folder.resolve(), partial.resolve()}
+    written = {"session.toml", TAKE_AUDIO, TAKE_LABELS, TAKE_CUES, TAKE_LOG}
+    top = Path(session_folder).resolve()
 
     def ignore(directory: str, names: list[str]) -> list[str]:
-        return [n for n in names if (Path(directory) / n).resolve() in skip]
+        here = Path(directory).resolve()
+        return [n for n in names if (here / n).resolve() in skip or (here == top and n in written)]
 
-    shutil.copytree(session_folder, partial, ignore=ignore, copy_function=_link_or_copy)
+    shutil.copytree(session_folder, partial, ignore=ignore)
     (partial / "session.toml").write_text(session_toml, encoding="utf-8")
     write_wav(partial / TAKE_AUDIO, take.pcm)
     (partial / TAKE_LABELS).write_text(
@@ -153,10 +164,3 @@ def write_take(
     if folder.exists():
         folder.rmdir()
     os.replace(partial, folder)
-
-
-def _link_or_copy(source: str, target: str) -> None:
-    try:
-        os.link(source, target)
-    except OSError:
-        shutil.copy2(source, target)

@@ -141,6 +141,39 @@ def test_a_recorded_take_renders_offline_with_the_cues_it_recorded(tmp_path):
     assert not (tmp_path / "workspace" / "out" / "talk").exists()
 
 
+def test_recording_a_take_leaves_the_session_it_came_from_as_it_was(tmp_path):
+    """The take's session.toml and speech.wav have the names of the session's own: they are
+    written fresh, never through a link to the session's files."""
+    import tomllib
+
+    from visemesh.speech.audio import read_audio
+    from visemesh.speech.voice import to_pcm16
+
+    session = tmp_path / "session"
+    (session / "scans").mkdir(parents=True)
+    write_wav(session / "speech.wav", to_pcm16(*read_audio(shared_data(*UTTERANCE))))
+    (session / "scans" / "sil.ply").write_bytes(b"ply\nformat ascii 1.0\nend_header\n")
+    (session / "session.toml").write_text(
+        '[session]\nname = "talk"\n\n[speech]\npronunciations = { zorblat = "Z AO R B L AE T" }\n'
+    )
+    before = {p: p.read_bytes() for p in session.rglob("*") if p.is_file()}
+    done = _visemesh("live", "session", "--file", "session/speech.wav", "--print",
+                     "--record", "take", cwd=tmp_path)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert {p: p.read_bytes() for p in session.rglob("*") if p.is_file()} == before
+    take = tmp_path / "take"
+    assert (take / "scans" / "sil.ply").stat().st_ino != (
+        session / "scans" / "sil.ply"
+    ).stat().st_ino
+    written = tomllib.loads((take / "session.toml").read_text())
+    assert written["speech"]["pronunciations"] == {"zorblat": "Z AO R B L AE T"}
+    assert written["speech"]["labels"] == "phones.json"
+    # a folder that is not empty is refused before anything is heard
+    done = _visemesh("live", "session", "--file", "session/speech.wav", "--print",
+                     "--record", "take", cwd=tmp_path)  # fmt: skip
+    assert done.returncode == 2 and "not empty" in done.stderr and done.stdout == ""
+
+
 def test_the_words_of_a_text_an_utterance_holds_are_found_from_where_the_reading_is():
     from visemesh.speech.audio import read_audio
     from visemesh.speech.lexicon import tokenise
