@@ -126,6 +126,16 @@ def closed(offline: list[dict], weights: np.ndarray, column: int) -> tuple[int, 
     return n, hit
 
 
+def against(ours: list[dict], reference: list[dict], table: dict, visemes: list[str]) -> tuple:
+    """(frames whose dominant viseme is the reference's, frames, the reference's P, B, M,
+    those closed on ours): the take's phones against a reference's, on their timelines."""
+    args = (table, visemes, FPS, "sine", TimelineParams())
+    mine, theirs = timeline_weights(ours, *args)[0], timeline_weights(reference, *args)[0]
+    n = min(len(mine), len(theirs))
+    same = int((mine[:n].argmax(1) == theirs[:n].argmax(1)).sum())
+    return (same, n, *closed(reference, mine, visemes.index(table["P"])))
+
+
 def main(data: Path) -> int:
     visemes, _, table = inventory_table("mpeg4")
     visemes = list(visemes)
@@ -152,19 +162,11 @@ def main(data: Path) -> int:
             spoken = [p for p in offline if p["phone"] != "sil"]
             shut = [np.isfinite(x) for x, p in zip(lat, spoken) if p["phone"] in BILABIALS]
             shown_shut, shown_bilabials = shown_shut + sum(shut), shown_bilabials + len(shut)
-            args = (table, visemes, FPS, "sine", TimelineParams())
-            ours = timeline_weights(take.phones, *args)[0]
-            truth = timeline_weights(offline, *args)[0]
-            n = min(len(ours), len(truth))
-            same = int((ours[:n].argmax(1) == truth[:n].argmax(1)).sum())
+            same, n, c, h = against(take.phones, offline, table, visemes)
             agree, frames = agree + same, frames + n
-            c, h = closed(offline, ours, visemes.index(table["P"]))
             n_closures, n_closed = n_closures + c, n_closed + h
-            run = timeline_weights(same_input, *args)[0]
-            m = min(len(ours), len(run))
-            like_run = int((ours[:m].argmax(1) == run[:m].argmax(1)).sum())
+            like_run, m, rc, rh = against(take.phones, same_input, table, visemes)
             run_agree, run_frames = run_agree + like_run, run_frames + m
-            rc, rh = closed(same_input, ours, visemes.index(table["P"]))
             run_closures, run_closed = run_closures + rc, run_closed + rh
             same_now, moments = shown_agreement(offline, cues, arrival, table, take.duration_s)
             seen_same, seen = seen_same + same_now, seen + moments

@@ -12,13 +12,11 @@ cues as Rhubarb TSV lines for other programs; ``--record DIR`` keeps the take as
 from __future__ import annotations
 
 import argparse
-import json
 import sys
-import threading
 import time
 from pathlib import Path
 
-from pipeline import InputError, PipelineError
+from pipeline import InputError
 
 SETUP = "live needs audio: pass --mic (a microphone) or --file speech.wav [--realtime]"
 
@@ -65,11 +63,7 @@ def handle_live(args: argparse.Namespace) -> int:
     if not args.mic and args.file is None:
         print(f"visemesh: error: {SETUP}", file=sys.stderr)
         return 2
-    try:
-        return live(args)
-    except PipelineError as exc:
-        print(f"visemesh: error: {exc}", file=sys.stderr)
-        return exc.exit_code
+    return live(args)  # the command line prints a PipelineError as one line
 
 
 def live(args: argparse.Namespace) -> int:
@@ -208,14 +202,12 @@ class TsvPrinter:
 
         self._shapes = TABLES["rhubarb"]
         self._last: tuple[float, str] | None = None
-        self._lock = threading.Lock()
 
     def cue(self, cue: dict) -> None:
         shape = self._shapes[cue["phone"]]
-        with self._lock:
-            if self._last is not None and (shape == self._last[1] or cue["time_s"] < self._last[0]):
-                return
-            self._last = (cue["time_s"], shape)
+        if self._last is not None and (shape == self._last[1] or cue["time_s"] < self._last[0]):
+            return
+        self._last = (cue["time_s"], shape)
         print(f"{cue['time_s']:.2f}\t{shape}", flush=True)
 
 
@@ -243,7 +235,7 @@ def take_log(take, server) -> dict:
                 "p95": float(np.percentile(latencies, 95)),
                 "count": len(latencies),
             }
-    return json.loads(json.dumps(log))
+    return log
 
 
 def take_session_toml(session, folder: Path) -> str:

@@ -12,14 +12,14 @@ runs the scripts it names, so the page works from disk and served alike.
 from __future__ import annotations
 
 import base64
-import io
 import json
-import wave
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from visemesh.speech.audio import pcm16_wav_bytes
 
 PAGE_FILES = ("index.html", "player.js")
 WAVEFORM_BINS = 1800  # min/max pairs across the scrubber
@@ -38,14 +38,7 @@ def _mono(samples: np.ndarray) -> np.ndarray:
 
 def wav_bytes(samples: np.ndarray, rate: int) -> bytes:
     """Mono 16-bit PCM WAV of samples (n,) or (n, channels) in [-1, 1] (channels averaged)."""
-    pcm = np.round(np.clip(_mono(samples), -1.0, 1.0) * 32767).astype("<i2")
-    out = io.BytesIO()
-    with wave.open(out, "wb") as w:
-        w.setnchannels(1)
-        w.setsampwidth(2)
-        w.setframerate(int(rate))
-        w.writeframes(pcm.tobytes())
-    return out.getvalue()
+    return pcm16_wav_bytes(np.round(np.clip(_mono(samples), -1.0, 1.0) * 32767), rate)
 
 
 def waveform(samples: np.ndarray, bins: int = WAVEFORM_BINS) -> list[float]:

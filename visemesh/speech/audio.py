@@ -12,6 +12,7 @@ functions use it to refuse a bad recording before anything runs.
 
 from __future__ import annotations
 
+import io
 import wave
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,6 +43,17 @@ class AudioInfo:
     rate: int
     channels: int
     exact: bool
+
+
+def pcm16_wav_bytes(pcm: np.ndarray, rate: int) -> bytes:
+    """A mono 16-bit PCM WAV file of (n,) int16 samples, as bytes."""
+    out = io.BytesIO()
+    with wave.open(out, "wb") as w:
+        w.setnchannels(1)
+        w.setsampwidth(2)
+        w.setframerate(int(rate))
+        w.writeframes(np.asarray(pcm, dtype="<i2").tobytes())
+    return out.getvalue()
 
 
 def read_audio(path: Path) -> tuple[np.ndarray, int]:

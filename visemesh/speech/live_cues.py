@@ -38,7 +38,7 @@ class LiveCues:
     def __init__(self, table: dict[str, str], settle_s: float = 0.0) -> None:
         self._table = table
         self.settle_s = settle_s
-        self._last: tuple[float, str] | None = None  # (time_s, viseme) of the newest cue sent
+        self._shown: str | None = None  # the viseme of the newest cue sent
         self._candidate: tuple[str, float] | None = None  # the newest viseme, and since when
         self.sent: list[dict] = []
 
@@ -74,7 +74,7 @@ class LiveCues:
             self._candidate = (viseme, heard_s)
         steady = heard_s - self._candidate[1] >= self.settle_s - 1e-9
         at_rest = not speaking and newest["phones"] == [SILENCE]
-        if self._last is not None and self._last[1] == viseme:
+        if viseme == self._shown:
             return []
         if not (steady or newest["closures"] or at_rest):
             return []
@@ -87,13 +87,9 @@ class LiveCues:
                 "heard_s": round(heard_s, 6),
             }
         ]
-        self._last = self._key(newest)
+        self._shown = viseme
         self.sent += new
         return new
-
-    @staticmethod
-    def _key(segment: dict) -> tuple[float, str]:
-        return (round(segment["start_s"], 6), segment["viseme"])
 
 
 def final_phones(phones: list[dict], duration_s: float) -> list[dict]:

@@ -15,13 +15,13 @@ import json
 import os
 import shutil
 import time
-import wave
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from visemesh.speech.audio import pcm16_wav_bytes
 from visemesh.speech.cues import rhubarb_cues, rhubarb_tsv
 from visemesh.speech.live_cues import LiveCues, final_phones
 from visemesh.speech.streaming import PhoneStream
@@ -40,7 +40,6 @@ class Take:
     cues: list[dict]  # every cue sent, with "decided_s" (seconds after its first sample)
     interrupted: bool = False
     seconds: float = 0.0  # wall-clock length of the take
-    extra: dict = field(default_factory=dict)
 
     @property
     def duration_s(self) -> float:
@@ -108,11 +107,8 @@ def take_cues_tsv(take: Take, min_segment_frames: float, fps: float) -> str:
 
 
 def write_wav(path: Path, pcm: np.ndarray) -> None:
-    with wave.open(str(path), "wb") as out:
-        out.setnchannels(1)
-        out.setsampwidth(2)
-        out.setframerate(RATE)
-        out.writeframes(np.asarray(pcm, dtype="<i2").tobytes())
+    """(n,) int16 samples at 16 kHz as a WAV file."""
+    Path(path).write_bytes(pcm16_wav_bytes(pcm, RATE))
 
 
 def check_record_folder(folder: Path) -> None:

@@ -139,13 +139,13 @@ class PhoneStream:
         changed = False
         for start in range(0, whole, VAD_SAMPLES):
             changed |= self._frame(pcm[start : start + VAD_SAMPLES])
-        if changed and self._utterance_start is not None:
+        if changed and self.speaking:
             self.current = self._hypothesis()
-        self.tail = self._tail() if self._utterance_start is not None else None
+        self.tail = self._tail() if self.speaking else None
 
     def stop(self) -> list[dict]:
         """The audio has ended: the current utterance is decoded to its end; return `phones`."""
-        if self._utterance_start is not None:
+        if self.speaking:
             self._end_utterance()
         return self.phones
 

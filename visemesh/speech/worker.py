@@ -48,10 +48,6 @@ class Worker:
         self._writer = threading.Thread(target=self._write, name=f"{module}-writer", daemon=True)
         self._writer.start()
 
-    @property
-    def alive(self) -> bool:
-        return self._process is not None and self._process.poll() is None
-
     def submit(self, request: dict, pcm: np.ndarray) -> int:
         """Queue one request with its audio ((n,) int16); return its id at once."""
         index = self._sent
