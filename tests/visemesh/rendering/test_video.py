@@ -22,12 +22,13 @@ def test_x264_is_given_its_features_less_avx512(tmp_path, monkeypatch):
     flags = x264_cpu_flags()
     assert flags is not None, "the libx264 inside PyAV's wheel was not found"
     assert not flags & X264_CPU_AVX512
-    # and leaving AVX-512 out changes no byte of the stream: the same as x264's own choice
+    # and the code it runs gives x264's portable C code's bytes (asm=0). Not compared with
+    # x264's own choice: that includes the AVX-512 code, whose stream differs now and then.
     imgs = [read_frame(p) for p in frame_files(write_frames(tmp_path / "f", 8))]
     encode_video(tmp_path / "pinned.mp4", imgs, 25, None, 0, "mono", Params())
-    monkeypatch.setattr(video, "x264_cpu_flags", lambda: None)
-    encode_video(tmp_path / "auto.mp4", imgs, 25, None, 0, "mono", Params())
-    assert (tmp_path / "pinned.mp4").read_bytes() == (tmp_path / "auto.mp4").read_bytes()
+    monkeypatch.setattr(video, "x264_cpu_flags", lambda: 0)
+    encode_video(tmp_path / "portable.mp4", imgs, 25, None, 0, "mono", Params())
+    assert (tmp_path / "pinned.mp4").read_bytes() == (tmp_path / "portable.mp4").read_bytes()
 
 
 def test_decoded_frames_keep_order_and_colour(tmp_path):
