@@ -10,10 +10,11 @@ its first sample, on pocketsphinx's 10 ms frames (`FRAME_S`).
 from __future__ import annotations
 
 import re
+from collections.abc import Iterable
 
 import numpy as np
 
-from visemesh.speech.phonemes import SILENCE, to_arpabet
+from visemesh.speech.phonemes import ARPABET, SILENCE, to_arpabet
 
 FRAME_S = 0.01  # pocketsphinx's frame period (frate 100)
 
@@ -79,34 +80,74 @@ def _fsg_decode(decoder, raw: bytes, words: list[str], optional: set[str]) -> bo
     return decoder.hyp() is not None
 
 
-def prefix_grammar(words: list[str]) -> str:
-    """A JSGF grammar accepting any first part of ``words`` (at least the first word), in
-    order: each word's successors nested in an optional."""
+def prefix_grammar(words: list[str], starts: int = 1) -> str:
+    """A JSGF grammar accepting a first part of ``words`` (at least one word) in order, or of
+    what follows any of the first ``starts`` of them (a reader's place is not always where it
+    was thought to be)."""
+    runs = " | ".join(f"( {_first_parts(words[first:])} )" for first in range(starts))
+    return f"#JSGF V1.0;\ngrammar reading;\npublic <utterance> = {runs} ;\n"
+
+
+def _first_parts(words: list[str]) -> str:
+    # a JSGF rule body for any first part of the words: each one's successors in an optional
     body = ""
     for word in reversed(words):
         body = f"{word} [ {body} ]" if body else word
-    return f"#JSGF V1.0;\ngrammar reading;\npublic <utterance> = {body} ;\n"
+    return body
 
 
-def spoken_prefix(decoder, pcm: np.ndarray, words: list[str]) -> int | None:
-    """How many of ``words``, from the first, the audio holds (`prefix_grammar`), or None where
-    no path is found. The words must be in the decoder's dictionary."""
+# The dictionary words standing for phones in `phone_run_grammar` (no text word has "_").
+PHONE_WORD_PREFIX = "phone_"
+
+
+def add_phone_words(decoder, phones: Iterable[str] = ARPABET) -> None:
+    """Add to the decoder's dictionary one word per phone (ARPAbet), pronounced as it."""
+    for phone in phones:
+        decoder.add_word(PHONE_WORD_PREFIX + phone.lower(), phone, True)
+
+
+def phone_run_grammar(phones: list[str]) -> str:
+    """A JSGF grammar accepting any run of ``phones`` in order: from any of them to any later
+    one, each a word of `add_phone_words`."""
+    words = [PHONE_WORD_PREFIX + phone.lower() for phone in phones]
+    runs = [f"( {_first_parts(words[first:])} )" for first in range(len(words))]
+    return f"#JSGF V1.0;\ngrammar run;\npublic <run> = {' | '.join(runs)} ;\n"
+
+
+def spoken_prefix(
+    decoder, pcm: np.ndarray, words: list[str], starts: int = 1
+) -> tuple[int, int] | None:
+    """Which of ``words`` the audio holds (`prefix_grammar`): (first, count), or None where no
+    path is found. The words must be in the decoder's dictionary."""
     try:
-        decoder.add_jsgf_string("reading", prefix_grammar(words))
+        decoder.add_jsgf_string("reading", prefix_grammar(words, starts))
         decoder.activate_search("reading")
         _decode(decoder, pcm.astype("<i2").tobytes())
     except (RuntimeError, ValueError):
         return None
     if decoder.hyp() is None:
         return None
-    return len(_segments(decoder))
+    run = [word for word, _, _ in segments(decoder)]
+    first = run_start(words, run, starts)
+    return None if first is None else (first, len(run))
 
 
-def _segments(decoder) -> list[tuple[str, float, float]]:
+def run_start(words: list[str], run: list[str], starts: int) -> int | None:
+    """Where ``run``, a `prefix_grammar` hypothesis's words, begins in ``words``: the first of
+    the ``starts`` places it may that it matches; None where none does (or it is empty)."""
+    for first in range(min(starts, len(words))):
+        if run and words[first : first + len(run)] == run:
+            return first
+    return None
+
+
+def segments(decoder) -> list[tuple[str, float, float]]:
+    """The words of the decoder's hypothesis, so far or final: [(word, start_s, end_s)],
+    silences, fillers and a pronunciation's variant number left out."""
     # "(NULL)" marks the grammar's empty transitions (a skipped optional word): not a word.
     return [
         (re.sub(r"\(\d+\)$", "", s.word), s.start_frame * FRAME_S, (s.end_frame + 1) * FRAME_S)
-        for s in decoder.seg()
+        for s in decoder.seg() or []
         if not s.word.startswith(("<", "[", "+", "(NULL)"))
     ]
 
@@ -133,7 +174,7 @@ def word_pass(
     if _align_text_decode(decoder, raw, words) or (
         optional and _fsg_decode(decoder, raw, words, optional)
     ):
-        return _segments(decoder)
+        return segments(decoder)
     return None
 
 

@@ -16,16 +16,17 @@ do not align, the utterance's words are recognised as without a text, and the pl
 text found again from them (`resume_at`).
 
 Its setup is ``{"text"}`` (null for none); each request an utterance's audio, each answer
-``{"phones"}`` (times from the utterance's first sample).
+``{"phones", "cursor"}`` (times from the utterance's first sample; the place in the text after
+it, which the live face's `reading.TextFollower` takes where it has lost its own).
 """
 
 from __future__ import annotations
 
+from difflib import SequenceMatcher
+
 import numpy as np
 
 from visemesh.speech.worker import Worker, serve
-
-READ_AHEAD_WORDS = 60  # the most words of the text one utterance is looked for in
 
 
 class Refiner:
@@ -39,6 +40,13 @@ class Refiner:
         answer = self._worker.results.get(index)
         return None if answer is None else answer["phones"]
 
+    def reading_of(self, index: int) -> tuple[int, bool | None] | None:
+        """With a text, the place in it after the utterance (words read before the next) and
+        whether the utterance was read from it (None: too few words to tell); None until the
+        worker has answered."""
+        answer = self._worker.results.get(index)
+        return None if answer is None else (answer["cursor"], answer["read"])
+
     def submit(self, pcm: np.ndarray) -> int:
         return self._worker.submit({}, pcm)
 
@@ -49,12 +57,17 @@ class Refiner:
         self._worker.close()
 
 
+# How far the words the language model recognises in an utterance must agree with the
+# text's words found in it (difflib's ratio, 2 * matches / both lengths) for it to count as
+# read from the text: the search for the text's words finds some in any speech.
+WORDS_AGREE = 0.3
+VERDICT_WORDS = 3  # the fewest words recognised in an utterance that can tell it was not read
+
+
 def resume_at(words: list[str], heard: list[str], cursor: int, reach: int = 8) -> int:
     """Where the text goes on after an utterance whose words were recognised as ``heard``:
     just after the last of them that matches, in order, one of the text's next
     ``2 * len(heard) + reach`` words; ``cursor`` where none does."""
-    from difflib import SequenceMatcher
-
     window = words[cursor : cursor + 2 * len(heard) + reach]
     blocks = SequenceMatcher(None, heard, window, autojunk=False).get_matching_blocks()
     matched = [b for b in blocks if b.size]
@@ -64,43 +77,53 @@ def resume_at(words: list[str], heard: list[str], cursor: int, reach: int = 8) -
 def refine(setup: dict):
     """The worker's side: the function that answers each utterance (`serve`)."""
     from visemesh.speech.alignment import Params, kept_decoder, segment_audio
-    from visemesh.speech.lexicon import pronounce, tokenise
+    from visemesh.speech.lexicon import tokenise
+    from visemesh.speech.reading import READ_AHEAD_WORDS, reading_decoder, reading_window
     from visemesh.speech.recogniser import spoken_prefix
 
     params, decoders = Params(), {}
     words = tokenise(setup["text"]) if setup.get("text") else []
     place = {"cursor": 0}
     if words:
-        decoder = kept_decoder(decoders, with_lm=False)
-        for word, phones in sorted(pronounce(words, decoder.lookup_word, {})[0].items()):
-            decoder.add_word(word, phones, True)
+        decoders[False] = reading_decoder(words)  # the alignments' decoder too
 
     def answer(request: dict, pcm: np.ndarray) -> dict:
-        cursor, phones = place["cursor"], None
-        if cursor < len(words):
-            ahead = words[cursor : cursor + READ_AHEAD_WORDS]
-            count = spoken_prefix(kept_decoder(decoders, with_lm=False), pcm, ahead)
-            if count:
-                aligned, how = segment_audio(
-                    pcm, params, " ".join(ahead[:count]), decoders=decoders
-                )
+        # the words the language model hears, aligned: the utterance's phones unless it is
+        # read from the text
+        phones, report = segment_audio(pcm, params, decoders=decoders)
+        cursor, read = place["cursor"], None
+        if not words:
+            return _answer(phones, cursor, read)
+        heard = report["recognised"].split() if report["recognised"] else []
+        base, starts = reading_window(cursor)
+        ahead = words[base : base + READ_AHEAD_WORDS]
+        found = spoken_prefix(kept_decoder(decoders, with_lm=False), pcm, ahead, starts)
+        if found is not None and heard:
+            first, count = found
+            run = ahead[first : first + count]
+            if SequenceMatcher(None, heard, run, autojunk=False).ratio() >= WORDS_AGREE:
+                aligned, how = segment_audio(pcm, params, " ".join(run), decoders=decoders)
                 # a chunk aligned only at the widest beam (a hoarse voice) still aligned
                 if all(c["result"] != "spread evenly" for c in how["chunks"]):
-                    phones, place["cursor"] = aligned, cursor + count
-        if phones is None:
-            phones, report = segment_audio(pcm, params, decoders=decoders)
-            if cursor < len(words) and report["recognised"]:
-                # lost the place (a word the reader skipped, one the prefix missed): found
-                # again after the last recognised word that the text's next words hold
-                place["cursor"] = resume_at(words, report["recognised"].split(), cursor)
-        spoken = [
-            {"start_s": p["start_s"], "end_s": p["end_s"], "phone": p["phone"]}
-            for p in phones
-            if p["phone"] != "sil"
-        ]
-        return {"phones": spoken}
+                    phones, read, place["cursor"] = aligned, True, base + first + count
+        if not read and heard:
+            # not read where it was thought (a word skipped, a sentence added): the place is
+            # found again after the last recognised word that the text's next words hold
+            place["cursor"] = resume_at(words, heard, cursor)
+            # too few words to tell (a cough taken for a word, "yes"): no word on it
+            read = False if len(heard) >= VERDICT_WORDS else None
+        return _answer(phones, place["cursor"], read)
 
     return answer
+
+
+def _answer(phones: list[dict], cursor: int, read: bool | None) -> dict:
+    spoken = [
+        {"start_s": p["start_s"], "end_s": p["end_s"], "phone": p["phone"]}
+        for p in phones
+        if p["phone"] != "sil"
+    ]
+    return {"phones": spoken, "cursor": cursor, "read": read}
 
 
 if __name__ == "__main__":

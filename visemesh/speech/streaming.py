@@ -14,6 +14,10 @@ is decoded on its own, as a whole utterance, by a second decoder; ending that ut
 its last phone part of the result, about 30 ms after it began. It is a guess from little
 context, which the utterance's hypothesis corrects when it catches up.
 
+With ``text`` (what the speaker reads), the phone being spoken now is found among the phones
+the text says come next (`visemesh.speech.reading.TextFollower`, which follows the place in
+the text), the phone decoder's guess kept for where the utterance is not found in the text.
+
 With ``refine``, each finished utterance is also segmented as the offline stage does (words
 from the language model, their phones aligned: `visemesh.speech.refiner`, in a worker process),
 and its phones replace the phone decoder's once they come back (aligned with the words of
@@ -70,9 +74,11 @@ class PhoneStream:
     ) -> None:
         import webrtcvad
 
+        from visemesh.speech.reading import TextFollower
         from visemesh.speech.refiner import Refiner
 
         self._refiner = Refiner(text) if refine else None
+        self._follower = TextFollower(text) if text else None
         self._utterances: list[tuple[float, list[dict], int | None]] = []  # (start_s, phones, id)
         self._audio: list[np.ndarray] = []  # the current utterance's samples
 
@@ -171,17 +177,39 @@ class PhoneStream:
             self._utterance_start = self._samples - len(pre_roll)
             self._decoder.start_utt()
             self._decoder.process_raw(pre_roll.astype("<i2").tobytes(), False, False)
+            if self._follower is not None:
+                self._follow_refiner()
+                self._follower.begin(pre_roll)
             self._quiet = 0
             return True
         self._decoder.process_raw(raw, False, False)
+        if self._follower is not None:
+            self._follower.feed(frame)
         self._audio.append(frame)
         self._quiet = 0 if speech else self._quiet + 1
         if self._quiet >= self._pause_frames:
             self._end_utterance()
         return True
 
+    def _follow_refiner(self) -> None:
+        # the refiner's word on the last utterance: the place in the text after it (found
+        # again from the recognised words where the follower lost it); and on the newest one
+        # it could tell, whether the speaker reads the text
+        if self._refiner is None or not self._utterances:
+            return
+        reading = self._refiner.reading_of(self._utterances[-1][2])
+        if reading is not None:
+            self._follower.move_to(reading[0])
+        for _, _, index in reversed(self._utterances):
+            reading = self._refiner.reading_of(index)
+            if reading is not None and reading[1] is not None:
+                self._follower.following = reading[1]
+                return
+
     def _end_utterance(self) -> None:
         self._decoder.end_utt()
+        if self._follower is not None:
+            self._follower.end()
         index = None
         if self._refiner is not None:
             index = self._refiner.submit(np.concatenate(self._audio))
@@ -192,12 +220,17 @@ class PhoneStream:
         self._utterance_start = None
 
     def _tail(self) -> dict | None:
+        end = (self._samples + len(self._pending)) / RATE
+        start_s = end - len(self._window) / RATE
+        if self._follower is not None:
+            phone = self._follower.tail(self._window, start_s)
+            if phone is not None:
+                return phone
         decoder = self._tail_decoder
         decoder.start_utt()
         decoder.process_raw(self._window.astype("<i2").tobytes(), False, True)
         decoder.end_utt()
-        end = (self._samples + len(self._pending)) / RATE
-        phones = self._phones(decoder, end - len(self._window) / RATE)
+        phones = self._phones(decoder, start_s)
         return phones[-1] if phones else None
 
     def _hypothesis(self) -> list[dict]:

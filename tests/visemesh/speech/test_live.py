@@ -187,7 +187,10 @@ def test_the_words_of_a_text_an_utterance_holds_are_found_from_where_the_reading
     spoken = tokenise(meta["transcript"])
     # the text goes on after what this utterance says
     text = spoken + tokenise("and the next sentence of the book was never read aloud")
-    assert spoken_prefix(make_decoder(), pcm, text) == len(spoken)
+    assert spoken_prefix(make_decoder(), pcm, text) == (0, len(spoken))
+    # the place thought two words early: the reading is found where it begins
+    early = tokenise("said nobody") + text
+    assert spoken_prefix(make_decoder(), pcm, early, starts=4) == (2, len(spoken))
 
 
 def test_after_a_lost_place_the_reading_resumes_after_the_last_word_heard():
@@ -232,3 +235,76 @@ def test_a_file_holds_while_no_page_is_connected_and_resumes_where_it_was():
     assert next(blocks) == (b"b", 0.02)  # the next block, after the page came back
     assert time.monotonic() - start >= 0.25
     assert list(blocks) == [(b"c", 0.03)]
+
+
+def _utterance_and_pause() -> tuple[dict, np.ndarray]:
+    from visemesh.speech.audio import read_audio
+    from visemesh.speech.voice import to_pcm16
+
+    meta = json.loads(
+        shared_data(*UTTERANCE[:2], UTTERANCE[2].replace(".wav", ".phones.json")).read_text()
+    )
+    pcm = to_pcm16(*read_audio(shared_data(*UTTERANCE)))
+    return meta, np.concatenate([pcm, np.zeros(8000, "<i2")])  # the pause that ends it
+
+
+def _tails(stream, pcm: np.ndarray) -> list[dict]:
+    out = []
+    for start in range(0, len(pcm), 160):
+        stream.feed(pcm[start : start + 160])
+        if stream.tail is not None and (not out or stream.tail != out[-1]):
+            out.append(stream.tail)
+    return out
+
+
+OTHER_TEXT = "completely different words about a mountain railway and the trains upon it"
+
+
+def test_with_a_text_the_phone_spoken_now_is_one_the_text_says_comes_next():
+    from visemesh.speech.lexicon import tokenise
+    from visemesh.speech.streaming import PhoneStream
+
+    meta, pcm = _utterance_and_pause()
+    text = meta["transcript"] + " and the next sentence of the book was never read aloud"
+    reading = PhoneStream(text=text)
+    followed = _tails(reading, pcm)
+    follower = reading._follower
+    in_text = {p for word in tokenise(text) for p in follower._phones[word]}
+    # every phone shown was one of the text's (its next words are looked ahead to); the place
+    # moved past the words read
+    assert len(followed) >= 10
+    assert {t["phone"] for t in followed} <= in_text
+    assert follower.cursor == len(tokenise(meta["transcript"]))
+    # without the text the phone decoder chooses among all phones, and chooses others
+    assert {t["phone"] for t in _tails(PhoneStream(), pcm)} - in_text
+
+
+def test_speech_that_is_not_in_the_text_is_left_to_the_phone_decoder():
+    from visemesh.speech.streaming import PhoneStream
+
+    meta, pcm = _utterance_and_pause()
+    for text, read in ((meta["transcript"] * 2, True), (OTHER_TEXT, False)):
+        stream = PhoneStream(refine=True, text=text)
+        try:
+            _tails(stream, pcm)
+            stream._refiner.wait(60)  # the refiner's word on the first utterance
+            second = _tails(stream, pcm)
+        finally:
+            stream.finish()
+        assert stream._follower.following is read
+        if not read:
+            # the phone decoder's guesses: the follower shows nothing, and the place stays
+            assert second and stream._follower.tail(pcm[:2400], 0.0) is None
+            assert stream._follower.cursor == 0
+
+
+def test_the_refiner_tells_the_place_in_the_text_and_whether_it_was_read():
+    from visemesh.speech.lexicon import tokenise
+    from visemesh.speech.refiner import refine
+
+    meta, pcm = _utterance_and_pause()
+    answer = refine({"text": meta["transcript"] + " and then the next words"})({}, pcm)
+    assert (answer["cursor"], answer["read"]) == (len(tokenise(meta["transcript"])), True)
+    # another text: its words do not fit what the language model hears; no place in it
+    answer = refine({"text": OTHER_TEXT})({}, pcm)
+    assert (answer["cursor"], answer["read"]) == (0, False)
