@@ -41,7 +41,8 @@ def register_live(subparsers) -> None:
         "--text",
         type=Path,
         metavar="FILE",
-        help="the text the speaker will read (UTF-8): each utterance is aligned with its words",
+        help="the text the speaker will read (UTF-8): the face follows the reading, and each "
+        "utterance read is aligned with its words",
     )
     p.add_argument("--port", type=int, default=8765, help="127.0.0.1 port (0: any free one)")
     p.add_argument(
