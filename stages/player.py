@@ -33,7 +33,7 @@ from visemesh.rendering.player import page_file, player_data, wav_bytes, wavefor
 from visemesh.speech.audio import read_audio
 from visemesh.texture.images import srgb_decode
 
-VERSION = 3  # bump when the same inputs and params would give other bytes
+VERSION = 4  # bump when the same inputs and params would give other bytes
 
 
 @dataclass(frozen=True)

@@ -303,3 +303,50 @@ def test_the_live_page_shows_the_cues_of_a_recording_streamed_to_it(browser, dem
     assert max(shown) == pytest.approx(1.0) and sum(shown) == pytest.approx(1.0)
     assert names[int(np.argmax(shown))] == take.cues[-1]["viseme"]
     assert problems == []
+
+
+def test_the_live_page_holds_every_closure_at_full_weight_however_soon_the_next_cue_comes(
+    browser, demo_out
+):
+    """The closures-guaranteed rule on the page: a closure's viseme reaches its full weight and
+    stays a frame before the next cue's ease begins, even when that cue arrived 5 ms after it
+    (cues come 20-26 a second, closer than the 33 ms frame)."""
+    from visemesh.rendering.live_server import LiveServer
+    from visemesh.speech.visemes import inventory_table
+
+    visemes, _, _ = inventory_table("mpeg4")
+    server = LiveServer(demo_out, {"fps": 30.0, "interpolation": "sine", "visemes": visemes})
+    server.start()
+    tab, problems = _tab(browser, viewport={"width": 1200, "height": 900})
+    try:
+        tab.goto(server.url)
+        tab.wait_for_function("document.body.dataset.ready", timeout=60000)
+        tab.wait_for_function("window.visemeshLive && window.visemeshLive.state === 'connected'")
+        # cues as the socket delivers them, in the page's future, sampled as frames would be
+        samples = tab.evaluate(
+            """() => {
+              const live = window.visemeshLive, names = live.face.names;
+              const t0 = live.now() + 60000;
+              const cue = (viseme, at, closure) =>
+                live.queue.push({ index: names.indexOf(viseme), at: t0 + at, closure });
+              cue("aa", 0, false);
+              cue("PP", 100, true);
+              cue("E", 105, false);
+              const out = [];
+              for (let t = 0; t <= 300; t += 2) {
+                const w = live.weights(t0 + t);
+                out.push([t, w[names.indexOf("PP")], w[names.indexOf("E")]]);
+              }
+              return { frameMs: live.frameMs, out };
+            }"""
+        )
+    finally:
+        server.stop()
+        tab.close()
+    frame_ms = samples["frameMs"]
+    closed = [t for t, pp, _ in samples["out"] if pp >= 1 - 1e-6]
+    # full weight from one frame after the closure's cue for a frame, then the next viseme's
+    assert closed and closed[0] <= 100 + frame_ms + 2
+    assert closed[-1] - closed[0] >= frame_ms - 2
+    assert samples["out"][-1][2] == pytest.approx(1.0)
+    assert problems == []

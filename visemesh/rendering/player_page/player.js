@@ -407,13 +407,16 @@ void main() {
       this.queue.push({ index, at: received, closure: hold && cue.closure });
     }
     weights(t) {
-      // take the cues due: each begins no sooner than the closure before it has been held
-      while (this.queue.length && this.queue[0].at <= t) {
-        const next = this.queue.shift();
-        this.from = this.current(t);
-        this.to = this.oneHot(next.index);
+      // take the cues due: each begins no sooner than the closure before it has reached its
+      // full weight and been held there a frame, and eases from the face shown when it begins
+      while (this.queue.length) {
         const held = this.lastClosure ? this.at + this.frameMs * 2 : -Infinity;
-        this.at = Math.max(next.at, held);
+        const begins = Math.max(this.queue[0].at, held);
+        if (begins > t) break;
+        const next = this.queue.shift();
+        this.from = this.current(begins);
+        this.to = this.oneHot(next.index);
+        this.at = begins;
         this.lastClosure = next.closure;
       }
       return this.current(t);
