@@ -308,3 +308,20 @@ def test_the_refiner_tells_the_place_in_the_text_and_whether_it_was_read():
     # another text: its words do not fit what the language model hears; no place in it
     answer = refine({"text": OTHER_TEXT})({}, pcm)
     assert (answer["cursor"], answer["read"]) == (0, False)
+
+
+def test_with_a_text_the_face_begins_when_speech_does_not_on_the_breath_before_it():
+    from visemesh.speech.streaming import PhoneStream
+
+    meta, pcm = _utterance_and_pause()
+
+    def first_phone_heard_s(stream: PhoneStream) -> float:
+        for start in range(0, len(pcm), 160):
+            stream.feed(pcm[start : start + 160])
+            if stream.tail is not None:
+                return (start + 160) / 16000
+        raise AssertionError("no phone heard")
+
+    # the text's phones are not forced onto the audio before the phone decoder hears speech
+    guessed = first_phone_heard_s(PhoneStream())
+    assert first_phone_heard_s(PhoneStream(text=meta["transcript"])) == guessed
