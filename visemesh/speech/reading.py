@@ -89,7 +89,8 @@ class TextFollower:
         self.cursor = cursor
 
     def begin(self, pcm: np.ndarray) -> None:
-        """An utterance begins with ``pcm`` ((n,) int16 at 16 kHz)."""
+        """An utterance begins with ``pcm`` ((n,) int16 at 16 kHz). It is decoded in the text
+        only while `following` (otherwise the place is the refiner's to find)."""
         self._base, self._starts = reading_window(self.cursor)
         ahead = self.words[self._base : self._base + READ_AHEAD_WORDS]
         self._reading, self._place = False, None
@@ -113,14 +114,13 @@ class TextFollower:
             self._place = self._read_to()
 
     def end(self) -> None:
-        """The utterance has ended: the place moves past the words it read (while
-        `following`; otherwise the refiner's place is waited for)."""
+        """The utterance has ended: the place moves past the words it read."""
         if not self._reading:
             return
         self._decoder.end_utt()
         self._reading = False
         place = self._read_to() if self._decoder.hyp() is not None else None
-        if place is not None and self.following:
+        if place is not None:
             self.cursor = place
 
     def _read_to(self) -> int | None:
