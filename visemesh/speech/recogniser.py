@@ -10,7 +10,6 @@ its first sample, on pocketsphinx's 10 ms frames (`FRAME_S`).
 from __future__ import annotations
 
 import re
-from collections.abc import Iterable
 
 import numpy as np
 
@@ -100,9 +99,9 @@ def _first_parts(words: list[str]) -> str:
 PHONE_WORD_PREFIX = "phone_"
 
 
-def add_phone_words(decoder, phones: Iterable[str] = ARPABET) -> None:
-    """Add to the decoder's dictionary one word per phone (ARPAbet), pronounced as it."""
-    for phone in phones:
+def add_phone_words(decoder) -> None:
+    """Add to the decoder's dictionary one word per ARPAbet phone, pronounced as it."""
+    for phone in ARPABET:
         decoder.add_word(PHONE_WORD_PREFIX + phone.lower(), phone, True)
 
 

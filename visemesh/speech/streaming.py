@@ -222,19 +222,16 @@ class PhoneStream:
     def _tail(self) -> dict | None:
         end = (self._samples + len(self._pending)) / RATE
         start_s = end - len(self._window) / RATE
-        guess = None
-        if self._follower is not None:
-            # until the utterance's hypothesis holds a phone, the phone decoder tells whether
-            # speech has begun: the text's phones are not forced onto the breath before it
-            if not self.current:
-                guess = self._guess(start_s)
-            if self.current or guess is not None:
-                phone = self._follower.tail(self._window, start_s)
-                if phone is not None:
-                    return phone
-            if not self.current:
-                return guess
-        return self._guess(start_s)
+        if self._follower is None:
+            return self._guess(start_s)
+        # until the utterance's hypothesis holds a phone, the phone decoder tells whether
+        # speech has begun: the text's phones are not forced onto the breath before it
+        guess = None if self.current else self._guess(start_s)
+        if self.current or guess is not None:
+            phone = self._follower.tail(self._window, start_s)
+            if phone is not None:
+                return phone
+        return self._guess(start_s) if self.current else guess
 
     def _guess(self, start_s: float) -> dict | None:
         # the phone decoder's phone now, from the window alone
