@@ -2,7 +2,9 @@
 
 `make_decoder` and `set_beam` set up one decoder for every beam (`BEAMS`); `word_pass` and
 `phone_pass` are the two passes of forced alignment of one chunk, `grammar` the JSGF grammar in
-which guessed words and fillers may be skipped, and `recognise` the language model's words.
+which guessed words and fillers may be skipped, and `recognise` the language model's words;
+`prefix_grammar` and `phone_run_grammar` are the grammars of a text being read and of its
+next phones, for the live mode (`visemesh.speech.reading`).
 ``pcm`` is always (n,) int16 at 16 kHz (`visemesh.speech.voice.RATE`); times are in seconds from
 its first sample, on pocketsphinx's 10 ms frames (`FRAME_S`).
 """
