@@ -11,6 +11,7 @@ extra); skipped where either is missing, except in CI, which installs both.
 from __future__ import annotations
 
 import base64
+import contextlib
 import functools
 import http.server
 import io
@@ -257,19 +258,14 @@ def test_the_scrubber_seeks_and_the_space_bar_plays(page):
     assert problems == []
 
 
-def test_the_live_page_shows_the_cues_of_a_recording_streamed_to_it(browser, demo_out):
-    """`visemesh live`'s page: served by the live server, connected to it, answering each cue;
-    the face's weights follow the cues (the closed-lips viseme at full weight after a P's cue)."""
-    from tests.conftest import shared_data
-    from visemesh.devices.audio_input import file_blocks
+@contextlib.contextmanager
+def _live_page(browser, demo_out):
+    """The demo's page in live mode, served by a live server and connected to it:
+    (server, tab, console problems)."""
     from visemesh.rendering.live_server import LiveServer
-    from visemesh.speech.live_take import run_take
     from visemesh.speech.visemes import inventory_table
 
-    audio = shared_data(
-        "speech", "pocketsphinx-librivox", "sense_and_sensibility_01_austen_64kb-0880.wav"
-    )
-    visemes, _, table = inventory_table("mpeg4")
+    visemes = inventory_table("mpeg4")[0]
     server = LiveServer(demo_out, {"fps": 30.0, "interpolation": "sine", "visemes": visemes})
     server.start()
     tab, problems = _tab(browser, viewport={"width": 1200, "height": 900})
@@ -278,6 +274,25 @@ def test_the_live_page_shows_the_cues_of_a_recording_streamed_to_it(browser, dem
         tab.wait_for_function("document.body.dataset.ready", timeout=60000)
         assert tab.evaluate("document.body.dataset.ready") == "yes", tab.inner_text("#error")
         tab.wait_for_function("window.visemeshLive && window.visemeshLive.state === 'connected'")
+        yield server, tab, problems
+    finally:
+        server.stop()
+        tab.close()
+
+
+def test_the_live_page_shows_the_cues_of_a_recording_streamed_to_it(browser, demo_out):
+    """`visemesh live`'s page: served by the live server, connected to it, answering each cue;
+    the face's weights follow the cues (the last cue's viseme alone after the stream)."""
+    from tests.conftest import shared_data
+    from visemesh.devices.audio_input import file_blocks
+    from visemesh.speech.live_take import run_take
+    from visemesh.speech.visemes import inventory_table
+
+    audio = shared_data(
+        "speech", "pocketsphinx-librivox", "sense_and_sensibility_01_austen_64kb-0880.wav"
+    )
+    table = inventory_table("mpeg4")[2]
+    with _live_page(browser, demo_out) as (server, tab, problems):
         take = run_take(
             file_blocks(audio, realtime=True), table, on_cue=server.send, on_start=server.begin
         )
@@ -289,9 +304,6 @@ def test_the_live_page_shows_the_cues_of_a_recording_streamed_to_it(browser, dem
         server.end()
         tab.wait_for_function("window.visemeshLive.state === 'ended'")
         label = tab.inner_text("#time")
-    finally:
-        server.stop()
-        tab.close()
     assert take.cues and len(server.acks) == len(take.cues)  # the page answered every cue
     latencies = [
         a["received_ms"] - (server.start_ms + server.cues[a["id"]]["time_s"] * 1000)
@@ -311,17 +323,7 @@ def test_the_live_page_holds_every_closure_at_full_weight_however_soon_the_next_
     """The closures-guaranteed rule on the page: a closure's viseme reaches its full weight and
     stays a frame before the next cue's ease begins, even when that cue arrived 5 ms after it
     (cues come 20-26 a second, closer than the 33 ms frame)."""
-    from visemesh.rendering.live_server import LiveServer
-    from visemesh.speech.visemes import inventory_table
-
-    visemes, _, _ = inventory_table("mpeg4")
-    server = LiveServer(demo_out, {"fps": 30.0, "interpolation": "sine", "visemes": visemes})
-    server.start()
-    tab, problems = _tab(browser, viewport={"width": 1200, "height": 900})
-    try:
-        tab.goto(server.url)
-        tab.wait_for_function("document.body.dataset.ready", timeout=60000)
-        tab.wait_for_function("window.visemeshLive && window.visemeshLive.state === 'connected'")
+    with _live_page(browser, demo_out) as (_, tab, problems):
         # cues as the socket delivers them, in the page's future, sampled as frames would be
         samples = tab.evaluate(
             """() => {
@@ -340,9 +342,6 @@ def test_the_live_page_holds_every_closure_at_full_weight_however_soon_the_next_
               return { frameMs: live.frameMs, out };
             }"""
         )
-    finally:
-        server.stop()
-        tab.close()
     frame_ms = samples["frameMs"]
     closed = [t for t, pp, _ in samples["out"] if pp >= 1 - 1e-6]
     # full weight from one frame after the closure's cue for a frame, then the next viseme's

@@ -291,6 +291,8 @@ def test_speech_that_is_not_in_the_text_is_left_to_the_phone_decoder():
             second = _tails(stream, pcm)
         finally:
             stream.finish()
+        # the refiner said so of the first utterance (without its word, following stays on)
+        assert stream._refiner.reading_of(0)[1] is read
         assert stream._follower.following is read
         if not read:
             # the phone decoder's guesses: the follower shows nothing, and the place stays
